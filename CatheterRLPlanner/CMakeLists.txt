@@ -1,0 +1,41 @@
+#-----------------------------------------------------------------------------
+set(MODULE_NAME CatheterRLPlanner)
+
+#-----------------------------------------------------------------------------
+# Every file of the pure-Python core library is installed beside the module script.
+set(MODULE_PYTHON_SCRIPTS
+  ${MODULE_NAME}.py
+  CatheterRLPlannerLib/__init__.py
+  CatheterRLPlannerLib/cli.py
+  CatheterRLPlannerLib/errors.py
+  CatheterRLPlannerLib/io_utils.py
+  CatheterRLPlannerLib/resources.py
+  CatheterRLPlannerLib/anatomy/__init__.py
+  CatheterRLPlannerLib/anatomy/cohort.py
+  CatheterRLPlannerLib/anatomy/geometry.py
+  CatheterRLPlannerLib/anatomy/grid.py
+  CatheterRLPlannerLib/anatomy/rasterize.py
+  CatheterRLPlannerLib/anatomy/readers.py
+  CatheterRLPlannerLib/anatomy/segmentation.py
+  )
+
+set(MODULE_PYTHON_RESOURCES
+  Resources/Icons/${MODULE_NAME}.png
+  )
+
+#-----------------------------------------------------------------------------
+slicerMacroBuildScriptedModule(
+  NAME ${MODULE_NAME}
+  SCRIPTS ${MODULE_PYTHON_SCRIPTS}
+  RESOURCES ${MODULE_PYTHON_RESOURCES}
+  WITH_GENERIC_TESTS
+  )
+
+#-----------------------------------------------------------------------------
+if(BUILD_TESTING)
+
+  # Register the unittest subclass in the main script as a ctest.
+  # Note that the test will also be available at runtime.
+  slicer_add_python_unittest(SCRIPT ${MODULE_NAME}.py)
+
+endif()

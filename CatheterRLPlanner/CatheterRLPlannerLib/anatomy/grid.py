@@ -1,0 +1,542 @@
+"""The occupancy grid every planner shares, and how it is built from the anatomy.
+
+Pipeline (:func:`build_grid`):
+
+1. brain = T1 thresholded (native grid), largest component, holes filled;
+2. vessels = ToF thresholded (native grid), small islands removed;
+3. CST = a label map / ``.seg.nrrd`` or streamlines rasterised as tubes;
+4. all masks carried onto one reference grid in physical space (1 mm, 256 mm cube centred on the
+   brain's centroid by default);
+5. raw obstacles = vessels | CST | outside the brain; ``clearance_mm`` = Euclidean distance from each
+   voxel centre to the nearest raw-obstacle voxel centre;
+6. configuration space: a voxel is occupied when it is a raw obstacle or closer than the catheter's
+   radius to one, so a planner may treat the catheter as a point.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import SimpleITK as sitk
+
+from ..errors import (EmptyMaskError, InObstacleError, InputReadError, NoOverlapError, OutsideGridError,
+                      PlannerInputError)
+from ..io_utils import atomic_path, write_json_atomic
+from .geometry import LPS_TO_RAS, ImageGeometry, array_from_sitk
+from .rasterize import rasterize_tubes
+from .readers import CstInput, boxes_overlap, image_bounds_ras, read_image, read_label_image
+from .segmentation import brain_mask_from_t1, distance_to_mask_mm, resample_mask, vessel_mask_from_tof
+
+# Label values of labels.nrrd. A voxel belonging to several structures shows the first in this order.
+LABELS = {"free": 0, "vessels": 1, "cst": 2, "outside_brain": 3, "margin": 4, "target": 5, "entry": 6}
+LABEL_PRIORITY = ("vessels", "cst", "outside_brain", "margin", "target", "entry")
+STRUCTURE_COLORS = {"vessels": (0.85, 0.1, 0.1), "cst": (0.1, 0.3, 0.9), "outside_brain": (0.5, 0.5, 0.5),
+                    "margin": (1.0, 0.6, 0.8), "target": (1.0, 0.9, 0.0), "entry": (0.2, 0.8, 0.2)}
+GRID_FORMAT_VERSION = 1
+
+
+@dataclass
+class GridConfig:
+    """Settings of the anatomy-to-grid stage. Lengths are millimetres."""
+
+    spacing_mm: float = 1.0
+    extent_mm: float = 256.0
+    catheter_diameter_mm: float = 2.5
+    t1_threshold: float | None = None      # None: Otsu on the T1
+    tof_threshold: float | None = None     # None: median + 6 robust sigmas of the ToF inside the brain
+    min_vessel_island_mm3: float = 2.0
+    cst_tube_radius_mm: float = 2.0
+    # Keyhole entries sit on the convexity: entry voxels lie at or above this height (mm) relative to
+    # the brain's centroid. None allows the whole outer surface.
+    entry_min_height_mm: float | None = 0.0
+    centre_ras: tuple[float, float, float] | None = None  # None: the brain's centroid
+
+    @property
+    def catheter_radius_mm(self) -> float:
+        return 0.5 * self.catheter_diameter_mm
+
+    def validate(self) -> None:
+        if not self.spacing_mm > 0:
+            raise PlannerInputError(f"spacing must be positive, got {self.spacing_mm} mm")
+        if not self.extent_mm >= 4 * self.spacing_mm:
+            raise PlannerInputError(f"extent {self.extent_mm} mm is too small for spacing {self.spacing_mm} mm")
+        if not self.catheter_diameter_mm >= 0:
+            raise PlannerInputError(f"catheter diameter must be >= 0, got {self.catheter_diameter_mm} mm")
+        for name in ("t1_threshold", "tof_threshold"):
+            value = getattr(self, name)
+            if value is not None and not np.isfinite(value):
+                raise PlannerInputError(f"{name} must be a finite number, got {value}")
+
+
+# --------------------------------------------------------------------------------------------
+# Target region specifications
+# --------------------------------------------------------------------------------------------
+@dataclass
+class TargetSpec:
+    """A target region: a label volume, a sphere around a fiducial, or a named sample structure."""
+
+    label_path: str | None = None
+    label_value: int | None = None          # None: any non-zero label
+    centre_ras: tuple[float, float, float] | None = None
+    radius_mm: float = 5.0
+    name: str | None = None
+
+    def describe(self) -> str:
+        if self.label_path:
+            return f"label volume {self.label_path}" + (f" (label {self.label_value})" if self.label_value else "")
+        if self.centre_ras is not None:
+            return f"sphere r={self.radius_mm} mm at RAS {tuple(round(c, 2) for c in self.centre_ras)}"
+        return f"structure '{self.name}'"
+
+
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+def parse_target(text: str, structures_file: str | os.PathLike | None = None) -> TargetSpec:
+    """Parse the CLI's ``--target``: ``FILE[:LABEL]``, ``R,A,S[,RADIUS]`` or a structure name."""
+    text = text.strip()
+    if re.fullmatch(rf"{_NUMBER}(,{_NUMBER}){{2,3}}", text):
+        values = [float(v) for v in text.split(",")]
+        radius = values[3] if len(values) == 4 else 5.0
+        if radius <= 0:
+            raise PlannerInputError(f"target radius must be positive, got {radius} mm")
+        return TargetSpec(centre_ras=tuple(values[:3]), radius_mm=radius)
+    path_text, _, label_text = text.partition(":") if re.search(r":\d+$", text) else (text, "", "")
+    if Path(path_text).exists():
+        return TargetSpec(label_path=path_text, label_value=int(label_text) if label_text else None)
+    structures = load_structures(structures_file) if structures_file else {}
+    if text in structures:
+        return TargetSpec(name=text)
+    hint = f"; known structures: {', '.join(sorted(structures))}" if structures else ""
+    raise PlannerInputError(f"target '{text}' is neither a file, 'R,A,S[,radius]' nor a known structure{hint}")
+
+
+def load_structures(structures_file: str | os.PathLike) -> dict:
+    path = Path(structures_file)
+    if not path.exists():
+        return {}
+    try:
+        return json.loads(path.read_text())["structures"]
+    except (json.JSONDecodeError, KeyError) as error:
+        raise InputReadError(f"cannot read structures file '{path}' ({error})") from None
+
+
+def target_mask_on(reference: ImageGeometry, spec: TargetSpec, structures_file: str | os.PathLike | None
+                   ) -> np.ndarray:
+    if spec.name is not None:
+        structures = load_structures(structures_file) if structures_file else {}
+        if spec.name not in structures:
+            raise PlannerInputError(f"unknown target structure '{spec.name}'")
+        entry = structures[spec.name]
+        label_path = Path(structures_file).parent / entry["label_file"]
+        spec = TargetSpec(label_path=str(label_path), label_value=int(entry["label_value"]))
+    if spec.label_path is not None:
+        image = read_label_image(spec.label_path, role="target label volume")
+        values = array_from_sitk(image)
+        mask = values == spec.label_value if spec.label_value is not None else values != 0
+        if not mask.any():
+            raise EmptyMaskError(f"target {spec.describe()} has no voxel with that label")
+        source = ImageGeometry.from_sitk(image)
+        if not boxes_overlap(source.bounds_ras(), reference.bounds_ras()):
+            raise NoOverlapError(f"target {spec.describe()} lies outside the grid")
+        return resample_mask(mask, source, reference, mode="majority") | _nearest_voxel_of(mask, source, reference)
+    centre = np.asarray(spec.centre_ras, dtype=float)
+    centre_ijk = reference.ras_to_ijk_points(centre)
+    if not reference.contains_ijk(centre_ijk)[0]:
+        raise OutsideGridError(f"target centre RAS {tuple(centre)} lies outside the grid "
+                               f"(bounds {np.round(reference.bounds_ras()[0], 1)}..{np.round(reference.bounds_ras()[1], 1)})")
+    return sphere_mask(reference, centre, spec.radius_mm)
+
+
+def _nearest_voxel_of(mask: np.ndarray, source: ImageGeometry, reference: ImageGeometry) -> np.ndarray:
+    """A target smaller than a reference voxel still marks the voxel holding its centroid."""
+    out = np.zeros(reference.shape, dtype=bool)
+    centroid = source.ijk_to_ras_points(np.argwhere(mask).mean(axis=0))
+    ijk = np.round(reference.ras_to_ijk_points(centroid)).astype(int)
+    if np.all((ijk >= 0) & (ijk < reference.shape)):
+        out[tuple(ijk)] = True
+    return out
+
+
+def sphere_mask(geometry: ImageGeometry, centre_ras: np.ndarray, radius_mm: float) -> np.ndarray:
+    """Voxels whose centre lies within ``radius_mm`` of a point; at least the voxel holding it."""
+    mask = rasterize_tubes([np.asarray(centre_ras, dtype=float)[None, :]], [np.array([radius_mm])], geometry)
+    ijk = np.round(geometry.ras_to_ijk_points(centre_ras)).astype(int)
+    if np.all((ijk >= 0) & (ijk < geometry.shape)):
+        mask[tuple(ijk)] = True
+    return mask
+
+
+# --------------------------------------------------------------------------------------------
+# The grid
+# --------------------------------------------------------------------------------------------
+@dataclass(eq=False)
+class OccupancyGrid:
+    """A 2D or 3D occupancy grid in configuration space, with its geometry and clearance map.
+
+    ``occupancy`` is True where the catheter's centre may not go (raw obstacle or within the
+    catheter radius of one). ``masks`` holds one boolean array per structure (``vessels``, ``cst``,
+    ``outside_brain``, ``margin``, ``target``, ``entry``). ``index_to_ras`` maps homogeneous grid
+    indices to RAS: 4x4 for 3D grids, 4x3 for a 2D slice (its two in-plane voxel axes plus origin).
+    """
+
+    occupancy: np.ndarray
+    clearance_mm: np.ndarray
+    masks: dict[str, np.ndarray]
+    index_to_ras: np.ndarray
+    catheter_radius_mm: float
+    metadata: dict = field(default_factory=dict)
+
+    # --- geometry -------------------------------------------------------------------------
+    @property
+    def ndim(self) -> int:
+        return self.occupancy.ndim
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self.occupancy.shape)
+
+    @property
+    def spacing_mm(self) -> np.ndarray:
+        return np.linalg.norm(self.index_to_ras[:3, :self.ndim], axis=0)
+
+    @property
+    def ijk_to_ras(self) -> np.ndarray:
+        return self.index_to_ras
+
+    @property
+    def ijk_to_lps(self) -> np.ndarray:
+        return LPS_TO_RAS @ self.index_to_ras
+
+    def index_to_ras_points(self, index: np.ndarray) -> np.ndarray:
+        index = np.asarray(index, dtype=float)
+        return index @ self.index_to_ras[:3, :self.ndim].T + self.index_to_ras[:3, self.ndim]
+
+    def ras_to_index_points(self, ras: np.ndarray) -> np.ndarray:
+        """Continuous grid indices of RAS points; for a 2D slice, of their projection onto the plane."""
+        ras = np.asarray(ras, dtype=float)
+        axes = self.index_to_ras[:3, :self.ndim]
+        return (ras - self.index_to_ras[:3, self.ndim]) @ np.linalg.pinv(axes).T
+
+    def distance_from_plane_mm(self, ras: np.ndarray) -> np.ndarray:
+        """How far RAS points lie from the grid (0 for 3D grids; out-of-plane distance for 2D)."""
+        projected = self.index_to_ras_points(self.ras_to_index_points(ras))
+        return np.linalg.norm(np.asarray(ras, dtype=float) - projected, axis=-1)
+
+    def contains_index(self, index: np.ndarray) -> np.ndarray:
+        index = np.atleast_2d(index)
+        return np.all((index >= -0.5) & (index < np.asarray(self.shape) - 0.5), axis=-1)
+
+    def ras_to_cell(self, ras: np.ndarray, role: str = "point", require_free: bool = True) -> tuple[int, ...]:
+        """The grid cell holding an RAS point, checked to be inside the grid (and free)."""
+        ras = np.asarray(ras, dtype=float).reshape(3)
+        if not np.all(np.isfinite(ras)):
+            raise PlannerInputError(f"{role} RAS {tuple(ras)} is not a finite point")
+        index = self.ras_to_index_points(ras)
+        lo, hi = self.bounds_ras()
+        if not self.contains_index(index)[0]:
+            raise OutsideGridError(f"{role} RAS {tuple(np.round(ras, 2))} lies outside the grid "
+                                   f"(RAS bounds {tuple(np.round(lo, 1))} to {tuple(np.round(hi, 1))})")
+        if self.ndim == 2:
+            off_plane = float(self.distance_from_plane_mm(ras))
+            if off_plane > 0.5 * float(self.metadata.get("slice_spacing_mm", self.spacing_mm.max())) + 1e-6:
+                raise OutsideGridError(f"{role} RAS {tuple(np.round(ras, 2))} is {off_plane:.1f} mm off the "
+                                       "2D map's plane; give a point on the slice")
+        cell = tuple(int(v) for v in np.round(index))
+        if require_free and self.occupancy[cell]:
+            structure = self.structure_at(cell)
+            raise InObstacleError(f"{role} RAS {tuple(np.round(ras, 2))} lies in an obstacle ({structure}, "
+                                  f"clearance {self.clearance_mm[cell]:.2f} mm < catheter radius "
+                                  f"{self.catheter_radius_mm:.2f} mm); move it into free space")
+        return cell
+
+    def structure_at(self, cell: tuple[int, ...]) -> str:
+        for name in LABEL_PRIORITY:
+            mask = self.masks.get(name)
+            if mask is not None and mask[cell]:
+                return name
+        return "free"
+
+    def bounds_ras(self) -> tuple[np.ndarray, np.ndarray]:
+        corners = np.array(np.meshgrid(*[(-0.5, n - 0.5) for n in self.shape], indexing="ij")).reshape(self.ndim, -1).T
+        points = self.index_to_ras_points(corners)
+        return points.min(axis=0), points.max(axis=0)
+
+    # --- derived volumes -------------------------------------------------------------------
+    @property
+    def free(self) -> np.ndarray:
+        return ~self.occupancy
+
+    @property
+    def labels(self) -> np.ndarray:
+        """uint8 label map (see :data:`LABELS`); overlapping structures show the higher priority."""
+        labels = np.zeros(self.shape, dtype=np.uint8)
+        for name in reversed(LABEL_PRIORITY):
+            mask = self.masks.get(name)
+            if mask is not None:
+                labels[mask] = LABELS[name]
+        return labels
+
+    def voxel_counts(self) -> dict[str, int]:
+        counts = {name: int(np.count_nonzero(mask)) for name, mask in self.masks.items()}
+        counts["occupied"] = int(np.count_nonzero(self.occupancy))
+        counts["free"] = int(self.occupancy.size - counts["occupied"])
+        return counts
+
+    def summary(self) -> dict:
+        return {
+            "format_version": GRID_FORMAT_VERSION,
+            "ndim": self.ndim,
+            "shape": list(self.shape),
+            "spacing_mm": [float(s) for s in self.spacing_mm],
+            "ijk_to_ras": np.asarray(self.index_to_ras).tolist(),
+            "ijk_to_lps": np.asarray(self.ijk_to_lps).tolist(),
+            "catheter_radius_mm": float(self.catheter_radius_mm),
+            "voxel_counts": self.voxel_counts(),
+            "labels": LABELS,
+            **{k: v for k, v in self.metadata.items() if k not in ("format_version",)},
+        }
+
+    # --- 2D maps ---------------------------------------------------------------------------
+    def slice2d(self, axis: str | int = "coronal", index: int | None = None) -> "OccupancyGrid":
+        """A 2D map: one slice of this 3D grid, with its in-plane geometry kept.
+
+        ``axis`` is a grid axis (0, 1, 2) or the anatomical plane of an RAS-aligned grid
+        (``sagittal`` = constant i, ``coronal`` = constant j, ``axial`` = constant k). The default is
+        the central coronal slice, as in the paper. Clearance and margin are recomputed within the
+        plane, because a 2D planner cannot see obstacles above or below it.
+        """
+        if self.ndim != 3:
+            raise PlannerInputError("slice2d needs a 3D grid")
+        planes = {"sagittal": 0, "coronal": 1, "axial": 2}
+        axis_index = planes[axis] if isinstance(axis, str) else int(axis)
+        if isinstance(axis, str):
+            # Pick the grid axis most aligned with the plane's normal (R, A or S).
+            axis_index = int(np.argmax(np.abs(self.index_to_ras[planes[axis], :3]) / self.spacing_mm))
+        if index is None:
+            index = self.shape[axis_index] // 2
+        if not 0 <= index < self.shape[axis_index]:
+            raise OutsideGridError(f"slice index {index} outside 0..{self.shape[axis_index] - 1}")
+        take = [slice(None)] * 3
+        take[axis_index] = index
+        take = tuple(take)
+        in_plane = [a for a in range(3) if a != axis_index]
+        index_to_ras = np.zeros((4, 3))
+        index_to_ras[:, 0] = self.index_to_ras[:, in_plane[0]]
+        index_to_ras[:, 1] = self.index_to_ras[:, in_plane[1]]
+        index_to_ras[:, 2] = self.index_to_ras[:, 3] + index * self.index_to_ras[:, axis_index]
+        raw = {name: self.masks[name][take] for name in ("vessels", "cst", "outside_brain") if name in self.masks}
+        target = self.masks["target"][take] if "target" in self.masks else None
+        metadata = {k: v for k, v in self.metadata.items() if k not in ("entry_rule",)}
+        metadata.update({"slice_axis": axis_index, "slice_index": int(index),
+                         "slice_spacing_mm": float(self.spacing_mm[axis_index]),
+                         "parent_shape": list(self.shape)})
+        entry_min_height = self.metadata.get("entry_min_height_mm", 0.0)
+        centre = self.metadata.get("brain_centroid_ras")
+        return assemble_grid(raw, target, index_to_ras, self.catheter_radius_mm, metadata,
+                             entry_min_height_mm=entry_min_height,
+                             centroid_ras=np.asarray(centre) if centre is not None else None)
+
+
+def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_to_ras: np.ndarray,
+                catheter_radius_mm: float, min_height_mm: float | None, centroid_ras: np.ndarray | None
+                ) -> np.ndarray:
+    """Free voxels in the outermost free shell under the brain's outer surface (the skull side)."""
+    depth_mm = distance_to_mask_mm(~brain, spacing)
+    shell = free & (depth_mm <= catheter_radius_mm + float(spacing.max()) + 1e-6)
+    if min_height_mm is not None and centroid_ras is not None and shell.any():
+        cells = np.argwhere(shell)
+        ndim = brain.ndim
+        s_coordinate = cells @ index_to_ras[2, :ndim] + index_to_ras[2, ndim]
+        low = s_coordinate < centroid_ras[2] + min_height_mm
+        shell[tuple(cells[low].T)] = False
+    return shell
+
+
+def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_to_ras: np.ndarray,
+                  catheter_radius_mm: float, metadata: dict, entry_min_height_mm: float | None = 0.0,
+                  centroid_ras: np.ndarray | None = None) -> OccupancyGrid:
+    """Clearance, configuration space, entry and target regions from raw structure masks."""
+    shape = next(iter(raw.values())).shape
+    ndim = len(shape)
+    spacing = np.linalg.norm(index_to_ras[:3, :ndim], axis=0)
+    obstacle = np.zeros(shape, dtype=bool)
+    for mask in raw.values():
+        obstacle |= mask
+    if obstacle.all():
+        raise EmptyMaskError("every voxel of the grid is an obstacle; check the thresholds and inputs")
+    clearance = distance_to_mask_mm(obstacle, spacing)
+    occupancy = obstacle | (clearance < catheter_radius_mm)
+    masks = dict(raw)
+    masks["margin"] = occupancy & ~obstacle
+    free = ~occupancy
+    brain = ~raw["outside_brain"] if "outside_brain" in raw else np.ones(shape, dtype=bool)
+    masks["entry"] = _entry_mask(brain, free, spacing, index_to_ras, catheter_radius_mm,
+                                 entry_min_height_mm, centroid_ras)
+    masks["target"] = (target & free) if target is not None else np.zeros(shape, dtype=bool)
+    metadata = dict(metadata)
+    metadata["entry_min_height_mm"] = entry_min_height_mm
+    if target is not None and target.any() and not masks["target"].any():
+        metadata["warning"] = "the target region lies entirely inside obstacles or the safety margin"
+    return OccupancyGrid(occupancy=occupancy, clearance_mm=clearance, masks=masks, index_to_ras=index_to_ras,
+                         catheter_radius_mm=float(catheter_radius_mm), metadata=metadata)
+
+
+# --------------------------------------------------------------------------------------------
+# Building from images
+# --------------------------------------------------------------------------------------------
+def _as_image(value: sitk.Image | str | os.PathLike, role: str) -> tuple[sitk.Image, str]:
+    if isinstance(value, sitk.Image):
+        from .readers import validate_image
+        return validate_image(value, role), "<in memory>"
+    return read_image(value, role), str(value)
+
+
+def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.PathLike,
+               cst: CstInput | sitk.Image | str | os.PathLike | None = None,
+               target: TargetSpec | None = None, config: GridConfig | None = None,
+               structures_file: str | os.PathLike | None = None) -> OccupancyGrid:
+    """Build the 3D occupancy grid from a T1, a ToF and optionally the CST and a target region."""
+    from .readers import read_cst
+
+    config = config or GridConfig()
+    config.validate()
+    t1_image, t1_source = _as_image(t1, "T1")
+    tof_image, tof_source = _as_image(tof, "ToF")
+    if isinstance(cst, (str, os.PathLike)):
+        cst = read_cst(cst, tube_radius_mm=config.cst_tube_radius_mm)
+    elif isinstance(cst, sitk.Image):
+        cst = CstInput(mask_image=cst, source="<in memory>")
+
+    t1_bounds, tof_bounds = image_bounds_ras(t1_image), image_bounds_ras(tof_image)
+    if not boxes_overlap(t1_bounds, tof_bounds):
+        raise NoOverlapError(f"the T1 (RAS {np.round(t1_bounds[0], 1)}..{np.round(t1_bounds[1], 1)}) and the ToF "
+                             f"(RAS {np.round(tof_bounds[0], 1)}..{np.round(tof_bounds[1], 1)}) do not overlap in "
+                             "physical space; register them or check their headers")
+    if cst is not None and not boxes_overlap(t1_bounds, cst.bounds_ras()):
+        raise NoOverlapError("the CST does not overlap the T1 in physical space; register it to the T1 "
+                             "or check its coordinate system (RAS/LPS)")
+
+    brain = brain_mask_from_t1(t1_image, config.t1_threshold)
+    vessels = vessel_mask_from_tof(tof_image, brain, config.tof_threshold, config.min_vessel_island_mm3)
+
+    centroid_ras = brain.geometry.ijk_to_ras_points(np.argwhere(brain.mask).mean(axis=0))
+    centre = np.asarray(config.centre_ras, dtype=float) if config.centre_ras is not None else centroid_ras
+    reference = ImageGeometry.centred_cube(centre, config.extent_mm, config.spacing_mm)
+
+    raw = {
+        "outside_brain": ~resample_mask(brain.mask, brain.geometry, reference, mode="majority"),
+        "vessels": resample_mask(vessels.mask, vessels.geometry, reference, mode="conservative"),
+    }
+    if cst is None:
+        raw["cst"] = np.zeros(reference.shape, dtype=bool)
+    elif cst.mask_image is not None:
+        cst_geometry = ImageGeometry.from_sitk(cst.mask_image)
+        raw["cst"] = resample_mask(array_from_sitk(cst.mask_image) != 0, cst_geometry, reference,
+                                   mode="conservative")
+    else:
+        raw["cst"] = rasterize_tubes(cst.streamlines_ras, cst.tube_radius_mm, reference)
+
+    target_mask = target_mask_on(reference, target, structures_file) if target is not None else None
+    metadata = {
+        "inputs": {"t1": t1_source, "tof": tof_source, "cst": cst.source if cst is not None else None,
+                   "target": target.describe() if target is not None else None},
+        "thresholds": {"t1": brain.threshold, "t1_automatic": brain.automatic,
+                       "tof": vessels.threshold, "tof_automatic": vessels.automatic},
+        "config": asdict(config),
+        "brain_centroid_ras": [float(c) for c in centroid_ras],
+    }
+    return assemble_grid(raw, target_mask, reference.ijk_to_ras, config.catheter_radius_mm, metadata,
+                         entry_min_height_mm=config.entry_min_height_mm, centroid_ras=centroid_ras)
+
+
+# --------------------------------------------------------------------------------------------
+# Saving and loading
+# --------------------------------------------------------------------------------------------
+def _nrrd_header(grid: OccupancyGrid) -> dict:
+    matrix = _as_3d_matrix(grid)
+    ijk_to_lps = LPS_TO_RAS @ matrix
+    return {"space": "left-posterior-superior", "space directions": ijk_to_lps[:3, :3].T,
+            "space origin": ijk_to_lps[:3, 3], "kinds": ["domain"] * 3, "encoding": "gzip"}
+
+
+def _as_3d_matrix(grid: OccupancyGrid) -> np.ndarray:
+    """2D maps are saved as one-voxel-thick volumes so that Slicer shows them at the right place."""
+    if grid.ndim == 3:
+        return grid.index_to_ras
+    slice_axis = grid.metadata.get("slice_axis", 1)
+    normal = np.cross(grid.index_to_ras[:3, 0], grid.index_to_ras[:3, 1])
+    normal = normal / np.linalg.norm(normal) * float(grid.metadata.get("slice_spacing_mm", 1.0))
+    columns = [grid.index_to_ras[:3, 0], grid.index_to_ras[:3, 1]]
+    columns.insert(slice_axis, normal)
+    matrix = np.eye(4)
+    matrix[:3, :3] = np.stack(columns, axis=1)
+    matrix[:3, 3] = grid.index_to_ras[:3, 2]
+    return matrix
+
+
+def _as_3d_array(grid: OccupancyGrid, array: np.ndarray) -> np.ndarray:
+    return array if grid.ndim == 3 else np.expand_dims(array, grid.metadata.get("slice_axis", 1))
+
+
+def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
+    """Write occupancy.nrrd, clearance_mm.nrrd, labels.nrrd and grid.json; each file atomically."""
+    import nrrd
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise PlannerInputError(f"output '{out_dir}' exists and is not a folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    header = _nrrd_header(grid)
+    volumes = {"occupancy.nrrd": grid.occupancy.astype(np.uint8),
+               "clearance_mm.nrrd": grid.clearance_mm.astype(np.float32),
+               "labels.nrrd": grid.labels}
+    for name, array in volumes.items():
+        with atomic_path(out_dir / name) as tmp:
+            nrrd.write(str(tmp), _as_3d_array(grid, array), header=dict(header), index_order="F")
+    summary = grid.summary()
+    summary["files"] = sorted(volumes)
+    write_json_atomic(out_dir / "grid.json", summary)
+    return summary
+
+
+def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
+    """Load a grid written by :func:`save_grid`."""
+    import nrrd
+
+    grid_dir = Path(grid_dir)
+    summary_path = grid_dir / "grid.json"
+    if not summary_path.exists():
+        raise InputReadError(f"'{grid_dir}' is not a grid folder (no grid.json); build one with "
+                             "'catheter-rl-planner grid'")
+    try:
+        summary = json.loads(summary_path.read_text())
+        occupancy, _ = nrrd.read(str(grid_dir / "occupancy.nrrd"), index_order="F")
+        clearance, _ = nrrd.read(str(grid_dir / "clearance_mm.nrrd"), index_order="F")
+        labels, _ = nrrd.read(str(grid_dir / "labels.nrrd"), index_order="F")
+    except (OSError, json.JSONDecodeError, nrrd.NRRDError) as error:
+        raise InputReadError(f"cannot read grid folder '{grid_dir}' ({error})") from None
+    ndim = int(summary.get("ndim", 3))
+    if ndim == 2:
+        axis = summary.get("slice_axis", 1)
+        occupancy, clearance, labels = (np.squeeze(a, axis=axis) for a in (occupancy, clearance, labels))
+    masks = {name: labels == value for name, value in LABELS.items() if name != "free"}
+    occupancy = occupancy.astype(bool)
+    # The label map shows one structure per voxel; margin and entry are exact, others may be hidden
+    # under a higher-priority structure (the counts in grid.json are the exact ones).
+    metadata = {k: v for k, v in summary.items()
+                if k not in ("ndim", "shape", "spacing_mm", "ijk_to_ras", "ijk_to_lps", "catheter_radius_mm",
+                             "voxel_counts", "labels", "files")}
+    return OccupancyGrid(occupancy=occupancy, clearance_mm=clearance.astype(np.float32), masks=masks,
+                         index_to_ras=np.asarray(summary["ijk_to_ras"], dtype=float),
+                         catheter_radius_mm=float(summary["catheter_radius_mm"]), metadata=metadata)
+
+
+__all__ = ["GridConfig", "LABELS", "OccupancyGrid", "TargetSpec", "assemble_grid", "build_grid", "load_grid",
+           "parse_target", "save_grid", "sphere_mask"]

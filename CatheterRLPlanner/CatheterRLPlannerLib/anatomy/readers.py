@@ -1,0 +1,220 @@
+"""Readers for the pipeline's inputs: images, label maps, Slicer segmentations and streamlines.
+
+Everything is returned in physical space: SimpleITK images keep their own LPS geometry, and
+streamlines are returned as lists of ``(N, 3)`` arrays in RAS millimetres.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import SimpleITK as sitk
+
+from ..errors import EmptyMaskError, InputReadError, InvalidImageError
+from .geometry import LPS_TO_RAS, ImageGeometry, array_from_sitk, sitk_from_array
+
+STREAMLINE_SUFFIXES = (".trk", ".tck", ".vtk", ".vtp")
+IMAGE_HINT = "give a NIfTI (.nii/.nii.gz), NRRD, MHA/MHD file or a DICOM series folder"
+
+
+def _describe(path: Path) -> str:
+    return f"'{path}'"
+
+
+def read_image(path: str | os.PathLike, role: str = "image") -> sitk.Image:
+    """Read a 3D scalar image from any format SimpleITK reads, or from a DICOM series folder."""
+    path = Path(path)
+    if not path.exists():
+        raise InputReadError(f"{role} {_describe(path)} does not exist; {IMAGE_HINT}")
+    try:
+        if path.is_dir():
+            series_ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(path))
+            if not series_ids:
+                raise InputReadError(f"{role} folder {_describe(path)} holds no DICOM series; {IMAGE_HINT}")
+            # A folder with several series is ambiguous; take the one with the most slices and say so
+            # in the image metadata rather than guessing silently.
+            best = max(series_ids, key=lambda sid: len(
+                sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path), sid)))
+            reader = sitk.ImageSeriesReader()
+            reader.SetFileNames(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path), best))
+            image = reader.Execute()
+            image.SetMetaData("CatheterRLPlanner_DICOMSeries", best)
+        else:
+            image = sitk.ReadImage(str(path))
+    except InputReadError:
+        raise
+    except RuntimeError as error:
+        reason = str(error).strip().splitlines()[-1] if str(error).strip() else "unknown format"
+        raise InputReadError(f"cannot read {role} {_describe(path)} ({reason}); {IMAGE_HINT}") from None
+    return validate_image(image, role, str(path))
+
+
+def validate_image(image: sitk.Image, role: str, source: str = "") -> sitk.Image:
+    where = f" {_describe(Path(source))}" if source else ""
+    if image.GetNumberOfComponentsPerPixel() != 1:
+        raise InvalidImageError(f"{role}{where} has {image.GetNumberOfComponentsPerPixel()} components "
+                                "per voxel; give a scalar (single-channel) image")
+    if image.GetDimension() == 4 and image.GetSize()[3] == 1:
+        image = image[:, :, :, 0]
+    if image.GetDimension() != 3:
+        raise InvalidImageError(f"{role}{where} is {image.GetDimension()}D; give a 3D volume")
+    if min(image.GetSize()) < 1:
+        raise InvalidImageError(f"{role}{where} has no voxels")
+    values = sitk.GetArrayViewFromImage(image)
+    if np.issubdtype(values.dtype, np.floating):
+        bad = int(np.count_nonzero(~np.isfinite(values)))
+        if bad:
+            raise InvalidImageError(f"{role}{where} contains {bad} NaN or infinite voxels; "
+                                    "replace them (for example with 0) before building a grid")
+    return image
+
+
+def read_segmentation_mask(path: str | os.PathLike, segment_names: Sequence[str] | None = None,
+                           role: str = "segmentation") -> sitk.Image:
+    """Union of the named segments (or of all segments) of a Slicer ``.seg.nrrd`` as a uint8 image."""
+    import slicerio
+
+    path = Path(path)
+    if not path.exists():
+        raise InputReadError(f"{role} {_describe(path)} does not exist")
+    try:
+        segmentation = slicerio.read_segmentation(str(path))
+    except Exception as error:  # slicerio raises plain exceptions of several types
+        raise InputReadError(f"cannot read {role} {_describe(path)} as a Slicer segmentation ({error})") from None
+    segments = segmentation.get("segments", [])
+    if not segments:
+        raise EmptyMaskError(f"{role} {_describe(path)} has no segments")
+    if segment_names:
+        available = [s.get("name", s.get("id")) for s in segments]
+        wanted = [s for s in segments if s.get("name") in segment_names or s.get("id") in segment_names]
+        if not wanted:
+            raise EmptyMaskError(f"{role} {_describe(path)} has no segment named {list(segment_names)}; "
+                                 f"it has {available}")
+        segments = wanted
+    voxels = segmentation["voxels"]
+    spatial_shape = voxels.shape[-3:]
+    mask = np.zeros(spatial_shape, dtype=bool)
+    for segment in segments:
+        mask |= slicerio.segment_mask(segmentation, segment)
+    geometry = ImageGeometry(shape=spatial_shape, ijk_to_ras=LPS_TO_RAS @ np.asarray(segmentation["ijkToLPS"]))
+    return sitk_from_array(mask.astype(np.uint8), geometry)
+
+
+def read_label_image(path: str | os.PathLike, role: str = "label map",
+                     segment_names: Sequence[str] | None = None) -> sitk.Image:
+    """A label map from an image file, a DICOM folder, or a Slicer ``.seg.nrrd``."""
+    path = Path(path)
+    if path.name.endswith(".seg.nrrd"):
+        return read_segmentation_mask(path, segment_names, role)
+    return read_image(path, role)
+
+
+def read_streamlines(path: str | os.PathLike, coordinate_system: str | None = None,
+                     role: str = "streamlines") -> list[np.ndarray]:
+    """Streamlines in RAS mm from ``.trk``/``.tck`` (nibabel) or ``.vtk``/``.vtp`` polylines (vtk).
+
+    VTK polylines written by Slicer are in LPS unless their header says ``SPACE=RAS``; pass
+    ``coordinate_system`` to override what the file says.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputReadError(f"{role} {_describe(path)} does not exist")
+    suffix = path.suffix.lower()
+    if suffix in (".trk", ".tck"):
+        import nibabel as nib
+        try:
+            tractogram = nib.streamlines.load(str(path))
+        except Exception as error:
+            raise InputReadError(f"cannot read {role} {_describe(path)} as {suffix} tractography ({error})") from None
+        # nibabel returns streamlines in RAS+ millimetres ("RASMM") for both formats.
+        lines = [np.asarray(s, dtype=float) for s in tractogram.streamlines]
+    elif suffix in (".vtk", ".vtp"):
+        lines = _read_vtk_polylines(path, coordinate_system, role)
+    else:
+        raise InputReadError(f"{role} {_describe(path)} has an unknown extension; "
+                             f"give one of {', '.join(STREAMLINE_SUFFIXES)}")
+    lines = [line for line in lines if len(line) > 0]
+    if not lines:
+        raise EmptyMaskError(f"{role} {_describe(path)} holds no streamline points")
+    for line in lines:
+        if not np.all(np.isfinite(line)):
+            raise InvalidImageError(f"{role} {_describe(path)} has NaN or infinite coordinates")
+    return lines
+
+
+def _read_vtk_polylines(path: Path, coordinate_system: str | None, role: str) -> list[np.ndarray]:
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    if path.suffix.lower() == ".vtk":
+        reader = vtk.vtkPolyDataReader()
+    else:
+        reader = vtk.vtkXMLPolyDataReader()
+    reader.SetFileName(str(path))
+    reader.Update()
+    polydata = reader.GetOutput()
+    if polydata is None or polydata.GetNumberOfPoints() == 0:
+        raise InputReadError(f"cannot read {role} {_describe(path)} as VTK polylines (no points)")
+    if coordinate_system is None:
+        header = reader.GetHeader() if hasattr(reader, "GetHeader") else ""
+        coordinate_system = "RAS" if header and "SPACE=RAS" in header.upper() else "LPS"
+    coordinate_system = coordinate_system.upper()
+    if coordinate_system not in ("RAS", "LPS"):
+        raise InputReadError(f"coordinate system must be RAS or LPS, got {coordinate_system!r}")
+    points = vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)
+    if coordinate_system == "LPS":
+        points = points * np.array([-1.0, -1.0, 1.0])
+    lines_array = polydata.GetLines()
+    lines: list[np.ndarray] = []
+    if lines_array is not None and lines_array.GetNumberOfCells() > 0:
+        offsets = vtk_to_numpy(lines_array.GetOffsetsArray())
+        connectivity = vtk_to_numpy(lines_array.GetConnectivityArray())
+        for start, stop in zip(offsets[:-1], offsets[1:]):
+            lines.append(points[connectivity[start:stop]])
+    return lines
+
+
+@dataclass
+class CstInput:
+    """The corticospinal tracts either as a mask image or as streamlines to rasterise as tubes."""
+
+    mask_image: sitk.Image | None = None
+    streamlines_ras: list[np.ndarray] | None = None
+    tube_radius_mm: float = 2.0
+    source: str = ""
+
+    def bounds_ras(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.mask_image is not None:
+            return ImageGeometry.from_sitk(self.mask_image).bounds_ras()
+        points = np.concatenate(self.streamlines_ras)
+        return points.min(axis=0) - self.tube_radius_mm, points.max(axis=0) + self.tube_radius_mm
+
+
+def read_cst(path: str | os.PathLike, tube_radius_mm: float = 2.0, coordinate_system: str | None = None,
+             segment_names: Sequence[str] | None = None) -> CstInput:
+    """Read the CST from a label map, a ``.seg.nrrd``, or tractography streamlines."""
+    path = Path(path)
+    if tube_radius_mm <= 0:
+        raise InputReadError(f"the CST tube radius must be positive, got {tube_radius_mm} mm")
+    name = path.name.lower()
+    if name.endswith(STREAMLINE_SUFFIXES):
+        lines = read_streamlines(path, coordinate_system, role="CST streamlines")
+        return CstInput(streamlines_ras=lines, tube_radius_mm=tube_radius_mm, source=str(path))
+    image = read_label_image(path, role="CST label map", segment_names=segment_names)
+    return CstInput(mask_image=image, tube_radius_mm=tube_radius_mm, source=str(path))
+
+
+def image_bounds_ras(image: sitk.Image) -> tuple[np.ndarray, np.ndarray]:
+    return ImageGeometry.from_sitk(image).bounds_ras()
+
+
+def boxes_overlap(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
+    return bool(np.all(a[0] < b[1]) and np.all(b[0] < a[1]))
+
+
+__all__ = ["CstInput", "array_from_sitk", "boxes_overlap", "image_bounds_ras", "read_cst", "read_image",
+           "read_label_image", "read_segmentation_mask", "read_streamlines", "validate_image"]

@@ -1,0 +1,80 @@
+"""Shared fixtures: small phantoms with known geometry, and a reduced-resolution cohort patient."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, rotation_matrix, sitk_from_array
+
+
+def oblique_geometry(shape, spacing, origin_ras, degrees=(12.0, -7.0, 5.0)) -> ImageGeometry:
+    rotation = rotation_matrix("R", degrees[0]) @ rotation_matrix("A", degrees[1]) @ rotation_matrix("S", degrees[2])
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation * np.asarray(spacing, dtype=float)
+    matrix[:3, 3] = origin_ras
+    return ImageGeometry(shape=tuple(shape), ijk_to_ras=matrix)
+
+
+def centred_geometry(extent_mm: float, spacing, rotation_degrees=(0.0, 0.0, 0.0)) -> ImageGeometry:
+    spacing = np.asarray(spacing, dtype=float)
+    shape = np.ceil(extent_mm / spacing).astype(int)
+    rotation = (rotation_matrix("R", rotation_degrees[0]) @ rotation_matrix("A", rotation_degrees[1])
+                @ rotation_matrix("S", rotation_degrees[2]))
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation * spacing
+    matrix[:3, 3] = -(rotation * spacing) @ ((shape - 1) / 2.0)
+    return ImageGeometry(shape=tuple(shape), ijk_to_ras=matrix)
+
+
+def ras_grid(geometry: ImageGeometry) -> np.ndarray:
+    ijk = np.indices(geometry.shape).reshape(3, -1).T
+    return geometry.ijk_to_ras_points(ijk).reshape(*geometry.shape, 3)
+
+
+@pytest.fixture
+def phantom(tmp_path: Path) -> dict:
+    """A ball 'brain' (r 40 mm at the RAS origin), one straight vessel, a CST slab, on distinct grids.
+
+    The T1 is oblique and anisotropic with a bright shell (scalp) around a dark gap; the ToF is
+    oblique with a different rotation; the CST label map is on a coarse axis-aligned grid.
+    """
+    t1_geometry = centred_geometry(110.0, (1.2, 1.0, 1.5), (8.0, -5.0, 10.0))
+    ras = ras_grid(t1_geometry)
+    radius = np.linalg.norm(ras, axis=-1)
+    t1 = np.where(radius <= 40.0, 150.0, 5.0) + np.where((radius > 46) & (radius <= 50), 140.0, 0.0)
+    t1_path = tmp_path / "t1.nii.gz"
+    sitk.WriteImage(sitk_from_array(t1.astype(np.float32), t1_geometry), str(t1_path))
+
+    tof_geometry = centred_geometry(100.0, (0.8, 0.8, 1.1), (-6.0, 4.0, 9.0))
+    ras = ras_grid(tof_geometry)
+    # A vessel of radius 2 mm along the S axis at R = 15, A = 0.
+    distance_to_axis = np.hypot(ras[..., 0] - 15.0, ras[..., 1])
+    rng = np.random.default_rng(0)
+    tof = rng.normal(60.0, 3.0, tof_geometry.shape) + np.where(distance_to_axis <= 2.0, 300.0, 0.0)
+    tof_path = tmp_path / "tof.nrrd"
+    sitk.WriteImage(sitk_from_array(tof.astype(np.float32), tof_geometry), str(tof_path))
+
+    cst_geometry = centred_geometry(100.0, (2.0, 2.0, 2.0))
+    ras = ras_grid(cst_geometry)
+    cst = (np.abs(ras[..., 0] + 15.0) <= 3.0) & (np.abs(ras[..., 1]) <= 3.0)
+    cst_path = tmp_path / "cst.mha"
+    sitk.WriteImage(sitk_from_array(cst.astype(np.uint8), cst_geometry), str(cst_path))
+    return {"t1": t1_path, "tof": tof_path, "cst": cst_path, "tmp": tmp_path,
+            "t1_geometry": t1_geometry, "tof_geometry": tof_geometry, "cst_geometry": cst_geometry}
+
+
+@pytest.fixture(scope="session")
+def cohort_root(tmp_path_factory) -> Path:
+    root = os.environ.get("CATHETER_RL_PLANNER_TEST_COHORT")
+    return Path(root) if root else tmp_path_factory.mktemp("cohort")
+
+
+@pytest.fixture(scope="session")
+def reduced_patient(cohort_root):
+    from CatheterRLPlannerLib.anatomy import cohort
+    return cohort.get_patient(2, "reduced", root=cohort_root)

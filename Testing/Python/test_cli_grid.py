@@ -1,0 +1,127 @@
+"""`catheter-rl-planner grid` and `cohort` end to end, including every bad-input case."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from CatheterRLPlannerLib.anatomy.grid import load_grid
+from CatheterRLPlannerLib.cli import main
+
+
+def run_cli(capsys, *argv):
+    code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_grid_cli_end_to_end(phantom, tmp_path, capsys):
+    out = tmp_path / "grid"
+    code, stdout, stderr = run_cli(capsys, "grid", "--t1", phantom["t1"], "--tof", phantom["tof"], "--cst",
+                                   phantom["cst"], "--target", "0,-10,0,6", "--spacing", 2, "--extent", 120,
+                                   "--catheter-diameter", 3, "--map2d", "--out", out, "--json")
+    assert code == 0, stderr
+    summary = json.loads(stdout)
+    assert summary["shape"] == [60, 60, 60] and summary["spacing_mm"] == [2.0, 2.0, 2.0]
+    assert summary["catheter_radius_mm"] == 1.5
+    assert summary["voxel_counts"]["vessels"] > 0 and summary["voxel_counts"]["cst"] > 0
+    assert summary["voxel_counts"]["target"] > 0 and summary["voxel_counts"]["entry"] > 0
+    assert summary["inputs"]["t1"] == str(phantom["t1"])
+    assert np.asarray(summary["ijk_to_ras"]).shape == (4, 4)
+    assert {p.name for p in out.iterdir()} == {"occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd", "grid.json",
+                                               "map2d"}
+    assert json.loads((out / "grid.json").read_text())["voxel_counts"] == summary["voxel_counts"]
+    grid = load_grid(out)
+    assert grid.occupancy.sum() == summary["voxel_counts"]["occupied"]
+    assert load_grid(out / "map2d").ndim == 2
+
+
+def test_grid_cli_user_thresholds_are_recorded(phantom, tmp_path, capsys):
+    code, stdout, _ = run_cli(capsys, "grid", "--t1", phantom["t1"], "--tof", phantom["tof"], "--t1-threshold", 100,
+                              "--tof-threshold", 200, "--spacing", 4, "--extent", 120, "--out", tmp_path / "g", "--json")
+    assert code == 0
+    thresholds = json.loads(stdout)["thresholds"]
+    assert thresholds == {"t1": 100.0, "t1_automatic": False, "tof": 200.0, "tof_automatic": False}
+
+
+BAD_CASES = {
+    "missing_file": (["--t1", "{tmp}/nope.nii.gz"], "does not exist"),
+    "unreadable": (["--t1", "{tmp}/junk.nii.gz"], "cannot read T1"),
+    "nan": (["--tof", "{tmp}/nan.nrrd"], "NaN"),
+    "tof_threshold_empty": (["--tof-threshold", "1e9"], "leaves no vessel"),
+    "t1_threshold_empty": (["--t1-threshold", "1e9"], "leaves no brain"),
+    "no_overlap": (["--tof", "{tmp}/far.nrrd"], "do not overlap"),
+    "target_outside": (["--target", "900,0,0"], "outside the grid"),
+    "unknown_target": (["--target", "amygdala"], "neither a file"),
+    "bad_spacing": (["--spacing", "0"], "spacing must be positive"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CASES))
+def test_grid_cli_bad_input_one_line_exit_2_no_output(phantom, tmp_path, capsys, case):
+    import SimpleITK as sitk
+    (tmp_path / "junk.nii.gz").write_bytes(b"junk")
+    tof = sitk.ReadImage(str(phantom["tof"]))
+    values = sitk.GetArrayFromImage(tof)
+    values[1, 2, 3] = np.nan
+    nan_image = sitk.GetImageFromArray(values)
+    nan_image.CopyInformation(tof)
+    sitk.WriteImage(nan_image, str(tmp_path / "nan.nrrd"))
+    tof.SetOrigin((800.0, 800.0, 800.0))
+    sitk.WriteImage(tof, str(tmp_path / "far.nrrd"))
+
+    overrides, message = BAD_CASES[case]
+    args = {"--t1": str(phantom["t1"]), "--tof": str(phantom["tof"]), "--spacing": "4", "--extent": "120"}
+    for flag, value in zip(overrides[::2], overrides[1::2]):
+        args[flag] = value.format(tmp=tmp_path)
+    out = tmp_path / "out"
+    argv = ["grid", *[x for pair in args.items() for x in pair], "--out", str(out)]
+    code, stdout, stderr = run_cli(capsys, *argv)
+    assert code == 2
+    assert message in stderr
+    assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr
+    assert not out.exists()
+
+
+def test_argument_errors_exit_2(capsys):
+    with pytest.raises(SystemExit) as raised:
+        main(["grid", "--t1", "x"])
+    assert raised.value.code == 2
+    assert "required: --out" in capsys.readouterr().err
+
+
+def test_failed_save_leaves_no_partial_files(phantom, tmp_path, monkeypatch):
+    import nrrd
+    from CatheterRLPlannerLib.anatomy.grid import GridConfig, build_grid, save_grid
+    grid = build_grid(phantom["t1"], phantom["tof"], None, None, GridConfig(spacing_mm=4.0, extent_mm=120.0))
+    real_write = nrrd.write
+    calls = []
+
+    def failing_write(path, *args, **kwargs):
+        calls.append(path)
+        real_write(path, *args, **kwargs)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(nrrd, "write", failing_write)
+    with pytest.raises(OSError):
+        save_grid(grid, tmp_path / "g")
+    names = sorted(p.name for p in (tmp_path / "g").iterdir())
+    assert names == ["occupancy.nrrd"], "only whole files may be left, never a temporary or truncated one"
+
+
+def test_console_script_and_patient_shortcut(cohort_root, tmp_path):
+    env = {**os.environ, "CATHETER_RL_PLANNER_CACHE": str(cohort_root)}
+    out = tmp_path / "g"
+    result = subprocess.run([sys.executable, "-m", "CatheterRLPlannerLib.cli", "grid", "--patient", "2",
+                             "--resolution", "reduced", "--spacing", "2", "--out", str(out), "--json"],
+                            capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["shape"] == [128, 128, 128]
+    assert summary["voxel_counts"]["target"] > 0
+    assert summary["inputs"]["target"] == "structure 'thalamus_right'"
+    assert summary["inputs"]["cst"].endswith("cst.tck")

@@ -1,0 +1,64 @@
+"""Layout rules: the core never imports Slicer or Qt, and every core file is packaged and listed."""
+
+import ast
+import re
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+CORE = ROOT / "CatheterRLPlanner" / "CatheterRLPlannerLib"
+FORBIDDEN = {"slicer", "qt", "ctk", "vtkSlicer", "PythonQt"}
+
+
+def core_files():
+    return sorted(p for p in CORE.rglob("*.py") if "__pycache__" not in p.parts)
+
+
+def test_core_never_imports_slicer_or_qt():
+    for path in core_files():
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            for name in names:
+                assert name.split(".")[0] not in FORBIDDEN, f"{path.relative_to(ROOT)} imports {name}"
+
+
+def test_every_core_package_is_in_pyproject():
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    listed = set(config["tool"]["setuptools"]["packages"])
+    for init in CORE.rglob("__init__.py"):
+        package = ".".join(("CatheterRLPlannerLib",) + init.parent.relative_to(CORE).parts)
+        assert package in listed, f"{package} missing from pyproject.toml"
+
+
+def test_module_cmake_lists_every_core_file():
+    cmake = (ROOT / "CatheterRLPlanner" / "CMakeLists.txt").read_text()
+    for path in core_files():
+        relative = path.relative_to(ROOT / "CatheterRLPlanner").as_posix()
+        assert relative in cmake, f"{relative} is not listed in CatheterRLPlanner/CMakeLists.txt"
+
+
+def test_extension_cmake_follows_slicer_template():
+    cmake = (ROOT / "CMakeLists.txt").read_text()
+    for required in ["project(CatheterRLPlanner)", "EXTENSION_HOMEPAGE", "EXTENSION_CONTRIBUTORS",
+                     "EXTENSION_DESCRIPTION", "EXTENSION_ICONURL", "EXTENSION_SCREENSHOTURLS", "EXTENSION_DEPENDS",
+                     "find_package(Slicer REQUIRED)", "include(${Slicer_USE_FILE})",
+                     "add_subdirectory(CatheterRLPlanner)", "include(${Slicer_EXTENSION_GENERATE_CONFIG})",
+                     "include(${Slicer_EXTENSION_CPACK})"]:
+        assert required in cmake, required
+    module = (ROOT / "CatheterRLPlanner" / "CMakeLists.txt").read_text()
+    assert "slicerMacroBuildScriptedModule" in module and "WITH_GENERIC_TESTS" in module
+    assert (ROOT / "CatheterRLPlanner" / "Resources" / "Icons" / "CatheterRLPlanner.png").stat().st_size > 0
+
+
+def test_readme_has_exactly_two_fresh_machine_commands_and_ci_runs_the_test_one():
+    readme = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```bash fresh-machine\n(.*?)```", readme, flags=re.S)
+    assert len(blocks) == 2, "the README gives exactly two copy-paste commands for a fresh machine"
+    ci = (ROOT / ".ci" / "run").read_text()
+    test_command = blocks[1].strip()
+    assert test_command in ci, ".ci/run must run the README's test command verbatim"
