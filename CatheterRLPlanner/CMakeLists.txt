@@ -6,10 +6,6 @@ set(MODULE_NAME CatheterRLPlanner)
 set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}.py
   CatheterRLPlannerLib/__init__.py
-  CatheterRLPlannerLib/cli.py
-  CatheterRLPlannerLib/errors.py
-  CatheterRLPlannerLib/io_utils.py
-  CatheterRLPlannerLib/resources.py
   CatheterRLPlannerLib/anatomy/__init__.py
   CatheterRLPlannerLib/anatomy/cohort.py
   CatheterRLPlannerLib/anatomy/geometry.py
@@ -17,6 +13,17 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/anatomy/rasterize.py
   CatheterRLPlannerLib/anatomy/readers.py
   CatheterRLPlannerLib/anatomy/segmentation.py
+  CatheterRLPlannerLib/cli.py
+  CatheterRLPlannerLib/errors.py
+  CatheterRLPlannerLib/evaluation/__init__.py
+  CatheterRLPlannerLib/evaluation/trajectory.py
+  CatheterRLPlannerLib/io_utils.py
+  CatheterRLPlannerLib/markups.py
+  CatheterRLPlannerLib/planning/__init__.py
+  CatheterRLPlannerLib/planning/astar.py
+  CatheterRLPlannerLib/planning/base.py
+  CatheterRLPlannerLib/planning/rrtstar.py
+  CatheterRLPlannerLib/resources.py
   )
 
 set(MODULE_PYTHON_RESOURCES

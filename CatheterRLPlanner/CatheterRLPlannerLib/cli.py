@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -138,7 +139,81 @@ def _run_cohort(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS: list[Callable] = [_add_grid_parser, _add_cohort_parser]
+
+# --------------------------------------------------------------------------------------------
+# plan
+# --------------------------------------------------------------------------------------------
+def _add_plan_parser(sub) -> None:
+    p = sub.add_parser("plan", help="plan one trajectory on a grid built by 'grid'",
+                       description="Plan one entry-to-target trajectory and measure it.")
+    p.add_argument("--grid", required=True, help="grid folder written by 'catheter-rl-planner grid'")
+    p.add_argument("--planner", default="astar", help="astar, rrtstar or ga3c (default astar)")
+    p.add_argument("--entry", required=True, help="entry point R,A,S in mm")
+    p.add_argument("--target", required=True, help="target point R,A,S in mm")
+    p.add_argument("--budget-s", type=float, help="time budget in s (sampling planners; default 1)")
+    p.add_argument("--iterations", type=int, help="iteration budget (sampling planners; deterministic with --seed)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--clearance-weight", type=float, default=0.0, help="A*: weight of the clearance cost (default 0)")
+    p.add_argument("--kappa-max", type=float, default=None, help="catheter curvature limit, 1/mm (default 0.014)")
+    p.add_argument("--step-mm", type=float, default=None, help="trajectory sampling step, mm (default 1)")
+    p.add_argument("--out", help="write the trajectory as a Slicer Markups curve (.mrk.json)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_run_plan)
+
+
+def _run_plan(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .anatomy.grid import load_grid
+    from .evaluation.trajectory import DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM, evaluate_path
+    from .markups import PLANNER_COLORS, curve_markup, write_markups
+    from .planning.base import PlanningProblem, cells_connected, make_planner
+
+    if args.out and not args.out.endswith(".mrk.json"):
+        raise PlannerInputError(f"--out must end with .mrk.json, got '{args.out}'")
+    entry = _float_list(args.entry, 3, "--entry")
+    target = _float_list(args.target, 3, "--target")
+    options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
+    planner = make_planner(args.planner, **options)
+    grid = load_grid(args.grid)
+    problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
+                                       seed=args.seed)
+    result = planner.solve(problem)
+    kappa_max = args.kappa_max if args.kappa_max is not None else DEFAULT_KAPPA_MAX_PER_MM
+    step_mm = args.step_mm if args.step_mm is not None else DEFAULT_STEP_MM
+    if not result.success and cells_connected(grid, problem.start_cell, problem.goal_cell) is False:
+        raise PlannerInputError("unreachable: no admissible path connects the entry to the target through free "
+                                "space; move the entry or the target, or reduce the catheter diameter")
+    payload = {"planner": result.planner, "success": result.success, "reason": result.reason,
+               "time_s": result.time_s, "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(),
+               "stats": result.stats}
+    if result.success:
+        points, metrics = evaluate_path(result.waypoints_ras, grid, step_mm, kappa_max)
+        payload.update({key: value for key, value in metrics.to_dict().items()
+                        if key in ("length_mm", "max_curvature_per_mm", "min_clearance_mm", "mean_clearance_mm",
+                                   "smoothness_index", "feasible", "collision_free")})
+        if args.out:
+            measurements = {"length": (metrics.length_mm, "mm"),
+                            "curvature max": (metrics.max_curvature_per_mm, "mm-1"),
+                            "clearance min": (metrics.min_clearance_mm, "mm")}
+            write_markups(args.out, [curve_markup(points, f"{result.planner}-trajectory",
+                                                  PLANNER_COLORS.get(result.planner, (0.2, 0.6, 1.0)), measurements)])
+    else:
+        payload.update({"length_mm": None, "max_curvature_per_mm": None, "min_clearance_mm": None,
+                        "mean_clearance_mm": None, "smoothness_index": None, "feasible": False,
+                        "collision_free": False})
+    if args.json:
+        print(json.dumps(payload, indent=2))
+    elif result.success:
+        print(f"{result.planner}: {payload['length_mm']:.1f} mm in {result.time_s * 1000:.1f} ms, max curvature "
+              f"{payload['max_curvature_per_mm']:.4f}/mm (smoothness {payload['smoothness_index']:.2f}), min clearance "
+              f"{payload['min_clearance_mm']:.2f} mm, feasible={payload['feasible']}")
+    else:
+        print(f"{result.planner}: no path ({result.reason})")
+    return 0 if result.success else 1
+
+
+COMMANDS: list[Callable] = [_add_grid_parser, _add_cohort_parser, _add_plan_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -151,9 +226,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+POINT_FLAGS = ("--entry", "--target")
+
+
+def _attach_negative_points(argv: list[str]) -> list[str]:
+    """Let '--entry -12.5,3,4' through: argparse would take '-12.5,3,4' for an option."""
+    joined: list[str] = []
+    index = 0
+    while index < len(argv):
+        token = argv[index]
+        if token in POINT_FLAGS and index + 1 < len(argv) and re.match(r"^-[\d.]", argv[index + 1]):
+            joined.append(f"{token}={argv[index + 1]}")
+            index += 2
+            continue
+        joined.append(token)
+        index += 1
+    return joined
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_attach_negative_points(list(sys.argv[1:] if argv is None else argv)))
     try:
         return int(args.func(args) or 0)
     except PlannerInputError as error:

@@ -95,6 +95,10 @@ class TargetSpec:
         return f"structure '{self.name}'"
 
 
+def _point_text(point, decimals: int = 2) -> str:
+    return "(" + ", ".join(f"{float(v):.{decimals}f}" for v in np.asarray(point, dtype=float).ravel()) + ")"
+
+
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 
 
@@ -149,8 +153,9 @@ def target_mask_on(reference: ImageGeometry, spec: TargetSpec, structures_file: 
     centre = np.asarray(spec.centre_ras, dtype=float)
     centre_ijk = reference.ras_to_ijk_points(centre)
     if not reference.contains_ijk(centre_ijk)[0]:
-        raise OutsideGridError(f"target centre RAS {tuple(centre)} lies outside the grid "
-                               f"(bounds {np.round(reference.bounds_ras()[0], 1)}..{np.round(reference.bounds_ras()[1], 1)})")
+        raise OutsideGridError(f"target centre RAS {_point_text(centre)} lies outside the grid "
+                               f"(RAS bounds {_point_text(reference.bounds_ras()[0], 1)} to "
+                               f"{_point_text(reference.bounds_ras()[1], 1)})")
     return sphere_mask(reference, centre, spec.radius_mm)
 
 
@@ -241,17 +246,17 @@ class OccupancyGrid:
         index = self.ras_to_index_points(ras)
         lo, hi = self.bounds_ras()
         if not self.contains_index(index)[0]:
-            raise OutsideGridError(f"{role} RAS {tuple(np.round(ras, 2))} lies outside the grid "
-                                   f"(RAS bounds {tuple(np.round(lo, 1))} to {tuple(np.round(hi, 1))})")
+            raise OutsideGridError(f"{role} RAS {_point_text(ras)} lies outside the grid "
+                                   f"(RAS bounds {_point_text(lo, 1)} to {_point_text(hi, 1)})")
         if self.ndim == 2:
             off_plane = float(self.distance_from_plane_mm(ras))
             if off_plane > 0.5 * float(self.metadata.get("slice_spacing_mm", self.spacing_mm.max())) + 1e-6:
-                raise OutsideGridError(f"{role} RAS {tuple(np.round(ras, 2))} is {off_plane:.1f} mm off the "
+                raise OutsideGridError(f"{role} RAS {_point_text(ras)} is {off_plane:.1f} mm off the "
                                        "2D map's plane; give a point on the slice")
         cell = tuple(int(v) for v in np.round(index))
         if require_free and self.occupancy[cell]:
             structure = self.structure_at(cell)
-            raise InObstacleError(f"{role} RAS {tuple(np.round(ras, 2))} lies in an obstacle ({structure}, "
+            raise InObstacleError(f"{role} RAS {_point_text(ras)} lies in an obstacle ({structure}, "
                                   f"clearance {self.clearance_mm[cell]:.2f} mm < catheter radius "
                                   f"{self.catheter_radius_mm:.2f} mm); move it into free space")
         return cell
@@ -416,8 +421,8 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
 
     t1_bounds, tof_bounds = image_bounds_ras(t1_image), image_bounds_ras(tof_image)
     if not boxes_overlap(t1_bounds, tof_bounds):
-        raise NoOverlapError(f"the T1 (RAS {np.round(t1_bounds[0], 1)}..{np.round(t1_bounds[1], 1)}) and the ToF "
-                             f"(RAS {np.round(tof_bounds[0], 1)}..{np.round(tof_bounds[1], 1)}) do not overlap in "
+        raise NoOverlapError(f"the T1 (RAS {_point_text(t1_bounds[0], 1)} to {_point_text(t1_bounds[1], 1)}) and the ToF "
+                             f"(RAS {_point_text(tof_bounds[0], 1)} to {_point_text(tof_bounds[1], 1)}) do not overlap in "
                              "physical space; register them or check their headers")
     if cst is not None and not boxes_overlap(t1_bounds, cst.bounds_ras()):
         raise NoOverlapError("the CST does not overlap the T1 in physical space; register it to the T1 "

@@ -1,0 +1,205 @@
+"""A* on grid cells: 8-connected in 2D, 26-connected in 3D, costs in mm.
+
+The search is compiled with numba (no Python in the inner loop). The heuristic is the exact
+obstacle-free distance on the grid graph (the octile distance) for isotropic grids and the Euclidean
+distance in mm otherwise: both are admissible and consistent, so the returned path is optimal.
+
+Optional clearance weighting multiplies each move's length by ``1 + w * max(0, 1 - c / c_ref)``,
+where ``c`` is the clearance (mm) of the cell moved into: paths then keep away from obstacles when
+that costs little length. The factor is >= 1, so the heuristic stays admissible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import product
+
+import numba
+import numpy as np
+
+from .base import PlanningProblem, PlanResult, Stopwatch, register_planner
+
+HEURISTIC_OCTILE = 0
+HEURISTIC_EUCLIDEAN = 1
+
+
+def neighbour_offsets(ndim: int) -> np.ndarray:
+    """The 8 (2D) or 26 (3D) unit moves, in a fixed order shared by every planner and the RL env."""
+    return np.array([d for d in product((-1, 0, 1), repeat=ndim) if any(d)], dtype=np.int64)
+
+
+@numba.njit(cache=True)
+def _heap_push(keys, secondary, items, size, key, key2, item):
+    if size == keys.shape[0]:
+        new_capacity = keys.shape[0] * 2
+        grown_keys = np.empty(new_capacity, np.float64)
+        grown_secondary = np.empty(new_capacity, np.float64)
+        grown_items = np.empty(new_capacity, np.int64)
+        grown_keys[:size] = keys[:size]
+        grown_secondary[:size] = secondary[:size]
+        grown_items[:size] = items[:size]
+        keys, secondary, items = grown_keys, grown_secondary, grown_items
+    position = size
+    while position > 0:
+        parent = (position - 1) >> 1
+        if keys[parent] < key or (keys[parent] == key and secondary[parent] <= key2):
+            break
+        keys[position] = keys[parent]
+        secondary[position] = secondary[parent]
+        items[position] = items[parent]
+        position = parent
+    keys[position] = key
+    secondary[position] = key2
+    items[position] = item
+    return keys, secondary, items, size + 1
+
+
+@numba.njit(cache=True)
+def _heap_pop(keys, secondary, items, size):
+    top = items[0]
+    size -= 1
+    last_key, last_secondary, last_item = keys[size], secondary[size], items[size]
+    position = 0
+    while True:
+        child = 2 * position + 1
+        if child >= size:
+            break
+        if child + 1 < size and (keys[child + 1] < keys[child] or
+                                 (keys[child + 1] == keys[child] and secondary[child + 1] < secondary[child])):
+            child += 1
+        if last_key < keys[child] or (last_key == keys[child] and last_secondary <= secondary[child]):
+            break
+        keys[position] = keys[child]
+        secondary[position] = secondary[child]
+        items[position] = items[child]
+        position = child
+    keys[position] = last_key
+    secondary[position] = last_secondary
+    items[position] = last_item
+    return top, size
+
+
+@numba.njit(cache=True)
+def _heuristic(index, goal_coords, strides, spacing, kind, ndim, sorted_buffer):
+    remainder = index
+    for axis in range(ndim):
+        coordinate = remainder // strides[axis]
+        remainder -= coordinate * strides[axis]
+        sorted_buffer[axis] = abs(coordinate - goal_coords[axis]) * spacing[axis]
+    if kind == HEURISTIC_EUCLIDEAN:
+        total = 0.0
+        for axis in range(ndim):
+            total += sorted_buffer[axis] * sorted_buffer[axis]
+        return np.sqrt(total)
+    sorted_buffer[:ndim].sort()
+    if ndim == 2:
+        return sorted_buffer[1] + (np.sqrt(2.0) - 1.0) * sorted_buffer[0]
+    return (sorted_buffer[2] + (np.sqrt(2.0) - 1.0) * sorted_buffer[1]
+            + (np.sqrt(3.0) - np.sqrt(2.0)) * sorted_buffer[0])
+
+
+@numba.njit(cache=True)
+def _astar_search(free, strides, start, goal, goal_coords, offsets, step_mm, spacing, kind, clearance,
+                  clearance_weight, clearance_reference_mm, max_expansions):
+    """free, clearance: flat arrays of a grid padded by one occupied cell on every side."""
+    ndim = strides.shape[0]
+    size_total = free.shape[0]
+    g = np.full(size_total, np.inf)
+    came_from = np.full(size_total, -1, np.int8)
+    closed = np.zeros(size_total, np.uint8)
+    buffer = np.empty(ndim, np.float64)
+    keys = np.empty(1 << 16, np.float64)
+    secondary = np.empty(1 << 16, np.float64)
+    items = np.empty(1 << 16, np.int64)
+    heap_size = 0
+    g[start] = 0.0
+    h_start = _heuristic(start, goal_coords, strides, spacing, kind, ndim, buffer)
+    keys, secondary, items, heap_size = _heap_push(keys, secondary, items, heap_size, h_start, h_start, start)
+    expansions = 0
+    pushes = 1
+    weighted = clearance_weight > 0.0
+    while heap_size > 0:
+        current, heap_size = _heap_pop(keys, secondary, items, heap_size)
+        if closed[current]:
+            continue
+        closed[current] = 1
+        expansions += 1
+        if current == goal:
+            return g[goal], came_from, expansions, pushes, True
+        if expansions > max_expansions:
+            break
+        g_current = g[current]
+        for move in range(offsets.shape[0]):
+            neighbour = current + offsets[move]
+            if free[neighbour] == 0 or closed[neighbour]:
+                continue
+            cost = step_mm[move]
+            if weighted:
+                shortfall = 1.0 - clearance[neighbour] / clearance_reference_mm
+                if shortfall > 0.0:
+                    cost *= 1.0 + clearance_weight * shortfall
+            tentative = g_current + cost
+            if tentative < g[neighbour]:
+                g[neighbour] = tentative
+                came_from[neighbour] = move
+                h = _heuristic(neighbour, goal_coords, strides, spacing, kind, ndim, buffer)
+                keys, secondary, items, heap_size = _heap_push(keys, secondary, items, heap_size,
+                                                               tentative + h, h, neighbour)
+                pushes += 1
+    return np.inf, came_from, expansions, pushes, False
+
+
+@dataclass
+class AStarPlanner:
+    """Optimal grid A* (the paper's graph-based baseline)."""
+
+    clearance_weight: float = 0.0
+    clearance_reference_mm: float = 5.0
+    max_expansions: int | None = None
+    name: str = "astar"
+
+    def solve(self, problem: PlanningProblem) -> PlanResult:
+        problem.validate()
+        clock = Stopwatch()
+        grid = problem.grid
+        ndim = grid.ndim
+        padded_free = np.pad(grid.free, 1, constant_values=False).astype(np.uint8)
+        padded_shape = np.asarray(padded_free.shape, dtype=np.int64)
+        strides = np.array([int(np.prod(padded_shape[axis + 1:])) for axis in range(ndim)], dtype=np.int64)
+        moves = neighbour_offsets(ndim)
+        offsets = moves @ strides
+        spacing = grid.spacing_mm.astype(np.float64)
+        step_mm = np.linalg.norm(moves * spacing, axis=1)
+        isotropic = np.allclose(spacing, spacing[0])
+        kind = HEURISTIC_OCTILE if isotropic else HEURISTIC_EUCLIDEAN
+        start_padded = np.asarray(problem.start_cell) + 1
+        goal_padded = np.asarray(problem.goal_cell) + 1
+        start = int(start_padded @ strides)
+        goal = int(goal_padded @ strides)
+        if self.clearance_weight > 0:
+            clearance = np.pad(grid.clearance_mm, 1).astype(np.float64).ravel()
+        else:
+            clearance = np.zeros(1)
+        limit = self.max_expansions if self.max_expansions is not None else np.iinfo(np.int64).max
+        cost, came_from, expansions, pushes, found = _astar_search(
+            padded_free.ravel(), strides, start, goal, goal_padded.astype(np.int64), offsets, step_mm, spacing,
+            kind, clearance, float(self.clearance_weight), float(self.clearance_reference_mm), limit)
+        stats = {"expansions": int(expansions), "heap_pushes": int(pushes), "connectivity": len(moves),
+                 "heuristic": "octile" if kind == HEURISTIC_OCTILE else "euclidean",
+                 "clearance_weight": self.clearance_weight}
+        if not found:
+            reason = ("expansion limit reached" if self.max_expansions is not None and expansions > self.max_expansions
+                      else "unreachable: no admissible path connects the entry to the target")
+            return PlanResult.failure(self.name, grid, reason, clock.elapsed_s, stats)
+        path = [goal]
+        while path[-1] != start:
+            path.append(path[-1] - offsets[came_from[path[-1]]])
+        flat = np.asarray(path[::-1], dtype=np.int64)
+        cells = np.stack(np.unravel_index(flat, padded_free.shape), axis=1) - 1
+        stats["cost_mm"] = float(cost)
+        return PlanResult.from_waypoints(self.name, grid, cells, clock.elapsed_s, stats)
+
+
+@register_planner("astar")
+def _make_astar(**options) -> AStarPlanner:
+    return AStarPlanner(**options)

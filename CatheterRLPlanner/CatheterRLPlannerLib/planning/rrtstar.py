@@ -1,0 +1,473 @@
+"""RRT* in continuous space over the occupancy grid (the paper's sampling-based baseline).
+
+Karaman & Frazzoli's RRT*, compiled with numba. It follows OMPL's ``RRTstar`` (goal bias, range,
+rewire factor, radius ``min(range, gamma (log n / n)^(1/d))`` with OMPL's gamma, child-cost
+propagation after rewiring), with two changes that make it faster on brain grids:
+
+* samples are drawn uniformly from free space (a random free cell, then uniformly inside it),
+  where OMPL samples the whole bounding box and throws away the ~90 % outside the brain;
+* motions are checked exactly at voxel resolution: a segment is valid when every voxel it passes
+  through (a 3D DDA that also checks both neighbours at edge and corner crossings) is free, so
+  returned paths are collision-free at voxel resolution without a sampling step.
+
+Coordinates inside the search are grid indices scaled by the spacing (mm), so distances and the
+path cost are millimetres. A seed makes the search deterministic for an iteration budget; a time
+budget is checked between chunks of iterations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .base import PlanningProblem, PlanResult, Stopwatch, register_planner
+
+_CHUNK_ITERATIONS = 256
+
+
+@numba.njit(cache=True)
+def _cell_free(free, strides, cell):
+    index = 0
+    for axis in range(cell.shape[0]):
+        index += (cell[axis] + 1) * strides[axis]
+    return free[index] != 0
+
+
+@numba.njit(cache=True)
+def segment_free(free, strides, a, b):
+    """Every voxel touched by the segment a->b (continuous grid indices) is free.
+
+    ``free`` is the flat free mask of the grid padded by one occupied cell on every side, with
+    ``strides`` of that padded array. Voxel v holds the points p with v - 0.5 <= p < v + 0.5.
+    """
+    ndim = a.shape[0]
+    current = np.empty(ndim, np.int64)
+    end = np.empty(ndim, np.int64)
+    step = np.zeros(ndim, np.int64)
+    t_max = np.full(ndim, np.inf)
+    t_delta = np.full(ndim, np.inf)
+    for axis in range(ndim):
+        current[axis] = int(np.floor(a[axis] + 0.5))
+        end[axis] = int(np.floor(b[axis] + 0.5))
+        delta = b[axis] - a[axis]
+        if delta > 0:
+            step[axis] = 1
+            t_delta[axis] = 1.0 / delta
+            t_max[axis] = (current[axis] + 0.5 - a[axis]) / delta
+        elif delta < 0:
+            step[axis] = -1
+            t_delta[axis] = -1.0 / delta
+            t_max[axis] = (current[axis] - 0.5 - a[axis]) / delta
+    if not _cell_free(free, strides, current):
+        return False
+    probe = np.empty(ndim, np.int64)
+    tied = np.empty(ndim, np.int64)
+    for _ in range(1 << 20):
+        same = True
+        for axis in range(ndim):
+            if current[axis] != end[axis]:
+                same = False
+        if same:
+            return True
+        t_next = np.inf
+        for axis in range(ndim):
+            if t_max[axis] < t_next:
+                t_next = t_max[axis]
+        if t_next > 1.0:
+            return True
+        count = 0
+        for axis in range(ndim):
+            if t_max[axis] - t_next <= 1e-9:
+                tied[count] = axis
+                count += 1
+        if count > 1:
+            # The segment crosses an edge or a corner: the voxels beside it touch it too.
+            for subset in range(1, (1 << count) - 1):
+                for axis in range(ndim):
+                    probe[axis] = current[axis]
+                for bit in range(count):
+                    if subset & (1 << bit):
+                        probe[tied[bit]] += step[tied[bit]]
+                if not _cell_free(free, strides, probe):
+                    return False
+        for bit in range(count):
+            axis = tied[bit]
+            current[axis] += step[axis]
+            t_max[axis] += t_delta[axis]
+        if not _cell_free(free, strides, current):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _bucket_of(point_mm, bucket_size, bucket_dims):
+    index = 0
+    stride = 1
+    for axis in range(point_mm.shape[0] - 1, -1, -1):
+        b = int(point_mm[axis] / bucket_size)
+        if b < 0:
+            b = 0
+        if b >= bucket_dims[axis]:
+            b = bucket_dims[axis] - 1
+        index += b * stride
+        stride *= bucket_dims[axis]
+    return index
+
+
+@numba.njit(cache=True)
+def _distance(a, b):
+    total = 0.0
+    for axis in range(a.shape[0]):
+        d = a[axis] - b[axis]
+        total += d * d
+    return math.sqrt(total)
+
+
+@numba.njit(cache=True)
+def _query_radius(position, n_nodes, point, radius, bucket_head, bucket_next, bucket_size, bucket_dims, out):
+    """Indices of nodes within ``radius`` of ``point`` (into ``out``); returns how many."""
+    ndim = point.shape[0]
+    lo = np.empty(ndim, np.int64)
+    hi = np.empty(ndim, np.int64)
+    for axis in range(ndim):
+        lo[axis] = max(0, int((point[axis] - radius) / bucket_size))
+        hi[axis] = min(bucket_dims[axis] - 1, int((point[axis] + radius) / bucket_size))
+    count = 0
+    cell = lo.copy()
+    while True:
+        index = 0
+        stride = 1
+        for axis in range(ndim - 1, -1, -1):
+            index += cell[axis] * stride
+            stride *= bucket_dims[axis]
+        node = bucket_head[index]
+        while node >= 0:
+            if _distance(position[node], point) <= radius and count < out.shape[0]:
+                out[count] = node
+                count += 1
+            node = bucket_next[node]
+        axis = ndim - 1
+        while axis >= 0:
+            cell[axis] += 1
+            if cell[axis] <= hi[axis]:
+                break
+            cell[axis] = lo[axis]
+            axis -= 1
+        if axis < 0:
+            break
+    return count
+
+
+@numba.njit(cache=True)
+def _bucket_nodes_nearest(cell, bucket_dims, bucket_head, bucket_next, position, point, best, best_distance):
+    index = 0
+    stride = 1
+    for axis in range(cell.shape[0] - 1, -1, -1):
+        index += cell[axis] * stride
+        stride *= bucket_dims[axis]
+    node = bucket_head[index]
+    while node >= 0:
+        d = _distance(position[node], point)
+        if d < best_distance:
+            best_distance = d
+            best = node
+        node = bucket_next[node]
+    return best, best_distance
+
+
+@numba.njit(cache=True)
+def _nearest(position, n_nodes, point, bucket_head, bucket_next, bucket_size, bucket_dims):
+    """Exact nearest node.
+
+    Small trees are scanned directly. Larger ones are searched in growing shells of buckets around
+    the point's bucket, each bucket visited once, until no unvisited bucket can hold a closer node.
+    """
+    best = -1
+    best_distance = np.inf
+    if n_nodes <= 2048:
+        for node in range(n_nodes):
+            d = _distance(position[node], point)
+            if d < best_distance:
+                best_distance = d
+                best = node
+        return best
+    ndim = point.shape[0]
+    centre = np.empty(ndim, np.int64)
+    max_ring = 0
+    for axis in range(ndim):
+        centre[axis] = min(bucket_dims[axis] - 1, max(0, int(point[axis] / bucket_size)))
+        max_ring = max(max_ring, bucket_dims[axis])
+    cell = np.empty(ndim, np.int64)
+    last = ndim - 1
+    for ring in range(max_ring + 1):
+        if best >= 0 and best_distance <= (ring - 1) * bucket_size:
+            break
+        # Enumerate the shell at Chebyshev distance ``ring``: the leading axes sweep the whole
+        # range; the last axis takes only its two end values unless a leading axis is on the shell.
+        lead_count = 1
+        for axis in range(last):
+            lead_count *= 2 * ring + 1
+        for lead in range(lead_count):
+            remainder = lead
+            on_shell = False
+            inside = True
+            for axis in range(last):
+                offset = remainder % (2 * ring + 1) - ring
+                remainder //= 2 * ring + 1
+                cell[axis] = centre[axis] + offset
+                if abs(offset) == ring:
+                    on_shell = True
+                if cell[axis] < 0 or cell[axis] >= bucket_dims[axis]:
+                    inside = False
+            if not inside:
+                continue
+            if on_shell:
+                lo = max(0, centre[last] - ring)
+                hi = min(bucket_dims[last] - 1, centre[last] + ring)
+                for value in range(lo, hi + 1):
+                    cell[last] = value
+                    best, best_distance = _bucket_nodes_nearest(cell, bucket_dims, bucket_head, bucket_next,
+                                                                position, point, best, best_distance)
+            else:
+                for value in (centre[last] - ring, centre[last] + ring):
+                    if 0 <= value < bucket_dims[last]:
+                        cell[last] = value
+                        best, best_distance = _bucket_nodes_nearest(cell, bucket_dims, bucket_head, bucket_next,
+                                                                    position, point, best, best_distance)
+                    if ring == 0:
+                        break
+    return best
+
+
+@numba.njit(cache=True)
+def _add_child(parent, child, first_child, next_sibling):
+    next_sibling[child] = first_child[parent]
+    first_child[parent] = child
+
+
+@numba.njit(cache=True)
+def _remove_child(parent, child, first_child, next_sibling):
+    node = first_child[parent]
+    if node == child:
+        first_child[parent] = next_sibling[child]
+        return
+    while node >= 0:
+        if next_sibling[node] == child:
+            next_sibling[node] = next_sibling[child]
+            return
+        node = next_sibling[node]
+
+
+@numba.njit(cache=True)
+def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cells, goal_mm, goal_bias,
+                    range_mm, gamma, position, parent, cost, first_child, next_sibling, bucket_head, bucket_next,
+                    bucket_size, bucket_dims, goal_nodes, counters, neighbour_buffer, stack, scratch_a, scratch_b):
+    """Run ``iterations`` RRT* iterations; tree state lives in the arrays (counters: see planner)."""
+    if seed_now:
+        np.random.seed(seed)
+    ndim = goal_mm.shape[0]
+    sample = np.empty(ndim)
+    new = np.empty(ndim)
+    capacity = position.shape[0]
+    for _ in range(iterations):
+        n_nodes = counters[0]
+        if n_nodes >= capacity - 1:
+            return
+        counters[2] += 1
+        if np.random.random() < goal_bias:
+            for axis in range(ndim):
+                sample[axis] = goal_mm[axis]
+        else:
+            cell = free_cells[np.random.randint(0, free_cells.shape[0])]
+            for axis in range(ndim):
+                sample[axis] = (cell[axis] + np.random.random() - 0.5) * spacing[axis]
+        nearest = _nearest(position, n_nodes, sample, bucket_head, bucket_next, bucket_size, bucket_dims)
+        distance = _distance(position[nearest], sample)
+        if distance <= 1e-12:
+            continue
+        scale = min(1.0, range_mm / distance)
+        for axis in range(ndim):
+            new[axis] = position[nearest, axis] + scale * (sample[axis] - position[nearest, axis])
+        for axis in range(ndim):
+            scratch_a[axis] = position[nearest, axis] / spacing[axis]
+            scratch_b[axis] = new[axis] / spacing[axis]
+        counters[3] += 1
+        if not segment_free(free, strides, scratch_a, scratch_b):
+            continue
+        radius = min(range_mm, gamma * (math.log(n_nodes + 1) / (n_nodes + 1)) ** (1.0 / ndim))
+        count = _query_radius(position, n_nodes, new, radius, bucket_head, bucket_next, bucket_size, bucket_dims,
+                              neighbour_buffer)
+        # Choose the parent: the cheapest neighbour with a valid motion (nearest is valid already).
+        best_parent = nearest
+        best_cost = cost[nearest] + _distance(position[nearest], new)
+        for k in range(count):
+            candidate = neighbour_buffer[k]
+            if candidate == nearest:
+                continue
+            through = cost[candidate] + _distance(position[candidate], new)
+            if through < best_cost:
+                for axis in range(ndim):
+                    scratch_a[axis] = position[candidate, axis] / spacing[axis]
+                counters[3] += 1
+                if segment_free(free, strides, scratch_a, scratch_b):
+                    best_parent = candidate
+                    best_cost = through
+        node = n_nodes
+        for axis in range(ndim):
+            position[node, axis] = new[axis]
+        parent[node] = best_parent
+        cost[node] = best_cost
+        first_child[node] = -1
+        _add_child(best_parent, node, first_child, next_sibling)
+        bucket = _bucket_of(new, bucket_size, bucket_dims)
+        bucket_next[node] = bucket_head[bucket]
+        bucket_head[bucket] = node
+        counters[0] = n_nodes + 1
+        # Rewire the neighbours through the new node where that is shorter.
+        for k in range(count):
+            other = neighbour_buffer[k]
+            if other == best_parent:
+                continue
+            through = best_cost + _distance(new, position[other])
+            if through < cost[other] - 1e-12:
+                for axis in range(ndim):
+                    scratch_a[axis] = position[other, axis] / spacing[axis]
+                counters[3] += 1
+                if segment_free(free, strides, scratch_b, scratch_a):
+                    _remove_child(parent[other], other, first_child, next_sibling)
+                    parent[other] = node
+                    _add_child(node, other, first_child, next_sibling)
+                    delta = cost[other] - through
+                    cost[other] = through
+                    counters[4] += 1
+                    # Every descendant gets cheaper by the same amount.
+                    top = 0
+                    child = first_child[other]
+                    while child >= 0:
+                        stack[top] = child
+                        top += 1
+                        child = next_sibling[child]
+                    while top > 0:
+                        top -= 1
+                        descendant = stack[top]
+                        cost[descendant] -= delta
+                        child = first_child[descendant]
+                        while child >= 0:
+                            stack[top] = child
+                            top += 1
+                            child = next_sibling[child]
+        # Can the new node see the goal?
+        to_goal = _distance(new, goal_mm)
+        if to_goal <= range_mm:
+            for axis in range(ndim):
+                scratch_a[axis] = goal_mm[axis] / spacing[axis]
+            counters[3] += 1
+            if segment_free(free, strides, scratch_b, scratch_a):
+                goal_nodes[counters[1]] = node
+                counters[1] += 1
+                if counters[5] < 0:
+                    counters[5] = counters[2]
+
+
+@dataclass
+class RRTStarPlanner:
+    """Asymptotically optimal RRT* (OMPL-compatible settings)."""
+
+    goal_bias: float = 0.05          # OMPL's default
+    range_mm: float | None = None    # None: 0.2 x the grid's diagonal, as OMPL's default range
+    rewire_factor: float = 1.1       # OMPL's default
+    default_budget_s: float = 1.0
+    max_nodes: int = 400_000
+    name: str = "rrtstar"
+
+    def solve(self, problem: PlanningProblem) -> PlanResult:
+        problem.validate()
+        clock = Stopwatch()
+        grid = problem.grid
+        ndim = grid.ndim
+        spacing = grid.spacing_mm.astype(np.float64)
+        shape = np.asarray(grid.shape)
+        padded_free = np.pad(grid.free, 1, constant_values=False).astype(np.uint8)
+        strides = np.array([int(np.prod(np.asarray(padded_free.shape)[axis + 1:])) for axis in range(ndim)],
+                           dtype=np.int64)
+        free_cells = np.argwhere(grid.free).astype(np.int64)
+        extent_mm = shape * spacing
+        diagonal = float(np.linalg.norm(extent_mm))
+        range_mm = float(self.range_mm) if self.range_mm else 0.2 * diagonal
+        free_volume = len(free_cells) * float(np.prod(spacing))
+        unit_ball = math.pi ** (ndim / 2) / math.gamma(ndim / 2 + 1)
+        gamma = self.rewire_factor * 2.0 * (1.0 + 1.0 / ndim) ** (1.0 / ndim) * (free_volume / unit_ball) ** (1.0 / ndim)
+
+        if problem.max_iterations is not None:
+            capacity = min(self.max_nodes, problem.max_iterations + 2)
+            deadline_s = None
+        else:
+            capacity = self.max_nodes
+            deadline_s = problem.budget_s if problem.budget_s is not None else self.default_budget_s
+        bucket_size = max(2.0 * float(spacing.max()), float(extent_mm.max()) / 64.0)
+        bucket_dims = np.maximum(1, np.ceil(extent_mm / bucket_size)).astype(np.int64)
+        position = np.zeros((capacity, ndim))
+        parent = np.full(capacity, -1, np.int64)
+        cost = np.zeros(capacity)
+        first_child = np.full(capacity, -1, np.int64)
+        next_sibling = np.full(capacity, -1, np.int64)
+        bucket_head = np.full(int(np.prod(bucket_dims)), -1, np.int64)
+        bucket_next = np.full(capacity, -1, np.int64)
+        goal_nodes = np.full(capacity, -1, np.int64)
+        # counters: nodes, goal nodes, iterations, motion checks, rewires, first-solution iteration
+        counters = np.array([1, 0, 0, 0, 0, -1], np.int64)
+        start_mm = np.asarray(problem.start_cell, float) * spacing
+        goal_mm = np.asarray(problem.goal_cell, float) * spacing
+        position[0] = start_mm
+        bucket = int(_bucket_of(start_mm, bucket_size, bucket_dims))
+        bucket_head[bucket] = 0
+        neighbours = np.empty(4096, np.int64)
+        stack = np.empty(capacity, np.int64)
+        scratch_a, scratch_b = np.empty(ndim), np.empty(ndim)
+        args = (padded_free.ravel(), strides, spacing, free_cells, goal_mm, float(self.goal_bias), range_mm, gamma,
+                position, parent, cost, first_child, next_sibling, bucket_head, bucket_next, bucket_size, bucket_dims,
+                goal_nodes, counters, neighbours, stack, scratch_a, scratch_b)
+
+        first = True
+        while True:
+            if problem.max_iterations is not None:
+                remaining = problem.max_iterations - int(counters[2])
+                if remaining <= 0:
+                    break
+                chunk = min(_CHUNK_ITERATIONS * 16, remaining)
+            else:
+                if clock.elapsed_s >= deadline_s:
+                    break
+                chunk = _CHUNK_ITERATIONS
+            before = int(counters[2])
+            _rrt_iterations(chunk, first, int(problem.seed), *args)
+            first = False
+            if int(counters[2]) == before or counters[0] >= capacity - 1:
+                break
+
+        stats = {"iterations": int(counters[2]), "nodes": int(counters[0]), "motion_checks": int(counters[3]),
+                 "rewires": int(counters[4]), "goal_connections": int(counters[1]), "range_mm": range_mm,
+                 "first_solution_iteration": int(counters[5]) if counters[5] >= 0 else None,
+                 "goal_bias": self.goal_bias, "rewire_factor": self.rewire_factor}
+        if counters[1] == 0:
+            return PlanResult.failure(self.name, grid, "no path found within the budget", clock.elapsed_s, stats)
+        connected = goal_nodes[:counters[1]]
+        totals = cost[connected] + np.linalg.norm(position[connected] - goal_mm, axis=1)
+        best = int(connected[int(np.argmin(totals))])
+        chain = [best]
+        while parent[chain[-1]] >= 0:
+            chain.append(int(parent[chain[-1]]))
+        waypoints_mm = np.vstack([position[chain[::-1]], goal_mm[None]])
+        # Drop a duplicate final point when the last node sits on the goal.
+        if len(waypoints_mm) > 2 and np.linalg.norm(waypoints_mm[-1] - waypoints_mm[-2]) < 1e-9:
+            waypoints_mm = waypoints_mm[:-1]
+        stats["cost_mm"] = float(totals.min())
+        return PlanResult.from_waypoints(self.name, grid, waypoints_mm / spacing, clock.elapsed_s, stats)
+
+
+@register_planner("rrtstar")
+def _make_rrtstar(**options) -> RRTStarPlanner:
+    return RRTStarPlanner(**options)

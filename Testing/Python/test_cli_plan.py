@@ -1,0 +1,87 @@
+"""`catheter-rl-planner plan` end to end, with its error cases."""
+
+import json
+
+import numpy as np
+import pytest
+
+from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
+from CatheterRLPlannerLib.cli import main
+from CatheterRLPlannerLib.markups import read_curve_points_ras
+
+REQUIRED_KEYS = {"success", "reason", "time_s", "waypoints_ras", "length_mm", "max_curvature_per_mm",
+                 "min_clearance_mm", "mean_clearance_mm", "smoothness_index", "feasible"}
+
+
+@pytest.fixture
+def grid_dir(tmp_path):
+    shape = (40, 36, 30)
+    vessels = np.zeros(shape, bool)
+    vessels[18:22, 5:31, 10:20] = True                 # a slab between entry and target
+    moat = np.zeros(shape, bool)
+    moat[2:8, 2:8, 2:8] = True
+    moat[3:7, 3:7, 3:7] = False                        # a sealed pocket at cells 3..6
+    matrix = np.diag([1.0, 1.0, 1.0, 1.0])
+    matrix[:3, 3] = (-20.0, -18.0, -15.0)
+    grid = assemble_grid({"outside_brain": moat, "vessels": vessels, "cst": np.zeros(shape, bool)}, None, matrix,
+                         0.5, {})
+    save_grid(grid, tmp_path / "grid")
+    return tmp_path / "grid", grid
+
+
+def ras(grid, cell):
+    return ",".join(f"{v:.3f}" for v in grid.index_to_ras_points(np.array(cell, float)))
+
+
+@pytest.mark.parametrize("planner", ["astar", "rrtstar"])
+def test_plan_json_and_markups(grid_dir, tmp_path, capsys, planner):
+    folder, grid = grid_dir
+    out = tmp_path / f"{planner}.mrk.json"
+    code = main(["plan", "--grid", str(folder), "--planner", planner, "--entry", ras(grid, (10, 18, 15)),
+                 "--target", ras(grid, (30, 18, 15)), "--iterations", "3000", "--seed", "3", "--out", str(out), "--json"])
+    stdout = capsys.readouterr().out
+    assert code == 0
+    result = json.loads(stdout)
+    assert REQUIRED_KEYS <= set(result)
+    assert result["success"] and result["reason"] == ""
+    assert result["length_mm"] > 20.0, "the slab forces a detour longer than the 20 mm straight line"
+    assert result["min_clearance_mm"] >= 0.5 - 1e-6
+    np.testing.assert_allclose(result["waypoints_ras"][0], grid.index_to_ras_points(np.array([10, 18, 15.0])), atol=1e-3)
+    curve = read_curve_points_ras(out)[0]
+    np.testing.assert_allclose(curve[0], result["waypoints_ras"][0], atol=1e-3)
+    np.testing.assert_allclose(curve[-1], result["waypoints_ras"][-1], atol=1e-3)
+
+
+def test_negative_coordinates_are_accepted(grid_dir, capsys):
+    folder, grid = grid_dir
+    assert grid.index_to_ras_points(np.array([10, 18, 15.0]))[0] < 0
+    code = main(["plan", "--grid", str(folder), "--entry", ras(grid, (10, 18, 15)), "--target", ras(grid, (12, 18, 15))])
+    assert code == 0
+    assert "astar:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("entry, target, message", [
+    ((10, 18, 15), (300, 0, 0), "outside the grid"),
+    ((20, 18, 15), (30, 18, 15), "lies in an obstacle (vessels"),
+    ((10, 18, 15), (4, 4, 4), "unreachable"),
+])
+def test_plan_errors_exit_2(grid_dir, tmp_path, capsys, entry, target, message):
+    folder, grid = grid_dir
+    target_text = ras(grid, target) if max(target) < 100 else "300,0,0"
+    out = tmp_path / "x.mrk.json"
+    code = main(["plan", "--grid", str(folder), "--entry", ras(grid, entry), "--target", target_text, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_plan_bad_arguments(grid_dir, tmp_path, capsys):
+    folder, _ = grid_dir
+    assert main(["plan", "--grid", str(folder), "--entry", "1,2", "--target", "1,2,3"]) == 2
+    assert "3 comma-separated numbers" in capsys.readouterr().err
+    assert main(["plan", "--grid", str(tmp_path), "--entry", "1,2,3", "--target", "1,2,3"]) == 2
+    assert "not a grid folder" in capsys.readouterr().err
+    assert main(["plan", "--grid", str(folder), "--planner", "dfs", "--entry", "1,2,3", "--target", "1,2,3"]) == 2
+    assert "unknown planner" in capsys.readouterr().err
+    assert main(["plan", "--grid", str(folder), "--entry", "1,2,3", "--target", "1,2,3", "--out", "x.json"]) == 2
+    assert ".mrk.json" in capsys.readouterr().err

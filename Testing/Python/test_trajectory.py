@@ -1,0 +1,95 @@
+"""The shared curvilinear conversion and the paper's metrics, on curves with known answers."""
+
+import json
+
+import numpy as np
+import pytest
+
+from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+from CatheterRLPlannerLib.evaluation.trajectory import (curvilinear_trajectory, evaluate_path, menger_curvature,
+                                                         trajectory_metrics)
+from CatheterRLPlannerLib.markups import curve_markup, read_curve_points_ras, write_markups
+
+
+def circle(radius, count, centre=(0.0, 0.0, 0.0), arc=np.pi):
+    angle = np.linspace(0, arc, count)
+    return np.stack([radius * np.cos(angle), radius * np.sin(angle), np.zeros(count)], axis=1) + centre
+
+
+def test_curvature_of_a_circle_is_its_inverse_radius():
+    for radius in (5.0, 40.0, 71.4):
+        curvature = menger_curvature(circle(radius, 50))
+        np.testing.assert_allclose(curvature, 1.0 / radius, rtol=1e-9)
+
+
+def test_straight_line_has_zero_curvature_and_exact_length():
+    points = np.linspace([0, 0, 0], [30.0, 40.0, 0.0], 51)
+    metrics = trajectory_metrics(points)
+    assert metrics.max_curvature_per_mm < 1e-12 and metrics.smoothness_index < 1e-10
+    assert metrics.length_mm == pytest.approx(50.0, rel=1e-12)
+
+
+def test_right_angle_corner():
+    step = 0.5
+    leg = np.arange(0, 10 + step / 2, step)
+    points = np.vstack([np.stack([leg, np.zeros_like(leg), np.zeros_like(leg)], 1),
+                        np.stack([np.full(len(leg) - 1, 10.0), leg[1:], np.zeros(len(leg) - 1)], 1)])
+    metrics = trajectory_metrics(points, kappa_max_per_mm=0.014)
+    # The circle through (10-h, 0), (10, 0), (10, h) has radius h / sqrt(2).
+    assert metrics.max_curvature_per_mm == pytest.approx(np.sqrt(2) / step, rel=1e-12)
+    assert metrics.smoothness_index == pytest.approx(np.sqrt(2) / step / 0.014, rel=1e-12)
+    assert metrics.length_mm == pytest.approx(20.0, rel=1e-12)
+
+
+def test_spline_through_circle_waypoints_recovers_radius_and_fixed_step():
+    waypoints = circle(30.0, 13, arc=np.pi / 2)
+    points = curvilinear_trajectory(waypoints, step_mm=0.5)
+    spacing = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    np.testing.assert_allclose(spacing, spacing.mean(), rtol=1e-3)
+    assert spacing.mean() == pytest.approx(0.5, rel=0.01)
+    np.testing.assert_allclose(points[0], waypoints[0], atol=1e-9)
+    np.testing.assert_allclose(points[-1], waypoints[-1], atol=1e-9)
+    interior = menger_curvature(points)[20:-20]    # away from the natural end conditions
+    np.testing.assert_allclose(interior, 1 / 30.0, rtol=0.02)
+    assert trajectory_metrics(points).length_mm == pytest.approx(np.pi / 2 * 30.0, rel=1e-3)
+
+
+def test_spline_interpolates_every_waypoint():
+    rng = np.random.default_rng(4)
+    waypoints = np.cumsum(rng.normal(size=(8, 3)) * 5, axis=0)
+    points = curvilinear_trajectory(waypoints, step_mm=0.05)
+    for w in waypoints:
+        assert np.linalg.norm(points - w, axis=1).min() < 0.05
+
+
+def wall_grid(radius_mm):
+    shape = (40, 40)
+    occupied = np.zeros(shape, bool)
+    occupied[:, 0] = True                     # obstacle row at v = 0
+    matrix = np.array([[1.0, 0, 0], [0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])   # (u, v) -> (R, S)
+    return assemble_grid({"outside_brain": np.zeros(shape, bool), "vessels": occupied}, None, matrix, radius_mm, {})
+
+
+def test_clearance_metrics_and_collision_flag():
+    grid = wall_grid(1.25)
+    path = np.array([[5.0, 0.0, 3.0], [30.0, 0.0, 8.0]])      # S rises from 3 to 8 mm above the wall
+    points, metrics = evaluate_path(path, grid, step_mm=0.5)
+    assert metrics.min_clearance_mm == pytest.approx(3.0, abs=1e-6)
+    assert metrics.mean_clearance_mm == pytest.approx(5.5, abs=0.05)
+    assert metrics.collision_free and metrics.feasible
+    low = np.array([[5.0, 0.0, 3.0], [30.0, 0.0, 1.0]])
+    _, metrics = evaluate_path(low, grid, step_mm=0.5)
+    assert metrics.min_clearance_mm == pytest.approx(1.0, abs=1e-6)
+    assert not metrics.collision_free and not metrics.feasible
+
+
+def test_markups_file_validates_against_slicer_schema(tmp_path):
+    import jsonschema
+    from pathlib import Path
+    schema_path = Path(__file__).resolve().parent / "data" / "markups-schema-v1.0.3.json"
+    schema = json.loads(schema_path.read_text())
+    points = circle(20.0, 30)
+    path = tmp_path / "curve.mrk.json"
+    write_markups(path, [curve_markup(points, "astar-trajectory", measurements={"length": (10.0, "mm")})])
+    jsonschema.validate(json.loads(path.read_text()), schema)
+    np.testing.assert_allclose(read_curve_points_ras(path)[0], points)
