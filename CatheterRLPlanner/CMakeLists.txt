@@ -24,6 +24,9 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/planning/base.py
   CatheterRLPlannerLib/planning/rrtstar.py
   CatheterRLPlannerLib/resources.py
+  CatheterRLPlannerLib/rl/__init__.py
+  CatheterRLPlannerLib/rl/env.py
+  CatheterRLPlannerLib/rl/gym_env.py
   )
 
 set(MODULE_PYTHON_RESOURCES

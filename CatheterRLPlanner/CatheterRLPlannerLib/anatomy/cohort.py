@@ -424,3 +424,42 @@ def get_patient(patient_id: int, resolution: str = "full", root: str | os.PathLi
 def default_cohort(resolution: str = "full", root: str | os.PathLike | None = None,
                    patient_ids: tuple[int, ...] = DEFAULT_PATIENT_IDS) -> list[PatientFiles]:
     return [get_patient(pid, resolution, root) for pid in patient_ids]
+
+
+def get_grid(patient_id: int, resolution: str = "full", spacing_mm: float = 1.0, extent_mm: float = 256.0,
+             catheter_diameter_mm: float = 2.5, root: str | os.PathLike | None = None):
+    """A cohort patient's occupancy grid (default target, CST streamlines), built once and cached."""
+    from .grid import GridConfig, TargetSpec, build_grid, load_grid, save_grid
+
+    patient = get_patient(patient_id, resolution, root)
+    key = f"s{spacing_mm:g}_e{extent_mm:g}_d{catheter_diameter_mm:g}"
+    directory = patient.directory / "grids" / key
+    if (directory / "grid.json").exists():
+        return load_grid(directory)
+    config = GridConfig(spacing_mm=spacing_mm, extent_mm=extent_mm, catheter_diameter_mm=catheter_diameter_mm)
+    grid = build_grid(patient.t1, patient.tof, str(patient.cst_streamlines), TargetSpec(name=patient.default_target),
+                      config, structures_file=patient.structures)
+    staging = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=directory.parent if directory.parent.exists()
+                                    else _mkdir(directory.parent)))
+    try:
+        save_grid(grid, staging)
+        if not directory.exists():
+            os.replace(staging, directory)
+        else:
+            shutil.rmtree(staging)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return load_grid(directory)
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def map2d_through_target(grid):
+    """The coronal 2D map through the centre of the target region (the central slice if none)."""
+    target = grid.masks.get("target")
+    index = int(np.round(np.argwhere(target)[:, 1].mean())) if target is not None and target.any() else None
+    return grid.slice2d("coronal", index=index)
