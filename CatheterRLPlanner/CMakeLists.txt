@@ -14,23 +14,31 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/anatomy/readers.py
   CatheterRLPlannerLib/anatomy/segmentation.py
   CatheterRLPlannerLib/cli.py
+  CatheterRLPlannerLib/demo.py
   CatheterRLPlannerLib/errors.py
   CatheterRLPlannerLib/evaluation/__init__.py
+  CatheterRLPlannerLib/evaluation/protocol.py
   CatheterRLPlannerLib/evaluation/trajectory.py
   CatheterRLPlannerLib/io_utils.py
   CatheterRLPlannerLib/markups.py
   CatheterRLPlannerLib/planning/__init__.py
   CatheterRLPlannerLib/planning/astar.py
   CatheterRLPlannerLib/planning/base.py
+  CatheterRLPlannerLib/planning/ga3c_planner.py
   CatheterRLPlannerLib/planning/rrtstar.py
   CatheterRLPlannerLib/resources.py
   CatheterRLPlannerLib/rl/__init__.py
+  CatheterRLPlannerLib/rl/config.py
   CatheterRLPlannerLib/rl/env.py
+  CatheterRLPlannerLib/rl/ga3c.py
   CatheterRLPlannerLib/rl/gym_env.py
+  CatheterRLPlannerLib/rl/maps.py
+  CatheterRLPlannerLib/rl/network.py
   )
 
 set(MODULE_PYTHON_RESOURCES
   Resources/Icons/${MODULE_NAME}.png
+  Resources/UI/${MODULE_NAME}.ui
   )
 
 #-----------------------------------------------------------------------------

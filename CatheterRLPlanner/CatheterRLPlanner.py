@@ -1,29 +1,474 @@
-"""CatheterRLPlanner: the 3D Slicer scripted module.
+"""CatheterRLPlanner: the 3D Slicer scripted module (Slicer 5.x template).
 
-The planning logic lives in the pure-Python ``CatheterRLPlannerLib`` package beside this file, which
-never imports Slicer; this file adapts it to MRML nodes and the module panel.
+Module, parameter node, Widget, Logic and Test. The planning itself lives in the pure-Python
+``CatheterRLPlannerLib`` package beside this file, which never imports Slicer. The Logic only needs
+MRML (``slicer.vtkMRMLScene`` and the node classes), so it also runs outside desktop Slicer with the
+Qt-free ``slicer-core`` wheel; only the Widget needs Qt.
+
+From the Slicer Python console, one call, nodes in and nodes out::
+
+    logic = slicer.util.getModuleLogic("CatheterRLPlanner")      # or CatheterRLPlannerLogic()
+    out = logic.plan(t1Node, tofNode, cstNode, entryPointsNode, targetPointsNode,
+                     planners=("ga3c", "astar", "rrtstar"))
+    out["curves"], out["segmentation"], out["table"]
 """
 
-from slicer.ScriptedLoadableModule import ScriptedLoadableModule
+import os
+
+import numpy as np
+
+import slicer
+
+try:  # desktop Slicer
+    import qt
+    import vtk
+    from slicer.ScriptedLoadableModule import (ScriptedLoadableModule, ScriptedLoadableModuleLogic,
+                                               ScriptedLoadableModuleTest, ScriptedLoadableModuleWidget)
+    from slicer.util import VTKObservationMixin
+    from slicer.parameterNodeWrapper import parameterNodeWrapper
+    from slicer import vtkMRMLMarkupsFiducialNode, vtkMRMLNode, vtkMRMLScalarVolumeNode
+    IN_DESKTOP_SLICER = True
+except ImportError:  # slicer-core (no Qt): the Logic stays usable, the module classes are not defined
+    import vtk
+    IN_DESKTOP_SLICER = False
+
+    class ScriptedLoadableModuleLogic:  # the template's base class holds nothing the Logic needs
+        def __init__(self):
+            pass
+
+PLANNER_COLORS = {"ga3c": (0.1, 0.8, 0.1), "rrtstar": (1.0, 0.85, 0.0), "astar": (0.9, 0.2, 0.9)}
+STRUCTURE_COLORS = {"vessels": (0.85, 0.1, 0.1), "cst": (0.1, 0.3, 0.9), "target": (1.0, 0.9, 0.0)}
+TABLE_COLUMNS = ("planner", "pair", "success", "reason", "time_s", "length_mm", "max_curvature_per_mm",
+                 "min_clearance_mm", "mean_clearance_mm", "smoothness_index", "feasible")
 
 
-class CatheterRLPlanner(ScriptedLoadableModule):
-    """Module metadata shown in Slicer's module list and help panel."""
+# ------------------------------------------------------------------------------------------------
+# Module, parameter node, widget (desktop Slicer only)
+# ------------------------------------------------------------------------------------------------
+if IN_DESKTOP_SLICER:
 
-    def __init__(self, parent):
-        ScriptedLoadableModule.__init__(self, parent)
-        self.parent.title = "Catheter RL Planner"
-        self.parent.categories = ["IGT"]
-        self.parent.dependencies = []
-        self.parent.contributors = ["CatheterRLPlanner developers"]
-        self.parent.helpText = (
-            "Plans curvilinear steerable-catheter trajectories for keyhole neurosurgery, from an entry point "
-            "on the skull to a deep target, avoiding blood vessels (thresholded ToF angiography) and the "
-            "corticospinal tracts, with clearance for the catheter's diameter and within its curvature limit. "
-            "Planners: GA3C reinforcement learning, A* and RRT*.")
-        self.parent.acknowledgementText = (
-            "Reproduces and extends A. Segato, L. Sestini, A. Castellano, E. De Momi, "
-            "\"GA3C Reinforcement Learning for Surgical Steerable Catheter Path Planning\", "
-            "IEEE ICRA 2020, pp. 2429-2435, doi:10.1109/ICRA40945.2020.9196954. "
-            "Sample anatomy: MNI ICBM152 2009a template (McConnell Brain Imaging Centre) and DIPY sample bundles.")
-        # Slicer picks up Resources/Icons/CatheterRLPlanner.png by the module's name.
+    class CatheterRLPlanner(ScriptedLoadableModule):
+        def __init__(self, parent):
+            ScriptedLoadableModule.__init__(self, parent)
+            self.parent.title = "Catheter RL Planner"
+            self.parent.categories = ["IGT"]
+            self.parent.dependencies = []
+            self.parent.contributors = ["CatheterRLPlanner developers"]
+            self.parent.helpText = (
+                "Plans curvilinear steerable-catheter trajectories for keyhole neurosurgery from entry points on "
+                "the skull to deep targets, avoiding vessels (thresholded ToF), the corticospinal tracts and the "
+                "brain's outside, with clearance for the catheter and within its curvature limit. Planners: GA3C "
+                "reinforcement learning, A* and RRT*.")
+            self.parent.acknowledgementText = (
+                "Reproduces and extends A. Segato, L. Sestini, A. Castellano, E. De Momi, \"GA3C Reinforcement "
+                "Learning for Surgical Steerable Catheter Path Planning\", IEEE ICRA 2020, "
+                "doi:10.1109/ICRA40945.2020.9196954.")
+
+    @parameterNodeWrapper
+    class CatheterRLPlannerParameterNode:
+        t1Volume: vtkMRMLScalarVolumeNode
+        tofVolume: vtkMRMLScalarVolumeNode
+        cstNode: vtkMRMLNode
+        entryPoints: vtkMRMLMarkupsFiducialNode
+        targetPoints: vtkMRMLMarkupsFiducialNode
+        targetRadiusMm: float = 5.0
+        t1Threshold: float = 0.0
+        tofThreshold: float = 0.0
+        catheterDiameterMm: float = 2.5
+        kappaMaxPerMm: float = 0.014
+        gridSpacingMm: float = 2.0
+        runGA3C: bool = True
+        runAStar: bool = True
+        runRRTStar: bool = True
+        modelFile: str = ""
+
+    class CatheterRLPlannerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
+        """Wires the panel to the Logic; nothing else."""
+
+        def __init__(self, parent=None):
+            ScriptedLoadableModuleWidget.__init__(self, parent)
+            VTKObservationMixin.__init__(self)
+            self.logic = None
+            self._parameterNode = None
+            self._guiConnections = None
+            self._cancelled = False
+
+        def setup(self):
+            ScriptedLoadableModuleWidget.setup(self)
+            uiWidget = slicer.util.loadUI(self.resourcePath("UI/CatheterRLPlanner.ui"))
+            self.layout.addWidget(uiWidget)
+            self.ui = slicer.util.childWidgetVariables(uiWidget)
+            uiWidget.setMRMLScene(slicer.mrmlScene)
+            self.logic = CatheterRLPlannerLogic()
+            self.ui.planButton.connect("clicked(bool)", self.onPlan)
+            self.ui.cancelButton.connect("clicked(bool)", self.onCancel)
+            self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
+            self.initializeParameterNode()
+
+        def cleanup(self):
+            self.removeObservers()
+
+        def enter(self):
+            self.initializeParameterNode()
+
+        def onSceneStartClose(self, caller, event):
+            self.setParameterNode(None)
+
+        def initializeParameterNode(self):
+            self.setParameterNode(CatheterRLPlannerParameterNode(self.logic.getParameterNode()))
+
+        def setParameterNode(self, parameterNode):
+            if self._parameterNode and self._guiConnections:
+                self._parameterNode.disconnectGui(self._guiConnections)
+            self._parameterNode = parameterNode
+            if parameterNode:
+                self._guiConnections = parameterNode.connectGui(self.ui)
+
+        def onCancel(self):
+            self._cancelled = True
+
+        def onPlan(self):
+            if not self.logic.ensureDependencies(askUser=True):
+                return
+            p = self._parameterNode
+            planners = [name for name, wanted in (("ga3c", p.runGA3C), ("astar", p.runAStar),
+                                                 ("rrtstar", p.runRRTStar)) if wanted]
+            self._cancelled = False
+            self.ui.progressBar.setValue(0)
+
+            def progress(done, total, message):
+                self.ui.progressBar.setMaximum(total)
+                self.ui.progressBar.setValue(done)
+                self.ui.statusLabel.setText(message)
+                slicer.app.processEvents()   # keeps the GUI responsive and lets Cancel through
+                return not self._cancelled
+
+            with slicer.util.tryWithErrorDisplay("Planning failed.", waitCursor=True):
+                out = self.logic.plan(p.t1Volume, p.tofVolume, p.cstNode, p.entryPoints, p.targetPoints,
+                                      planners=planners, targetRadiusMm=p.targetRadiusMm,
+                                      catheterDiameterMm=p.catheterDiameterMm, kappaMaxPerMm=p.kappaMaxPerMm,
+                                      t1Threshold=p.t1Threshold or None, tofThreshold=p.tofThreshold or None,
+                                      gridSpacingMm=p.gridSpacingMm, modelFile=p.modelFile or None,
+                                      progress=progress)
+                self.ui.resultsTable.setMRMLTableNode(out["table"])
+                self.ui.statusLabel.setText(f"{len(out['curves'])} trajectories planned")
+
+
+# ------------------------------------------------------------------------------------------------
+# Logic: MRML nodes in, MRML nodes out
+# ------------------------------------------------------------------------------------------------
+class PlanningCancelled(Exception):
+    pass
+
+
+class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
+    """Builds the occupancy grid from volume nodes, plans, and writes curves, segments and a table."""
+
+    REQUIRED_PACKAGES = {"SimpleITK": "SimpleITK", "numba": "numba", "torch": "torch", "nrrd": "pynrrd",
+                         "nibabel": "nibabel", "slicerio": "slicerio", "safetensors": "safetensors",
+                         "gymnasium": "gymnasium", "matplotlib": "matplotlib"}
+
+    def __init__(self, scene=None):
+        ScriptedLoadableModuleLogic.__init__(self)
+        self.scene = scene if scene is not None else slicer.mrmlScene
+        self._planners = {}
+
+    # --- dependencies, installed the Slicer way ---------------------------------------------------
+    def missingDependencies(self):
+        import importlib.util
+        return [pip for module, pip in self.REQUIRED_PACKAGES.items() if importlib.util.find_spec(module) is None]
+
+    def ensureDependencies(self, askUser=True):
+        missing = self.missingDependencies()
+        if not missing:
+            return True
+        if askUser and not slicer.util.confirmOkCancelDisplay(
+                f"CatheterRLPlanner needs these Python packages: {', '.join(missing)}. Install them now?"):
+            return False
+        slicer.util.pip_install(" ".join("torch==2.13.0" if name == "torch" else name for name in missing))
+        return not self.missingDependencies()
+
+    # --- nodes -> core inputs -----------------------------------------------------------------------
+    @staticmethod
+    def ijkToRas(volumeNode):
+        matrix = vtk.vtkMatrix4x4()
+        volumeNode.GetIJKToRASMatrix(matrix)
+        return np.array([[matrix.GetElement(r, c) for c in range(4)] for r in range(4)])
+
+    @classmethod
+    def imageFromVolumeNode(cls, volumeNode):
+        """A SimpleITK image with the node's real IJK->RAS geometry (never identity by assumption)."""
+        from vtk.util.numpy_support import vtk_to_numpy
+        from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, sitk_from_array
+
+        imageData = volumeNode.GetImageData()
+        if imageData is None:
+            raise ValueError(f"volume '{volumeNode.GetName()}' has no image data")
+        dims = imageData.GetDimensions()
+        values = vtk_to_numpy(imageData.GetPointData().GetScalars()).reshape(dims[::-1])   # [k, j, i]
+        geometry = ImageGeometry(shape=dims, ijk_to_ras=cls.ijkToRas(volumeNode))
+        return sitk_from_array(np.ascontiguousarray(values.transpose(2, 1, 0)), geometry)
+
+    def cstInput(self, cstNode, tubeRadiusMm=2.0):
+        from CatheterRLPlannerLib.anatomy.readers import CstInput
+
+        if cstNode is None:
+            return None
+        if cstNode.IsA("vtkMRMLSegmentationNode"):
+            labelmap = self.scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode", "__cst_export")
+            try:
+                logic = slicer.vtkSlicerSegmentationsModuleLogic()
+                logic.SetMRMLScene(self.scene)
+                logic.ExportAllSegmentsToLabelmapNode(cstNode, labelmap, slicer.vtkSegmentation.EXTENT_REFERENCE_GEOMETRY)
+                return CstInput(mask_image=self.imageFromVolumeNode(labelmap), source=cstNode.GetName())
+            finally:
+                self.scene.RemoveNode(labelmap)
+        if cstNode.IsA("vtkMRMLScalarVolumeNode"):
+            return CstInput(mask_image=self.imageFromVolumeNode(cstNode), source=cstNode.GetName())
+        if cstNode.IsA("vtkMRMLModelNode"):
+            from vtk.util.numpy_support import vtk_to_numpy
+            polydata = cstNode.GetPolyData()
+            points = vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)   # model nodes are in RAS
+            lines = polydata.GetLines()
+            offsets = vtk_to_numpy(lines.GetOffsetsArray())
+            connectivity = vtk_to_numpy(lines.GetConnectivityArray())
+            streamlines = [points[connectivity[a:b]] for a, b in zip(offsets[:-1], offsets[1:]) if b - a > 0]
+            return CstInput(streamlines_ras=streamlines, tube_radius_mm=tubeRadiusMm, source=cstNode.GetName())
+        raise ValueError(f"the CST node '{cstNode.GetName()}' must be a segmentation, a label map or a streamline model")
+
+    @staticmethod
+    def pointsRas(markupsNode):
+        count = markupsNode.GetNumberOfControlPoints() if markupsNode is not None else 0
+        if count == 0:
+            raise ValueError(f"point list '{markupsNode.GetName() if markupsNode else None}' has no points")
+        position = [0.0, 0.0, 0.0]
+        points = []
+        for index in range(count):
+            markupsNode.GetNthControlPointPositionWorld(index, position)
+            points.append(list(position))
+        return np.array(points)
+
+    # --- core outputs -> nodes -----------------------------------------------------------------------
+    def addVolumeFromArray(self, arrayIjk, ijkToRas, name, className="vtkMRMLScalarVolumeNode"):
+        node = self.scene.AddNewNodeByClass(className, name)
+        matrix = vtk.vtkMatrix4x4()
+        for r in range(4):
+            for c in range(4):
+                matrix.SetElement(r, c, float(ijkToRas[r][c]))
+        node.SetIJKToRASMatrix(matrix)
+        previous = getattr(slicer, "mrmlScene", None)
+        slicer.mrmlScene = self.scene
+        try:
+            slicer.util.updateVolumeFromArray(node, np.ascontiguousarray(np.asarray(arrayIjk).transpose(2, 1, 0)))
+        finally:
+            if previous is not None:
+                slicer.mrmlScene = previous
+        return node
+
+    def obstacleSegmentation(self, grid, name="CatheterRLPlanner anatomy"):
+        """Vessels red, CST blue, target yellow (the paper's Fig. 1 colours)."""
+        labels = np.zeros(grid.shape, np.uint8)
+        names = ["vessels", "cst", "target"]
+        for value, structure in enumerate(names, start=1):
+            labels[grid.masks[structure] & (labels == 0)] = value
+        labelmap = self.addVolumeFromArray(labels, grid.ijk_to_ras, "__anatomy_labels", "vtkMRMLLabelMapVolumeNode")
+        segmentation = self.scene.AddNewNodeByClass("vtkMRMLSegmentationNode", name)
+        segmentation.CreateDefaultDisplayNodes()
+        logic = slicer.vtkSlicerSegmentationsModuleLogic()
+        logic.SetMRMLScene(self.scene)
+        logic.ImportLabelmapToSegmentationNode(labelmap, segmentation)
+        self.scene.RemoveNode(labelmap)
+        segments = segmentation.GetSegmentation()
+        present = [structure for value, structure in enumerate(names, start=1) if (labels == value).any()]
+        for index, structure in enumerate(present):
+            segment = segments.GetNthSegment(index)
+            segment.SetName(structure)
+            segment.SetColor(*STRUCTURE_COLORS[structure])
+        return segmentation
+
+    def curveNode(self, pointsRas, name, color):
+        curve = self.scene.AddNewNodeByClass("vtkMRMLMarkupsCurveNode", name)
+        for point in np.asarray(pointsRas, float):
+            curve.AddControlPoint(vtk.vtkVector3d(*point))
+        curve.CreateDefaultDisplayNodes()
+        display = curve.GetDisplayNode()
+        if display is not None:
+            display.SetSelectedColor(*color)
+            display.SetColor(*color)
+        curve.SetLocked(True)
+        return curve
+
+    def resultsTable(self, rows, name="CatheterRLPlanner results"):
+        table = self.scene.AddNewNodeByClass("vtkMRMLTableNode", name)
+        vtkTable = table.GetTable()
+        for column in TABLE_COLUMNS:
+            array = vtk.vtkStringArray() if column in ("planner", "reason") else vtk.vtkDoubleArray()
+            array.SetName(column)
+            vtkTable.AddColumn(array)
+        vtkTable.SetNumberOfRows(len(rows))
+        for rowIndex, row in enumerate(rows):
+            for columnIndex, column in enumerate(TABLE_COLUMNS):
+                value = row.get(column)
+                if column in ("planner", "reason"):
+                    vtkTable.GetColumn(columnIndex).SetValue(rowIndex, str(value or ""))
+                else:
+                    vtkTable.GetColumn(columnIndex).SetValue(rowIndex, float("nan") if value is None else float(value))
+        table.Modified()
+        return table
+
+    # --- the one call -----------------------------------------------------------------------------------
+    def plan(self, t1Node, tofNode, cstNode, entryPointsNode, targetPointsNode, planners=("ga3c", "astar", "rrtstar"),
+             targetRadiusMm=5.0, catheterDiameterMm=2.5, kappaMaxPerMm=0.014, t1Threshold=None, tofThreshold=None,
+             gridSpacingMm=2.0, gridExtentMm=256.0, cstTubeRadiusMm=2.0, modelFile=None, rrtstarBudgetS=1.0,
+             seed=0, progress=None):
+        """Plan every entry/target pair with every planner.
+
+        Returns a dict: ``grid`` (the core OccupancyGrid), ``segmentation``, ``curves`` (list of curve
+        nodes), ``table`` and ``rows`` (the metrics). ``progress(done, total, message)`` returning
+        False cancels.
+        """
+        from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
+        from CatheterRLPlannerLib.evaluation.trajectory import evaluate_path
+        from CatheterRLPlannerLib.planning.base import PlanningProblem, make_planner
+
+        for role, node in (("T1", t1Node), ("ToF", tofNode), ("entry points", entryPointsNode),
+                           ("target points", targetPointsNode)):
+            if node is None:
+                raise ValueError(f"select the {role}")
+        entries, targets = self.pointsRas(entryPointsNode), self.pointsRas(targetPointsNode)
+        pairs = [(e, t) for t in targets for e in entries]
+        total = 1 + len(pairs) * len(planners)
+        done = 0
+
+        def report(message):
+            if progress is not None and progress(done, total, message) is False:
+                raise PlanningCancelled("planning was cancelled")
+
+        report("building the occupancy grid")
+        config = GridConfig(spacing_mm=gridSpacingMm, extent_mm=gridExtentMm, catheter_diameter_mm=catheterDiameterMm,
+                            t1_threshold=t1Threshold, tof_threshold=tofThreshold, cst_tube_radius_mm=cstTubeRadiusMm,
+                            centre_ras=None)
+        target = TargetSpec(centre_ras=tuple(targets.mean(axis=0)), radius_mm=max(targetRadiusMm, float(
+            np.linalg.norm(targets - targets.mean(axis=0), axis=1).max()) + targetRadiusMm))
+        grid = build_grid(self.imageFromVolumeNode(t1Node), self.imageFromVolumeNode(tofNode),
+                          self.cstInput(cstNode, cstTubeRadiusMm), target, config)
+        done += 1
+        segmentation = self.obstacleSegmentation(grid)
+        curves, rows = [], []
+        for name in planners:
+            options = {"model_path": modelFile, "kappa_max_per_mm": kappaMaxPerMm} if name == "ga3c" else {}
+            planner = self._planners.get((name, modelFile)) or make_planner(name, **options)
+            self._planners[(name, modelFile)] = planner
+            for pairIndex, (entry, targetPoint) in enumerate(pairs):
+                report(f"{name}: pair {pairIndex + 1} of {len(pairs)}")
+                problem = PlanningProblem.from_ras(grid, entry, targetPoint, budget_s=rrtstarBudgetS, seed=seed + pairIndex)
+                result = planner.solve(problem)
+                row = {"planner": name, "pair": pairIndex, "success": result.success, "reason": result.reason,
+                       "time_s": result.time_s}
+                if result.success:
+                    points, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=kappaMaxPerMm)
+                    row.update(metrics.to_dict())
+                    curves.append(self.curveNode(points, f"{name} pair {pairIndex + 1}", PLANNER_COLORS[name]))
+                rows.append(row)
+                done += 1
+        report("done")
+        return {"grid": grid, "segmentation": segmentation, "curves": curves, "rows": rows,
+                "table": self.resultsTable(rows)}
+
+    # --- saving ---------------------------------------------------------------------------------------------
+    def saveScene(self, mrmlPath):
+        """Write the scene (.mrml) with every node's data beside it (.nrrd, .seg.nrrd, .mrk.json, .tsv)."""
+        folder = os.path.dirname(os.path.abspath(mrmlPath))
+        os.makedirs(folder, exist_ok=True)
+        extensions = {"vtkMRMLSegmentationNode": ".seg.nrrd", "vtkMRMLMarkupsCurveNode": ".mrk.json",
+                      "vtkMRMLMarkupsFiducialNode": ".mrk.json", "vtkMRMLScalarVolumeNode": ".nrrd",
+                      "vtkMRMLLabelMapVolumeNode": ".nrrd", "vtkMRMLTableNode": ".tsv", "vtkMRMLModelNode": ".vtk"}
+        for index in range(self.scene.GetNumberOfNodes()):
+            node = self.scene.GetNthNode(index)
+            extension = extensions.get(node.GetClassName())
+            if extension is None or not node.IsA("vtkMRMLStorableNode"):
+                continue
+            storage = node.GetStorageNode()
+            if storage is None:
+                node.AddDefaultStorageNode()
+                storage = node.GetStorageNode()
+            if storage is None:
+                continue
+            safeName = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in node.GetName())
+            storage.SetFileName(os.path.join(folder, f"{safeName}_{node.GetID()}{extension}"))
+            if not storage.WriteData(node):
+                raise OSError(f"could not write {node.GetName()} to {storage.GetFileName()}")
+        self.scene.SetURL(os.path.abspath(mrmlPath))
+        self.scene.SetRootDirectory(folder)
+        if not self.scene.Commit():
+            raise OSError(f"could not write the scene {mrmlPath}")
+        return mrmlPath
+
+
+# ------------------------------------------------------------------------------------------------
+# The sample scenario: shared by the desktop Test class and the slicer-core pytest suite
+# ------------------------------------------------------------------------------------------------
+def runSampleScenario(scene, folder, patientId=2, planners=("astar", "rrtstar", "ga3c"), entryCount=2,
+                      cohortRoot=None):
+    """Load a cohort patient into ``scene`` as nodes (oblique ToF included), plan, and save the scene."""
+    import SimpleITK as sitk
+    from CatheterRLPlannerLib.anatomy import cohort
+    from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
+    from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
+    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
+
+    patient = cohort.get_patient(patientId, "reduced", root=cohortRoot)
+    logic = CatheterRLPlannerLogic(scene)
+    nodes = {}
+    for role, path, className in (("t1", patient.t1, "vtkMRMLScalarVolumeNode"),
+                                  ("tof", patient.tof, "vtkMRMLScalarVolumeNode"),
+                                  ("cst", patient.cst_label, "vtkMRMLLabelMapVolumeNode")):
+        image = sitk.ReadImage(str(path))
+        nodes[role] = logic.addVolumeFromArray(array_from_sitk(image), ImageGeometry.from_sitk(image).ijk_to_ras,
+                                               role.upper(), className)
+    structures = patient.structures
+    import json
+    target = json.loads(structures.read_text())["structures"][patient.default_target]
+    grid = build_grid(patient.t1, patient.tof, str(patient.cst_label), TargetSpec(name=patient.default_target),
+                      GridConfig(spacing_mm=2.0), structures_file=structures)
+    entryCells = np.argwhere(grid.masks["entry"])
+    rng = np.random.default_rng(patientId)
+    entryRas = grid.index_to_ras_points(entryCells[rng.choice(len(entryCells), entryCount, replace=False)])
+    entryNode = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "Entry points")
+    for point in entryRas:
+        entryNode.AddControlPoint(vtk.vtkVector3d(*point))
+    targetNode = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "Targets")
+    targetCell = np.argwhere(grid.masks["target"])
+    centre = np.asarray(target["centre_ras"])
+    targetRas = grid.index_to_ras_points(targetCell)[np.argmin(np.linalg.norm(
+        grid.index_to_ras_points(targetCell) - centre, axis=1))]
+    targetNode.AddControlPoint(vtk.vtkVector3d(*targetRas))
+    if "ga3c" in planners and not default_model_path(3).exists():
+        planners = tuple(p for p in planners if p != "ga3c")
+    outcome = logic.plan(nodes["t1"], nodes["tof"], nodes["cst"], entryNode, targetNode, planners=planners,
+                         targetRadiusMm=4.0)
+    outcome.update({"entries_ras": entryRas, "target_ras": targetRas, "nodes": nodes, "planners": planners,
+                    "mrml": logic.saveScene(os.path.join(folder, "CatheterRLPlanner.mrml"))})
+    return outcome
+
+
+# ------------------------------------------------------------------------------------------------
+# Test (runs inside desktop Slicer; the same scenario runs under pytest with slicer-core)
+# ------------------------------------------------------------------------------------------------
+if IN_DESKTOP_SLICER:
+
+    class CatheterRLPlannerTest(ScriptedLoadableModuleTest):
+        def setUp(self):
+            slicer.mrmlScene.Clear()
+
+        def runTest(self):
+            self.setUp()
+            self.test_plan_on_sample_patient()
+
+        def test_plan_on_sample_patient(self):
+            outcome = runSampleScenario(slicer.mrmlScene, os.path.join(slicer.app.temporaryPath,
+                                                                       "CatheterRLPlannerTest"))
+            self.assertEqual(len(outcome["rows"]), 2 * len(outcome["planners"]))
+            self.assertGreater(len(outcome["curves"]), 0)
+            self.assertTrue(os.path.exists(outcome["mrml"]))
+            self.delayDisplay("CatheterRLPlanner test passed")

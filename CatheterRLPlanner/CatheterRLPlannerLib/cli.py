@@ -213,7 +213,136 @@ def _run_plan(args: argparse.Namespace) -> int:
     return 0 if result.success else 1
 
 
-COMMANDS: list[Callable] = [_add_grid_parser, _add_cohort_parser, _add_plan_parser]
+# --------------------------------------------------------------------------------------------
+# train
+# --------------------------------------------------------------------------------------------
+def _add_train_parser(sub) -> None:
+    p = sub.add_parser("train", help="train a GA3C model",
+                       description="Train a GA3C model; checkpoints, CSV and TensorBoard logs go to RUN_DIR.")
+    p.add_argument("--config", help="training config (JSON, the fields of TrainConfig); default: the defaults")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this many minutes")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from .rl.config import TrainConfig
+    from .rl.ga3c import GA3C
+
+    run_dir = Path(args.out)
+    if args.resume:
+        config_path = Path(args.config) if args.config else run_dir / "config.json"
+        config = TrainConfig.load(config_path)
+    else:
+        config = TrainConfig.load(args.config) if args.config else TrainConfig().validate()
+    trainer = GA3C(config, run_dir, resume=args.resume, progress=not args.quiet)
+    summary = trainer.train(max_seconds=args.max_minutes * 60 if args.max_minutes else None)
+    print(json.dumps({k: v for k, v in summary.items()}, indent=2, default=float))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# evaluate and demo
+# --------------------------------------------------------------------------------------------
+def _add_evaluate_parser(sub) -> None:
+    p = sub.add_parser("evaluate", help="the paper's evaluation protocol on the cohort",
+                       description="GA3C vs A* and RRT* on held-out patients: success, time, smoothness, "
+                                   "Mann-Whitney U tests, box plots and a Markdown report.")
+    p.add_argument("--dim", type=int, choices=(2, 3), required=True)
+    p.add_argument("--model", help="GA3C model for the held-out patient (default: the shipped model)")
+    p.add_argument("--model-dir", help="folder of per-fold models ga3c_<dim>d_fold<N>.safetensors, for --folds all")
+    p.add_argument("--pairs", type=int, default=20)
+    p.add_argument("--folds", default="7", help="'all' (leave-one-out over the 7 patients) or patient ids, e.g. 7")
+    p.add_argument("--planners", default="ga3c,astar,rrtstar")
+    p.add_argument("--rrtstar-budget-s", type=float, default=1.0)
+    p.add_argument("--fallback", choices=("astar",), help="complete or replace failed GA3C plans with A*")
+    p.add_argument("--out", required=True)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_evaluate)
+
+
+def _evaluation_config(args: argparse.Namespace):
+    from .evaluation.protocol import EvaluationConfig
+
+    folds = tuple(range(1, 8)) if args.folds == "all" else tuple(parse_id_list(args.folds))
+    model_paths = {}
+    if args.model:
+        if len(folds) != 1:
+            raise PlannerInputError("--model serves one fold; use --model-dir for several folds")
+        model_paths[folds[0]] = args.model
+    if args.model_dir:
+        for fold in folds:
+            candidate = Path(args.model_dir) / f"ga3c_{args.dim}d_fold{fold}.safetensors"
+            if candidate.exists():
+                model_paths[fold] = str(candidate)
+    planners = tuple(p.strip() for p in args.planners.split(",") if p.strip())
+    return EvaluationConfig(dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
+                            rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.fallback)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from .evaluation.protocol import json_summary, run_evaluation, write_outputs
+
+    config = _evaluation_config(args)
+    total = len(config.folds) * config.pairs * len(config.planners)
+    bar = ProgressLine(total, "evaluate")
+    result = run_evaluation(config, progress=lambda record: bar.advance(f"{record['planner']} fold {record['fold']}"))
+    bar.close()
+    outputs = write_outputs(result, config, args.out)
+    if args.json:
+        print(json.dumps(json_summary(result), indent=2))
+    else:
+        print(f"report: {outputs['report']}")
+    return 0
+
+
+def _add_demo_parser(sub) -> None:
+    p = sub.add_parser("demo", help="the whole pipeline on the shipped patient with the shipped models")
+    p.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
+    p.add_argument("--pairs", type=int, default=5, help="entry/target pairs per map (default 5)")
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo, summary_table
+
+    bar = ProgressLine(2 * args.pairs * 3, "demo")
+    summary = run_demo(args.out, args.pairs, progress=lambda record: bar.advance(
+        f"{record['planner']} pair {record['pair']}"))
+    bar.close()
+    print(summary_table(summary))
+    print(f"written to {args.out} in {summary['wall_time_s']} s (report_2d.md, report_3d.md, trajectories/, grids)")
+    return 0
+
+
+class ProgressLine:
+    """A one-line progress bar on stderr (no dependency)."""
+
+    def __init__(self, total: int, label: str):
+        self.total, self.done, self.label = max(1, total), 0, label
+        self.started = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def advance(self, note: str = "") -> None:
+        self.done += 1
+        fraction = self.done / self.total
+        bar = "#" * int(30 * fraction)
+        elapsed = time.perf_counter() - self.started
+        line = f"{self.label} [{bar:<30}] {self.done}/{self.total} {elapsed:5.1f} s {note}"
+        if self.tty:
+            print("\r" + line[:110].ljust(110), end="", file=sys.stderr, flush=True)
+        elif self.done == self.total or self.done % max(1, self.total // 10) == 0:
+            print(line, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.tty:
+            print(file=sys.stderr)
+
+
+COMMANDS: list[Callable] = [_add_grid_parser, _add_cohort_parser, _add_plan_parser, _add_train_parser,
+                            _add_evaluate_parser, _add_demo_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -104,7 +104,7 @@ def make_planner(name: str, **options) -> Planner:
 
 
 def _load_builtin_planners() -> None:
-    from . import astar, rrtstar  # noqa: F401  (each registers itself on import)
+    from . import astar, ga3c_planner, rrtstar  # noqa: F401  (each registers itself on import)
 
 
 class Stopwatch:

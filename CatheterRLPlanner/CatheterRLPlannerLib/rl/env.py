@@ -155,7 +155,9 @@ class MapSet:
     grids: list = field(default_factory=list, repr=False)
 
     @classmethod
-    def from_grids(cls, grids: Sequence[OccupancyGrid], config: EnvConfig) -> "MapSet":
+    def from_grids(cls, grids: Sequence[OccupancyGrid], config: EnvConfig, regions: bool = True) -> "MapSet":
+        """``regions=False`` skips the start/target regions (and their connectivity analysis): for
+        planners that place the agent and target themselves with ``set_state``."""
         if not grids:
             raise PlannerInputError("the environment needs at least one map")
         pad = config.patch_radius if config.observation == "egocentric" else 1
@@ -166,21 +168,12 @@ class MapSet:
             if grid.ndim != config.ndim:
                 raise PlannerInputError(f"map {index} is {grid.ndim}D; this environment is {config.ndim}D")
             free = grid.free
-            labels, _ = ndimage.label(free, structure=np.ones((3,) * grid.ndim, dtype=bool))
-            target_mask = grid.masks.get("target", np.zeros(grid.shape, bool)) & free
-            if target_mask.any():
-                component = np.bincount(labels[target_mask]).argmax()
+            if not regions:
+                start_region = np.zeros(grid.shape, dtype=bool)
+                start_region[tuple(np.argwhere(free)[0])] = True
+                goal_region = start_region
             else:
-                sizes = np.bincount(labels.ravel())
-                sizes[0] = 0
-                component = sizes.argmax()
-            reachable = labels == component
-            regions = {"free": reachable, "target": target_mask & reachable,
-                       "entry": grid.masks.get("entry", np.zeros(grid.shape, bool)) & reachable}
-            start_region, goal_region = regions[config.start_region], regions[config.target_region]
-            if not start_region.any() or not goal_region.any():
-                raise PlannerInputError(f"map {index} has no reachable {config.start_region} or "
-                                        f"{config.target_region} cells; pick other regions or another map")
+                start_region, goal_region = _regions(grid, free, config, index)
             to3 = (lambda a: a[..., None]) if grid.ndim == 2 else (lambda a: a)
             pad_width = [(pad, pad)] * grid.ndim + ([(0, 0)] if grid.ndim == 2 else [])
             occ = np.pad(to3(grid.occupancy.astype(np.uint8)), pad_width, constant_values=1)
@@ -214,6 +207,26 @@ class MapSet:
                    start_ranges=np.asarray(start_ranges, np.int64), target_cells=np.concatenate(targets),
                    target_ranges=np.asarray(target_ranges, np.int64), frames=np.stack(frames).astype(np.float32),
                    catheter_radius_mm=np.asarray(radii, np.float64), pad=pad, grids=list(grids))
+
+
+def _regions(grid: OccupancyGrid, free: np.ndarray, config: EnvConfig, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Start and target regions inside the free component that holds most of the target region."""
+    labels, _ = ndimage.label(free, structure=np.ones((3,) * grid.ndim, dtype=bool))
+    target_mask = grid.masks.get("target", np.zeros(grid.shape, bool)) & free
+    if target_mask.any():
+        component = np.bincount(labels[target_mask]).argmax()
+    else:
+        sizes = np.bincount(labels.ravel())
+        sizes[0] = 0
+        component = sizes.argmax()
+    reachable = labels == component
+    regions = {"free": reachable, "target": target_mask & reachable,
+               "entry": grid.masks.get("entry", np.zeros(grid.shape, bool)) & reachable}
+    start_region, goal_region = regions[config.start_region], regions[config.target_region]
+    if not start_region.any() or not goal_region.any():
+        raise PlannerInputError(f"map {index} has no reachable {config.start_region} or "
+                                f"{config.target_region} cells; pick other regions or another map")
+    return start_region, goal_region
 
 
 def _downsample_max(occupancy: np.ndarray, size: int) -> np.ndarray:
@@ -447,6 +460,19 @@ def _reset_selected(selected, mode, pad, moves, occupancy, clearance, offsets, p
                      frames, map_id, position, target, previous_action, patch_out, vector_out, mask_out, cell, goal)
 
 
+@numba.njit(cache=True)
+def _observe_all(mode, pad, moves, occupancy, clearance, offsets, padded_shape, shape, spacing, frames, map_id,
+                 position, target, previous_action, patch_out, vector_out, mask_out):
+    cell = np.empty(3, np.int64)
+    goal = np.empty(3, np.int64)
+    for env in range(position.shape[0]):
+        _observe(env, mode, pad, moves, occupancy, clearance, offsets, padded_shape, shape, spacing, frames, map_id,
+                 position, target, previous_action, patch_out, vector_out, mask_out, cell, goal)
+
+
+STATE_FIELDS = ("map_id", "position", "target", "previous_action", "steps", "episode_return", "rng_state")
+
+
 def _seed_state(seed: int) -> np.uint64:
     # Mix the user's seed so that nearby seeds give unrelated streams.
     return np.uint64(np.random.SeedSequence(int(seed)).generate_state(1, np.uint64)[0])
@@ -456,11 +482,11 @@ class BatchedCatheterEnv:
     """N environments stepping together on a set of maps (see the module docstring)."""
 
     def __init__(self, grids: Sequence[OccupancyGrid], n_envs: int, config: EnvConfig | None = None,
-                 seed: int | Sequence[int] = 0, auto_reset: bool = True):
+                 seed: int | Sequence[int] = 0, auto_reset: bool = True, regions: bool = True):
         self.config = (config or EnvConfig(ndim=grids[0].ndim if grids else 2)).resolved()
         if n_envs < 1:
             raise PlannerInputError(f"n_envs must be >= 1, got {n_envs}")
-        self.maps = MapSet.from_grids(grids, self.config)
+        self.maps = MapSet.from_grids(grids, self.config, regions=regions)
         self.n_envs = int(n_envs)
         self.auto_reset = bool(auto_reset)
         config = self.config
@@ -540,6 +566,22 @@ class BatchedCatheterEnv:
         info = {"episode_return": self.final_return, "episode_length": self.final_length,
                 "episode_success": self.final_success, "done": done}
         return self.observation(), self.reward, self.terminated, self.truncated, info
+
+    # --- saving and restoring (checkpoints) --------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything that defines the environments' future: episodes in progress and random streams."""
+        return {name: getattr(self, name).copy() for name in STATE_FIELDS}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> dict:
+        for name in STATE_FIELDS:
+            values = np.asarray(state[name])
+            if values.shape != (self.n_envs,):
+                raise PlannerInputError(f"saved environment state '{name}' is for {values.shape} environments, "
+                                        f"not {self.n_envs}")
+            getattr(self, name)[:] = values.astype(getattr(self, name).dtype)
+        _observe_all(*self._map_args(), self.map_id, self.position, self.target, self.previous_action, self.patch,
+                     self.vector, self.action_mask)
+        return self.observation()
 
     # --- introspection (for planners, tests and pictures) -----------------------------------
     def cells(self) -> tuple[np.ndarray, np.ndarray]:

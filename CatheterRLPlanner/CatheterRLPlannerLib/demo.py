@@ -1,0 +1,62 @@
+"""The main job: the whole pipeline on the shipped patient with the shipped models.
+
+``catheter-rl-planner demo [--out DIR]`` builds patient 7's grids from its images (the patient the
+shipped models never saw), plans entry/target pairs with GA3C, A* and RRT* in 2D and 3D, and writes
+grids, Markups curves, pictures and a report, ready to load in Slicer.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .anatomy import cohort
+from .anatomy.grid import GridConfig, TargetSpec, build_grid, save_grid
+from .evaluation.protocol import PLANNER_LABELS, EvaluationConfig, json_summary, run_evaluation, write_outputs
+from .io_utils import write_json_atomic
+from .markups import PLANNER_COLORS, curve_markup, write_markups
+
+DEMO_PATIENT = 7
+
+
+def run_demo(out_dir: str | Path, pairs: int = 5, progress=None) -> dict:
+    out_dir = Path(out_dir)
+    started = time.perf_counter()
+    patient = cohort.get_patient(DEMO_PATIENT, "reduced")
+    grid3d = build_grid(patient.t1, patient.tof, str(patient.cst_streamlines), TargetSpec(name=patient.default_target),
+                        GridConfig(spacing_mm=2.0), structures_file=patient.structures)
+    grid2d = cohort.map2d_through_target(grid3d)
+    save_grid(grid3d, out_dir / "grid_3d")
+    save_grid(grid2d, out_dir / "grid_2d")
+    results = {}
+    for dim, grid in ((2, grid2d), (3, grid3d)):
+        config = EvaluationConfig(dim=dim, pairs=pairs, folds=(DEMO_PATIENT,),
+                                  rrtstar_budget_s=0.5 if dim == 2 else 1.0)
+        result = run_evaluation(config, progress=progress, grids={DEMO_PATIENT: grid})
+        write_outputs(result, config, out_dir)
+        markups_dir = out_dir / "trajectories"
+        for record in result["records"]:
+            if record["success"]:
+                name = f"{dim}d_pair{record['pair']}_{record['planner']}"
+                write_markups(markups_dir / f"{name}.mrk.json",
+                              [curve_markup(record["trajectory_ras"], name, PLANNER_COLORS[record["planner"]],
+                                            {"length": (record["length_mm"], "mm"),
+                                             "curvature max": (record["max_curvature_per_mm"], "mm-1"),
+                                             "clearance min": (record["min_clearance_mm"], "mm")})])
+        results[dim] = result
+    summary = {f"{dim}d": json_summary(result) for dim, result in results.items()}
+    summary["wall_time_s"] = round(time.perf_counter() - started, 1)
+    summary["patient"] = DEMO_PATIENT
+    write_json_atomic(out_dir / "summary.json", summary)
+    return summary
+
+
+def summary_table(summary: dict) -> str:
+    lines = [f"{'map':<4} {'planner':<7} {'success':>8} {'feasible':>9} {'time median':>12} {'smoothness':>11}"]
+    for dim in ("2d", "3d"):
+        for name, entry in summary[dim].items():
+            time_text = f"{entry['time_s_median'] * 1000:.1f} ms" if entry["time_s_median"] is not None else "-"
+            smooth = f"{entry['smoothness_median']:.2f}" if entry["smoothness_median"] is not None else "-"
+            lines.append(f"{dim.upper():<4} {PLANNER_LABELS.get(name, name):<7} {entry['success_rate']:>8.0%} "
+                         f"{entry['feasible_rate']:>9.0%} {time_text:>12} {smooth:>11}")
+    return "\n".join(lines)

@@ -1,0 +1,321 @@
+"""The paper's evaluation (section IV) on the cohort: the same entry/target pairs for every planner.
+
+For each test patient (fold), the GA3C model trained without that patient plans 20 entry/target
+pairs (entries on the skull side, targets in the target region, joined through free space), and so
+do A* and RRT*. Every path goes through the same curvilinear conversion and metrics. Outputs:
+
+* per planner: success rate, feasible rate, quantiles (25th, median, 75th) of computation time and
+  smoothness index (Tables II and III), median length and clearances;
+* Mann-Whitney U tests, GA3C against each baseline, on length, maximum curvature, mean and minimum
+  clearance (the paper's Figs. 4 and 5), two-sided, with U and p;
+* box plots of the min-max normalised features (Figs. 4-5), a map slice with each planner's path
+  (Fig. 6), and a Markdown report with the paper's published numbers beside ours.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage, stats
+
+from ..errors import InputReadError, PlannerInputError
+from ..io_utils import atomic_path, write_json_atomic
+from ..planning.base import PlanningProblem, make_planner
+from .trajectory import DEFAULT_KAPPA_MAX_PER_MM, evaluate_path
+
+FEATURES = ("length_mm", "max_curvature_per_mm", "mean_clearance_mm", "min_clearance_mm")
+FEATURE_LABELS = {"length_mm": "path length", "max_curvature_per_mm": "maximum curvature",
+                  "mean_clearance_mm": "mean distance from obstacles", "min_clearance_mm": "minimum distance from obstacles"}
+PLANNER_LABELS = {"ga3c": "GA3C", "astar": "A*", "rrtstar": "RRT*"}
+PLANNER_COLORS = {"ga3c": "#1a9e1a", "astar": "#c218c2", "rrtstar": "#e6b800"}
+# Segato et al. 2020, Tables II and III (one test map each).
+PAPER_TABLES = {
+    2: {"ga3c": {"time_s": (0.464, 0.699, 1.016), "smoothness": (0.358, 0.358, 0.500)},
+        "astar": {"time_s": (0.009, 0.009, 0.013), "smoothness": (0.358, 0.439, 0.750)}},
+    3: {"ga3c": {"time_s": (0.087, 0.109, 0.118), "smoothness": (0.090, 0.095, 0.125)},
+        "rrtstar": {"time_s": (0.05, 0.053, 0.069), "smoothness": (0.286, 0.352, 0.352)}},
+}
+
+
+@dataclass
+class EvaluationConfig:
+    dim: int = 2
+    pairs: int = 20
+    folds: tuple[int, ...] = (7,)
+    planners: tuple[str, ...] = ("ga3c", "astar", "rrtstar")
+    model_paths: dict = field(default_factory=dict)      # fold -> model file; default: the shipped model
+    rrtstar_budget_s: float = 1.0
+    ga3c_mode: str = "best_of_k"
+    ga3c_k: int = 8
+    fallback: str | None = None
+    cohort_resolution: str = "reduced"
+    grid_spacing_mm: float = 2.0
+    kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM
+    seed: int = 2020
+
+
+def draw_pairs(grid, count: int, seed: int) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
+    """Entry (skull side) / target (target region) cell pairs joined through free space."""
+    rng = np.random.default_rng(seed)
+    labels, _ = ndimage.label(grid.free, structure=np.ones((3,) * grid.ndim, dtype=bool))
+    entries = np.argwhere(grid.masks["entry"])
+    targets = np.argwhere(grid.masks["target"])
+    if len(entries) == 0 or len(targets) == 0:
+        raise PlannerInputError("the map has no entry or no target region to draw pairs from")
+    pairs, seen = [], set()
+    for _ in range(500 * count):
+        entry = tuple(int(v) for v in entries[rng.integers(len(entries))])
+        target = tuple(int(v) for v in targets[rng.integers(len(targets))])
+        if labels[entry] == labels[target] != 0 and (entry, target) not in seen:
+            pairs.append((entry, target))
+            seen.add((entry, target))
+        if len(pairs) == count:
+            return pairs
+    raise PlannerInputError(f"could draw only {len(pairs)} connected entry/target pairs of {count}")
+
+
+def fold_grid(patient_id: int, config: EvaluationConfig):
+    from ..anatomy import cohort
+
+    grid = cohort.get_grid(patient_id, config.cohort_resolution, spacing_mm=config.grid_spacing_mm)
+    return grid if config.dim == 3 else cohort.map2d_through_target(grid)
+
+
+def _planner(name: str, config: EvaluationConfig, fold: int):
+    if name == "ga3c":
+        model = config.model_paths.get(fold)
+        if model is None and fold != 7:
+            raise InputReadError(f"no GA3C model for fold {fold}: the shipped models hold out patient 7 only; "
+                                 f"train one without patient {fold} and pass it (see README)")
+        return make_planner("ga3c", model_path=model, mode=config.ga3c_mode, k=config.ga3c_k,
+                            fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm)
+    return make_planner(name)
+
+
+def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None = None) -> dict:
+    """Plan every pair with every planner; returns per-path records and the summary.
+
+    ``grids`` maps a fold to its map; by default the cohort's cached grid of that patient.
+    """
+    records = []
+    grids = dict(grids or {})
+    for fold in config.folds:
+        grid = grids[fold] if fold in grids else fold_grid(fold, config)
+        grids[fold] = grid
+        pairs = draw_pairs(grid, config.pairs, config.seed + fold)
+        planners = {name: _planner(name, config, fold) for name in config.planners}
+        for index, (entry, target) in enumerate(pairs):
+            for name, planner in planners.items():
+                problem = PlanningProblem(grid, entry, target, budget_s=config.rrtstar_budget_s if name == "rrtstar"
+                                          else None, seed=index)
+                result = planner.solve(problem)
+                record = {"fold": fold, "pair": index, "planner": name, "entry_cell": list(entry),
+                          "target_cell": list(target), "success": result.success, "reason": result.reason,
+                          "time_s": result.time_s, "fallback": result.stats.get("fallback")}
+                if result.success:
+                    points, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=config.kappa_max_per_mm)
+                    record.update(metrics.to_dict())
+                    record["waypoints_ijk"] = np.asarray(result.waypoints_ijk).tolist()
+                    record["trajectory_ras"] = np.round(points, 3).tolist()
+                records.append(record)
+                if progress is not None:
+                    progress(record)
+    return {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in config.__dict__.items()
+                       if k != "model_paths"}, "records": records, "summary": summarise(records, config),
+            "grids": grids}
+
+
+def _quantiles(values) -> tuple[float, float, float] | None:
+    values = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+    if len(values) == 0:
+        return None
+    return tuple(float(q) for q in np.percentile(values, [25, 50, 75]))
+
+
+def summarise(records: list[dict], config: EvaluationConfig) -> dict:
+    summary: dict = {"planners": {}, "tests": {}}
+    by_planner = {name: [r for r in records if r["planner"] == name] for name in config.planners}
+    for name, rows in by_planner.items():
+        solved = [r for r in rows if r["success"]]
+        time_q = _quantiles([r["time_s"] for r in rows])
+        smooth_q = _quantiles([r["smoothness_index"] for r in solved])
+        entry = {"paths": len(rows), "success_rate": len(solved) / max(len(rows), 1),
+                 "feasible_rate": sum(1 for r in solved if r["feasible"]) / max(len(rows), 1),
+                 "collision_free_rate_of_successes": (sum(1 for r in solved if r["collision_free"]) / len(solved)
+                                                      if solved else None),
+                 "fallback_used": sum(1 for r in rows if r.get("fallback")),
+                 "time_s_q25": time_q[0] if time_q else None, "time_s_median": time_q[1] if time_q else None,
+                 "time_s_q75": time_q[2] if time_q else None,
+                 "smoothness_q25": smooth_q[0] if smooth_q else None,
+                 "smoothness_median": smooth_q[1] if smooth_q else None,
+                 "smoothness_q75": smooth_q[2] if smooth_q else None}
+        for feature in FEATURES:
+            q = _quantiles([r[feature] for r in solved])
+            entry[f"{feature}_median"] = q[1] if q else None
+        summary["planners"][name] = entry
+    if "ga3c" in by_planner:
+        ga3c = [r for r in by_planner["ga3c"] if r["success"]]
+        for baseline in (n for n in config.planners if n != "ga3c"):
+            other = [r for r in by_planner[baseline] if r["success"]]
+            tests = {}
+            for feature in FEATURES + ("smoothness_index",):
+                a = [r[feature] for r in ga3c]
+                b = [r[feature] for r in other]
+                if len(a) >= 2 and len(b) >= 2:
+                    u, p = stats.mannwhitneyu(a, b, alternative="two-sided")
+                    tests[feature] = {"U": float(u), "p": float(p), "n_ga3c": len(a), f"n_{baseline}": len(b),
+                                      "median_ga3c": float(np.median(a)), f"median_{baseline}": float(np.median(b))}
+                else:
+                    tests[feature] = None
+            summary["tests"][f"ga3c_vs_{baseline}"] = tests
+    return summary
+
+
+def json_summary(result: dict) -> dict:
+    """The CLI's --json: per planner, the headline numbers and the per-feature p values."""
+    out = {}
+    for name, entry in result["summary"]["planners"].items():
+        out[name] = {key: entry[key] for key in ("success_rate", "time_s_q25", "time_s_median", "time_s_q75",
+                                                 "smoothness_median", "feasible_rate")}
+        if name != "ga3c":
+            tests = result["summary"]["tests"].get(f"ga3c_vs_{name}", {})
+            out[name]["p_values_vs_ga3c"] = {f: (t["p"] if t else None) for f, t in tests.items()}
+    if "ga3c" in out:
+        out["ga3c"]["p_values"] = {baseline.split("_vs_")[1]: {f: (t["p"] if t else None) for f, t in tests.items()}
+                                   for baseline, tests in result["summary"]["tests"].items()}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Pictures and report
+# --------------------------------------------------------------------------------------------
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def box_plots(records: list[dict], planners: tuple[str, ...], path: Path, title: str) -> None:
+    """Figs. 4-5: each feature min-max normalised over all planners' paths, one box per planner."""
+    plt = _pyplot()
+    figure, axes = plt.subplots(1, len(FEATURES), figsize=(3.2 * len(FEATURES), 3.6))
+    for axis, feature in zip(axes, FEATURES):
+        values = {n: np.array([r[feature] for r in records if r["planner"] == n and r["success"]]) for n in planners}
+        pooled = np.concatenate([v for v in values.values() if len(v)]) if any(len(v) for v in values.values()) else np.zeros(1)
+        lo, hi = float(pooled.min()), float(pooled.max())
+        scale = (hi - lo) or 1.0
+        data = [(values[n] - lo) / scale for n in planners]
+        box = axis.boxplot(data, patch_artist=True, widths=0.6)
+        for patch, name in zip(box["boxes"], planners):
+            patch.set_facecolor(PLANNER_COLORS.get(name, "#999999"))
+        axis.set_xticks(range(1, len(planners) + 1), [PLANNER_LABELS.get(n, n) for n in planners])
+        axis.set_title(FEATURE_LABELS[feature], fontsize=9)
+        axis.set_ylim(-0.05, 1.05)
+    figure.suptitle(title, fontsize=10)
+    figure.tight_layout()
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, dpi=110, format="png")
+    plt.close(figure)
+
+
+def path_picture(grid, records: list[dict], path: Path, title: str) -> None:
+    """Fig. 6: a 2D map (or the 3D grid's slice through the target) with each planner's path."""
+    plt = _pyplot()
+    if grid.ndim == 3:
+        index = int(np.round(np.argwhere(grid.masks["target"])[:, 1].mean()))
+        occupancy = grid.occupancy[:, index, :]
+        project = lambda cells: np.asarray(cells)[:, [0, 2]]
+    else:
+        occupancy = grid.occupancy
+        project = lambda cells: np.asarray(cells)
+    figure, axis = plt.subplots(figsize=(6, 6))
+    axis.imshow(~occupancy.T, origin="lower", cmap="gray", interpolation="nearest")
+    target = grid.masks["target"] if grid.ndim == 2 else grid.masks["target"][:, index, :]
+    axis.contour(target.T.astype(float), levels=[0.5], colors="#f2d000", linewidths=1.0)
+    for record in records:
+        if not record["success"]:
+            continue
+        cells = project(record["waypoints_ijk"])
+        axis.plot(cells[:, 0], cells[:, 1], color=PLANNER_COLORS.get(record["planner"], "#3366ff"), linewidth=1.6,
+                  label=PLANNER_LABELS.get(record["planner"], record["planner"]))
+        axis.plot(*cells[0], "o", color="#d62020", markersize=5)
+        axis.plot(*cells[-1], "s", color="#1060ff", markersize=5)
+    handles, labels = axis.get_legend_handles_labels()
+    unique = dict(zip(labels, handles))
+    axis.legend(unique.values(), unique.keys(), loc="upper right", fontsize=8)
+    axis.set_title(title, fontsize=10)
+    axis.set_xticks([])
+    axis.set_yticks([])
+    figure.tight_layout()
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, dpi=110, format="png")
+    plt.close(figure)
+
+
+def _fmt(value, spec=".3f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, str]) -> str:
+    summary = result["summary"]
+    dim = config.dim
+    lines = [f"# GA3C evaluation, {dim}D ({', '.join(f'patient {f}' for f in config.folds)} held out)", "",
+             f"{config.pairs} entry/target pairs per test patient, the same for every planner; RRT* budget "
+             f"{config.rrtstar_budget_s:g} s; GA3C mode {config.ga3c_mode} (K={config.ga3c_k}), fallback "
+             f"{config.fallback or 'none'}; smoothness index = max curvature / {config.kappa_max_per_mm} mm^-1.", "",
+             "## Computation time and smoothness (Tables II and III)", "",
+             "| planner | success | feasible | time 25th | median | 75th | smoothness 25th | median | 75th | length median (mm) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, entry in summary["planners"].items():
+        lines.append(f"| {PLANNER_LABELS.get(name, name)} (ours) | {entry['success_rate']:.0%} | {entry['feasible_rate']:.0%} | "
+                     f"{_fmt(entry['time_s_q25'])} s | {_fmt(entry['time_s_median'])} s | {_fmt(entry['time_s_q75'])} s | "
+                     f"{_fmt(entry['smoothness_q25'], '.2f')} | {_fmt(entry['smoothness_median'], '.2f')} | "
+                     f"{_fmt(entry['smoothness_q75'], '.2f')} | {_fmt(entry['length_mm_median'], '.1f')} |")
+    for name, values in PAPER_TABLES[dim].items():
+        t, s = values["time_s"], values["smoothness"]
+        lines.append(f"| {PLANNER_LABELS[name]} (paper) | - | - | {t[0]} s | {t[1]} s | {t[2]} s | {s[0]} | {s[1]} | {s[2]} | - |")
+    lines += ["", "The paper normalises curvature in its own (unpublished) way, so its smoothness indices are not "
+              "on our scale; compare the ordering of the planners, not the values.", "",
+              "## Mann-Whitney U tests (two-sided), GA3C against each baseline", ""]
+    for comparison, tests in summary["tests"].items():
+        baseline = comparison.split("_vs_")[1]
+        lines += [f"### GA3C vs {PLANNER_LABELS.get(baseline, baseline)}", "",
+                  f"| feature | median GA3C | median {PLANNER_LABELS.get(baseline, baseline)} | U | p |", "| --- | --- | --- | --- | --- |"]
+        for feature, test in tests.items():
+            if test is None:
+                lines.append(f"| {feature} | - | - | - | - |")
+            else:
+                lines.append(f"| {feature} | {test['median_ga3c']:.4g} | {test[f'median_{baseline}']:.4g} | "
+                             f"{test['U']:.1f} | {test['p']:.3g} |")
+        lines.append("")
+    lines += ["## Figures", ""]
+    for caption, name in figures.items():
+        lines += [f"![{caption}]({name})", "", f"*{caption}*", ""]
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.PathLike) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = {}
+    box_name = f"boxplots_{config.dim}d.png"
+    box_plots(result["records"], config.planners, out_dir / box_name,
+              f"{config.dim}D: normalised features of successful paths")
+    figures[f"Normalised features ({'Fig. 4' if config.dim == 2 else 'Fig. 5'})"] = box_name
+    first_fold = config.folds[0]
+    pair_records = [r for r in result["records"] if r["fold"] == first_fold and r["pair"] == 0]
+    picture_name = f"paths_{config.dim}d_patient{first_fold}.png"
+    path_picture(result["grids"][first_fold], pair_records, out_dir / picture_name,
+                 f"Patient {first_fold}, pair 0: each planner's path (Fig. 6)")
+    figures["Paths of each planner on one pair (Fig. 6)"] = picture_name
+    records = [{k: v for k, v in r.items() if k != "trajectory_ras"} for r in result["records"]]
+    write_json_atomic(out_dir / f"evaluation_{config.dim}d.json",
+                      {"config": result["config"], "summary": result["summary"], "records": records})
+    with atomic_path(out_dir / f"report_{config.dim}d.md") as tmp:
+        tmp.write_text(markdown_report(result, config, figures))
+    return {"report": str(out_dir / f"report_{config.dim}d.md"), "figures": figures}

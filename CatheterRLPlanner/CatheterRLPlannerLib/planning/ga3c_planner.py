@@ -1,0 +1,203 @@
+"""GA3C as a planner: roll a trained policy out from the entry to the target.
+
+Modes:
+
+* ``greedy``: one rollout, the most probable admissible move at each step;
+* ``best_of_k``: K stochastic rollouts in one batch (one forward pass per step for all K), sampling
+  at ``temperature`` with MC dropout at ``dropout``; the successful rollouts are converted to
+  curvilinear trajectories and ranked by the metrics (collision-free first, then the smoothness
+  index, then length). The greedy rollout is always rollout 0 of the batch.
+
+The LSTM state is carried from step to step. A rollout fails on the step limit, on a loop (a cell
+visited ``loop_visits`` times), or on a collision (a move the environment refused). With
+``fallback="astar"`` a failed plan is completed by A* from the rollout's closest approach to the
+target, or replaced by A* entirely when that does not connect; the result says which.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import InputReadError, PlannerInputError
+from ..resources import models_dir
+from .base import PlanningProblem, PlanResult, Stopwatch, register_planner
+
+MODES = ("greedy", "best_of_k")
+
+
+def default_model_path(ndim: int) -> Path:
+    return models_dir() / f"ga3c_{ndim}d.safetensors"
+
+
+@dataclass
+class GA3CPlanner:
+    model_path: str | os.PathLike | None = None
+    mode: str = "best_of_k"
+    k: int = 8
+    temperature: float = 1.0
+    dropout: float = 0.1
+    max_steps: int | None = None
+    loop_visits: int = 4
+    fallback: str | None = None
+    kappa_max_per_mm: float | None = None
+    name: str = "ga3c"
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise PlannerInputError(f"GA3C mode must be one of {MODES}, got {self.mode!r}")
+        if self.fallback not in (None, "astar"):
+            raise PlannerInputError(f"fallback must be 'astar' or none, got {self.fallback!r}")
+        if self.k < 1:
+            raise PlannerInputError(f"k must be >= 1, got {self.k}")
+
+    # --- model and environment (cached per grid) -----------------------------------------------
+    def _network(self, ndim: int):
+        from ..rl.ga3c import load_model
+
+        path = Path(self.model_path) if self.model_path else default_model_path(ndim)
+        key = ("model", str(path))
+        if key not in self._cache:
+            if not path.exists():
+                raise InputReadError(f"GA3C model '{path}' does not exist; train one with 'catheter-rl-planner "
+                                     "train' or pass --model")
+            network, card = load_model(path)
+            if network.env_config.ndim != ndim:
+                raise PlannerInputError(f"model '{path}' is a {network.env_config.ndim}D model; the grid is {ndim}D")
+            self._cache[key] = (network, card)
+        return self._cache[key]
+
+    def _environment(self, grid, env_config, batch: int):
+        from ..rl.env import BatchedCatheterEnv, EnvConfig
+
+        key = ("env", id(grid), batch)
+        cached = self._cache.get(key)
+        if cached is not None and cached[0] is grid:
+            return cached[1]
+        config = EnvConfig(**{**env_config.__dict__, "start_region": "free", "target_region": "free",
+                              "max_steps": self.max_steps or env_config.max_steps})
+        env = BatchedCatheterEnv([grid], batch, config, seed=0, auto_reset=False, regions=False)
+        self._cache = {k: v for k, v in self._cache.items() if k[0] != "env"}   # one grid at a time
+        self._cache[key] = (grid, env)
+        return env
+
+    # --- planning ---------------------------------------------------------------------------------
+    def solve(self, problem: PlanningProblem) -> PlanResult:
+        problem.validate()
+        clock = Stopwatch()
+        grid = problem.grid
+        network, card = self._network(grid.ndim)
+        batch = 1 if self.mode == "greedy" else self.k
+        env = self._environment(grid, network.env_config, batch)
+        for rollout in range(batch):
+            env.set_state(rollout, 0, problem.start_cell, problem.goal_cell)
+        generator = torch.Generator().manual_seed(int(problem.seed))
+        h, c = network.initial_state(batch)
+        cells = [[tuple(problem.start_cell)] for _ in range(batch)]
+        visits = [{tuple(problem.start_cell): 1} for _ in range(batch)]
+        status = ["running"] * batch
+        max_steps = env.max_steps
+        goal = tuple(problem.goal_cell)
+        steps = 0
+        with torch.no_grad():
+            while steps < max_steps and "running" in status:
+                patch = torch.from_numpy(env.patch)
+                vector = torch.from_numpy(env.vector)
+                mask = torch.from_numpy(env.action_mask)
+                dropout = self.dropout if batch > 1 else 0.0
+                logits, _, (h, c) = network(patch, vector, mask, (h, c), dropout=dropout)
+                greedy = logits.argmax(dim=1)
+                if batch > 1:
+                    sampled = torch.multinomial(torch.softmax(logits / self.temperature, dim=1), 1,
+                                                generator=generator).squeeze(1)
+                    sampled[0] = greedy[0]
+                    actions = sampled.numpy()
+                else:
+                    actions = greedy.numpy()
+                before, _ = env.cells()
+                env.step(actions)
+                steps += 1
+                after, _ = env.cells()
+                for rollout in range(batch):
+                    if status[rollout] != "running":
+                        continue
+                    cell = tuple(int(v) for v in after[rollout])
+                    if cell == tuple(before[rollout]):
+                        status[rollout] = "collision: the policy chose an inadmissible move"
+                        continue
+                    cells[rollout].append(cell)
+                    if cell == goal:
+                        status[rollout] = "success"
+                        continue
+                    visits[rollout][cell] = visits[rollout].get(cell, 0) + 1
+                    if visits[rollout][cell] >= self.loop_visits:
+                        status[rollout] = f"loop: cell {cell} visited {self.loop_visits} times"
+        for rollout in range(batch):
+            if status[rollout] == "running":
+                status[rollout] = f"step limit: {max_steps} steps without reaching the target"
+        stats = {"mode": self.mode, "rollouts": batch, "steps": steps,
+                 "successful_rollouts": sum(s == "success" for s in status), "fallback": None,
+                 "model": str(self.model_path or default_model_path(grid.ndim))}
+        successes = [r for r in range(batch) if status[r] == "success"]
+        if successes:
+            best = self._rank(grid, [cells[r] for r in successes])
+            stats["chosen_rollout"] = successes[best]
+            return PlanResult.from_waypoints(self.name, grid, np.asarray(cells[successes[best]]), clock.elapsed_s,
+                                             stats)
+        reason = status[0]
+        stats["failure_reasons"] = sorted(set(status))
+        if self.fallback == "astar":
+            return self._fallback(problem, cells, reason, clock, stats)
+        return PlanResult.failure(self.name, grid, reason, clock.elapsed_s, stats)
+
+    def _rank(self, grid, paths: list[list[tuple]]) -> int:
+        if len(paths) == 1:
+            return 0
+        from ..evaluation.trajectory import DEFAULT_KAPPA_MAX_PER_MM, evaluate_path
+
+        kappa = self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM
+        keys = []
+        for path in paths:
+            _, metrics = evaluate_path(grid.index_to_ras_points(np.asarray(path, float)), grid,
+                                       kappa_max_per_mm=kappa)
+            keys.append((not metrics.collision_free, metrics.smoothness_index, metrics.length_mm))
+        return int(min(range(len(paths)), key=lambda i: keys[i]))
+
+    def _fallback(self, problem, cells, reason, clock, stats) -> PlanResult:
+        from .astar import AStarPlanner
+
+        grid = problem.grid
+        spacing = grid.spacing_mm
+        goal = np.asarray(problem.goal_cell)
+        # The rollout that came closest to the target, cut at its closest cell.
+        best_rollout, best_index, best_distance = 0, 0, np.inf
+        for rollout, path in enumerate(cells):
+            distances = np.linalg.norm((np.asarray(path) - goal) * spacing, axis=1)
+            index = int(np.argmin(distances))
+            if distances[index] < best_distance:
+                best_rollout, best_index, best_distance = rollout, index, float(distances[index])
+        prefix = cells[best_rollout][:best_index + 1]
+        astar = AStarPlanner()
+        completion = astar.solve(PlanningProblem(grid, prefix[-1], problem.goal_cell))
+        stats["ga3c_failure"] = reason
+        if completion.success and best_index > 0:
+            path = np.vstack([np.asarray(prefix[:-1]), completion.waypoints_ijk])
+            stats["fallback"] = "astar-completed"
+            stats["ga3c_prefix_cells"] = len(prefix)
+        else:
+            replacement = astar.solve(PlanningProblem(grid, problem.start_cell, problem.goal_cell))
+            if not replacement.success:
+                return PlanResult.failure(self.name, grid, replacement.reason, clock.elapsed_s, stats)
+            path = replacement.waypoints_ijk
+            stats["fallback"] = "astar-replaced"
+        return PlanResult.from_waypoints(self.name, grid, path, clock.elapsed_s, stats)
+
+
+@register_planner("ga3c")
+def _make_ga3c(**options) -> GA3CPlanner:
+    return GA3CPlanner(**options)

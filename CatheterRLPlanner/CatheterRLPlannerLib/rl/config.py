@@ -1,0 +1,128 @@
+"""Training configuration: one dataclass, saved beside every run and every model."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from ..errors import InputReadError, PlannerInputError
+from .env import EnvConfig
+
+
+@dataclass
+class NetworkConfig:
+    conv_channels: tuple[int, int] = (16, 32)
+    fc_size: int = 128
+    lstm_size: int = 64
+
+
+@dataclass
+class TrainConfig:
+    # --- maps (III-G: every episode draws a map, a start and a target) -------------------
+    map_source: str = "cohort"                  # "cohort" or "synthetic" (random blob maps, for tests)
+    train_patients: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+    holdout_patient: int | None = 7             # leave-one-out: never trained on
+    cohort_resolution: str = "reduced"
+    grid_spacing_mm: float = 2.0
+    synthetic_maps: int = 6
+    synthetic_shape: tuple[int, ...] = (32, 32)
+    synthetic_seed: int = 0
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(start_region="free", target_region="free"))
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    # --- GA3C -----------------------------------------------------------------------------
+    agents: int = 2                             # agent processes; each steps a batch of environments
+    envs_per_agent: int = 256
+    t_max: int = 5                              # n-step return horizon (GA3C default)
+    gamma: float = 0.99
+    entropy_beta: float = 0.01
+    value_coefficient: float = 0.5
+    reward_scale: float = 1.0                   # multiplies rewards (never clipped)
+    normalize_advantage: bool = True            # standardise advantages per update (policy loss only)
+    optimizer: str = "adam"                     # "adam" or "rmsprop"
+    learning_rate: float = 3e-3
+    rmsprop_alpha: float = 0.99
+    optimizer_eps: float = 1e-5
+    max_grad_norm: float = 5.0
+    predictor_max_batch_agents: int = 4         # a predictor forward batches up to this many agents' requests
+    segments_per_update: int = 1                # the trainer batches this many segments per update
+    torch_threads: int = 1                      # per thread in the main process (predictor and trainer)
+    # --- exploration (III-F): Boltzmann temperature and MC dropout, both annealed -----------
+    temperature_start: float = 4.0
+    temperature_end: float = 1.0
+    dropout_start: float = 0.2
+    dropout_end: float = 0.0
+    anneal_steps: int = 2_000_000
+    # --- run ------------------------------------------------------------------------------
+    total_steps: int = 10_000_000
+    seed: int = 0
+    checkpoint_minutes: float = 10.0
+    log_seconds: float = 10.0
+    eval_episodes: int = 200
+
+    def validate(self) -> "TrainConfig":
+        if self.map_source not in ("cohort", "synthetic"):
+            raise PlannerInputError(f"map_source must be 'cohort' or 'synthetic', got {self.map_source!r}")
+        if self.holdout_patient is not None and self.holdout_patient in self.train_patients:
+            raise PlannerInputError(f"holdout patient {self.holdout_patient} is also a training patient")
+        if self.optimizer not in ("adam", "rmsprop"):
+            raise PlannerInputError(f"optimizer must be 'adam' or 'rmsprop', got {self.optimizer!r}")
+        for name in ("agents", "envs_per_agent", "t_max", "total_steps", "segments_per_update"):
+            if getattr(self, name) < 1:
+                raise PlannerInputError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.gamma <= 1:
+            raise PlannerInputError(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.temperature_end <= 0 or self.temperature_start <= 0:
+            raise PlannerInputError("temperatures must be positive")
+        self.env.resolved()
+        return self
+
+    # --- files ------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, payload: dict) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(payload) - known
+        if unknown:
+            raise PlannerInputError(f"unknown training settings: {', '.join(sorted(unknown))}")
+        values = dict(payload)
+        if "env" in values:
+            env_known = {f.name for f in fields(EnvConfig)}
+            bad = set(values["env"]) - env_known
+            if bad:
+                raise PlannerInputError(f"unknown env settings: {', '.join(sorted(bad))}")
+            values["env"] = EnvConfig(**values["env"])
+        if "network" in values:
+            network = dict(values["network"])
+            if "conv_channels" in network:
+                network["conv_channels"] = tuple(network["conv_channels"])
+            values["network"] = NetworkConfig(**network)
+        for name in ("train_patients", "synthetic_shape"):
+            if name in values:
+                values[name] = tuple(values[name])
+        return cls(**values).validate()
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "TrainConfig":
+        path = Path(path)
+        try:
+            payload = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputReadError(f"config file '{path}' does not exist") from None
+        except json.JSONDecodeError as error:
+            raise InputReadError(f"config file '{path}' is not valid JSON ({error})") from None
+        if not isinstance(payload, dict):
+            raise InputReadError(f"config file '{path}' must hold a JSON object")
+        return cls.from_dict(payload)
+
+    def save(self, path: str | os.PathLike) -> None:
+        from ..io_utils import write_json_atomic
+        write_json_atomic(path, self.to_dict())
+
+
+def linear_schedule(start: float, end: float, step: int, anneal_steps: int) -> float:
+    fraction = min(1.0, step / max(1, anneal_steps))
+    return start + (end - start) * fraction

@@ -1,0 +1,733 @@
+"""GA3C (Babaeizadeh et al. 2017), as in NVlabs/GA3C: agents, a batching predictor, a batching trainer.
+
+* **Agents** are processes. Each steps a batch of environments (:class:`BatchedCatheterEnv`), puts a
+  prediction request on the shared queue and waits for the actions, and after ``t_max`` steps hands
+  the segment to the trainer. Observations, actions and rewards live in shared memory, so queues
+  carry only small messages.
+* The **predictor** thread batches the requests of several agents into one forward pass (MC dropout
+  at the annealed rate, Boltzmann sampling at the annealed temperature, masked to admissible moves)
+  and keeps every environment's LSTM state, reset with ``(1 - done)`` at each step.
+* The **trainer** thread replays each segment through the LSTM from the segment's stored initial
+  state and minimises the A3C losses: n-step returns bootstrapped from V at non-terminal states,
+  value loss (eq. 6), policy loss with entropy (eq. 7), gradient-norm clipping.
+
+Two of NVlabs' flaws are avoided on purpose: the terminal transition's reward is part of the return
+(their issue #31 drops it, which loses the +kw goal reward), and rewards are never clipped. A
+truncated episode is bootstrapped as terminal (its final observation is replaced by the next
+episode's first one on auto-reset); episodes rarely reach the step limit once the agent learns.
+
+Robustness: an agent process that dies is restarted with a fresh environment batch (stale messages
+of the dead one are recognised by a generation number and dropped); every queue wait has a timeout
+and every join a limit, so shutdown never hangs. Checkpoints hold the model, the optimiser, the
+counters, the random generators, and every agent's environments and LSTM states at a segment
+boundary, so ``resume`` continues the same episodes from the same step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import multiprocessing as mp
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from multiprocessing import shared_memory
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .. import __version__
+from ..errors import InputReadError, PlannerInputError
+from ..io_utils import atomic_path, write_json_atomic
+from .config import TrainConfig, linear_schedule
+from .env import STATE_FIELDS, BatchedCatheterEnv, EnvConfig
+from .maps import describe_maps, holdout_maps, training_maps
+from .network import ActorCritic
+
+QUEUE_TIMEOUT_S = 0.2
+JOIN_TIMEOUT_S = 5.0
+CHECKPOINT_NAME = "checkpoint.pt"
+MODEL_NAME = "model.safetensors"
+CARD_NAME = "model_card.json"
+
+
+def card_path_for(model_path: str | os.PathLike) -> Path:
+    """``model.safetensors`` -> ``model_card.json``; ``ga3c_2d.safetensors`` -> ``ga3c_2d_card.json``."""
+    model_path = Path(model_path)
+    stem = model_path.name[:-len(".safetensors")] if model_path.name.endswith(".safetensors") else model_path.stem
+    return model_path.with_name(f"{stem}_card.json")
+
+
+# --------------------------------------------------------------------------------------------
+# Shared memory: one block per array, attached by name in the agent process
+# --------------------------------------------------------------------------------------------
+class SharedArrays:
+    def __init__(self, specs: dict[str, tuple[tuple[int, ...], str]], names: dict[str, str] | None = None):
+        self.specs = specs
+        self.blocks: dict[str, shared_memory.SharedMemory] = {}
+        self.arrays: dict[str, np.ndarray] = {}
+        for key, (shape, dtype) in specs.items():
+            size = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
+            if names is None:
+                block = shared_memory.SharedMemory(create=True, size=size)
+            else:
+                block = shared_memory.SharedMemory(name=names[key])
+            self.blocks[key] = block
+            self.arrays[key] = np.ndarray(shape, dtype=dtype, buffer=block.buf)
+            if names is None:
+                self.arrays[key].fill(0)
+
+    @property
+    def names(self) -> dict[str, str]:
+        return {key: block.name for key, block in self.blocks.items()}
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.arrays[key]
+
+    def close(self, unlink: bool = False) -> None:
+        self.arrays.clear()
+        for block in self.blocks.values():
+            with contextlib.suppress(Exception):
+                block.close()
+            if unlink:
+                with contextlib.suppress(Exception):
+                    block.unlink()
+
+
+def buffer_specs(env_config: EnvConfig, n_envs: int, t_max: int) -> dict:
+    config = env_config.resolved()
+    side = config.frame_size if config.observation == "frame" else 2 * config.patch_radius + 1
+    patch_shape = (3,) + (side,) * config.ndim
+    actions = config.action_count
+    return {
+        "patch": ((t_max + 1, n_envs) + patch_shape, "float32"),
+        "vector": ((t_max + 1, n_envs, config.vector_size), "float32"),
+        "mask": ((t_max + 1, n_envs, actions), "bool"),
+        "action": ((t_max, n_envs), "int64"),
+        "reward": ((t_max, n_envs), "float32"),
+        "done": ((t_max, n_envs), "bool"),
+        "prev_done": ((n_envs,), "bool"),
+        **{f"env_{name}": ((n_envs,), dtype) for name, dtype in
+           (("map_id", "int64"), ("position", "int64"), ("target", "int64"), ("previous_action", "int64"),
+            ("steps", "int64"), ("episode_return", "float64"), ("rng_state", "uint64"))},
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Agent process
+# --------------------------------------------------------------------------------------------
+def _agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_envs: int, t_max: int, seed: int,
+                shm_names: dict, request_queue, reply_queue, segment_queue, stop_event, restore_env: bool) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)        # the main process decides when to stop
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    buffers = SharedArrays(buffer_specs(env_config, n_envs, t_max), shm_names)
+    env = BatchedCatheterEnv(grids, n_envs, env_config, seed=[seed + i for i in range(n_envs)])
+    if restore_env:
+        env.load_state_dict({name: buffers[f"env_{name}"] for name in STATE_FIELDS})
+
+    def write_observation(slot: int) -> None:
+        buffers["patch"][slot] = env.patch
+        buffers["vector"][slot] = env.vector
+        buffers["mask"][slot] = env.action_mask
+
+    def wait_reply(expected: str) -> bool:
+        while not stop_event.is_set():
+            try:
+                message = reply_queue.get(timeout=QUEUE_TIMEOUT_S)
+            except queue.Empty:
+                continue
+            if message == expected:
+                return True
+        return False
+
+    write_observation(0)
+    try:
+        while not stop_event.is_set():
+            returns, lengths, successes = [], [], []
+            for t in range(t_max):
+                request_queue.put((agent_id, generation, t))
+                if not wait_reply("acted"):
+                    return
+                _, reward, terminated, truncated, info = env.step(buffers["action"][t])
+                done = terminated | truncated
+                buffers["reward"][t] = reward
+                buffers["done"][t] = done
+                write_observation(t + 1)
+                if done.any():
+                    returns.extend(info["episode_return"][done].tolist())
+                    lengths.extend(info["episode_length"][done].tolist())
+                    successes.extend(info["episode_success"][done].tolist())
+            # The environments' state at this segment boundary, for checkpoints.
+            for name, values in env.state_dict().items():
+                buffers[f"env_{name}"][:] = values
+            segment_queue.put((agent_id, generation, {"returns": returns, "lengths": lengths,
+                                                      "successes": successes}))
+            if not wait_reply("released"):
+                return
+            buffers["patch"][0] = buffers["patch"][t_max]
+            buffers["vector"][0] = buffers["vector"][t_max]
+            buffers["mask"][0] = buffers["mask"][t_max]
+            buffers["prev_done"][:] = buffers["done"][t_max - 1]
+    finally:
+        buffers.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Returns and statistics
+# --------------------------------------------------------------------------------------------
+def n_step_returns(reward: torch.Tensor, done: torch.Tensor, bootstrap_value: torch.Tensor, gamma: float
+                   ) -> torch.Tensor:
+    """R_t = r_t + gamma (1 - done_t) R_{t+1}, with R_T = V(s_T): (T, B) rewards and dones, (B,) bootstrap.
+
+    The reward of a terminal transition is kept (NVlabs GA3C issue #31 dropped it), V bootstraps
+    only where the episode goes on, and nothing is clipped.
+    """
+    returns = torch.zeros_like(reward)
+    running = bootstrap_value
+    for t in reversed(range(reward.shape[0])):
+        running = reward[t] + gamma * (~done[t]).float() * running
+        returns[t] = running
+    return returns
+
+@dataclass
+class RunningStats:
+    window: int = 1000
+    returns: list = field(default_factory=list)
+    lengths: list = field(default_factory=list)
+    successes: list = field(default_factory=list)
+    episodes: int = 0
+
+    def add(self, returns, lengths, successes) -> None:
+        self.returns = (self.returns + list(returns))[-self.window:]
+        self.lengths = (self.lengths + list(lengths))[-self.window:]
+        self.successes = (self.successes + list(successes))[-self.window:]
+        self.episodes += len(returns)
+
+    def summary(self) -> dict:
+        mean = lambda values: float(np.mean(values)) if values else float("nan")
+        return {"episodes": self.episodes, "success_rate": mean(self.successes), "mean_return": mean(self.returns),
+                "mean_length": mean(self.lengths)}
+
+
+def code_version() -> str:
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
+                                cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"{__version__}+{commit}" if commit else __version__
+
+
+# --------------------------------------------------------------------------------------------
+# The trainer
+# --------------------------------------------------------------------------------------------
+class GA3C:
+    """Runs training into ``run_dir``: checkpoints, logs, the model and its card."""
+
+    def __init__(self, config: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
+                 progress: bool = True, grids=None):
+        self.config = config.validate()
+        self.run_dir = Path(run_dir)
+        self.progress = progress
+        self.env_config = config.env.resolved()
+        self.grids = list(grids) if grids is not None else training_maps(config)
+        torch.set_num_threads(max(1, config.torch_threads))
+        torch.manual_seed(config.seed)
+        self.network = ActorCritic(self.env_config, config.network)
+        if config.optimizer == "adam":
+            self.optimizer = torch.optim.Adam(self.network.parameters(), lr=config.learning_rate, eps=config.optimizer_eps)
+        else:
+            self.optimizer = torch.optim.RMSprop(self.network.parameters(), lr=config.learning_rate,
+                                                 alpha=config.rmsprop_alpha, eps=config.optimizer_eps)
+        self.sampler = torch.Generator().manual_seed(config.seed + 1)
+        self.lock = threading.Lock()
+        self.stop_event = threading.Event()
+        self.counters = {"env_steps": 0, "updates": 0, "wall_time_s": 0.0, "agent_restarts": 0, "resumes": 0,
+                         "predictions": 0, "predicted_states": 0, "trained_segments": 0, "trained_samples": 0}
+        self.stats = RunningStats()
+        self.best = {"success_rate": -1.0, "env_steps": 0, "state": None}
+        self.loss_stats: dict = {}
+        self.lag_sum = 0.0
+        self.lag_count = 0
+        self.n_envs = config.envs_per_agent
+        self.hidden = [self.network.initial_state(self.n_envs) for _ in range(config.agents)]
+        self.segment_state = [self.network.initial_state(self.n_envs) for _ in range(config.agents)]
+        self.boundary: list[dict | None] = [None] * config.agents
+        self.restore_env = [False] * config.agents
+        self.generation = [0] * config.agents
+        self.pred_update = np.zeros((config.agents, config.t_max), np.int64)
+        self.step_temperature = np.ones((config.agents, config.t_max), np.float32)
+        self.step_dropout = np.zeros((config.agents, config.t_max), np.float32)
+        self.buffers = [SharedArrays(buffer_specs(self.env_config, self.n_envs, config.t_max))
+                        for _ in range(config.agents)]
+        if resume:
+            self._load_checkpoint()
+        elif (self.run_dir / CHECKPOINT_NAME).exists():
+            raise PlannerInputError(f"'{self.run_dir}' already holds a training run; use --resume to continue it "
+                                    "or choose another --out")
+
+    # --- schedules --------------------------------------------------------------------------
+    def temperature(self) -> float:
+        c = self.config
+        return linear_schedule(c.temperature_start, c.temperature_end, self.counters["env_steps"], c.anneal_steps)
+
+    def dropout(self) -> float:
+        c = self.config
+        return linear_schedule(c.dropout_start, c.dropout_end, self.counters["env_steps"], c.anneal_steps)
+
+    # --- agents -----------------------------------------------------------------------------
+    def _start_agent(self, agent_id: int) -> None:
+        context = mp.get_context("spawn")
+        self.reply_queues[agent_id] = context.Queue()
+        generation = self.generation[agent_id]
+        seed = (self.config.seed * 1_000_003 + agent_id * 10_007 + generation * 101 + self.counters["resumes"] * 7919
+                ) * self.n_envs
+        process = context.Process(
+            target=_agent_main, name=f"ga3c-agent-{agent_id}",
+            args=(agent_id, generation, self.grids, self.env_config, self.n_envs, self.config.t_max, seed,
+                  self.buffers[agent_id].names, self.request_queue, self.reply_queues[agent_id], self.segment_queue,
+                  self.agent_stop, self.restore_env[agent_id]), daemon=True)
+        process.start()
+        self.processes[agent_id] = process
+        self.restore_env[agent_id] = False
+
+    def _restart_dead_agents(self) -> None:
+        for agent_id, process in enumerate(self.processes):
+            if process is not None and not process.is_alive() and not self.stop_event.is_set():
+                self.generation[agent_id] += 1
+                self.counters["agent_restarts"] += 1
+                with self.lock:
+                    self.hidden[agent_id] = self.network.initial_state(self.n_envs)
+                    self.buffers[agent_id]["prev_done"][:] = True
+                self._start_agent(agent_id)
+
+    # --- predictor --------------------------------------------------------------------------
+    def _predictor_loop(self) -> None:
+        config = self.config
+        while not self.stop_event.is_set():
+            try:
+                first = self.request_queue.get(timeout=QUEUE_TIMEOUT_S)
+            except queue.Empty:
+                continue
+            requests = [first]
+            while len(requests) < config.predictor_max_batch_agents:
+                try:
+                    requests.append(self.request_queue.get_nowait())
+                except queue.Empty:
+                    break
+            requests = [r for r in requests if r[1] == self.generation[r[0]]]
+            if not requests:
+                continue
+            temperature, dropout = self.temperature(), self.dropout()
+            patches, vectors, masks, hs, cs = [], [], [], [], []
+            for agent_id, _, t in requests:
+                buffers = self.buffers[agent_id]
+                done_before = buffers["prev_done"] if t == 0 else buffers["done"][t - 1]
+                keep = torch.from_numpy(~done_before).float().unsqueeze(1)
+                h, c = self.hidden[agent_id]
+                h, c = h * keep, c * keep
+                if t == 0:
+                    self.segment_state[agent_id] = (h.clone(), c.clone())
+                patches.append(torch.from_numpy(buffers["patch"][t]))
+                vectors.append(torch.from_numpy(buffers["vector"][t]))
+                masks.append(torch.from_numpy(buffers["mask"][t]))
+                hs.append(h)
+                cs.append(c)
+            with torch.no_grad(), self.lock:
+                logits, _, (h_new, c_new) = self.network(torch.cat(patches), torch.cat(vectors), torch.cat(masks),
+                                                         (torch.cat(hs), torch.cat(cs)), dropout=dropout)
+                update = self.counters["updates"]
+            probabilities = torch.softmax(logits / temperature, dim=1)
+            actions = torch.multinomial(probabilities, 1, generator=self.sampler).squeeze(1).numpy()
+            for index, (agent_id, generation, t) in enumerate(requests):
+                rows = slice(index * self.n_envs, (index + 1) * self.n_envs)
+                self.buffers[agent_id]["action"][t] = actions[rows]
+                self.hidden[agent_id] = (h_new[rows], c_new[rows])
+                self.pred_update[agent_id, t] = update
+                self.step_temperature[agent_id, t] = temperature
+                self.step_dropout[agent_id, t] = dropout
+                if generation == self.generation[agent_id]:
+                    self.reply_queues[agent_id].put("acted")
+            self.counters["predictions"] += 1
+            self.counters["predicted_states"] += len(requests) * self.n_envs
+
+    # --- trainer ----------------------------------------------------------------------------
+    def _trainer_loop(self) -> None:
+        config = self.config
+        pending = []
+        while not self.stop_event.is_set():
+            try:
+                agent_id, generation, episode_stats = self.segment_queue.get(timeout=QUEUE_TIMEOUT_S)
+            except queue.Empty:
+                continue
+            if generation != self.generation[agent_id]:
+                continue
+            buffers = self.buffers[agent_id]
+            segment = {key: torch.from_numpy(buffers[key].copy()) for key in
+                       ("patch", "vector", "mask", "action", "reward", "done")}
+            segment["state"] = self.segment_state[agent_id]
+            segment["temperature"] = torch.from_numpy(self.step_temperature[agent_id].copy())
+            segment["dropout"] = float(self.step_dropout[agent_id].mean())
+            segment["pred_update"] = self.pred_update[agent_id].copy()
+            # Until released, the agent waits at this segment boundary: its environments, the LSTM state
+            # after the segment and the last done flags belong together. Checkpoints save this snapshot.
+            h, c = self.hidden[agent_id]
+            self.boundary[agent_id] = {"h": h.clone(), "c": c.clone(),
+                                       "prev_done": buffers["done"][config.t_max - 1].copy(),
+                                       "env": {name: buffers[f"env_{name}"].copy() for name in STATE_FIELDS}}
+            self.reply_queues[agent_id].put("released")
+            self.stats.add(episode_stats["returns"], episode_stats["lengths"], episode_stats["successes"])
+            pending.append(segment)
+            if len(pending) >= config.segments_per_update:
+                self._update(pending)
+                pending = []
+
+    def _update(self, segments: list[dict]) -> None:
+        """One gradient step on a batch of segments (each a t_max x n_envs rollout)."""
+        config = self.config
+        cat = lambda key: torch.cat([s[key] for s in segments], dim=1)       # env axis is 1
+        patch, vector, mask = cat("patch"), cat("vector"), cat("mask")        # (T+1, B, ...)
+        action, reward, done = cat("action"), cat("reward"), cat("done")      # (T, B)
+        temperature = torch.stack([s["temperature"] for s in segments], dim=1).repeat_interleave(
+            self.n_envs, dim=1)                                               # (T, B)
+        h = torch.cat([s["state"][0] for s in segments])
+        c = torch.cat([s["state"][1] for s in segments])
+        dropout = float(np.mean([s["dropout"] for s in segments]))
+        t_max = action.shape[0]
+        logits_steps, value_steps = [], []
+        for t in range(t_max + 1):
+            logits, value, (h, c) = self.network(patch[t], vector[t], mask[t], (h, c), dropout=dropout)
+            logits_steps.append(logits)
+            value_steps.append(value)
+            if t < t_max:
+                keep = (~done[t]).float().unsqueeze(1)
+                h, c = h * keep, c * keep
+        logits = torch.stack(logits_steps[:t_max])                            # (T, B, A)
+        values_normalised = torch.stack(value_steps)                          # (T+1, B), critic's scale
+        values = self.network.denormalise(values_normalised)
+        returns = n_step_returns(reward * config.reward_scale, done, values[t_max].detach(), config.gamma)
+        advantage = returns - values[:t_max]
+        policy_advantage = advantage.detach()
+        if config.normalize_advantage:
+            policy_advantage = (policy_advantage - policy_advantage.mean()) / (policy_advantage.std() + 1e-8)
+        self.network.update_return_statistics(returns)
+        # Value loss (eq. 6) on the normalised scale.
+        value_error = self.network.normalise(returns) - values_normalised[:t_max]
+        log_probabilities = F.log_softmax(logits / temperature.unsqueeze(2), dim=2)
+        chosen = log_probabilities.gather(2, action.unsqueeze(2)).squeeze(2)
+        entropy = -(log_probabilities.exp() * log_probabilities).sum(dim=2)
+        policy_loss = -(chosen * policy_advantage).mean() - config.entropy_beta * entropy.mean()
+        value_loss = 0.5 * value_error.pow(2).mean()
+        loss = policy_loss + config.value_coefficient * value_loss
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.network.parameters(), config.max_grad_norm)
+        with self.lock:
+            self.optimizer.step()
+            self.counters["updates"] += 1
+            updates = self.counters["updates"]
+        lags = np.concatenate([updates - 1 - s["pred_update"] for s in segments])
+        self.lag_sum += float(lags.sum())
+        self.lag_count += len(lags)
+        samples = t_max * patch.shape[1]
+        self.counters["env_steps"] += samples
+        self.counters["trained_samples"] += samples
+        self.counters["trained_segments"] += len(segments)
+        self.loss_stats = {"policy_loss": float(policy_loss.detach()), "value_loss": float(value_loss.detach()),
+                           "entropy": float(entropy.mean().detach()), "grad_norm": float(grad_norm)}
+
+    # --- checkpoints -------------------------------------------------------------------------
+    def _checkpoint_payload(self) -> dict:
+        agents = {}
+        for agent_id, boundary in enumerate(self.boundary):
+            if boundary is None:       # no segment finished yet: the agent starts afresh on resume
+                continue
+            agents[str(agent_id)] = {
+                "env": {name: torch.from_numpy(values.view(np.int64) if values.dtype == np.uint64 else values)
+                        for name, values in boundary["env"].items()},
+                "h": boundary["h"], "c": boundary["c"], "prev_done": torch.from_numpy(boundary["prev_done"])}
+        return {"format": 1, "config": json.dumps(self.config.to_dict()), "model": self.network.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "counters": dict(self.counters),
+                "torch_rng": torch.get_rng_state(), "sampler_rng": self.sampler.get_state(),
+                "running_stats": json.dumps({"returns": self.stats.returns, "lengths": self.stats.lengths,
+                                             "successes": self.stats.successes, "episodes": self.stats.episodes}),
+                "agents": agents, "code_version": code_version()}
+
+    def save_checkpoint(self) -> Path:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        with self.lock:
+            payload = self._checkpoint_payload()
+        path = self.run_dir / CHECKPOINT_NAME
+        with atomic_path(path) as tmp:
+            torch.save(payload, tmp)
+        return path
+
+    def _load_checkpoint(self) -> None:
+        path = self.run_dir / CHECKPOINT_NAME
+        if not path.exists():
+            raise InputReadError(f"nothing to resume: '{path}' does not exist")
+        try:
+            payload = torch.load(path, weights_only=True)
+        except Exception as error:  # a truncated or foreign file
+            raise InputReadError(f"cannot load checkpoint '{path}' ({error})") from None
+        saved = TrainConfig.from_dict(json.loads(payload["config"]))
+        for name in ("agents", "envs_per_agent", "t_max", "env", "network"):
+            if getattr(saved, name) != getattr(self.config, name):
+                raise PlannerInputError(f"the checkpoint was trained with a different '{name}'; resume with the "
+                                        "run's own config.json")
+        self.network.load_state_dict(payload["model"])
+        self.optimizer.load_state_dict(payload["optimizer"])
+        self.counters.update(payload["counters"])
+        self.counters["resumes"] += 1
+        torch.set_rng_state(payload["torch_rng"])
+        self.sampler.set_state(payload["sampler_rng"])
+        stats = json.loads(payload["running_stats"])
+        self.stats = RunningStats(returns=stats["returns"], lengths=stats["lengths"], successes=stats["successes"],
+                                  episodes=stats["episodes"])
+        for agent_id, saved_agent in payload["agents"].items():
+            agent_id = int(agent_id)
+            buffers = self.buffers[agent_id]
+            for name in STATE_FIELDS:
+                values = saved_agent["env"][name].numpy()
+                buffers[f"env_{name}"][:] = values.view(np.uint64) if name == "rng_state" else values
+            buffers["prev_done"][:] = saved_agent["prev_done"].numpy()
+            self.hidden[agent_id] = (saved_agent["h"].clone(), saved_agent["c"].clone())
+            self.boundary[agent_id] = {"h": saved_agent["h"].clone(), "c": saved_agent["c"].clone(),
+                                       "prev_done": saved_agent["prev_done"].numpy().copy(),
+                                       "env": {name: buffers[f"env_{name}"].copy() for name in STATE_FIELDS}}
+            self.restore_env[agent_id] = True
+        self.resumed_from_step = int(self.counters["env_steps"])
+
+    # --- logging ------------------------------------------------------------------------------
+    def _log(self, writer, csv_path: Path, elapsed_s: float, window_steps: int, window_s: float) -> dict:
+        stats = self.stats.summary()
+        row = {"wall_time_s": round(self.counters["wall_time_s"] + elapsed_s, 2),
+               "env_steps": self.counters["env_steps"], "updates": self.counters["updates"],
+               "steps_per_s": round(window_steps / max(window_s, 1e-9), 1),
+               "episodes": stats["episodes"], "success_rate": stats["success_rate"],
+               "mean_return": stats["mean_return"], "mean_length": stats["mean_length"],
+               "policy_lag": self.lag_sum / max(self.lag_count, 1),
+               "predictor_batch": self.counters["predicted_states"] / max(self.counters["predictions"], 1),
+               "trainer_batch": self.config.segments_per_update * self.n_envs * self.config.t_max,
+               "temperature": self.temperature(), "dropout": self.dropout(),
+               "agent_restarts": self.counters["agent_restarts"], **self.loss_stats}
+        new_file = not csv_path.exists()
+        with open(csv_path, "a") as handle:
+            if new_file:
+                handle.write(",".join(row) + "\n")
+            handle.write(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row.values()) + "\n")
+        if writer is not None:
+            for key, value in row.items():
+                if isinstance(value, (int, float)) and key != "wall_time_s" and math.isfinite(value):
+                    writer.add_scalar(f"train/{key}", value, self.counters["env_steps"])
+            writer.flush()
+        # Keep the weights of the best training window: late policy collapse must not ship.
+        if stats["episodes"] >= self.stats.window and stats["success_rate"] >= self.best["success_rate"]:
+            with self.lock:
+                self.best = {"success_rate": stats["success_rate"], "env_steps": self.counters["env_steps"],
+                             "state": {k: v.detach().clone() for k, v in self.network.state_dict().items()}}
+        if self.progress:
+            total = self.config.total_steps
+            line = (f"[{row['env_steps']:>11,}/{total:,} steps] {row['steps_per_s']:>9,.0f} steps/s | episodes "
+                    f"{row['episodes']:,} | success {row['success_rate']:.1%} | return {row['mean_return']:.1f} | "
+                    f"lag {row['policy_lag']:.2f}")
+            end = "\r" if sys.stderr.isatty() else "\n"
+            print(line, end=end, file=sys.stderr, flush=True)
+        return row
+
+    # --- the run -------------------------------------------------------------------------------
+    def train(self, max_seconds: float | None = None) -> dict:
+        config = self.config
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        config.save(self.run_dir / "config.json")
+        context = mp.get_context("spawn")
+        self.request_queue = context.Queue()
+        self.segment_queue = context.Queue()
+        self.agent_stop = context.Event()
+        self.reply_queues = [None] * config.agents
+        self.processes = [None] * config.agents
+        writer = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            writer = SummaryWriter(str(self.run_dir / "tensorboard"))
+        except ImportError:
+            pass
+        stop_reason = "total steps reached"
+        previous_handlers = {}
+        interrupted = {"signal": None}
+
+        def on_signal(signum, _frame):
+            interrupted["signal"] = signum
+
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                previous_handlers[signum] = signal.signal(signum, on_signal)
+        started = time.perf_counter()
+        threads = [threading.Thread(target=self._predictor_loop, name="ga3c-predictor", daemon=True),
+                   threading.Thread(target=self._trainer_loop, name="ga3c-trainer", daemon=True)]
+        try:
+            for agent_id in range(config.agents):
+                self._start_agent(agent_id)
+            for thread in threads:
+                thread.start()
+            last_log = last_checkpoint = time.perf_counter()
+            last_steps = self.counters["env_steps"]
+            while self.counters["env_steps"] < config.total_steps:
+                time.sleep(0.05)
+                if interrupted["signal"] is not None:
+                    stop_reason = f"signal {signal.Signals(interrupted['signal']).name}"
+                    break
+                if max_seconds is not None and time.perf_counter() - started >= max_seconds:
+                    stop_reason = "time limit reached"
+                    break
+                if not all(thread.is_alive() for thread in threads):
+                    stop_reason = "a training thread failed"
+                    break
+                self._restart_dead_agents()
+                now = time.perf_counter()
+                if now - last_log >= config.log_seconds:
+                    self._log(writer, self.run_dir / "progress.csv", now - started,
+                              self.counters["env_steps"] - last_steps, now - last_log)
+                    last_log, last_steps = now, self.counters["env_steps"]
+                if now - last_checkpoint >= config.checkpoint_minutes * 60:
+                    self._stamp_time(started)
+                    self.save_checkpoint()
+                    last_checkpoint = now
+        finally:
+            self.stop_event.set()
+            self.agent_stop.set()
+            for thread in threads:
+                thread.join(timeout=JOIN_TIMEOUT_S)
+            self._stop_agents()
+            self._stamp_time(started)
+            for signum, handler in previous_handlers.items():
+                signal.signal(signum, handler)
+        if self.progress and sys.stderr.isatty():
+            print(file=sys.stderr)
+        row = self._log(writer, self.run_dir / "progress.csv", 0.0, 0, 1.0)
+        self.save_checkpoint()
+        summary = {"stop_reason": stop_reason, **self.counters, **{k: row[k] for k in
+                   ("success_rate", "mean_return", "mean_length", "policy_lag", "predictor_batch", "trainer_batch")}}
+        self.export_model(summary)
+        if writer is not None:
+            writer.close()
+        for buffers in self.buffers:
+            buffers.close(unlink=True)
+        return summary
+
+    def _stamp_time(self, started: float) -> None:
+        now = time.perf_counter()
+        self.counters["wall_time_s"] += now - getattr(self, "_time_mark", started)
+        self._time_mark = now
+
+    def _stop_agents(self) -> None:
+        deadline = time.perf_counter() + JOIN_TIMEOUT_S
+        for process in self.processes:
+            if process is not None:
+                process.join(timeout=max(0.1, deadline - time.perf_counter()))
+        for process in self.processes:
+            if process is not None and process.is_alive():
+                process.kill()
+                process.join(timeout=1.0)
+        for q in [self.request_queue, self.segment_queue] + [q for q in self.reply_queues if q is not None]:
+            q.cancel_join_thread()
+            q.close()
+
+    # --- the shipped model ---------------------------------------------------------------------
+    def export_model(self, summary: dict) -> Path:
+        from safetensors.torch import save_file
+
+        path = self.run_dir / MODEL_NAME
+        final_state = {name: tensor.detach().clone() for name, tensor in self.network.state_dict().items()}
+        selected = "final weights"
+        if self.best["state"] is not None and self.best["success_rate"] > summary.get("success_rate", -1.0):
+            self.network.load_state_dict(self.best["state"])
+            selected = (f"best training window: success {self.best['success_rate']:.3f} at step "
+                        f"{self.best['env_steps']}")
+        tensors = {name: tensor.detach().contiguous() for name, tensor in self.network.state_dict().items()}
+        with atomic_path(path) as tmp:
+            save_file(tensors, str(tmp), metadata={"format": "CatheterRLPlanner-ActorCritic-1"})
+        evaluation = {}
+        holdout = holdout_maps(self.config)
+        if holdout and self.config.eval_episodes > 0:
+            evaluation = evaluate_policy(self.network, holdout, self.env_config, self.config.eval_episodes,
+                                         seed=self.config.seed + 99)
+        card = {"model": MODEL_NAME, "format": "CatheterRLPlanner-ActorCritic-1", "code_version": code_version(),
+                "config": self.config.to_dict(), "training_maps": describe_maps(self.config),
+                "holdout_patient": self.config.holdout_patient if self.config.map_source == "cohort" else None,
+                "env_steps": self.counters["env_steps"], "updates": self.counters["updates"],
+                "wall_time_s": round(self.counters["wall_time_s"], 1),
+                "parameters": self.network.parameter_count(), "weights": selected,
+                "final_training_metrics": {k: summary.get(k) for k in ("success_rate", "mean_return", "mean_length")},
+                "holdout_evaluation": evaluation}
+        write_json_atomic(self.run_dir / CARD_NAME, card)
+        self.network.load_state_dict(final_state)   # training state stays the final one (for resume)
+        return path
+
+
+# --------------------------------------------------------------------------------------------
+# Loading and evaluating models
+# --------------------------------------------------------------------------------------------
+def load_model(model_path: str | os.PathLike) -> tuple[ActorCritic, dict]:
+    """A model file (``.safetensors``) and the card beside it; never unpickles anything."""
+    from safetensors.torch import load_file
+
+    model_path = Path(model_path)
+    card_path = card_path_for(model_path)
+    if not model_path.exists():
+        raise InputReadError(f"model '{model_path}' does not exist")
+    if not card_path.exists():
+        raise InputReadError(f"model card '{card_path}' is missing; a model needs its card to be used")
+    try:
+        card = json.loads(card_path.read_text())
+        tensors = load_file(str(model_path))
+    except Exception as error:
+        raise InputReadError(f"cannot load model '{model_path}' ({error})") from None
+    config = TrainConfig.from_dict(card["config"])
+    network = ActorCritic(config.env, config.network)
+    try:
+        network.load_state_dict(tensors)
+    except RuntimeError as error:
+        raise InputReadError(f"model '{model_path}' does not match its card ({str(error).splitlines()[0]})") from None
+    network.eval()
+    return network, card
+
+
+def evaluate_policy(network: ActorCritic, grids, env_config: EnvConfig, episodes: int, seed: int = 0,
+                    greedy: bool = True, random_policy: bool = False) -> dict:
+    """Success rate of one episode per environment (start/target pairs drawn from the seed)."""
+    env = BatchedCatheterEnv(grids, episodes, env_config, seed=seed, auto_reset=False)
+    finished = np.zeros(episodes, bool)
+    success = np.zeros(episodes, bool)
+    lengths = np.zeros(episodes, np.int64)
+    h, c = network.initial_state(episodes)
+    rng = np.random.default_rng(seed)
+    for _ in range(env.max_steps):
+        if random_policy:
+            actions = (rng.random(env.action_mask.shape) * env.action_mask).argmax(axis=1)
+        else:
+            with torch.no_grad():
+                logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector),
+                                            torch.from_numpy(env.action_mask), (h, c))
+            if greedy:
+                actions = logits.argmax(dim=1).numpy()
+            else:
+                actions = torch.multinomial(torch.softmax(logits, 1), 1).squeeze(1).numpy()
+        _, _, terminated, truncated, _ = env.step(actions)
+        newly = ~finished & (terminated | truncated)
+        success[newly] = terminated[newly]
+        lengths[newly] = env.steps[newly]
+        finished |= newly
+        if finished.all():
+            break
+    return {"episodes": int(episodes), "success_rate": float(success.mean()),
+            "mean_length": float(lengths[success].mean()) if success.any() else float("nan"),
+            "policy": "random" if random_policy else ("greedy" if greedy else "stochastic")}

@@ -1,0 +1,149 @@
+"""GA3C: it learns, it resumes exactly, it survives a dead worker, and it saves safe files.
+
+The whole file runs in a few minutes on 2 CPU cores.
+"""
+
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from CatheterRLPlannerLib.cli import main
+from CatheterRLPlannerLib.errors import InputReadError, PlannerInputError
+from CatheterRLPlannerLib.rl.config import TrainConfig
+from CatheterRLPlannerLib.rl.env import EnvConfig
+from CatheterRLPlannerLib.rl.ga3c import CARD_NAME, CHECKPOINT_NAME, GA3C, MODEL_NAME, evaluate_policy, load_model, n_step_returns
+from CatheterRLPlannerLib.rl.maps import holdout_maps
+
+
+def small_config(**overrides) -> TrainConfig:
+    values = dict(map_source="synthetic", synthetic_shape=(32, 32), synthetic_maps=6,
+                  env=EnvConfig(ndim=2, start_region="free", target_region="free", max_steps=100),
+                  agents=2, envs_per_agent=128, total_steps=500_000, anneal_steps=200_000, log_seconds=5,
+                  eval_episodes=0, seed=3)
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+def test_n_step_returns_keep_terminal_reward_and_cut_bootstrap():
+    reward = torch.tensor([[-1.0, -1.0], [6.0, -1.0], [-2.0, -1.0]])
+    done = torch.tensor([[False, False], [True, False], [False, False]])
+    bootstrap = torch.tensor([10.0, 10.0])
+    returns = n_step_returns(reward, done, bootstrap, gamma=0.5)
+    # Env 0: the episode ends at t=1 with +6 (kept, not clipped); t=2 starts a new one.
+    assert returns[1, 0] == pytest.approx(6.0)
+    assert returns[0, 0] == pytest.approx(-1.0 + 0.5 * 6.0)
+    assert returns[2, 0] == pytest.approx(-2.0 + 0.5 * 10.0)
+    assert returns[0, 1] == pytest.approx(-1 + 0.5 * (-1 + 0.5 * (-1 + 0.5 * 10.0)))
+
+
+def test_ga3c_learns_to_reach_unseen_targets(tmp_path):
+    config = small_config()
+    trainer = GA3C(config, tmp_path / "run", progress=False)
+    unseen = holdout_maps(config)
+    random_level = evaluate_policy(trainer.network, unseen, config.env, 300, seed=21, random_policy=True)
+    summary = trainer.train()
+    assert summary["env_steps"] >= config.total_steps
+    trained = evaluate_policy(trainer.network, unseen, config.env, 300, seed=21, greedy=False)
+    print(f"random policy {random_level['success_rate']:.1%}, trained {trained['success_rate']:.1%} "
+          f"after {summary['env_steps']} steps in {summary['wall_time_s']:.0f} s")
+    assert random_level["success_rate"] < 0.3
+    assert trained["success_rate"] >= 0.8
+    assert summary["policy_lag"] >= 0 and summary["predictor_batch"] >= config.envs_per_agent
+
+
+def test_checkpoint_resume_continues_from_the_saved_step(tmp_path):
+    run = tmp_path / "run"
+    first = GA3C(small_config(total_steps=20_000), run, progress=False)
+    first_summary = first.train()
+    payload = torch.load(run / CHECKPOINT_NAME, weights_only=True)   # safe to load: no pickled objects
+    saved_step = payload["counters"]["env_steps"]
+    assert saved_step == first_summary["env_steps"] >= 20_000
+    with pytest.raises(PlannerInputError, match="--resume"):
+        GA3C(small_config(total_steps=40_000), run, progress=False)
+    resumed = GA3C(small_config(total_steps=40_000), run, resume=True, progress=False)
+    assert resumed.counters["env_steps"] == saved_step and resumed.counters["resumes"] == 1
+    for name, tensor in resumed.network.state_dict().items():
+        torch.testing.assert_close(tensor, payload["model"][name])
+    optimizer_state = resumed.optimizer.state_dict()["state"]
+    for key, state in payload["optimizer"]["state"].items():
+        torch.testing.assert_close(optimizer_state[key]["exp_avg"], state["exp_avg"])
+    assert resumed.temperature() == pytest.approx(first.temperature())
+    assert all(b is not None for b in resumed.boundary) and all(resumed.restore_env)
+    summary = resumed.train()
+    assert summary["env_steps"] >= 40_000 and summary["resumes"] == 1
+    card = json.loads((run / CARD_NAME).read_text())
+    assert card["env_steps"] == summary["env_steps"] and card["code_version"]
+    network, loaded_card = load_model(run / MODEL_NAME)
+    assert loaded_card["config"]["t_max"] == small_config().t_max
+    with pytest.raises(PlannerInputError, match="different"):
+        GA3C(small_config(total_steps=60_000, envs_per_agent=64), run, resume=True, progress=False)
+
+
+def test_killed_worker_is_restarted_and_training_goes_on(tmp_path):
+    trainer = GA3C(small_config(total_steps=10**9), tmp_path / "run", progress=False)
+    result = {}
+    thread = threading.Thread(target=lambda: result.update(trainer.train(max_seconds=40)), daemon=True)
+    thread.start()
+    deadline = time.time() + 30
+    while trainer.counters["env_steps"] < 20_000 and time.time() < deadline:
+        time.sleep(0.2)
+    assert trainer.counters["env_steps"] >= 20_000, "training did not start"
+    victim = trainer.processes[0]
+    os.kill(victim.pid, signal.SIGKILL)
+    steps_at_kill = trainer.counters["env_steps"]
+    deadline = time.time() + 30
+    while trainer.counters["agent_restarts"] < 1 and time.time() < deadline:
+        time.sleep(0.2)
+    assert trainer.counters["agent_restarts"] >= 1
+    deadline = time.time() + 30
+    while trainer.counters["env_steps"] < steps_at_kill + 50_000 and time.time() < deadline:
+        time.sleep(0.2)
+    assert trainer.counters["env_steps"] >= steps_at_kill + 50_000, "training stalled after the kill"
+    assert trainer.processes[0].pid != victim.pid and trainer.processes[0].is_alive()
+    thread.join(timeout=60)
+    assert not thread.is_alive(), "shutdown hung"
+    assert result["stop_reason"] == "time limit reached"
+    assert all(not p.is_alive() for p in trainer.processes)
+
+
+def test_train_cli_and_config_files(tmp_path, capsys):
+    config_path = tmp_path / "config.json"
+    small_config(total_steps=10_000).save(config_path)
+    loaded = TrainConfig.load(config_path)
+    assert loaded == small_config(total_steps=10_000)
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(config_path), "--out", str(out), "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["env_steps"] >= 10_000
+    for name in (CHECKPOINT_NAME, MODEL_NAME, CARD_NAME, "config.json", "progress.csv"):
+        assert (out / name).exists(), name
+    assert (out / "tensorboard").is_dir() and any((out / "tensorboard").iterdir())
+    header = (out / "progress.csv").read_text().splitlines()[0].split(",")
+    assert {"env_steps", "steps_per_s", "episodes", "success_rate", "mean_return", "policy_lag"} <= set(header)
+    small_config(total_steps=20_000).save(config_path)
+    assert main(["train", "--config", str(config_path), "--out", str(out), "--resume", "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["env_steps"] >= 20_000
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"learning_rat": 0.1}))
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
+    assert "unknown training settings: learning_rat" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "nothing"), "--resume"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_load_model_rejects_missing_card_and_foreign_files(tmp_path):
+    with pytest.raises(InputReadError, match="does not exist"):
+        load_model(tmp_path / "none.safetensors")
+    fake = tmp_path / MODEL_NAME
+    fake.write_bytes(b"not safetensors")
+    with pytest.raises(InputReadError, match="card"):
+        load_model(fake)
+    (tmp_path / CARD_NAME).write_text(json.dumps({"config": small_config().to_dict()}))
+    with pytest.raises(InputReadError, match="cannot load model"):
+        load_model(fake)

@@ -1,0 +1,124 @@
+"""The module's MRML logic, for real, with the Qt-free slicer-core wheel (Slicer's MRML libraries)."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+slicer = pytest.importorskip("slicer", reason="the slicer-core wheel is part of the test extra")
+MODULE_DIR = Path(__file__).resolve().parents[2] / "CatheterRLPlanner"
+SCHEMA = Path(__file__).resolve().parent / "data" / "markups-schema-v1.0.3.json"
+
+
+def new_scene():
+    scene = slicer.vtkMRMLScene()
+    application = slicer.vtkSlicerApplicationLogic()
+    application.SetMRMLScene(scene)
+    colors = slicer.vtkSlicerColorLogic()
+    colors.SetMRMLScene(scene)
+    segmentations = slicer.vtkSlicerSegmentationsModuleLogic()
+    segmentations.SetMRMLScene(scene)
+    markups = slicer.vtkSlicerMarkupsLogic()
+    markups.SetMRMLScene(scene)
+    slicer.mrmlScene = scene
+    return scene, [application, colors, segmentations, markups]
+
+
+@pytest.fixture(scope="module")
+def module():
+    sys.path.insert(0, str(MODULE_DIR))
+    import CatheterRLPlanner
+    return CatheterRLPlanner
+
+
+@pytest.fixture(scope="module")
+def scenario(module, tmp_path_factory, cohort_root):
+    scene, logics = new_scene()
+    folder = tmp_path_factory.mktemp("scene")
+    outcome = module.runSampleScenario(scene, str(folder), cohortRoot=cohort_root)
+    return scene, logics, folder, outcome
+
+
+def test_logic_is_importable_without_qt(module):
+    assert not module.IN_DESKTOP_SLICER
+    assert hasattr(module, "CatheterRLPlannerLogic")
+
+
+def test_volumes_keep_their_oblique_geometry(module, scenario):
+    scene, _, _, outcome = scenario
+    tof = outcome["nodes"]["tof"]
+    ijk_to_ras = module.CatheterRLPlannerLogic.ijkToRas(tof)
+    direction = ijk_to_ras[:3, :3] / np.linalg.norm(ijk_to_ras[:3, :3], axis=0)
+    assert np.abs(direction - np.round(direction)).max() > 0.05, "the cohort's ToF is oblique"
+    image = module.CatheterRLPlannerLogic.imageFromVolumeNode(tof)
+    from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry
+    np.testing.assert_allclose(ImageGeometry.from_sitk(image).ijk_to_ras, ijk_to_ras, atol=1e-6)
+
+
+def test_curves_segments_and_table(scenario):
+    scene, _, _, outcome = scenario
+    planners, grid = outcome["planners"], outcome["grid"]
+    rows = outcome["rows"]
+    assert len(rows) == 2 * len(planners)
+    assert all(row["success"] for row in rows), [row["reason"] for row in rows]
+    curves = outcome["curves"]
+    assert len(curves) == len(rows)
+    assert scene.GetNodesByClass("vtkMRMLMarkupsCurveNode").GetNumberOfItems() == len(rows)
+    spacing = float(grid.spacing_mm.max())
+    for curve in curves:
+        count = curve.GetNumberOfControlPoints()
+        points = np.array([curve.GetNthControlPointPositionWorld(i) for i in range(count)])
+        starts = np.linalg.norm(outcome["entries_ras"] - points[0], axis=1).min()
+        assert starts <= spacing, "the curve starts at an entry point"
+        assert np.linalg.norm(points[-1] - outcome["target_ras"]) <= spacing
+        cells = np.round(grid.ras_to_index_points(points)).astype(int)
+        raw = grid.masks["vessels"] | grid.masks["cst"] | grid.masks["outside_brain"]
+        assert not raw[tuple(cells.T)].any(), "control points stay out of vessels, CST and outside the brain"
+    segmentation = outcome["segmentation"].GetSegmentation()
+    names = [segmentation.GetNthSegment(i).GetName() for i in range(segmentation.GetNumberOfSegments())]
+    assert names == ["vessels", "cst", "target"]
+    red = segmentation.GetSegment(segmentation.GetSegmentIdBySegmentName("vessels")).GetColor()
+    assert red[0] > 0.8 and red[1] < 0.2
+    table = outcome["table"].GetTable()
+    assert table.GetNumberOfRows() == len(rows)
+    assert table.GetColumnByName("length_mm").GetValue(0) == pytest.approx(rows[0]["length_mm"])
+
+
+def test_scene_saves_and_reloads(scenario, tmp_path):
+    import jsonschema
+    scene, _, folder, outcome = scenario
+    mrml = Path(outcome["mrml"])
+    assert mrml.exists()
+    files = {p.suffix for p in folder.iterdir()} | {"".join(p.suffixes[-2:]) for p in folder.iterdir()}
+    assert {".nrrd", ".seg.nrrd", ".mrk.json", ".mrml"} <= files
+    schema = json.loads(SCHEMA.read_text())
+    for path in folder.glob("*.mrk.json"):
+        jsonschema.validate(json.loads(path.read_text()), schema)
+    fresh, logics = new_scene()
+    fresh.SetURL(str(mrml))
+    assert fresh.Import()
+    for class_name in ("vtkMRMLMarkupsCurveNode", "vtkMRMLSegmentationNode", "vtkMRMLScalarVolumeNode",
+                       "vtkMRMLTableNode"):
+        assert (fresh.GetNodesByClass(class_name).GetNumberOfItems()
+                == scene.GetNodesByClass(class_name).GetNumberOfItems()), class_name
+    for curve in outcome["curves"]:
+        reloaded = fresh.GetFirstNodeByName(curve.GetName())
+        assert reloaded is not None and reloaded.GetNumberOfControlPoints() == curve.GetNumberOfControlPoints()
+        for i in range(0, curve.GetNumberOfControlPoints(), 7):
+            np.testing.assert_allclose(reloaded.GetNthControlPointPositionWorld(i),
+                                       curve.GetNthControlPointPositionWorld(i), atol=1e-3)
+    segmentation = fresh.GetFirstNodeByClass("vtkMRMLSegmentationNode").GetSegmentation()
+    assert sorted(segmentation.GetNthSegment(i).GetName() for i in range(segmentation.GetNumberOfSegments())) == [
+        "cst", "target", "vessels"]
+
+
+def test_bad_inputs_raise_clear_errors(module, scenario):
+    scene, _, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    empty = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "empty")
+    with pytest.raises(ValueError, match="has no points"):
+        logic.plan(outcome["nodes"]["t1"], outcome["nodes"]["tof"], None, empty, empty)
+    with pytest.raises(ValueError, match="select the ToF"):
+        logic.plan(outcome["nodes"]["t1"], None, None, empty, empty)
