@@ -26,6 +26,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/planning/base.py
   CatheterRLPlannerLib/planning/ga3c_planner.py
   CatheterRLPlannerLib/planning/rrtstar.py
+  CatheterRLPlannerLib/render.py
   CatheterRLPlannerLib/resources.py
   CatheterRLPlannerLib/rl/__init__.py
   CatheterRLPlannerLib/rl/config.py

@@ -405,6 +405,34 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         return mrmlPath
 
 
+def newHeadlessScene():
+    """A scene with the logics Slicer would attach (for slicer-core, outside desktop Slicer)."""
+    scene = slicer.vtkMRMLScene()
+    logics = [slicer.vtkSlicerApplicationLogic(), slicer.vtkSlicerColorLogic(),
+              slicer.vtkSlicerSegmentationsModuleLogic(), slicer.vtkSlicerMarkupsLogic()]
+    for logic in logics:
+        logic.SetMRMLScene(scene)
+    slicer.mrmlScene = scene
+    scene._catheterLogics = logics      # keep the logics alive as long as the scene
+    return scene
+
+
+def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None):
+    """Write a scene with the T1, the anatomy segmentation, the trajectories and the metrics table."""
+    import SimpleITK as sitk
+    from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
+
+    scene = scene or newHeadlessScene()
+    logic = CatheterRLPlannerLogic(scene)
+    image = sitk.ReadImage(str(t1Path))
+    logic.addVolumeFromArray(array_from_sitk(image), ImageGeometry.from_sitk(image).ijk_to_ras, "T1")
+    logic.obstacleSegmentation(grid)
+    for name, planner, points in trajectories:
+        logic.curveNode(points, name, PLANNER_COLORS[planner])
+    logic.resultsTable(rows)
+    return logic.saveScene(mrmlPath)
+
+
 # ------------------------------------------------------------------------------------------------
 # The sample scenario: shared by the desktop Test class and the slicer-core pytest suite
 # ------------------------------------------------------------------------------------------------

@@ -10,6 +10,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .anatomy import cohort
 from .anatomy.grid import GridConfig, TargetSpec, build_grid, save_grid
 from .evaluation.protocol import PLANNER_LABELS, EvaluationConfig, json_summary, run_evaluation, write_outputs
@@ -45,10 +47,61 @@ def run_demo(out_dir: str | Path, pairs: int = 5, progress=None) -> dict:
                                              "clearance min": (record["min_clearance_mm"], "mm")})])
         results[dim] = result
     summary = {f"{dim}d": json_summary(result) for dim, result in results.items()}
+    summary["pictures"] = render_pictures(grid3d, results[3], out_dir)
+    summary["slicer_scene"] = write_slicer_scene(patient, grid3d, results[3], out_dir / "slicer_scene")
     summary["wall_time_s"] = round(time.perf_counter() - started, 1)
     summary["patient"] = DEMO_PATIENT
     write_json_atomic(out_dir / "summary.json", summary)
     return summary
+
+
+def _trajectories(result: dict, pair: int | None = None) -> dict:
+    paths: dict = {}
+    for record in result["records"]:
+        if record["success"] and (pair is None or record["pair"] == pair):
+            paths.setdefault(record["planner"], []).append(np.asarray(record["trajectory_ras"]))
+    return paths
+
+
+def render_pictures(grid, result: dict, out_dir: Path) -> list[str]:
+    """The paper's Fig. 7: a whole-brain sagittal view and a close-up of one pair's paths."""
+    from .render import render_scene
+
+    pictures = []
+    first = _trajectories(result, pair=0)
+    entry = next(iter(first.values()))[0][0] if first else None
+    target = next(iter(first.values()))[0][-1] if first else None
+    for view, paths in (("sagittal", _trajectories(result)), ("coronal", _trajectories(result)), ("closeup", first)):
+        path = out_dir / f"render_3d_{view}.png"
+        render_scene(grid, paths, path, view, entries_ras=None if entry is None else [entry], target_ras=target)
+        pictures.append(path.name)
+    return pictures
+
+
+def write_slicer_scene(patient, grid, result: dict, folder: Path) -> str | None:
+    """A Slicer scene (.mrml with .nrrd, .seg.nrrd, .mrk.json, .tsv) written by the Slicer module's Logic.
+
+    The core never imports Slicer: the module file beside this package (a source checkout or the
+    installed extension) does, through the slicer-core wheel. Returns None, with the reason printed,
+    when either is missing.
+    """
+    import importlib.util
+
+    module_file = Path(__file__).resolve().parents[1] / "CatheterRLPlanner.py"
+    if not module_file.exists():
+        print(f"demo: {module_file} not found; no Slicer scene written", flush=True)
+        return None
+    spec = importlib.util.spec_from_file_location("CatheterRLPlanner", module_file)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except ImportError as error:
+        print(f"demo: the Slicer module cannot load here ({error}); no Slicer scene written", flush=True)
+        return None
+    trajectories = [(f"{r['planner']} pair {r['pair'] + 1}", r["planner"], r["trajectory_ras"])
+                    for r in result["records"] if r["success"]]
+    return module.writeResultScene(str(folder / "CatheterRLPlanner_demo.mrml"), patient.t1, grid, trajectories,
+                                   result["records"])
 
 
 def summary_table(summary: dict) -> str:

@@ -24,8 +24,10 @@ from CatheterRLPlannerLib.rl.maps import holdout_maps
 def small_config(**overrides) -> TrainConfig:
     values = dict(map_source="synthetic", synthetic_shape=(32, 32), synthetic_maps=6,
                   env=EnvConfig(ndim=2, start_region="free", target_region="free", max_steps=100),
-                  agents=2, envs_per_agent=128, total_steps=500_000, anneal_steps=200_000, log_seconds=5,
-                  eval_episodes=0, seed=3)
+                  agents=2, envs_per_agent=128, total_steps=400_000, anneal_steps=150_000, log_seconds=5,
+                  eval_episodes=0, seed=3,
+                  # Small maps learn fastest with a bolder step than the cohort recipe of the shipped models.
+                  learning_rate=3e-3, entropy_beta=0.01, max_grad_norm=5.0)
     values.update(overrides)
     return TrainConfig(**values)
 

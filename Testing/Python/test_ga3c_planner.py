@@ -20,7 +20,7 @@ def small_model(tmp_path_factory):
     config = TrainConfig(map_source="synthetic", synthetic_shape=(32, 32), synthetic_maps=6,
                          env=EnvConfig(ndim=2, start_region="free", target_region="free", max_steps=100),
                          agents=2, envs_per_agent=128, total_steps=400_000, anneal_steps=150_000, eval_episodes=0,
-                         seed=5)
+                         seed=5, learning_rate=3e-3, entropy_beta=0.01, max_grad_norm=5.0)
     GA3C(config, run, progress=False).train()
     return run / MODEL_NAME
 

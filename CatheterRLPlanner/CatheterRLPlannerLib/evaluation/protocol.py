@@ -104,10 +104,10 @@ def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None =
     records = []
     grids = dict(grids or {})
     for fold in config.folds:
+        planners = {name: _planner(name, config, fold) for name in config.planners}   # fail fast on a missing model
         grid = grids[fold] if fold in grids else fold_grid(fold, config)
         grids[fold] = grid
         pairs = draw_pairs(grid, config.pairs, config.seed + fold)
-        planners = {name: _planner(name, config, fold) for name in config.planners}
         for index, (entry, target) in enumerate(pairs):
             for name, planner in planners.items():
                 problem = PlanningProblem(grid, entry, target, budget_s=config.rrtstar_budget_s if name == "rrtstar"
