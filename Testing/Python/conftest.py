@@ -78,3 +78,31 @@ def cohort_root(tmp_path_factory) -> Path:
 def reduced_patient(cohort_root):
     from CatheterRLPlannerLib.anatomy import cohort
     return cohort.get_patient(2, "reduced", root=cohort_root)
+
+
+def small_training_config(**overrides):
+    """Small synthetic 2D maps; the shipped models' recipe (the TrainConfig defaults)."""
+    from CatheterRLPlannerLib.rl.config import TrainConfig
+    from CatheterRLPlannerLib.rl.env import EnvConfig
+
+    values = dict(map_source="synthetic", synthetic_shape=(32, 32), synthetic_maps=6,
+                  env=EnvConfig(ndim=2, start_region="free", target_region="free", max_steps=100),
+                  agents=2, envs_per_agent=128, total_steps=1_000_000, anneal_steps=300_000, log_seconds=5,
+                  eval_episodes=0, seed=3)
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+@pytest.fixture(scope="session")
+def trained_small_model(tmp_path_factory):
+    """One GA3C training run shared by the learning and planner tests (about 80 s on 2 cores)."""
+    from CatheterRLPlannerLib.rl.ga3c import GA3C, evaluate_policy
+    from CatheterRLPlannerLib.rl.maps import holdout_maps
+
+    config = small_training_config()
+    run = tmp_path_factory.mktemp("ga3c_small")
+    trainer = GA3C(config, run, progress=False)
+    random_level = evaluate_policy(trainer.network, holdout_maps(config), config.env, 300, seed=21,
+                                   random_policy=True)
+    summary = trainer.train()
+    return {"run": run, "config": config, "summary": summary, "random_level": random_level}

@@ -20,16 +20,11 @@ from CatheterRLPlannerLib.rl.env import EnvConfig
 from CatheterRLPlannerLib.rl.ga3c import CARD_NAME, CHECKPOINT_NAME, GA3C, MODEL_NAME, evaluate_policy, load_model, n_step_returns
 from CatheterRLPlannerLib.rl.maps import holdout_maps
 
+from conftest import small_training_config
+
 
 def small_config(**overrides) -> TrainConfig:
-    values = dict(map_source="synthetic", synthetic_shape=(32, 32), synthetic_maps=6,
-                  env=EnvConfig(ndim=2, start_region="free", target_region="free", max_steps=100),
-                  agents=2, envs_per_agent=128, total_steps=400_000, anneal_steps=150_000, log_seconds=5,
-                  eval_episodes=0, seed=3,
-                  # Small maps learn fastest with a bolder step than the cohort recipe of the shipped models.
-                  learning_rate=3e-3, entropy_beta=0.01, max_grad_norm=5.0)
-    values.update(overrides)
-    return TrainConfig(**values)
+    return small_training_config(**overrides)
 
 
 def test_n_step_returns_keep_terminal_reward_and_cut_bootstrap():
@@ -44,16 +39,18 @@ def test_n_step_returns_keep_terminal_reward_and_cut_bootstrap():
     assert returns[0, 1] == pytest.approx(-1 + 0.5 * (-1 + 0.5 * (-1 + 0.5 * 10.0)))
 
 
-def test_ga3c_learns_to_reach_unseen_targets(tmp_path):
-    config = small_config()
-    trainer = GA3C(config, tmp_path / "run", progress=False)
-    unseen = holdout_maps(config)
-    random_level = evaluate_policy(trainer.network, unseen, config.env, 300, seed=21, random_policy=True)
-    summary = trainer.train()
+def test_ga3c_learns_to_reach_unseen_targets(trained_small_model):
+    config, summary = trained_small_model["config"], trained_small_model["summary"]
+    random_level = trained_small_model["random_level"]
     assert summary["env_steps"] >= config.total_steps
-    trained = evaluate_policy(trainer.network, unseen, config.env, 300, seed=21, greedy=False)
+    # The model the trainer exports (the best training window), on maps it never saw.
+    network, card = load_model(trained_small_model["run"] / MODEL_NAME)
+    unseen = holdout_maps(config)
+    trained = evaluate_policy(network, unseen, config.env, 300, seed=21, greedy=False)
+    greedy = evaluate_policy(network, unseen, config.env, 300, seed=21, greedy=True)
     print(f"random policy {random_level['success_rate']:.1%}, trained {trained['success_rate']:.1%} "
-          f"after {summary['env_steps']} steps in {summary['wall_time_s']:.0f} s")
+          f"(greedy {greedy['success_rate']:.1%}) after {summary['env_steps']} steps in {summary['wall_time_s']:.0f} s;"
+          f" weights: {card['weights']}")
     assert random_level["success_rate"] < 0.3
     assert trained["success_rate"] >= 0.8
     assert summary["policy_lag"] >= 0 and summary["predictor_batch"] >= config.envs_per_agent

@@ -8,21 +8,13 @@ import pytest
 from CatheterRLPlannerLib.errors import InputReadError, PlannerInputError
 from CatheterRLPlannerLib.evaluation.protocol import EvaluationConfig, json_summary, run_evaluation, write_outputs
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
-from CatheterRLPlannerLib.rl.config import TrainConfig
-from CatheterRLPlannerLib.rl.env import EnvConfig
-from CatheterRLPlannerLib.rl.ga3c import GA3C, MODEL_NAME
+from CatheterRLPlannerLib.rl.ga3c import MODEL_NAME
 from CatheterRLPlannerLib.rl.maps import synthetic_map
 
 
 @pytest.fixture(scope="session")
-def small_model(tmp_path_factory):
-    run = tmp_path_factory.mktemp("ga3c_model")
-    config = TrainConfig(map_source="synthetic", synthetic_shape=(32, 32), synthetic_maps=6,
-                         env=EnvConfig(ndim=2, start_region="free", target_region="free", max_steps=100),
-                         agents=2, envs_per_agent=128, total_steps=400_000, anneal_steps=150_000, eval_episodes=0,
-                         seed=5, learning_rate=3e-3, entropy_beta=0.01, max_grad_norm=5.0)
-    GA3C(config, run, progress=False).train()
-    return run / MODEL_NAME
+def small_model(trained_small_model):
+    return trained_small_model["run"] / MODEL_NAME
 
 
 def test_ga3c_planner_modes_reach_the_target(small_model):
