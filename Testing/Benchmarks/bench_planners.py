@@ -34,6 +34,7 @@ from CatheterRLPlannerLib.anatomy import cohort
 from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
 from CatheterRLPlannerLib.io_utils import write_json_atomic
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+from CatheterRLPlannerLib.planning.base import padded_free_grid
 from CatheterRLPlannerLib.planning.rrtstar import segment_free
 
 
@@ -144,9 +145,7 @@ class OmplSetup:
 
 
 def voxel_exact_free(grid, waypoints_ijk) -> bool:
-    padded = np.pad(grid.free, 1, constant_values=False).astype(np.uint8)
-    strides = np.array([int(np.prod(padded.shape[axis + 1:])) for axis in range(grid.ndim)], dtype=np.int64)
-    flat = padded.ravel()
+    flat, strides, _ = padded_free_grid(grid)
     return all(segment_free(flat, strides, np.asarray(a, float), np.asarray(b, float))
                for a, b in zip(waypoints_ijk[:-1], waypoints_ijk[1:]))
 

@@ -9,6 +9,7 @@ from CatheterRLPlannerLib.anatomy.grid import assemble_grid
 from CatheterRLPlannerLib.errors import PlannerInputError
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner, planner_names
 from CatheterRLPlannerLib.planning.astar import neighbour_offsets
+from CatheterRLPlannerLib.planning.base import padded_free_grid
 from CatheterRLPlannerLib.planning.rrtstar import segment_free
 
 
@@ -124,13 +125,12 @@ def supercover(grid, a, b, samples=20000):
 def test_segment_check_matches_dense_sampling(seed, ndim):
     shape = (12, 11) if ndim == 2 else (9, 8, 7)
     grid, rng = random_grid(seed, shape, 0.15)
-    padded = np.pad(grid.free, 1, constant_values=False).astype(np.uint8)
-    strides = np.array([int(np.prod(padded.shape[axis + 1:])) for axis in range(ndim)], dtype=np.int64)
+    flat, strides, _ = padded_free_grid(grid)
     a = rng.uniform(-0.49, np.asarray(shape) - 0.51)
     b = rng.uniform(-0.49, np.asarray(shape) - 0.51)
     touched = supercover(grid, a, b)
     sampled_free = all(grid.free[c] for c in touched)
-    exact = segment_free(padded.ravel(), strides, a, b)
+    exact = segment_free(flat, strides, a, b)
     if exact:
         assert sampled_free, "a segment declared free must not touch an occupied voxel"
     # Dense sampling can only miss voxels grazed within a hair, so 'blocked' may be stricter.
@@ -151,10 +151,9 @@ def test_rrtstar_is_collision_free_and_deterministic(ndim):
     assert not np.array_equal(first.waypoints_ijk, other_seed.waypoints_ijk)
     np.testing.assert_allclose(first.waypoints_ijk[0], start)
     np.testing.assert_allclose(first.waypoints_ijk[-1], goal)
-    padded = np.pad(grid.free, 1, constant_values=False).astype(np.uint8)
-    strides = np.array([int(np.prod(padded.shape[axis + 1:])) for axis in range(ndim)], dtype=np.int64)
+    flat, strides, _ = padded_free_grid(grid)
     for a, b in zip(first.waypoints_ijk[:-1], first.waypoints_ijk[1:]):
-        assert segment_free(padded.ravel(), strides, a, b)
+        assert segment_free(flat, strides, a, b)
         assert all(grid.free[c] for c in supercover(grid, a, b, 4000))
     length = np.linalg.norm(np.diff(first.waypoints_ijk, axis=0) * grid.spacing_mm, axis=1).sum()
     np.testing.assert_allclose(length, first.stats["cost_mm"], rtol=1e-9)

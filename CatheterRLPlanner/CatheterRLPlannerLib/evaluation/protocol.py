@@ -313,6 +313,19 @@ def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.Path
     path_picture(result["grids"][first_fold], pair_records, out_dir / picture_name,
                  f"Patient {first_fold}, pair 0: each planner's path (Fig. 6)")
     figures["Paths of each planner on one pair (Fig. 6)"] = picture_name
+    if config.dim == 3:
+        from ..render import render_scene
+        paths: dict = {}
+        for record in pair_records:
+            if record["success"]:
+                paths.setdefault(record["planner"], []).append(np.asarray(record["trajectory_ras"]))
+        if paths:
+            first = next(iter(paths.values()))[0]
+            for view in ("sagittal", "closeup"):
+                name = f"render_3d_patient{first_fold}_{view}.png"
+                render_scene(result["grids"][first_fold], paths, out_dir / name, view, entries_ras=[first[0]],
+                             target_ras=first[-1])
+                figures[f"3D rendering, {view} view (Fig. 7)"] = name
     records = [{k: v for k, v in r.items() if k != "trajectory_ras"} for r in result["records"]]
     write_json_atomic(out_dir / f"evaluation_{config.dim}d.json",
                       {"config": result["config"], "summary": result["summary"], "records": records})

@@ -17,7 +17,7 @@ from itertools import product
 import numba
 import numpy as np
 
-from .base import PlanningProblem, PlanResult, Stopwatch, register_planner
+from .base import PlanningProblem, PlanResult, Stopwatch, padded_free_grid, register_planner
 
 HEURISTIC_OCTILE = 0
 HEURISTIC_EUCLIDEAN = 1
@@ -163,9 +163,7 @@ class AStarPlanner:
         clock = Stopwatch()
         grid = problem.grid
         ndim = grid.ndim
-        padded_free = np.pad(grid.free, 1, constant_values=False).astype(np.uint8)
-        padded_shape = np.asarray(padded_free.shape, dtype=np.int64)
-        strides = np.array([int(np.prod(padded_shape[axis + 1:])) for axis in range(ndim)], dtype=np.int64)
+        free_flat, strides, padded_shape = padded_free_grid(grid)
         moves = neighbour_offsets(ndim)
         offsets = moves @ strides
         spacing = grid.spacing_mm.astype(np.float64)
@@ -182,7 +180,7 @@ class AStarPlanner:
             clearance = np.zeros(1)
         limit = self.max_expansions if self.max_expansions is not None else np.iinfo(np.int64).max
         cost, came_from, expansions, pushes, found = _astar_search(
-            padded_free.ravel(), strides, start, goal, goal_padded.astype(np.int64), offsets, step_mm, spacing,
+            free_flat, strides, start, goal, goal_padded.astype(np.int64), offsets, step_mm, spacing,
             kind, clearance, float(self.clearance_weight), float(self.clearance_reference_mm), limit)
         stats = {"expansions": int(expansions), "heap_pushes": int(pushes), "connectivity": len(moves),
                  "heuristic": "octile" if kind == HEURISTIC_OCTILE else "euclidean",
@@ -195,7 +193,7 @@ class AStarPlanner:
         while path[-1] != start:
             path.append(path[-1] - offsets[came_from[path[-1]]])
         flat = np.asarray(path[::-1], dtype=np.int64)
-        cells = np.stack(np.unravel_index(flat, padded_free.shape), axis=1) - 1
+        cells = np.stack(np.unravel_index(flat, padded_shape), axis=1) - 1
         stats["cost_mm"] = float(cost)
         return PlanResult.from_waypoints(self.name, grid, cells, clock.elapsed_s, stats)
 

@@ -116,6 +116,17 @@ class Stopwatch:
         return time.perf_counter() - self.started
 
 
+def padded_free_grid(grid: OccupancyGrid) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """The free mask padded by one occupied cell on every side, flattened, with its strides and shape.
+
+    The compiled planners index it with ``(cell + 1) @ strides`` and never need a bounds check.
+    """
+    padded = np.pad(grid.free, 1, constant_values=False).astype(np.uint8)
+    shape = padded.shape
+    strides = np.array([int(np.prod(shape[axis + 1:])) for axis in range(grid.ndim)], dtype=np.int64)
+    return padded.ravel(), strides, shape
+
+
 def cells_connected(grid: OccupancyGrid, a: tuple[int, ...], b: tuple[int, ...]) -> bool:
     """Whether two free cells are joined by grid moves (8/26-connected) through free cells."""
     from scipy import ndimage

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .base import PlanningProblem, PlanResult, Stopwatch, register_planner
+from .base import PlanningProblem, PlanResult, Stopwatch, padded_free_grid, register_planner
 
 _CHUNK_ITERATIONS = 256
 
@@ -390,9 +390,7 @@ class RRTStarPlanner:
         ndim = grid.ndim
         spacing = grid.spacing_mm.astype(np.float64)
         shape = np.asarray(grid.shape)
-        padded_free = np.pad(grid.free, 1, constant_values=False).astype(np.uint8)
-        strides = np.array([int(np.prod(np.asarray(padded_free.shape)[axis + 1:])) for axis in range(ndim)],
-                           dtype=np.int64)
+        free_flat, strides, _ = padded_free_grid(grid)
         free_cells = np.argwhere(grid.free).astype(np.int64)
         extent_mm = shape * spacing
         diagonal = float(np.linalg.norm(extent_mm))
@@ -427,7 +425,7 @@ class RRTStarPlanner:
         neighbours = np.empty(4096, np.int64)
         stack = np.empty(capacity, np.int64)
         scratch_a, scratch_b = np.empty(ndim), np.empty(ndim)
-        args = (padded_free.ravel(), strides, spacing, free_cells, goal_mm, float(self.goal_bias), range_mm, gamma,
+        args = (free_flat, strides, spacing, free_cells, goal_mm, float(self.goal_bias), range_mm, gamma,
                 position, parent, cost, first_child, next_sibling, bucket_head, bucket_next, bucket_size, bucket_dims,
                 goal_nodes, counters, neighbours, stack, scratch_a, scratch_b)
 
