@@ -146,3 +146,27 @@ def test_load_model_rejects_missing_card_and_foreign_files(tmp_path):
     (tmp_path / CARD_NAME).write_text(json.dumps({"config": small_config().to_dict()}))
     with pytest.raises(InputReadError, match="cannot load model"):
         load_model(fake)
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_sequence_forward_matches_step_by_step(ndim):
+    from CatheterRLPlannerLib.rl.network import ActorCritic
+    torch.manual_seed(0)
+    env_config = EnvConfig(ndim=ndim).resolved()
+    network = ActorCritic(env_config)
+    steps, batch = 4, 5
+    patch = torch.rand((steps, batch) + network.patch_shape)
+    vector = torch.rand(steps, batch, env_config.vector_size)
+    mask = torch.rand(steps, batch, env_config.action_count) > 0.3
+    mask[..., 0] = True
+    done = torch.rand(steps - 1, batch) > 0.6
+    state = (torch.rand(batch, network.lstm_size), torch.rand(batch, network.lstm_size))
+    logits, values = network.forward_sequence(patch, vector, mask, state, done)
+    h, c = state
+    for t in range(steps):
+        step_logits, step_value, (h, c) = network(patch[t], vector[t], mask[t], (h, c))
+        torch.testing.assert_close(logits[t], step_logits)
+        torch.testing.assert_close(values[t], step_value)
+        if t < steps - 1:
+            keep = (~done[t]).float().unsqueeze(1)
+            h, c = h * keep, c * keep

@@ -402,16 +402,9 @@ class GA3C:
         c = torch.cat([s["state"][1] for s in segments])
         dropout = float(np.mean([s["dropout"] for s in segments]))
         t_max = action.shape[0]
-        logits_steps, value_steps = [], []
-        for t in range(t_max + 1):
-            logits, value, (h, c) = self.network(patch[t], vector[t], mask[t], (h, c), dropout=dropout)
-            logits_steps.append(logits)
-            value_steps.append(value)
-            if t < t_max:
-                keep = (~done[t]).float().unsqueeze(1)
-                h, c = h * keep, c * keep
-        logits = torch.stack(logits_steps[:t_max])                            # (T, B, A)
-        values_normalised = torch.stack(value_steps)                          # (T+1, B), critic's scale
+        logits_all, values_normalised = self.network.forward_sequence(patch, vector, mask, (h, c), done,
+                                                                      dropout=dropout)
+        logits = logits_all[:t_max]                                           # (T, B, A)
         values = self.network.denormalise(values_normalised)
         returns = n_step_returns(reward * config.reward_scale, done, values[t_max].detach(), config.gamma)
         advantage = returns - values[:t_max]

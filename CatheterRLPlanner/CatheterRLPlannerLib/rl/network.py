@@ -76,6 +76,32 @@ class ActorCritic(nn.Module):
         logits = self.actor(head).masked_fill(~mask, NEG_INF)
         return logits, self.critic(head).squeeze(1), (h, c)
 
+    def forward_sequence(self, patch: torch.Tensor, vector: torch.Tensor, mask: torch.Tensor,
+                         state: tuple[torch.Tensor, torch.Tensor], done: torch.Tensor, dropout: float = 0.0
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A whole segment: (S, B, ...) inputs, LSTM reset after step t where ``done[t]`` (S-1, B).
+
+        The convolutions, the fully connected layer and the heads run once on all S x B states; only
+        the LSTM steps through time. Returns masked logits (S, B, A) and values (S, B).
+        """
+        steps, batch = patch.shape[0], patch.shape[1]
+        features = self.conv(patch.reshape((steps * batch,) + patch.shape[2:])).flatten(1)
+        hidden = F.relu(self.fc(torch.cat([features, vector.reshape(steps * batch, -1)], dim=1)))
+        if dropout > 0:
+            hidden = F.dropout(hidden, p=dropout, training=True)
+        hidden = hidden.reshape(steps, batch, -1)
+        h, c = state
+        outputs = []
+        for t in range(steps):
+            h, c = self.lstm(hidden[t], (h, c))
+            outputs.append(h)
+            if t < steps - 1:
+                keep = (~done[t]).float().unsqueeze(1)
+                h, c = h * keep, c * keep
+        head = torch.cat([torch.stack(outputs), hidden], dim=2)
+        logits = self.actor(head).masked_fill(~mask, NEG_INF)
+        return logits, self.critic(head).squeeze(2)
+
     def denormalise(self, value: torch.Tensor) -> torch.Tensor:
         return value * self.return_var.sqrt() + self.return_mean
 
