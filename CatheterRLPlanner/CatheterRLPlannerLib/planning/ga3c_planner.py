@@ -98,48 +98,50 @@ class GA3CPlanner:
             env.set_state(rollout, 0, problem.start_cell, problem.goal_cell)
         generator = torch.Generator().manual_seed(int(problem.seed))
         h, c = network.initial_state(batch)
-        cells = [[tuple(problem.start_cell)] for _ in range(batch)]
-        visits = [{tuple(problem.start_cell): 1} for _ in range(batch)]
+        # Work on the environment's flat cell indices; cells are unravelled once at the end.
+        trail = [env.position.copy()]
+        goal_flat = int(env.target[0])
+        visits = [{int(env.position[r]): 1} for r in range(batch)]
         status = ["running"] * batch
+        ends = [0] * batch
         max_steps = env.max_steps
-        goal = tuple(problem.goal_cell)
         steps = 0
+        dropout = self.dropout if batch > 1 else 0.0
         with torch.no_grad():
             while steps < max_steps and "running" in status:
-                patch = torch.from_numpy(env.patch)
-                vector = torch.from_numpy(env.vector)
-                mask = torch.from_numpy(env.action_mask)
-                dropout = self.dropout if batch > 1 else 0.0
-                logits, _, (h, c) = network(patch, vector, mask, (h, c), dropout=dropout)
-                greedy = logits.argmax(dim=1)
+                logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector),
+                                            torch.from_numpy(env.action_mask), (h, c), dropout=dropout)
                 if batch > 1:
-                    sampled = torch.multinomial(torch.softmax(logits / self.temperature, dim=1), 1,
+                    actions = torch.multinomial(torch.softmax(logits / self.temperature, dim=1), 1,
                                                 generator=generator).squeeze(1)
-                    sampled[0] = greedy[0]
-                    actions = sampled.numpy()
+                    actions[0] = logits[0].argmax()
+                    actions = actions.numpy()
                 else:
-                    actions = greedy.numpy()
-                before, _ = env.cells()
+                    actions = logits.argmax(dim=1).numpy()
+                before = trail[-1]
                 env.step(actions)
                 steps += 1
-                after, _ = env.cells()
+                after = env.position.copy()
+                trail.append(after)
                 for rollout in range(batch):
                     if status[rollout] != "running":
                         continue
-                    cell = tuple(int(v) for v in after[rollout])
-                    if cell == tuple(before[rollout]):
+                    flat = int(after[rollout])
+                    ends[rollout] = steps
+                    if flat == int(before[rollout]):
                         status[rollout] = "collision: the policy chose an inadmissible move"
-                        continue
-                    cells[rollout].append(cell)
-                    if cell == goal:
+                        ends[rollout] = steps - 1
+                    elif flat == goal_flat:
                         status[rollout] = "success"
-                        continue
-                    visits[rollout][cell] = visits[rollout].get(cell, 0) + 1
-                    if visits[rollout][cell] >= self.loop_visits:
-                        status[rollout] = f"loop: cell {cell} visited {self.loop_visits} times"
+                    else:
+                        count = visits[rollout].get(flat, 0) + 1
+                        visits[rollout][flat] = count
+                        if count >= self.loop_visits:
+                            status[rollout] = f"loop: a cell visited {self.loop_visits} times"
         for rollout in range(batch):
             if status[rollout] == "running":
                 status[rollout] = f"step limit: {max_steps} steps without reaching the target"
+        cells = self._unflatten_trails(env, np.stack(trail), ends)
         stats = {"mode": self.mode, "rollouts": batch, "steps": steps,
                  "successful_rollouts": sum(s == "success" for s in status), "fallback": None,
                  "model": str(self.model_path or default_model_path(grid.ndim))}
@@ -154,6 +156,17 @@ class GA3CPlanner:
         if self.fallback == "astar":
             return self._fallback(problem, cells, reason, clock, stats)
         return PlanResult.failure(self.name, grid, reason, clock.elapsed_s, stats)
+
+    @staticmethod
+    def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:
+        """(steps + 1, K) flat padded indices -> per rollout the list of grid cells it visited."""
+        maps = env.maps
+        padded_shape = maps.padded_shape[0]
+        local = trail - maps.offsets[0]
+        ijk = np.stack(np.unravel_index(local, tuple(padded_shape)), axis=-1)       # (S, K, 3)
+        ndim = env.config.ndim
+        ijk = ijk[..., :ndim] - maps.pad
+        return [[tuple(int(v) for v in ijk[t, r]) for t in range(ends[r] + 1)] for r in range(trail.shape[1])]
 
     def _rank(self, grid, paths: list[list[tuple]]) -> int:
         if len(paths) == 1:
