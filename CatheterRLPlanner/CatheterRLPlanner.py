@@ -366,9 +366,12 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
                 row = {"planner": name, "pair": pairIndex, "success": result.success, "reason": result.reason,
                        "time_s": result.time_s}
                 if result.success:
-                    points, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=kappaMaxPerMm)
+                    _, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=kappaMaxPerMm)
                     row.update(metrics.to_dict())
-                    curves.append(self.curveNode(points, f"{name} pair {pairIndex + 1}", PLANNER_COLORS[name]))
+                    # The curve's control points are the planner's waypoints (free cells); the metrics
+                    # are those of the shared spline through them.
+                    curves.append(self.curveNode(result.waypoints_ras, f"{name} pair {pairIndex + 1}",
+                                                 PLANNER_COLORS[name]))
                 rows.append(row)
                 done += 1
         report("done")

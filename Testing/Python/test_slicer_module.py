@@ -74,8 +74,7 @@ def test_curves_segments_and_table(scenario):
         assert starts <= spacing, "the curve starts at an entry point"
         assert np.linalg.norm(points[-1] - outcome["target_ras"]) <= spacing
         cells = np.round(grid.ras_to_index_points(points)).astype(int)
-        raw = grid.masks["vessels"] | grid.masks["cst"] | grid.masks["outside_brain"]
-        assert not raw[tuple(cells.T)].any(), "control points stay out of vessels, CST and outside the brain"
+        assert not grid.occupancy[tuple(cells.T)].any(), "control points lie in free space (C-space)"
     segmentation = outcome["segmentation"].GetSegmentation()
     names = [segmentation.GetNthSegment(i).GetName() for i in range(segmentation.GetNumberOfSegments())]
     assert names == ["vessels", "cst", "target"]
