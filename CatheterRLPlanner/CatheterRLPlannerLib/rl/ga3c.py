@@ -127,7 +127,11 @@ def buffer_specs(env_config: EnvConfig, n_envs: int, t_max: int) -> dict:
 def _agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_envs: int, t_max: int, seed: int,
                 shm_names: dict, request_queue, reply_queue, segment_queue, stop_event, restore_env: bool) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # the main process decides when to stop
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # One agent's batch steps in microseconds: a thread pool per agent would only steal the cores
+    # the trainer and predictor need.
+    import numba
+    numba.set_num_threads(1)
+    torch.set_num_threads(1)
     buffers = SharedArrays(buffer_specs(env_config, n_envs, t_max), shm_names)
     env = BatchedCatheterEnv(grids, n_envs, env_config, seed=[seed + i for i in range(n_envs)])
     if restore_env:
