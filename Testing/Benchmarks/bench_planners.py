@@ -28,10 +28,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
 from CatheterRLPlannerLib.anatomy import cohort
 from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
+from CatheterRLPlannerLib.evaluation.protocol import draw_pairs
 from CatheterRLPlannerLib.io_utils import write_json_atomic
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
 from CatheterRLPlannerLib.planning.base import padded_free_grid
@@ -46,35 +46,13 @@ def build_maps(patient_id: int, wanted: list[str]) -> dict:
         grid_1mm = build_grid(patient.t1, patient.tof, str(patient.cst_label), target, GridConfig(spacing_mm=1.0),
                               structures_file=patient.structures)
         if "256x256" in wanted:
-            maps["256x256"] = grid_1mm.slice2d("coronal", index=_slice_through_target(grid_1mm))
+            maps["256x256"] = cohort.map2d_through_target(grid_1mm)
         if "256x256x256" in wanted:
             maps["256x256x256"] = grid_1mm
     if "128x128x128" in wanted:
         maps["128x128x128"] = build_grid(patient.t1, patient.tof, str(patient.cst_label), target,
                                          GridConfig(spacing_mm=2.0), structures_file=patient.structures)
     return {name: maps[name] for name in wanted}
-
-
-def _slice_through_target(grid) -> int:
-    """The coronal slice through the target's centre, so the 2D map has a target region."""
-    cells = np.argwhere(grid.masks["target"])
-    return int(np.round(cells[:, 1].mean()))
-
-
-def draw_pairs(grid, count: int, seed: int) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
-    rng = np.random.default_rng(seed)
-    labels, _ = ndimage.label(grid.free, structure=np.ones((3,) * grid.ndim, dtype=bool))
-    entries = np.argwhere(grid.masks["entry"])
-    targets = np.argwhere(grid.masks["target"])
-    pairs = []
-    for _ in range(200 * count):
-        entry = tuple(int(v) for v in entries[rng.integers(len(entries))])
-        target = tuple(int(v) for v in targets[rng.integers(len(targets))])
-        if labels[entry] == labels[target] != 0:
-            pairs.append((entry, target))
-        if len(pairs) == count:
-            break
-    return pairs
 
 
 def skimage_cost(grid, start, goal) -> tuple[float, float]:

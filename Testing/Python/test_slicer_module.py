@@ -12,20 +12,6 @@ MODULE_DIR = Path(__file__).resolve().parents[2] / "CatheterRLPlanner"
 SCHEMA = Path(__file__).resolve().parent / "data" / "markups-schema-v1.0.3.json"
 
 
-def new_scene():
-    scene = slicer.vtkMRMLScene()
-    application = slicer.vtkSlicerApplicationLogic()
-    application.SetMRMLScene(scene)
-    colors = slicer.vtkSlicerColorLogic()
-    colors.SetMRMLScene(scene)
-    segmentations = slicer.vtkSlicerSegmentationsModuleLogic()
-    segmentations.SetMRMLScene(scene)
-    markups = slicer.vtkSlicerMarkupsLogic()
-    markups.SetMRMLScene(scene)
-    slicer.mrmlScene = scene
-    return scene, [application, colors, segmentations, markups]
-
-
 @pytest.fixture(scope="module")
 def module():
     sys.path.insert(0, str(MODULE_DIR))
@@ -35,10 +21,10 @@ def module():
 
 @pytest.fixture(scope="module")
 def scenario(module, tmp_path_factory, cohort_root):
-    scene, logics = new_scene()
+    scene = module.newHeadlessScene()
     folder = tmp_path_factory.mktemp("scene")
     outcome = module.runSampleScenario(scene, str(folder), cohortRoot=cohort_root)
-    return scene, logics, folder, outcome
+    return scene, folder, outcome
 
 
 def test_logic_is_importable_without_qt(module):
@@ -47,7 +33,7 @@ def test_logic_is_importable_without_qt(module):
 
 
 def test_volumes_keep_their_oblique_geometry(module, scenario):
-    scene, _, _, outcome = scenario
+    scene, _, outcome = scenario
     tof = outcome["nodes"]["tof"]
     ijk_to_ras = module.CatheterRLPlannerLogic.ijkToRas(tof)
     direction = ijk_to_ras[:3, :3] / np.linalg.norm(ijk_to_ras[:3, :3], axis=0)
@@ -58,7 +44,7 @@ def test_volumes_keep_their_oblique_geometry(module, scenario):
 
 
 def test_curves_segments_and_table(scenario):
-    scene, _, _, outcome = scenario
+    scene, _, outcome = scenario
     planners, grid = outcome["planners"], outcome["grid"]
     rows = outcome["rows"]
     assert len(rows) == 2 * len(planners)
@@ -85,9 +71,9 @@ def test_curves_segments_and_table(scenario):
     assert table.GetColumnByName("length_mm").GetValue(0) == pytest.approx(rows[0]["length_mm"])
 
 
-def test_scene_saves_and_reloads(scenario, tmp_path):
+def test_scene_saves_and_reloads(module, scenario, tmp_path):
     import jsonschema
-    scene, _, folder, outcome = scenario
+    scene, folder, outcome = scenario
     mrml = Path(outcome["mrml"])
     assert mrml.exists()
     files = {p.suffix for p in folder.iterdir()} | {"".join(p.suffixes[-2:]) for p in folder.iterdir()}
@@ -95,7 +81,7 @@ def test_scene_saves_and_reloads(scenario, tmp_path):
     schema = json.loads(SCHEMA.read_text())
     for path in folder.glob("*.mrk.json"):
         jsonschema.validate(json.loads(path.read_text()), schema)
-    fresh, logics = new_scene()
+    fresh = module.newHeadlessScene()
     fresh.SetURL(str(mrml))
     assert fresh.Import()
     for class_name in ("vtkMRMLMarkupsCurveNode", "vtkMRMLSegmentationNode", "vtkMRMLScalarVolumeNode",
@@ -114,7 +100,7 @@ def test_scene_saves_and_reloads(scenario, tmp_path):
 
 
 def test_bad_inputs_raise_clear_errors(module, scenario):
-    scene, _, _, outcome = scenario
+    scene, _, outcome = scenario
     logic = module.CatheterRLPlannerLogic(scene)
     empty = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "empty")
     with pytest.raises(ValueError, match="has no points"):

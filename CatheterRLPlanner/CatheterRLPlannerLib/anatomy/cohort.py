@@ -439,8 +439,8 @@ def get_grid(patient_id: int, resolution: str = "full", spacing_mm: float = 1.0,
     config = GridConfig(spacing_mm=spacing_mm, extent_mm=extent_mm, catheter_diameter_mm=catheter_diameter_mm)
     grid = build_grid(patient.t1, patient.tof, str(patient.cst_streamlines), TargetSpec(name=patient.default_target),
                       config, structures_file=patient.structures)
-    staging = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=directory.parent if directory.parent.exists()
-                                    else _mkdir(directory.parent)))
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=directory.parent))
     try:
         save_grid(grid, staging)
         if not directory.exists():
@@ -451,11 +451,6 @@ def get_grid(patient_id: int, resolution: str = "full", spacing_mm: float = 1.0,
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return load_grid(directory)
-
-
-def _mkdir(path: Path) -> Path:
-    path.mkdir(parents=True, exist_ok=True)
-    return path
 
 
 def map2d_through_target(grid):
