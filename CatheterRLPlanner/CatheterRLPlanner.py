@@ -366,11 +366,11 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
                 row = {"planner": name, "pair": pairIndex, "success": result.success, "reason": result.reason,
                        "time_s": result.time_s}
                 if result.success:
-                    _, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=kappaMaxPerMm)
+                    trajectoryRas, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=kappaMaxPerMm)
                     row.update(metrics.to_dict())
-                    # The curve's control points are the planner's waypoints (free cells); the metrics
-                    # are those of the shared spline through them.
-                    curves.append(self.curveNode(result.waypoints_ras, f"{name} pair {pairIndex + 1}",
+                    # The curve is the measured trajectory itself (a control point per step), so what
+                    # the user sees in the views is what the table's metrics describe.
+                    curves.append(self.curveNode(trajectoryRas, f"{name} pair {pairIndex + 1}",
                                                  PLANNER_COLORS[name]))
                 rows.append(row)
                 done += 1

@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from . import __version__
-from .errors import PlannerInputError
+from .errors import InputReadError, PlannerInputError
+from .evaluation.trajectory import CONVERSIONS as CONVERSION_CHOICES
 
 EXIT_BAD_INPUT = 2
 
@@ -156,6 +157,8 @@ def _add_plan_parser(sub) -> None:
     p.add_argument("--clearance-weight", type=float, default=0.0, help="A*: weight of the clearance cost (default 0)")
     p.add_argument("--kappa-max", type=float, default=None, help="catheter curvature limit, 1/mm (default 0.014)")
     p.add_argument("--step-mm", type=float, default=None, help="trajectory sampling step, mm (default 1)")
+    p.add_argument("--conversion", choices=CONVERSION_CHOICES, default="corridor",
+                   help="how the path becomes a curve (default corridor; see the README)")
     p.add_argument("--out", help="write the trajectory as a Slicer Markups curve (.mrk.json)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_run_plan)
@@ -188,7 +191,7 @@ def _run_plan(args: argparse.Namespace) -> int:
                "time_s": result.time_s, "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(),
                "stats": result.stats}
     if result.success:
-        points, metrics = evaluate_path(result.waypoints_ras, grid, step_mm, kappa_max)
+        points, metrics = evaluate_path(result.waypoints_ras, grid, step_mm, kappa_max, args.conversion)
         payload.update({key: value for key, value in metrics.to_dict().items()
                         if key in ("length_mm", "max_curvature_per_mm", "min_clearance_mm", "mean_clearance_mm",
                                    "smoothness_index", "feasible", "collision_free")})
@@ -252,19 +255,22 @@ def _add_evaluate_parser(sub) -> None:
                                    "Mann-Whitney U tests, box plots and a Markdown report.")
     p.add_argument("--dim", type=int, choices=(2, 3), required=True)
     p.add_argument("--model", help="GA3C model for the held-out patient (default: the shipped model)")
-    p.add_argument("--model-dir", help="folder of per-fold models ga3c_<dim>d_fold<N>.safetensors, for --folds all")
+    p.add_argument("--model-dir", help="folder of per-fold models ga3c_<dim>d_fold<N>.safetensors "
+                                       "(default: the shipped leave-one-out models, Resources/Models/folds)")
     p.add_argument("--pairs", type=int, default=20)
     p.add_argument("--folds", default="7", help="'all' (leave-one-out over the 7 patients) or patient ids, e.g. 7")
     p.add_argument("--planners", default="ga3c,astar,rrtstar")
     p.add_argument("--rrtstar-budget-s", type=float, default=1.0)
     p.add_argument("--fallback", choices=("astar",), help="complete or replace failed GA3C plans with A*")
+    p.add_argument("--conversion", choices=CONVERSION_CHOICES, default="corridor",
+                   help="how every planner's path becomes a curve (default corridor; see the README)")
     p.add_argument("--out", required=True)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run_evaluate)
 
 
 def _evaluation_config(args: argparse.Namespace):
-    from .evaluation.protocol import EvaluationConfig
+    from .evaluation.protocol import EvaluationConfig, fold_model_path
 
     folds = tuple(range(1, 8)) if args.folds == "all" else tuple(parse_id_list(args.folds))
     model_paths = {}
@@ -273,13 +279,16 @@ def _evaluation_config(args: argparse.Namespace):
             raise PlannerInputError("--model serves one fold; use --model-dir for several folds")
         model_paths[folds[0]] = args.model
     if args.model_dir:
+        if not Path(args.model_dir).is_dir():
+            raise InputReadError(f"--model-dir '{args.model_dir}' is not a folder")
         for fold in folds:
-            candidate = Path(args.model_dir) / f"ga3c_{args.dim}d_fold{fold}.safetensors"
+            candidate = fold_model_path(args.dim, fold, args.model_dir)
             if candidate.exists():
                 model_paths[fold] = str(candidate)
     planners = tuple(p.strip() for p in args.planners.split(",") if p.strip())
     return EvaluationConfig(dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
-                            rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.fallback)
+                            rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.fallback,
+                            conversion=args.conversion)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

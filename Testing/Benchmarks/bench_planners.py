@@ -136,7 +136,7 @@ def median(values):
 def bench_map(name: str, grid, pairs, budget_s: float, ompl_planners: list[str]) -> dict:
     from ompl import util as ou  # noqa: F401  (imported for its side effect of loading the bindings)
 
-    astar = make_planner("astar")
+    astar = make_planner("astar", corner_cutting=True)     # the graph MCP searches (no box rule), for equal costs
     rrtstar = make_planner("rrtstar")
     ompl = OmplSetup(grid)
     rows = []

@@ -121,6 +121,33 @@ def test_masks_and_inadmissible_moves():
     assert tuple(env.cells()[0][0]) == (2, 2)
 
 
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_diagonal_moves_never_squeeze_between_obstacle_cells(ndim):
+    """The box rule: a diagonal move is admissible only when every cell of its box is free."""
+    from itertools import product
+
+    shape = (5,) * ndim
+    centre = (2,) * ndim
+    moves = MOVES2 if ndim == 2 else MOVES3
+    rng = np.random.default_rng(ndim)
+    for _ in range(30):
+        others = [c for c in product(range(1, 4), repeat=ndim) if c != centre]
+        blocked = [others[i] for i in rng.choice(len(others), rng.integers(1, 4), replace=False)]
+        env = env_for(open_grid(shape, obstacles=blocked))
+        env.set_state(0, 0, centre, (0,) * ndim if (0,) * ndim not in blocked else (4,) * ndim)
+        for index, move in enumerate(moves):
+            box = [tuple(c + m * b for c, m, b in zip(centre, move, bits))
+                   for bits in product((0, 1), repeat=ndim) if any(bits)]
+            assert env.action_mask[0][index] == all(cell not in blocked for cell in box), (blocked, move)
+    # Two obstacle cells touching at a corner: the diagonal between them is closed both ways.
+    grid = open_grid((4, 4), obstacles=[(1, 2), (2, 1)])
+    env = env_for(grid)
+    env.set_state(0, 0, (1, 1), (3, 3))
+    assert not env.action_mask[0][MOVES2.index((1, 1))]
+    reward, _, _ = step_one(env, (1, 1), MOVES2)
+    assert reward == -1.0 and tuple(env.cells()[0][0]) == (1, 1)
+
+
 def test_truncation_after_max_steps():
     grid = open_grid((20, 20))
     env = env_for(grid, max_steps=3)

@@ -39,6 +39,33 @@ def mcp_cost(grid, start, goal):
     return cumulative[goal]
 
 
+def box_rule_cost(grid, start, goal):
+    """Dijkstra (scipy) on the graph whose moves need every cell of their box free."""
+    from itertools import product
+
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    shape = np.asarray(grid.shape)
+    index = np.arange(grid.free.size).reshape(grid.shape)
+    rows, cols, weights = [], [], []
+    for move in neighbour_offsets(grid.ndim):
+        cells = np.argwhere(grid.free)
+        targets = cells + move
+        ok = np.all((targets >= 0) & (targets < shape), axis=1)
+        for bits in product((0, 1), repeat=grid.ndim):
+            partial = cells + move * np.asarray(bits)
+            inside = np.all((partial >= 0) & (partial < shape), axis=1)
+            ok &= inside
+            ok[inside] &= grid.free[tuple(partial[inside].T)]
+        rows.append(index[tuple(cells[ok].T)])
+        cols.append(index[tuple(targets[ok].T)])
+        weights.append(np.full(ok.sum(), np.linalg.norm(move * grid.spacing_mm)))
+    graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(grid.free.size,) * 2).tocsr()
+    return dijkstra(graph, indices=index[start])[index[goal]]
+
+
 def assert_admissible(grid, result, start, goal):
     cells = result.waypoints_ijk.astype(int)
     assert np.array_equal(result.waypoints_ijk, cells), "A* returns grid cells"
@@ -46,6 +73,11 @@ def assert_admissible(grid, result, start, goal):
     steps = np.diff(cells, axis=0)
     assert np.all(np.abs(steps).max(axis=1) == 1), "every step moves to an adjacent cell"
     assert grid.free[tuple(cells.T)].all(), "every cell on the path is free"
+    for cell, step in zip(cells[:-1], steps):
+        for axis in np.flatnonzero(step):
+            side = cell.copy()
+            side[axis] += step[axis]
+            assert grid.free[tuple(side)], "a diagonal move never squeezes past an occupied cell of its box"
     np.testing.assert_allclose(result.waypoints_ras, grid.index_to_ras_points(cells))
 
 
@@ -59,16 +91,23 @@ def test_astar_paths_are_admissible_and_optimal(seed, ndim, density, anisotropic
     if grid.free.sum() < 2:
         return
     start, goal = two_free_cells(grid, rng)
-    result = make_planner("astar").solve(PlanningProblem(grid, start, goal))
-    reference = mcp_cost(grid, start, goal)
+    problem = PlanningProblem(grid, start, goal)
+    result = make_planner("astar").solve(problem)
+    reference = box_rule_cost(grid, start, goal)
     if not np.isfinite(reference):
         assert not result.success and result.reason.startswith("unreachable")
-        return
-    assert result.success
-    assert_admissible(grid, result, start, goal)
-    path_cost = np.linalg.norm(np.diff(result.waypoints_ijk, axis=0) * grid.spacing_mm, axis=1).sum()
-    np.testing.assert_allclose(path_cost, result.stats["cost_mm"], rtol=1e-9)
-    np.testing.assert_allclose(result.stats["cost_mm"], reference, rtol=1e-9)
+    else:
+        assert result.success
+        assert_admissible(grid, result, start, goal)
+        path_cost = np.linalg.norm(np.diff(result.waypoints_ijk, axis=0) * grid.spacing_mm, axis=1).sum()
+        np.testing.assert_allclose(path_cost, result.stats["cost_mm"], rtol=1e-9)
+        np.testing.assert_allclose(result.stats["cost_mm"], reference, rtol=1e-9)
+    # Without the box rule the graph is scikit-image MCP's.
+    cutting = make_planner("astar", corner_cutting=True).solve(problem)
+    mcp = mcp_cost(grid, start, goal)
+    assert cutting.success == bool(np.isfinite(mcp))
+    if cutting.success:
+        np.testing.assert_allclose(cutting.stats["cost_mm"], mcp, rtol=1e-9)
 
 
 def test_astar_moves_are_8_and_26_connected():
@@ -138,9 +177,12 @@ def test_segment_check_matches_dense_sampling(seed, ndim):
 
 @pytest.mark.parametrize("ndim", [2, 3])
 def test_rrtstar_is_collision_free_and_deterministic(ndim):
+    from CatheterRLPlannerLib.evaluation.trajectory import clearance_along
+    from CatheterRLPlannerLib.rl.maps import synthetic_map
+
     shape = (60, 50) if ndim == 2 else (30, 28, 26)
-    grid, rng = random_grid(7, shape, 0.2)
-    start, goal = two_free_cells(grid, rng)
+    grid = synthetic_map(shape, seed=7, obstacle_fraction=0.2, catheter_radius_mm=1.0)
+    start, goal = two_free_cells(grid, np.random.default_rng(7))
     problem = PlanningProblem(grid, start, goal, max_iterations=4000, seed=11)
     first = make_planner("rrtstar").solve(problem)
     second = make_planner("rrtstar").solve(problem)
@@ -155,6 +197,13 @@ def test_rrtstar_is_collision_free_and_deterministic(ndim):
     for a, b in zip(first.waypoints_ijk[:-1], first.waypoints_ijk[1:]):
         assert segment_free(flat, strides, a, b)
         assert all(grid.free[c] for c in supercover(grid, a, b, 4000))
+        # Every point's interpolation stencil is free, so the clearance the metrics interpolate
+        # keeps the catheter radius all along.
+        points = a + np.linspace(0, 1, 2000)[:, None] * (b - a)
+        for corner in np.ndindex(*(2,) * ndim):
+            stencil = np.where(np.asarray(corner, bool), np.ceil(points), np.floor(points)).astype(int)
+            assert grid.free[tuple(stencil.T)].all()
+        assert clearance_along(grid, grid.index_to_ras_points(points)).min() >= grid.catheter_radius_mm - 1e-6
     length = np.linalg.norm(np.diff(first.waypoints_ijk, axis=0) * grid.spacing_mm, axis=1).sum()
     np.testing.assert_allclose(length, first.stats["cost_mm"], rtol=1e-9)
 

@@ -52,15 +52,22 @@ def test_curves_segments_and_table(scenario):
     curves = outcome["curves"]
     assert len(curves) == len(rows)
     assert scene.GetNodesByClass("vtkMRMLMarkupsCurveNode").GetNumberOfItems() == len(rows)
+    from CatheterRLPlannerLib.evaluation.trajectory import clearance_along
+
     spacing = float(grid.spacing_mm.max())
-    for curve in curves:
+    measured = [row for row in rows if row["success"]]
+    for curve, row in zip(curves, measured):
         count = curve.GetNumberOfControlPoints()
         points = np.array([curve.GetNthControlPointPositionWorld(i) for i in range(count)])
         starts = np.linalg.norm(outcome["entries_ras"] - points[0], axis=1).min()
         assert starts <= spacing, "the curve starts at an entry point"
         assert np.linalg.norm(points[-1] - outcome["target_ras"]) <= spacing
-        cells = np.round(grid.ras_to_index_points(points)).astype(int)
-        assert not grid.occupancy[tuple(cells.T)].any(), "control points lie in free space (C-space)"
+        # The curve is the measured trajectory: its points and length are the table's.
+        assert count == row["point_count"]
+        assert curve.GetCurveLengthWorld() == pytest.approx(row["length_mm"], rel=0.01)
+        clearance = clearance_along(grid, points).min()
+        assert clearance == pytest.approx(row["min_clearance_mm"], abs=1e-6)
+        assert row["collision_free"] == (clearance >= grid.catheter_radius_mm - 1e-6)
     segmentation = outcome["segmentation"].GetSegmentation()
     names = [segmentation.GetNthSegment(i).GetName() for i in range(segmentation.GetNumberOfSegments())]
     assert names == ["vessels", "cst", "target"]

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from CatheterRLPlannerLib.anatomy.grid import assemble_grid
-from CatheterRLPlannerLib.evaluation.trajectory import (curvilinear_trajectory, evaluate_path, menger_curvature,
+from CatheterRLPlannerLib.errors import PlannerInputError
+from CatheterRLPlannerLib.evaluation.trajectory import (clearance_along, corridor_trajectory, curvilinear_trajectory,
+                                                         evaluate_path, menger_curvature, resample_polyline,
                                                          trajectory_metrics)
 from CatheterRLPlannerLib.markups import curve_markup, read_curve_points_ras, write_markups
 
@@ -93,3 +95,70 @@ def test_markups_file_validates_against_slicer_schema(tmp_path):
     write_markups(path, [curve_markup(points, "astar-trajectory", measurements={"length": (10.0, "mm")})])
     jsonschema.validate(json.loads(path.read_text()), schema)
     np.testing.assert_allclose(read_curve_points_ras(path)[0], points)
+
+
+# --- the corridor conversion ------------------------------------------------------------------
+def open_grid_2d(shape, occupied, radius_mm, spacing_mm=1.0):
+    matrix = np.array([[spacing_mm, 0, 0], [0, 0, 0], [0, spacing_mm, 0], [0, 0, 1.0]])
+    return assemble_grid({"outside_brain": np.zeros(shape, bool), "vessels": occupied}, None, matrix, radius_mm, {},
+                         entry_min_height_mm=None)
+
+
+def staircase(start, count):
+    """8-connected cells along the line of slope 1/3 (rounded), as a grid planner returns them."""
+    u = np.arange(count)
+    return np.stack([start[0] + u, start[1] + np.round(u / 3.0)], axis=1).astype(float)
+
+
+def test_corridor_reads_a_staircase_as_the_line_it_stands_for():
+    occupied = np.zeros((60, 30), bool)
+    occupied[:, 29] = True
+    grid = open_grid_2d((60, 30), occupied, radius_mm=1.0)
+    cells = staircase((5, 5), 45)
+    waypoints = grid.index_to_ras_points(cells)
+    corridor, metrics = evaluate_path(waypoints, grid)
+    _, interpolated = evaluate_path(waypoints, grid, conversion="interpolating")
+    np.testing.assert_allclose(corridor[0], waypoints[0], atol=1e-9)
+    np.testing.assert_allclose(corridor[-1], waypoints[-1], atol=1e-9)
+    assert interpolated.max_curvature_per_mm > 0.3           # voxel corners
+    assert metrics.max_curvature_per_mm < 0.02               # the line, bent within a cell at most
+    # Within the tolerance (one voxel) of the path, everywhere.
+    dense_path = resample_polyline(waypoints, 0.05)
+    assert max(np.linalg.norm(dense_path - p, axis=1).min() for p in corridor) <= 1.0 + 1e-6
+    assert metrics.collision_free
+
+
+def test_corridor_keeps_clearance_round_an_obstacle_corner():
+    shape = (50, 50)
+    occupied = np.zeros(shape, bool)
+    occupied[20:, :30] = True                                 # a block; the path turns round its corner
+    grid = open_grid_2d(shape, occupied, radius_mm=2.0)
+    legs = [np.stack([np.full(30, 17.0), np.arange(2, 32)], 1), np.stack([np.arange(18, 45), np.full(27, 31.0)], 1)]
+    # The path hugs the block at 3 cells, the corner at sqrt(2) cells short of the radius-free line.
+    cells = np.vstack([legs[0][:-1], [[17.0, 31.0]], legs[1]])
+    assert grid.free[tuple(cells.astype(int).T)].all()
+    waypoints = grid.index_to_ras_points(cells)
+    points, metrics = evaluate_path(waypoints, grid, step_mm=0.5)
+    assert metrics.collision_free, metrics
+    assert clearance_along(grid, points).min() >= grid.catheter_radius_mm - 1e-6
+    _, interpolated = evaluate_path(waypoints, grid, conversion="interpolating")
+    assert metrics.max_curvature_per_mm < interpolated.max_curvature_per_mm
+
+
+def test_corridor_returns_an_unsafe_path_as_it_is():
+    """A path that itself comes closer than the radius is not smoothed into looking safe."""
+    grid = wall_grid(1.25)
+    low = np.array([[5.0, 0.0, 3.0], [30.0, 0.0, 1.0]])
+    _, metrics = evaluate_path(low, grid, step_mm=0.5)
+    assert metrics.min_clearance_mm == pytest.approx(1.0, abs=1e-6) and not metrics.collision_free
+
+
+def test_conversion_options_are_checked():
+    grid = wall_grid(1.0)
+    path = np.array([[5.0, 0.0, 3.0], [30.0, 0.0, 8.0]])
+    with pytest.raises(PlannerInputError, match="conversion"):
+        evaluate_path(path, grid, conversion="bezier")
+    with pytest.raises(PlannerInputError, match="tolerance"):
+        corridor_trajectory(path, grid, tolerance_mm=-1.0)
+    with pytest.raises(PlannerInputError, match="step"):
+        corridor_trajectory(path, grid, step_mm=0.0)

@@ -20,12 +20,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage, stats
+from scipy import stats
 
 from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path, write_json_atomic
-from ..planning.base import PlanningProblem, make_planner
-from .trajectory import DEFAULT_KAPPA_MAX_PER_MM, evaluate_path
+from ..planning.base import PlanningProblem, connectivity_labels, make_planner
+from .trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_path
 
 FEATURES = ("length_mm", "max_curvature_per_mm", "mean_clearance_mm", "min_clearance_mm")
 FEATURE_LABELS = {"length_mm": "path length", "max_curvature_per_mm": "maximum curvature",
@@ -55,13 +55,14 @@ class EvaluationConfig:
     cohort_resolution: str = "reduced"
     grid_spacing_mm: float = 2.0
     kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM
+    conversion: str = DEFAULT_CONVERSION
     seed: int = 2020
 
 
 def draw_pairs(grid, count: int, seed: int) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
     """Entry (skull side) / target (target region) cell pairs joined through free space."""
     rng = np.random.default_rng(seed)
-    labels, _ = ndimage.label(grid.free, structure=np.ones((3,) * grid.ndim, dtype=bool))
+    labels = connectivity_labels(grid.free)
     entries = np.argwhere(grid.masks["entry"])
     targets = np.argwhere(grid.masks["target"])
     if len(entries) == 0 or len(targets) == 0:
@@ -85,14 +86,27 @@ def fold_grid(patient_id: int, config: EvaluationConfig):
     return grid if config.dim == 3 else cohort.map2d_through_target(grid)
 
 
+def fold_model_path(dim: int, fold: int, model_dir=None) -> Path:
+    """The leave-one-out model of a fold: ``ga3c_<dim>d_fold<N>.safetensors`` (shipped in Resources/Models/folds)."""
+    from ..resources import models_dir
+
+    folder = Path(model_dir) if model_dir else models_dir() / "folds"
+    return folder / f"ga3c_{dim}d_fold{fold}.safetensors"
+
+
 def _planner(name: str, config: EvaluationConfig, fold: int):
     if name == "ga3c":
         model = config.model_paths.get(fold)
-        if model is None and fold != 7:
-            raise InputReadError(f"no GA3C model for fold {fold}: the shipped models hold out patient 7 only; "
-                                 f"train one without patient {fold} and pass it (see README)")
+        if model is None:
+            candidate = fold_model_path(config.dim, fold)
+            if candidate.exists():
+                model = str(candidate)
+            elif fold != 7:
+                raise InputReadError(f"no GA3C model for fold {fold}: '{candidate}' does not exist; train it with "
+                                     "Resources/Models/configs/train_folds.py or pass --model-dir")
         return make_planner("ga3c", model_path=model, mode=config.ga3c_mode, k=config.ga3c_k,
-                            fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm)
+                            fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm,
+                            conversion=config.conversion)
     return make_planner(name)
 
 
@@ -117,7 +131,8 @@ def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None =
                           "target_cell": list(target), "success": result.success, "reason": result.reason,
                           "time_s": result.time_s, "fallback": result.stats.get("fallback")}
                 if result.success:
-                    points, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=config.kappa_max_per_mm)
+                    points, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=config.kappa_max_per_mm,
+                                                    conversion=config.conversion)
                     record.update(metrics.to_dict())
                     record["waypoints_ijk"] = np.asarray(result.waypoints_ijk).tolist()
                     record["trajectory_ras"] = np.round(points, 3).tolist()

@@ -1,8 +1,20 @@
 """Every planner's waypoints become one kind of curve, measured one way (the paper's features).
 
-Conversion (:func:`curvilinear_trajectory`): an interpolating cubic spline through the waypoints,
-parameterised by chord length (natural end conditions), resampled every ``step_mm`` of arc length.
-The same conversion serves every planner, so none gets extra smoothing.
+Two conversions, the same for every planner:
+
+* ``"corridor"`` (the default, :func:`corridor_trajectory`): the smoothest curve that stays within
+  ``tolerance_mm`` of the planner's path and keeps the catheter's clearance. The path is resampled
+  every ``step_mm``; a discrete smoothing spline (second differences, bending energy) with ends fixed
+  at the entry and the target is fitted to it, and wherever the curve strays further than the
+  tolerance or comes closer to an obstacle than the catheter radius, those samples are pinned
+  harder to the path and the fit is solved again. A path that is itself too close to an obstacle
+  comes back as its own polyline, and is measured (and flagged) as such. The tolerance defaults to
+  one voxel: a cell path says where the catheter goes only to within a cell, so a curve within a
+  cell of it is an equally true reading of it. Without this, a 1 mm staircase is measured as a
+  staircase, and every grid planner's "maximum curvature" is that of a voxel corner.
+* ``"interpolating"`` (:func:`curvilinear_trajectory`): an interpolating cubic spline through the
+  waypoints, parameterised by chord length (natural end conditions), resampled every ``step_mm`` of
+  arc length. It ignores the anatomy, so it can cut into the margin.
 
 Metrics (:func:`trajectory_metrics`) on the resampled points:
 
@@ -25,6 +37,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import ndimage
 from scipy.interpolate import CubicSpline
+from scipy.linalg import solveh_banded
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
@@ -32,6 +45,13 @@ from ..errors import PlannerInputError
 DEFAULT_KAPPA_MAX_PER_MM = 0.014
 DEFAULT_STEP_MM = 1.0
 _DENSE_SAMPLES_PER_SEGMENT = 32
+CONVERSIONS = ("corridor", "interpolating")
+DEFAULT_CONVERSION = "corridor"
+# Bending stiffness of the corridor fit as a length: wiggles shorter than this are smoothed away
+# unless the corridor forbids it. Long against a cell, short against a 71 mm bend radius.
+DEFAULT_SMOOTHING_LENGTH_MM = 20.0
+_PIN_ITERATIONS = 40
+_PIN_GROWTH = 4.0
 
 
 def _deduplicate(points: np.ndarray) -> np.ndarray:
@@ -56,6 +76,85 @@ def curvilinear_trajectory(waypoints_ras: np.ndarray, step_mm: float = DEFAULT_S
     count = max(1, int(np.ceil(arc[-1] / step_mm - 1e-9)))
     targets = np.linspace(0.0, arc[-1], count + 1)
     return spline(np.interp(targets, arc, dense_parameter))
+
+
+def resample_polyline(points: np.ndarray, step_mm: float) -> np.ndarray:
+    """Points every ``step_mm`` (or a little less, to end exactly at the last point) along a polyline."""
+    points = _deduplicate(np.asarray(points, dtype=float).reshape(-1, 3))
+    if len(points) < 2:
+        return points.copy()
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    count = max(1, int(np.ceil(arc[-1] / step_mm - 1e-9)))
+    targets = np.linspace(0.0, arc[-1], count + 1)
+    return np.stack([np.interp(targets, arc, points[:, axis]) for axis in range(3)], axis=1)
+
+
+def _smoothing_fit(path: np.ndarray, weights: np.ndarray, stiffness: float) -> np.ndarray:
+    """argmin_x sum_i w_i |x_i - p_i|^2 + stiffness * sum_i |x_{i-1} - 2 x_i + x_{i+1}|^2, ends fixed.
+
+    The normal equations of the interior samples are a symmetric positive-definite pentadiagonal
+    system (diagonal w + stiffness * [5, 6, ..., 6, 5], bands -4 and 1), solved in O(N).
+    """
+    count = len(path)
+    interior = count - 2
+    upper = np.zeros((3, interior))                       # LAPACK upper banded storage
+    diagonal = np.full(interior, 6.0)
+    diagonal[0] = diagonal[-1] = 5.0
+    if interior == 1:
+        diagonal[0] = 4.0
+    upper[2] = weights[1:-1] + stiffness * diagonal
+    upper[1, 1:] = -4.0 * stiffness
+    upper[0, 2:] = stiffness
+    rhs = weights[1:-1, None] * path[1:-1]
+    # The fixed ends enter the first two and last two equations.
+    rhs[0] += 2.0 * stiffness * path[0]
+    rhs[-1] += 2.0 * stiffness * path[-1]
+    if interior > 1:
+        rhs[1] -= stiffness * path[0]
+        rhs[-2] -= stiffness * path[-1]
+    fitted = path.copy()
+    fitted[1:-1] = solveh_banded(upper, rhs)
+    return fitted
+
+
+def corridor_trajectory(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
+                        tolerance_mm: float | None = None,
+                        smoothing_length_mm: float = DEFAULT_SMOOTHING_LENGTH_MM) -> np.ndarray:
+    """The smoothest curve within ``tolerance_mm`` of the path that keeps the catheter's clearance.
+
+    Returns points (M, 3) about ``step_mm`` apart, from the first waypoint to the last. See the
+    module docstring for the method; ``tolerance_mm`` defaults to the grid's largest spacing.
+    """
+    if not step_mm > 0:
+        raise PlannerInputError(f"the trajectory step must be positive, got {step_mm} mm")
+    if not smoothing_length_mm >= 0:
+        raise PlannerInputError(f"the smoothing length must be >= 0, got {smoothing_length_mm} mm")
+    tolerance = float(np.max(grid.spacing_mm)) if tolerance_mm is None else float(tolerance_mm)
+    if not tolerance >= 0:
+        raise PlannerInputError(f"the corridor tolerance must be >= 0, got {tolerance_mm} mm")
+    path = resample_polyline(waypoints_ras, step_mm)
+    if len(path) < 3 or smoothing_length_mm == 0 or tolerance == 0:
+        return path
+    radius = grid.catheter_radius_mm
+    spacing = np.linalg.norm(np.diff(path, axis=0), axis=1).mean()
+    # A second difference of samples h apart is h^2 x''; this stiffness makes the fit's cut-off
+    # wavelength about smoothing_length_mm whatever the step.
+    stiffness = (smoothing_length_mm / spacing) ** 4
+    path_clearance = clearance_along(grid, path)
+    weights = np.ones(len(path))
+    neighbourhood = max(1, int(round(tolerance / spacing)))
+    for _ in range(_PIN_ITERATIONS):
+        fitted = _smoothing_fit(path, weights, stiffness)
+        deviation = np.linalg.norm(fitted - path, axis=1)
+        clearance = clearance_along(grid, fitted)
+        # A sample is wrong if it leaves the corridor, or comes closer to an obstacle than the
+        # catheter radius where the path itself did not.
+        wrong = (deviation > tolerance + 1e-9) | (clearance < np.minimum(radius, path_clearance) - 1e-6)
+        if not wrong.any():
+            return fitted
+        grow = ndimage.binary_dilation(wrong, iterations=neighbourhood)
+        weights[grow] *= _PIN_GROWTH
+    return path
 
 
 def menger_curvature(points: np.ndarray) -> np.ndarray:
@@ -125,8 +224,19 @@ def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None
                              point_count=len(points))
 
 
+def convert_path(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
+                 conversion: str = DEFAULT_CONVERSION) -> np.ndarray:
+    """The shared curvilinear conversion of one planner's waypoints (see the module docstring)."""
+    if conversion == "corridor":
+        return corridor_trajectory(waypoints_ras, grid, step_mm)
+    if conversion == "interpolating":
+        return curvilinear_trajectory(waypoints_ras, step_mm)
+    raise PlannerInputError(f"the trajectory conversion must be one of {CONVERSIONS}, got {conversion!r}")
+
+
 def evaluate_path(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
-                  kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM) -> tuple[np.ndarray, TrajectoryMetrics]:
+                  kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM,
+                  conversion: str = DEFAULT_CONVERSION) -> tuple[np.ndarray, TrajectoryMetrics]:
     """The shared conversion and measurement of one planner's waypoints."""
-    points = curvilinear_trajectory(waypoints_ras, step_mm)
+    points = convert_path(waypoints_ras, grid, step_mm, conversion)
     return points, trajectory_metrics(points, grid, kappa_max_per_mm, step_mm=step_mm)

@@ -1,5 +1,9 @@
 """A* on grid cells: 8-connected in 2D, 26-connected in 3D, costs in mm.
 
+A diagonal move is admissible only when every cell of its box is free (no squeezing between two
+obstacle cells that touch at a corner; :func:`planning.base.move_box_offsets`), the rule the RL
+environment follows too. ``corner_cutting=True`` drops the rule (the graph of scikit-image's MCP).
+
 The search is compiled with numba (no Python in the inner loop). The heuristic is the exact
 obstacle-free distance on the grid graph (the octile distance) for isotropic grids and the Euclidean
 distance in mm otherwise: both are admissible and consistent, so the returned path is optimal.
@@ -17,7 +21,7 @@ from itertools import product
 import numba
 import numpy as np
 
-from .base import PlanningProblem, PlanResult, Stopwatch, padded_free_grid, register_planner
+from .base import PlanningProblem, PlanResult, Stopwatch, move_box_offsets, padded_free_grid, register_planner
 
 HEURISTIC_OCTILE = 0
 HEURISTIC_EUCLIDEAN = 1
@@ -99,7 +103,7 @@ def _heuristic(index, goal_coords, strides, spacing, kind, ndim, sorted_buffer):
 
 
 @numba.njit(cache=True)
-def _astar_search(free, strides, start, goal, goal_coords, offsets, step_mm, spacing, kind, clearance,
+def _astar_search(free, strides, start, goal, goal_coords, offsets, box_offsets, step_mm, spacing, kind, clearance,
                   clearance_weight, clearance_reference_mm, max_expansions):
     """free, clearance: flat arrays of a grid padded by one occupied cell on every side."""
     ndim = strides.shape[0]
@@ -133,6 +137,13 @@ def _astar_search(free, strides, start, goal, goal_coords, offsets, step_mm, spa
             neighbour = current + offsets[move]
             if free[neighbour] == 0 or closed[neighbour]:
                 continue
+            swept_free = True
+            for column in range(box_offsets.shape[1]):
+                if free[current + box_offsets[move, column]] == 0:
+                    swept_free = False
+                    break
+            if not swept_free:
+                continue
             cost = step_mm[move]
             if weighted:
                 shortfall = 1.0 - clearance[neighbour] / clearance_reference_mm
@@ -156,6 +167,7 @@ class AStarPlanner:
     clearance_weight: float = 0.0
     clearance_reference_mm: float = 5.0
     max_expansions: int | None = None
+    corner_cutting: bool = False
     name: str = "astar"
 
     def solve(self, problem: PlanningProblem) -> PlanResult:
@@ -166,6 +178,7 @@ class AStarPlanner:
         free_flat, strides, padded_shape = padded_free_grid(grid)
         moves = neighbour_offsets(ndim)
         offsets = moves @ strides
+        box_offsets = offsets[:, None] if self.corner_cutting else move_box_offsets(moves, strides)
         spacing = grid.spacing_mm.astype(np.float64)
         step_mm = np.linalg.norm(moves * spacing, axis=1)
         isotropic = np.allclose(spacing, spacing[0])
@@ -180,11 +193,11 @@ class AStarPlanner:
             clearance = np.zeros(1)
         limit = self.max_expansions if self.max_expansions is not None else np.iinfo(np.int64).max
         cost, came_from, expansions, pushes, found = _astar_search(
-            free_flat, strides, start, goal, goal_padded.astype(np.int64), offsets, step_mm, spacing,
+            free_flat, strides, start, goal, goal_padded.astype(np.int64), offsets, box_offsets, step_mm, spacing,
             kind, clearance, float(self.clearance_weight), float(self.clearance_reference_mm), limit)
         stats = {"expansions": int(expansions), "heap_pushes": int(pushes), "connectivity": len(moves),
                  "heuristic": "octile" if kind == HEURISTIC_OCTILE else "euclidean",
-                 "clearance_weight": self.clearance_weight}
+                 "clearance_weight": self.clearance_weight, "corner_cutting": self.corner_cutting}
         if not found:
             reason = ("expansion limit reached" if self.max_expansions is not None and expansions > self.max_expansions
                       else "unreachable: no admissible path connects the entry to the target")

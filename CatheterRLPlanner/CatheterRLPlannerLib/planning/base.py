@@ -127,9 +127,37 @@ def padded_free_grid(grid: OccupancyGrid) -> tuple[np.ndarray, np.ndarray, tuple
     return padded.ravel(), strides, shape
 
 
-def cells_connected(grid: OccupancyGrid, a: tuple[int, ...], b: tuple[int, ...]) -> bool:
-    """Whether two free cells are joined by grid moves (8/26-connected) through free cells."""
+def move_box_offsets(moves: np.ndarray, strides: np.ndarray) -> np.ndarray:
+    """(moves, 2**ndim - 1) flat offsets of the cells a unit move sweeps: every cell of its box.
+
+    A diagonal move is admissible only when the cells beside it are free too; otherwise the
+    catheter would squeeze through the corner where two obstacle cells touch. Rows are padded by
+    repeating the move itself, so a kernel can check every column.
+    """
+    ndim = moves.shape[1]
+    width = 2 ** ndim - 1
+    table = np.empty((len(moves), width), dtype=np.int64)
+    for row, move in enumerate(moves):
+        partial = {tuple(int(m) * ((bits >> axis) & 1) for axis, m in enumerate(move))
+                   for bits in range(1, 2 ** ndim)}
+        offsets = sorted(int(np.dot(p, strides)) for p in partial if any(p))
+        table[row] = offsets + [int(np.dot(move, strides))] * (width - len(offsets))
+    return table
+
+
+def connectivity_labels(free: np.ndarray) -> np.ndarray:
+    """Components of free cells joined by admissible grid moves.
+
+    Under the box rule a diagonal move needs its side cells free, so its cells are also joined
+    face to face: the components are the face-connected (4/6-connected) ones.
+    """
     from scipy import ndimage
 
-    labels, _ = ndimage.label(grid.free, structure=np.ones((3,) * grid.ndim, dtype=bool))
+    labels, _ = ndimage.label(free, structure=ndimage.generate_binary_structure(free.ndim, 1))
+    return labels
+
+
+def cells_connected(grid: OccupancyGrid, a: tuple[int, ...], b: tuple[int, ...]) -> bool:
+    """Whether two free cells are joined by admissible grid moves through free cells."""
+    labels = connectivity_labels(grid.free)
     return bool(labels[tuple(a)] != 0 and labels[tuple(a)] == labels[tuple(b)])

@@ -45,6 +45,7 @@ class GA3CPlanner:
     loop_visits: int = 4
     fallback: str | None = None
     kappa_max_per_mm: float | None = None
+    conversion: str | None = None              # the trajectory conversion used to rank rollouts
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -171,14 +172,18 @@ class GA3CPlanner:
     def _rank(self, grid, paths: list[list[tuple]]) -> int:
         if len(paths) == 1:
             return 0
-        from ..evaluation.trajectory import DEFAULT_KAPPA_MAX_PER_MM, evaluate_path
+        from ..evaluation.trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_path
 
         kappa = self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM
-        keys = []
+        conversion = self.conversion or DEFAULT_CONVERSION
+        keys, measured = [], {}
         for path in paths:
-            _, metrics = evaluate_path(grid.index_to_ras_points(np.asarray(path, float)), grid,
-                                       kappa_max_per_mm=kappa)
-            keys.append((not metrics.collision_free, metrics.smoothness_index, metrics.length_mm))
+            signature = tuple(path)        # a confident policy repeats itself: measure each path once
+            if signature not in measured:
+                _, metrics = evaluate_path(grid.index_to_ras_points(np.asarray(path, float)), grid,
+                                           kappa_max_per_mm=kappa, conversion=conversion)
+                measured[signature] = (not metrics.collision_free, metrics.smoothness_index, metrics.length_mm)
+            keys.append(measured[signature])
         return int(min(range(len(paths)), key=lambda i: keys[i]))
 
     def _fallback(self, problem, cells, reason, clock, stats) -> PlanResult:

@@ -6,9 +6,11 @@ propagation after rewiring), with two changes that make it faster on brain grids
 
 * samples are drawn uniformly from free space (a random free cell, then uniformly inside it),
   where OMPL samples the whole bounding box and throws away the ~90 % outside the brain;
-* motions are checked exactly at voxel resolution: a segment is valid when every voxel it passes
-  through (a 3D DDA that also checks both neighbours at edge and corner crossings) is free, so
-  returned paths are collision-free at voxel resolution without a sampling step.
+* motions are checked exactly, without a sampling step: a segment is valid when every point of it
+  has a free interpolation stencil (the 2^d cells around it, whose clearances the trajectory
+  metrics interpolate). That is a voxel walk (a 3D DDA that also checks the cells beside edge and
+  corner crossings) through the half-voxel-shifted grid of stencils, so a returned path keeps the
+  catheter radius under the same measure every planner is judged by.
 
 Coordinates inside the search are grid indices scaled by the spacing (mm), so distances and the
 path cost are millimetres. A seed makes the search deterministic for an iteration budget; a time
@@ -100,6 +102,38 @@ def segment_free(free, strides, a, b):
         if not _cell_free(free, strides, current):
             return False
     return True
+
+
+@numba.njit(cache=True)
+def motion_valid(stencil_free, strides, a, b, shifted_a, shifted_b):
+    """Every point of the open segment a->b (grid indices) has a free interpolation stencil.
+
+    ``stencil_free`` comes from :func:`stencil_free_grid`. The point p lies in stencil cell
+    floor(p), that is in shifted voxel round(p - 0.5). The ends move inwards by a hair so that a
+    segment leaving a cell centre is judged by the stencils it actually enters.
+    """
+    for axis in range(a.shape[0]):
+        hair = 1e-7 * (b[axis] - a[axis])
+        shifted_a[axis] = a[axis] - 0.5 + hair
+        shifted_b[axis] = b[axis] - 0.5 - hair
+    return segment_free(stencil_free, strides, shifted_a, shifted_b)
+
+
+def stencil_free_grid(padded_free: np.ndarray) -> np.ndarray:
+    """From the padded free mask (any shape), the mask of cells whose 2^d stencil is all free.
+
+    Padded index q stands for the stencil of cells q .. q + 1 on every axis; the box AND is
+    separable, one pair of neighbours per axis.
+    """
+    stencil = padded_free.astype(bool)
+    for axis in range(stencil.ndim):
+        lead = [slice(None)] * stencil.ndim
+        follow = [slice(None)] * stencil.ndim
+        last = [slice(None)] * stencil.ndim
+        lead[axis], follow[axis], last[axis] = slice(0, -1), slice(1, None), slice(-1, None)
+        stencil[tuple(lead)] &= stencil[tuple(follow)]
+        stencil[tuple(last)] = False
+    return stencil.astype(np.uint8)
 
 
 @numba.njit(cache=True)
@@ -271,6 +305,8 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
     ndim = goal_mm.shape[0]
     sample = np.empty(ndim)
     new = np.empty(ndim)
+    shifted_a = np.empty(ndim)
+    shifted_b = np.empty(ndim)
     capacity = position.shape[0]
     for _ in range(iterations):
         n_nodes = counters[0]
@@ -295,7 +331,7 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
             scratch_a[axis] = position[nearest, axis] / spacing[axis]
             scratch_b[axis] = new[axis] / spacing[axis]
         counters[3] += 1
-        if not segment_free(free, strides, scratch_a, scratch_b):
+        if not motion_valid(free, strides, scratch_a, scratch_b, shifted_a, shifted_b):
             continue
         radius = min(range_mm, gamma * (math.log(n_nodes + 1) / (n_nodes + 1)) ** (1.0 / ndim))
         count = _query_radius(position, n_nodes, new, radius, bucket_head, bucket_next, bucket_size, bucket_dims,
@@ -312,7 +348,7 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
                 for axis in range(ndim):
                     scratch_a[axis] = position[candidate, axis] / spacing[axis]
                 counters[3] += 1
-                if segment_free(free, strides, scratch_a, scratch_b):
+                if motion_valid(free, strides, scratch_a, scratch_b, shifted_a, shifted_b):
                     best_parent = candidate
                     best_cost = through
         node = n_nodes
@@ -336,7 +372,7 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
                 for axis in range(ndim):
                     scratch_a[axis] = position[other, axis] / spacing[axis]
                 counters[3] += 1
-                if segment_free(free, strides, scratch_b, scratch_a):
+                if motion_valid(free, strides, scratch_b, scratch_a, shifted_a, shifted_b):
                     _remove_child(parent[other], other, first_child, next_sibling)
                     parent[other] = node
                     _add_child(node, other, first_child, next_sibling)
@@ -365,7 +401,7 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
             for axis in range(ndim):
                 scratch_a[axis] = goal_mm[axis] / spacing[axis]
             counters[3] += 1
-            if segment_free(free, strides, scratch_b, scratch_a):
+            if motion_valid(free, strides, scratch_b, scratch_a, shifted_a, shifted_b):
                 goal_nodes[counters[1]] = node
                 counters[1] += 1
                 if counters[5] < 0:
@@ -390,7 +426,8 @@ class RRTStarPlanner:
         ndim = grid.ndim
         spacing = grid.spacing_mm.astype(np.float64)
         shape = np.asarray(grid.shape)
-        free_flat, strides, _ = padded_free_grid(grid)
+        free_flat, strides, padded_shape = padded_free_grid(grid)
+        stencil_flat = stencil_free_grid(free_flat.reshape(padded_shape)).ravel()
         free_cells = np.argwhere(grid.free).astype(np.int64)
         extent_mm = shape * spacing
         diagonal = float(np.linalg.norm(extent_mm))
@@ -425,7 +462,7 @@ class RRTStarPlanner:
         neighbours = np.empty(4096, np.int64)
         stack = np.empty(capacity, np.int64)
         scratch_a, scratch_b = np.empty(ndim), np.empty(ndim)
-        args = (free_flat, strides, spacing, free_cells, goal_mm, float(self.goal_bias), range_mm, gamma,
+        args = (stencil_flat, strides, spacing, free_cells, goal_mm, float(self.goal_bias), range_mm, gamma,
                 position, parent, cost, first_child, next_sibling, bucket_head, bucket_next, bucket_size, bucket_dims,
                 goal_nodes, counters, neighbours, stack, scratch_a, scratch_b)
 

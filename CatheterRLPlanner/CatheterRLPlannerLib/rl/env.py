@@ -2,7 +2,9 @@
 
 State: a free grid cell. Actions: the 8 (2D) or 26 (3D) unit moves, in the order of
 :func:`CatheterRLPlannerLib.planning.astar.neighbour_offsets`. A move into an occupied cell (the
-configuration space, so the catheter's radius is respected) or out of the grid is inadmissible.
+configuration space, so the catheter's radius is respected) or out of the grid is inadmissible, and
+so is a diagonal move past an occupied cell of its box (squeezing between obstacle cells that touch
+at a corner), as for A*.
 
 Inadmissible moves: every observation carries an ``action_mask`` of the admissible moves, and the
 intended use is masking (the policy never picks a masked move). A masked move that is taken anyway
@@ -48,11 +50,11 @@ from typing import Sequence
 
 import numba
 import numpy as np
-from scipy import ndimage
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
 from ..planning.astar import neighbour_offsets
+from ..planning.base import connectivity_labels
 
 OBSERVATIONS = ("egocentric", "frame")
 REGIONS = ("entry", "target", "free")
@@ -211,7 +213,7 @@ class MapSet:
 
 def _regions(grid: OccupancyGrid, free: np.ndarray, config: EnvConfig, index: int) -> tuple[np.ndarray, np.ndarray]:
     """Start and target regions inside the free component that holds most of the target region."""
-    labels, _ = ndimage.label(free, structure=np.ones((3,) * grid.ndim, dtype=bool))
+    labels = connectivity_labels(free)
     target_mask = grid.masks.get("target", np.zeros(grid.shape, bool)) & free
     if target_mask.any():
         component = np.bincount(labels[target_mask]).argmax()
@@ -280,6 +282,22 @@ def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cell
     episode_return[env] = 0.0
 
 
+@numba.njit(cache=True, inline="always")
+def _move_free(position, moves, a, stride_i, stride_j, occupancy):
+    """Every cell of the move's box is free (see planning.base.move_box_offsets)."""
+    di, dj, dk = moves[a, 0], moves[a, 1], moves[a, 2]
+    for si in (0, 1):
+        for sj in (0, 1):
+            for sk in (0, 1):
+                if si + sj + sk == 0:
+                    continue
+                if (si and di == 0) or (sj and dj == 0) or (sk and dk == 0):
+                    continue
+                if occupancy[position + si * di * stride_i + sj * dj * stride_j + sk * dk] != 0:
+                    return False
+    return True
+
+
 @numba.njit(cache=True)
 def _observe(env, mode, pad, moves, occupancy, clearance, offsets, padded_shape, shape, spacing, frames,
              map_id, position, target, previous_action, patch_out, vector_out, mask_out, cell, goal):
@@ -293,8 +311,7 @@ def _observe(env, mode, pad, moves, occupancy, clearance, offsets, padded_shape,
     ndim = 2 if moves.shape[0] == 8 else 3
     # Admissible moves.
     for a in range(moves.shape[0]):
-        neighbour = position[env] + moves[a, 0] * stride_i + moves[a, 1] * stride_j + moves[a, 2]
-        mask_out[env, a] = occupancy[neighbour] == 0
+        mask_out[env, a] = _move_free(position[env], moves, a, stride_i, stride_j, occupancy)
     # Vector: direction to target (unit, mm), distance / 100 mm, previous move one-hot.
     norm = 0.0
     for axis in range(ndim):
@@ -384,7 +401,7 @@ def _step_all(actions, mode, pad, moves, occupancy, clearance, offsets, padded_s
         voxel /= ndim
         next_position = position[env] + moves[a, 0] * stride_i + moves[a, 1] * stride_j + moves[a, 2]
         terminated = False
-        if occupancy[next_position] != 0:
+        if not _move_free(position[env], moves, a, stride_i, stride_j, occupancy):
             reward = -invalid_penalty
         else:
             # Distances and angles in mm.

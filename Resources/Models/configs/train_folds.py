@@ -1,0 +1,76 @@
+"""Train the leave-one-out GA3C models: for each patient, a model that never saw that patient.
+
+    python Resources/Models/configs/train_folds.py --dim 2 [--folds 1,2,...] [--total-steps N]
+
+Each fold's config is the shipped ``ga3c_<dim>d.json`` with that patient held out and the other
+six trained on. Runs go to ``runs/folds/ga3c_<dim>d_fold<N>/`` (resumable: a stopped run
+continues from its checkpoint), and the finished model and its card are copied to
+``Resources/Models/folds/ga3c_<dim>d_fold<N>.safetensors``, where ``evaluate --folds all``
+finds them. The fold of the shipped default model is patient 7, which is also copied to
+``Resources/Models/ga3c_<dim>d.safetensors`` with ``--ship-default``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+MODELS = Path(__file__).resolve().parents[1]
+PATIENTS = tuple(range(1, 8))
+
+
+def fold_config(dim: int, fold: int, total_steps: int | None) -> dict:
+    config = json.loads((MODELS / "configs" / f"ga3c_{dim}d.json").read_text())
+    config["holdout_patient"] = fold
+    config["train_patients"] = [p for p in PATIENTS if p != fold]
+    config["seed"] = int(config.get("seed", 0)) * 100 + fold
+    if total_steps:
+        config["total_steps"] = int(total_steps)
+    return config
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dim", type=int, choices=(2, 3), required=True)
+    parser.add_argument("--folds", default="1,2,3,4,5,6,7")
+    parser.add_argument("--total-steps", type=int, help="override the shipped config's step budget")
+    parser.add_argument("--runs", default="runs/folds")
+    parser.add_argument("--ship-default", action="store_true", help="also copy fold 7 over the default model")
+    args = parser.parse_args(argv)
+    out = MODELS / "folds"
+    out.mkdir(exist_ok=True)
+    for fold in (int(f) for f in args.folds.split(",")):
+        name = f"ga3c_{args.dim}d_fold{fold}"
+        target = out / f"{name}.safetensors"
+        if target.exists():
+            print(f"{name}: already trained ({target})", flush=True)
+            continue
+        run = Path(args.runs) / name
+        run.mkdir(parents=True, exist_ok=True)
+        config_path = run / "fold_config.json"
+        config_path.write_text(json.dumps(fold_config(args.dim, fold, args.total_steps), indent=2))
+        command = [sys.executable, "-m", "CatheterRLPlannerLib.cli", "train", "--config", str(config_path),
+                   "--out", str(run), "--quiet"]
+        if (run / "checkpoint.pt").exists():
+            command.append("--resume")
+        print(f"{name}: training ({' '.join(command)})", flush=True)
+        subprocess.run(command, check=True)
+        for suffix in (".safetensors", "_card.json"):
+            source = run / f"model{suffix}"
+            shutil.copyfile(source, out / f".{name}{suffix}.partial")
+            (out / f".{name}{suffix}.partial").replace(out / f"{name}{suffix}")
+        shutil.copyfile(run / "progress.csv", out / f"{name}_progress.csv")
+        if fold == 7 and args.ship_default:
+            for suffix in (".safetensors", "_card.json"):
+                shutil.copyfile(out / f"{name}{suffix}", MODELS / f"ga3c_{args.dim}d{suffix}")
+            shutil.copyfile(out / f"{name}_progress.csv", MODELS / f"ga3c_{args.dim}d_progress.csv")
+        print(f"{name}: done -> {target}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
