@@ -51,6 +51,18 @@ slicerMacroBuildScriptedModule(
   )
 
 #-----------------------------------------------------------------------------
+# The shipped sample patient and GA3C models (the extension's top-level Resources/) go beside the
+# module's own Resources/, where CatheterRLPlannerLib.resources looks for them.
+set(CatheterRLPlanner_SHARED_RESOURCES
+  ${CMAKE_CURRENT_SOURCE_DIR}/../Resources/SampleData
+  ${CMAKE_CURRENT_SOURCE_DIR}/../Resources/Models
+  )
+file(COPY ${CatheterRLPlanner_SHARED_RESOURCES}
+  DESTINATION ${CMAKE_BINARY_DIR}/${Slicer_QTSCRIPTEDMODULES_LIB_DIR}/Resources)
+install(DIRECTORY ${CatheterRLPlanner_SHARED_RESOURCES}
+  DESTINATION ${Slicer_INSTALL_QTSCRIPTEDMODULES_LIB_DIR}/Resources COMPONENT RuntimeLibraries)
+
+#-----------------------------------------------------------------------------
 if(BUILD_TESTING)
 
   # Register the unittest subclass in the main script as a ctest.

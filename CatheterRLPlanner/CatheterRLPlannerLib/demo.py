@@ -98,8 +98,8 @@ def write_slicer_scene(patient, grid, result: dict, folder: Path) -> str | None:
     except ImportError as error:
         print(f"demo: the Slicer module cannot load here ({error}); no Slicer scene written", flush=True)
         return None
-    trajectories = [(f"{r['planner']} pair {r['pair'] + 1}", r["planner"],
-                     grid.index_to_ras_points(np.asarray(r["waypoints_ijk"], float)))
+    # The curves are the measured trajectories, as the module's plan() draws them.
+    trajectories = [(f"{r['planner']} pair {r['pair'] + 1}", r["planner"], np.asarray(r["trajectory_ras"], float))
                     for r in result["records"] if r["success"]]
     return module.writeResultScene(str(folder / "CatheterRLPlanner_demo.mrml"), patient.t1, grid, trajectories,
                                    result["records"])

@@ -1,7 +1,8 @@
 """Where the shipped sample data and models live.
 
 In a source checkout (and an editable install) they are the extension's top-level ``Resources/``
-folder; a wheel carries the same files as the package ``CatheterRLPlannerLib._resources``.
+folder; a wheel carries the same files as the package ``CatheterRLPlannerLib._resources``; an
+installed Slicer extension has them beside the module's own ``Resources/`` (see its CMakeLists).
 ``CATHETER_RL_PLANNER_RESOURCES`` overrides both.
 """
 
@@ -17,7 +18,8 @@ def resources_dir() -> Path:
     override = os.environ.get("CATHETER_RL_PLANNER_RESOURCES")
     candidates = [Path(override)] if override else []
     here = Path(__file__).resolve().parent
-    candidates += [here.parents[1] / "Resources", here / "_resources"]
+    # A source checkout; a wheel; an installed Slicer extension (qt-scripted-modules/Resources).
+    candidates += [here.parents[1] / "Resources", here / "_resources", here.parent / "Resources"]
     for candidate in candidates:
         if (candidate / "SampleData").is_dir():
             return candidate

@@ -93,7 +93,7 @@ def test_evaluation_protocol_outputs(small_model, tmp_path):
         summary["ga3c"]["p_values"]["astar"])
     outputs = write_outputs(result, config, tmp_path / "eval")
     report = (tmp_path / "eval" / "report_2d.md").read_text()
-    assert "Mann-Whitney" in report and "(paper)" in report
+    assert "Mann-Whitney" in report and "(paper)" in report and "Per test patient" in report
     for name in outputs["figures"].values():
         data = (tmp_path / "eval" / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
@@ -102,5 +102,21 @@ def test_evaluation_protocol_outputs(small_model, tmp_path):
 
 
 def test_evaluation_needs_a_model_per_fold():
-    with pytest.raises(InputReadError, match="no GA3C model for fold 3"):
-        run_evaluation(EvaluationConfig(dim=2, pairs=2, folds=(3,)), grids={3: synthetic_map((16, 16), seed=1)})
+    with pytest.raises(InputReadError, match="no GA3C model for fold 9"):
+        run_evaluation(EvaluationConfig(dim=2, pairs=2, folds=(9,)), grids={9: synthetic_map((16, 16), seed=1)})
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_shipped_leave_one_out_models_never_saw_their_patient(dim):
+    """Each fold's model is found by the protocol, and its card says it was trained without that patient."""
+    from CatheterRLPlannerLib.evaluation.protocol import fold_model_path
+    from CatheterRLPlannerLib.rl.ga3c import card_path_for
+
+    for fold in range(1, 8):
+        path = fold_model_path(dim, fold)
+        assert path.exists(), f"missing {path}; train it with Resources/Models/configs/train_folds.py"
+        card = json.loads(card_path_for(path).read_text())
+        assert card["holdout_patient"] == fold
+        trained = {entry["patient"] for entry in card["training_maps"]}
+        assert trained == set(range(1, 8)) - {fold}
+        assert card["holdout_evaluation"]["success_rate"] >= 0.8, card["holdout_evaluation"]

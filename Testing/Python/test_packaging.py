@@ -62,3 +62,31 @@ def test_readme_has_exactly_two_fresh_machine_commands_and_ci_runs_the_test_one(
     ci = (ROOT / ".ci" / "run").read_text()
     test_command = blocks[1].strip()
     assert test_command in ci, ".ci/run must run the README's test command verbatim"
+
+
+def test_resources_are_found_in_an_installed_slicer_extension_layout(tmp_path, monkeypatch):
+    """The layout the module CMakeLists installs: qt-scripted-modules/{CatheterRLPlannerLib, Resources}."""
+    import importlib.util
+    import shutil
+    import sys
+
+    scripted = tmp_path / "lib" / "Slicer-5.8" / "qt-scripted-modules"
+    package = scripted / "InstalledCatheterLib"
+    package.mkdir(parents=True)
+    source = ROOT / "CatheterRLPlanner" / "CatheterRLPlannerLib"
+    for name in ("resources.py", "errors.py"):
+        shutil.copyfile(source / name, package / name)
+    (package / "__init__.py").write_text("")
+    (scripted / "Resources" / "SampleData").mkdir(parents=True)
+    (scripted / "Resources" / "Models").mkdir()
+    monkeypatch.delenv("CATHETER_RL_PLANNER_RESOURCES", raising=False)
+    spec = importlib.util.spec_from_file_location("InstalledCatheterLib", package / "__init__.py",
+                                                  submodule_search_locations=[str(package)])
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "InstalledCatheterLib", module)
+    spec.loader.exec_module(module)
+    resources = importlib.import_module("InstalledCatheterLib.resources")
+    assert resources.resources_dir() == scripted / "Resources"
+    assert resources.models_dir() == scripted / "Resources" / "Models"
+    module_cmake = (ROOT / "CatheterRLPlanner" / "CMakeLists.txt").read_text()
+    assert "Slicer_INSTALL_QTSCRIPTEDMODULES_LIB_DIR}/Resources" in module_cmake

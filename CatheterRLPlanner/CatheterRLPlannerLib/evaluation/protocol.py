@@ -255,7 +255,8 @@ def path_picture(grid, records: list[dict], path: Path, title: str) -> None:
     for record in records:
         if not record["success"]:
             continue
-        cells = project(record["waypoints_ijk"])
+        # The measured trajectory (the curve every metric is computed on), in grid coordinates.
+        cells = project(grid.ras_to_index_points(np.asarray(record["trajectory_ras"], float)))
         axis.plot(cells[:, 0], cells[:, 1], color=PLANNER_COLORS.get(record["planner"], "#3366ff"), linewidth=1.6,
                   label=PLANNER_LABELS.get(record["planner"], record["planner"]))
         axis.plot(*cells[0], "o", color="#d62020", markersize=5)
@@ -276,13 +277,40 @@ def _fmt(value, spec=".3f") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _per_patient_table(records: list[dict], config: EvaluationConfig) -> list[str]:
+    """Success, collision-free rate and median length and smoothness of each planner, per test patient."""
+    if len(config.folds) < 2:
+        return []
+    names = [PLANNER_LABELS.get(n, n) for n in config.planners]
+    lines = ["## Per test patient", "",
+             "Success / collision-free successes / median length (mm) / median smoothness index.", "",
+             "| patient | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+    for fold in config.folds:
+        cells = []
+        for name in config.planners:
+            rows = [r for r in records if r["fold"] == fold and r["planner"] == name]
+            solved = [r for r in rows if r["success"]]
+            if not solved:
+                cells.append(f"0/{len(rows)}")
+                continue
+            cells.append(f"{len(solved)}/{len(rows)} / {sum(r['collision_free'] for r in solved)} / "
+                         f"{np.median([r['length_mm'] for r in solved]):.1f} / "
+                         f"{np.median([r['smoothness_index'] for r in solved]):.2f}")
+        lines.append(f"| {fold} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, str]) -> str:
     summary = result["summary"]
     dim = config.dim
-    lines = [f"# GA3C evaluation, {dim}D ({', '.join(f'patient {f}' for f in config.folds)} held out)", "",
-             f"{config.pairs} entry/target pairs per test patient, the same for every planner; RRT* budget "
+    folds = (f"leave-one-out over patients {', '.join(str(f) for f in config.folds)}" if len(config.folds) > 1
+             else f"patient {config.folds[0]} held out")
+    lines = [f"# GA3C evaluation, {dim}D ({folds})", "",
+             f"{config.pairs} entry/target pairs per test patient, the same for every planner; each test patient "
+             f"is planned by the GA3C model trained without it; RRT* budget "
              f"{config.rrtstar_budget_s:g} s; GA3C mode {config.ga3c_mode} (K={config.ga3c_k}), fallback "
-             f"{config.fallback or 'none'}; smoothness index = max curvature / {config.kappa_max_per_mm} mm^-1.", "",
+             f"{config.fallback or 'none'}; trajectory conversion '{config.conversion}'; smoothness index = "
+             f"max curvature / {config.kappa_max_per_mm} mm^-1.", "",
              "## Computation time and smoothness (Tables II and III)", "",
              "| planner | success | feasible | time 25th | median | 75th | smoothness 25th | median | 75th | length median (mm) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -295,8 +323,9 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
         t, s = values["time_s"], values["smoothness"]
         lines.append(f"| {PLANNER_LABELS[name]} (paper) | - | - | {t[0]} s | {t[1]} s | {t[2]} s | {s[0]} | {s[1]} | {s[2]} | - |")
     lines += ["", "The paper normalises curvature in its own (unpublished) way, so its smoothness indices are not "
-              "on our scale; compare the ordering of the planners, not the values.", "",
-              "## Mann-Whitney U tests (two-sided), GA3C against each baseline", ""]
+              "on our scale; compare the ordering of the planners, not the values.", ""]
+    lines += _per_patient_table(result["records"], config)
+    lines += ["## Mann-Whitney U tests (two-sided), GA3C against each baseline", ""]
     for comparison, tests in summary["tests"].items():
         baseline = comparison.split("_vs_")[1]
         lines += [f"### GA3C vs {PLANNER_LABELS.get(baseline, baseline)}", "",

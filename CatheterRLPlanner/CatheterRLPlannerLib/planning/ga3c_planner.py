@@ -6,7 +6,8 @@ Modes:
 * ``best_of_k``: K stochastic rollouts in one batch (one forward pass per step for all K), sampling
   at ``temperature`` with MC dropout at ``dropout``; the successful rollouts are converted to
   curvilinear trajectories and ranked by the metrics (collision-free first, then the smoothness
-  index, then length). The greedy rollout is always rollout 0 of the batch.
+  index, then length). The greedy rollout is always rollout 0 of the batch. Rollouts still running
+  at twice the step count of the first successful one are dropped.
 
 The LSTM state is carried from step to step. A rollout fails on the step limit, on a loop (a cell
 visited ``loop_visits`` times), or on a collision (a move the environment refused). With
@@ -108,8 +109,13 @@ class GA3CPlanner:
         max_steps = env.max_steps
         steps = 0
         dropout = self.dropout if batch > 1 else 0.0
+        first_success_step = None
         with torch.no_grad():
             while steps < max_steps and "running" in status:
+                # Rollouts still running at twice the length of the first success are dropped:
+                # they would lose the ranking on length anyway and only cost forward passes.
+                if first_success_step is not None and steps >= 2 * first_success_step:
+                    break
                 logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector),
                                             torch.from_numpy(env.action_mask), (h, c), dropout=dropout)
                 if batch > 1:
@@ -134,6 +140,8 @@ class GA3CPlanner:
                         ends[rollout] = steps - 1
                     elif flat == goal_flat:
                         status[rollout] = "success"
+                        if first_success_step is None:
+                            first_success_step = steps
                     else:
                         count = visits[rollout].get(flat, 0) + 1
                         visits[rollout][flat] = count
@@ -141,7 +149,8 @@ class GA3CPlanner:
                             status[rollout] = f"loop: a cell visited {self.loop_visits} times"
         for rollout in range(batch):
             if status[rollout] == "running":
-                status[rollout] = f"step limit: {max_steps} steps without reaching the target"
+                status[rollout] = (f"step limit: {max_steps} steps without reaching the target" if first_success_step
+                                   is None else "dropped: twice as long as the first successful rollout")
         cells = self._unflatten_trails(env, np.stack(trail), ends)
         stats = {"mode": self.mode, "rollouts": batch, "steps": steps,
                  "successful_rollouts": sum(s == "success" for s in status), "fallback": None,

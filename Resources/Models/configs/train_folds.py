@@ -4,7 +4,8 @@
 
 Each fold's config is the shipped ``ga3c_<dim>d.json`` with that patient held out and the other
 six trained on. Runs go to ``runs/folds/ga3c_<dim>d_fold<N>/`` (resumable: a stopped run
-continues from its checkpoint), and the finished model and its card are copied to
+continues from its checkpoint, and a model trained for fewer steps than asked is continued), and
+the finished model and its card are copied to
 ``Resources/Models/folds/ga3c_<dim>d_fold<N>.safetensors``, where ``evaluate --folds all``
 finds them. The fold of the shipped default model is patient 7, which is also copied to
 ``Resources/Models/ga3c_<dim>d.safetensors`` with ``--ship-default``.
@@ -46,13 +47,21 @@ def main(argv=None) -> int:
     for fold in (int(f) for f in args.folds.split(",")):
         name = f"ga3c_{args.dim}d_fold{fold}"
         target = out / f"{name}.safetensors"
-        if target.exists():
-            print(f"{name}: already trained ({target})", flush=True)
-            continue
+        config = fold_config(args.dim, fold, args.total_steps)
         run = Path(args.runs) / name
+        if target.exists():
+            trained_steps = json.loads((out / f"{name}_card.json").read_text())["env_steps"]
+            if trained_steps >= config["total_steps"]:
+                print(f"{name}: already trained ({target}, {trained_steps:,} steps)", flush=True)
+                continue
+            if not (run / "checkpoint.pt").exists():
+                print(f"{name}: trained for {trained_steps:,} steps, but {run} has no checkpoint to continue; "
+                      "delete the model to train afresh", file=sys.stderr)
+                return 2
+            print(f"{name}: continuing from {trained_steps:,} to {config['total_steps']:,} steps", flush=True)
         run.mkdir(parents=True, exist_ok=True)
         config_path = run / "fold_config.json"
-        config_path.write_text(json.dumps(fold_config(args.dim, fold, args.total_steps), indent=2))
+        config_path.write_text(json.dumps(config, indent=2))
         command = [sys.executable, "-m", "CatheterRLPlannerLib.cli", "train", "--config", str(config_path),
                    "--out", str(run), "--quiet"]
         if (run / "checkpoint.pt").exists():
