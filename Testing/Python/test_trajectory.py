@@ -162,3 +162,40 @@ def test_conversion_options_are_checked():
         corridor_trajectory(path, grid, tolerance_mm=-1.0)
     with pytest.raises(PlannerInputError, match="step"):
         corridor_trajectory(path, grid, step_mm=0.0)
+
+
+def test_smoothing_fit_solves_each_paths_normal_equations():
+    """The stacked banded solve equals a dense solve of each path's own system, ends fixed."""
+    from CatheterRLPlannerLib.evaluation.trajectory import _smoothing_fit
+
+    rng = np.random.default_rng(5)
+    paths = [rng.normal(size=(n, 3)) for n in (3, 4, 12, 30)]
+    weights = [rng.uniform(0.5, 3.0, len(p)) for p in paths]
+    stiffness = [7.0, 0.3, 40.0, 2.0]
+    for path, weight, s, fitted in zip(paths, weights, stiffness, _smoothing_fit(paths, weights, stiffness)):
+        n = len(path)
+        second = np.zeros((n - 2, n))
+        for i in range(n - 2):
+            second[i, i:i + 3] = [1.0, -2.0, 1.0]
+        normal = np.diag(weight) + s * second.T @ second
+        interior, ends = np.arange(1, n - 1), [0, n - 1]
+        rhs = (weight[:, None] * path)[interior] - normal[np.ix_(interior, ends)] @ path[ends]
+        expected = np.linalg.solve(normal[np.ix_(interior, interior)], rhs)
+        np.testing.assert_allclose(fitted[1:-1], expected, atol=1e-10)
+        np.testing.assert_array_equal(fitted[[0, -1]], path[[0, -1]])
+
+
+def test_batched_corridor_equals_one_path_at_a_time():
+    from CatheterRLPlannerLib.evaluation.trajectory import corridor_trajectories
+
+    shape = (50, 50)
+    occupied = np.zeros(shape, bool)
+    occupied[20:, :30] = True
+    grid = open_grid_2d(shape, occupied, radius_mm=2.0)
+    corner = np.vstack([np.stack([np.full(29, 17.0), np.arange(2, 31)], 1), [[17.0, 31.0]],
+                        np.stack([np.arange(18, 45), np.full(27, 31.0)], 1)])
+    paths = [grid.index_to_ras_points(cells) for cells in (corner, staircase((2, 35), 40), corner[:2],
+                                                           corner[5:40])]
+    batched = corridor_trajectories(paths, grid)
+    for path, together in zip(paths, batched):
+        np.testing.assert_allclose(together, corridor_trajectory(path, grid), atol=1e-12)

@@ -89,31 +89,44 @@ def resample_polyline(points: np.ndarray, step_mm: float) -> np.ndarray:
     return np.stack([np.interp(targets, arc, points[:, axis]) for axis in range(3)], axis=1)
 
 
-def _smoothing_fit(path: np.ndarray, weights: np.ndarray, stiffness: float) -> np.ndarray:
-    """argmin_x sum_i w_i |x_i - p_i|^2 + stiffness * sum_i |x_{i-1} - 2 x_i + x_{i+1}|^2, ends fixed.
+def _smoothing_fit(paths: list[np.ndarray], weights: list[np.ndarray], stiffness: list[float]) -> list[np.ndarray]:
+    """Per path, argmin_x sum_i w_i |x_i - p_i|^2 + s * sum_i |x_{i-1} - 2 x_i + x_{i+1}|^2, ends fixed.
 
-    The normal equations of the interior samples are a symmetric positive-definite pentadiagonal
-    system (diagonal w + stiffness * [5, 6, ..., 6, 5], bands -4 and 1), solved in O(N).
+    The normal equations of a path's interior samples are a symmetric positive-definite
+    pentadiagonal system (diagonal w + s * [5, 6, ..., 6, 5], bands -4 and 1). The paths' systems
+    are stacked block-diagonally (no band crosses from one path to the next) and solved in one
+    O(total N) call, so ranking K candidate paths costs one solve per iteration, not K.
     """
-    count = len(path)
-    interior = count - 2
-    upper = np.zeros((3, interior))                       # LAPACK upper banded storage
-    diagonal = np.full(interior, 6.0)
-    diagonal[0] = diagonal[-1] = 5.0
-    if interior == 1:
-        diagonal[0] = 4.0
-    upper[2] = weights[1:-1] + stiffness * diagonal
-    upper[1, 1:] = -4.0 * stiffness
-    upper[0, 2:] = stiffness
-    rhs = weights[1:-1, None] * path[1:-1]
-    # The fixed ends enter the first two and last two equations.
-    rhs[0] += 2.0 * stiffness * path[0]
-    rhs[-1] += 2.0 * stiffness * path[-1]
-    if interior > 1:
-        rhs[1] -= stiffness * path[0]
-        rhs[-2] -= stiffness * path[-1]
-    fitted = path.copy()
-    fitted[1:-1] = solveh_banded(upper, rhs)
+    sizes = [len(path) - 2 for path in paths]
+    total = sum(sizes)
+    upper = np.zeros((3, total))                          # LAPACK upper banded storage
+    rhs = np.empty((total, 3))
+    row = 0
+    for path, weight, s, interior in zip(paths, weights, stiffness, sizes):
+        block = slice(row, row + interior)
+        diagonal = np.full(interior, 6.0)
+        diagonal[0] = diagonal[-1] = 5.0
+        if interior == 1:
+            diagonal[0] = 4.0
+        upper[2, block] = weight[1:-1] + s * diagonal
+        upper[1, row + 1:row + interior] = -4.0 * s
+        upper[0, row + 2:row + interior] = s
+        part = weight[1:-1, None] * path[1:-1]
+        # The fixed ends enter the first two and last two equations.
+        part[0] += 2.0 * s * path[0]
+        part[-1] += 2.0 * s * path[-1]
+        if interior > 1:
+            part[1] -= s * path[0]
+            part[-2] -= s * path[-1]
+        rhs[block] = part
+        row += interior
+    solution = solveh_banded(upper, rhs)
+    fitted, row = [], 0
+    for path, interior in zip(paths, sizes):
+        points = path.copy()
+        points[1:-1] = solution[row:row + interior]
+        fitted.append(points)
+        row += interior
     return fitted
 
 
@@ -125,6 +138,13 @@ def corridor_trajectory(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm:
     Returns points (M, 3) about ``step_mm`` apart, from the first waypoint to the last. See the
     module docstring for the method; ``tolerance_mm`` defaults to the grid's largest spacing.
     """
+    return corridor_trajectories([waypoints_ras], grid, step_mm, tolerance_mm, smoothing_length_mm)[0]
+
+
+def corridor_trajectories(waypoints_list: list[np.ndarray], grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
+                          tolerance_mm: float | None = None,
+                          smoothing_length_mm: float = DEFAULT_SMOOTHING_LENGTH_MM) -> list[np.ndarray]:
+    """:func:`corridor_trajectory` of several paths at once (each path's result is the same)."""
     if not step_mm > 0:
         raise PlannerInputError(f"the trajectory step must be positive, got {step_mm} mm")
     if not smoothing_length_mm >= 0:
@@ -132,29 +152,42 @@ def corridor_trajectory(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm:
     tolerance = float(np.max(grid.spacing_mm)) if tolerance_mm is None else float(tolerance_mm)
     if not tolerance >= 0:
         raise PlannerInputError(f"the corridor tolerance must be >= 0, got {tolerance_mm} mm")
-    path = resample_polyline(waypoints_ras, step_mm)
-    if len(path) < 3 or smoothing_length_mm == 0 or tolerance == 0:
-        return path
+    paths = [resample_polyline(waypoints, step_mm) for waypoints in waypoints_list]
+    results: list[np.ndarray | None] = list(paths)
+    active = [i for i, path in enumerate(paths) if len(path) >= 3 and smoothing_length_mm > 0 and tolerance > 0]
+    if not active:
+        return results
     radius = grid.catheter_radius_mm
-    spacing = np.linalg.norm(np.diff(path, axis=0), axis=1).mean()
+    spacing = {i: np.linalg.norm(np.diff(paths[i], axis=0), axis=1).mean() for i in active}
     # A second difference of samples h apart is h^2 x''; this stiffness makes the fit's cut-off
     # wavelength about smoothing_length_mm whatever the step.
-    stiffness = (smoothing_length_mm / spacing) ** 4
-    path_clearance = clearance_along(grid, path)
-    weights = np.ones(len(path))
-    neighbourhood = max(1, int(round(tolerance / spacing)))
+    stiffness = {i: (smoothing_length_mm / spacing[i]) ** 4 for i in active}
+    neighbourhood = {i: max(1, int(round(tolerance / spacing[i]))) for i in active}
+    bounds = np.cumsum([0] + [len(paths[i]) for i in active])
+    all_path_clearance = clearance_along(grid, np.vstack([paths[i] for i in active]))
+    path_clearance = {i: all_path_clearance[bounds[k]:bounds[k + 1]] for k, i in enumerate(active)}
+    weights = {i: np.ones(len(paths[i])) for i in active}
     for _ in range(_PIN_ITERATIONS):
-        fitted = _smoothing_fit(path, weights, stiffness)
-        deviation = np.linalg.norm(fitted - path, axis=1)
-        clearance = clearance_along(grid, fitted)
-        # A sample is wrong if it leaves the corridor, or comes closer to an obstacle than the
-        # catheter radius where the path itself did not.
-        wrong = (deviation > tolerance + 1e-9) | (clearance < np.minimum(radius, path_clearance) - 1e-6)
-        if not wrong.any():
-            return fitted
-        grow = ndimage.binary_dilation(wrong, iterations=neighbourhood)
-        weights[grow] *= _PIN_GROWTH
-    return path
+        fitted = dict(zip(active, _smoothing_fit([paths[i] for i in active], [weights[i] for i in active],
+                                                 [stiffness[i] for i in active])))
+        bounds = np.cumsum([0] + [len(paths[i]) for i in active])
+        all_clearance = clearance_along(grid, np.vstack([fitted[i] for i in active]))
+        still_active = []
+        for k, i in enumerate(active):
+            deviation = np.linalg.norm(fitted[i] - paths[i], axis=1)
+            clearance = all_clearance[bounds[k]:bounds[k + 1]]
+            # A sample is wrong if it leaves the corridor, or comes closer to an obstacle than the
+            # catheter radius where the path itself did not.
+            wrong = (deviation > tolerance + 1e-9) | (clearance < np.minimum(radius, path_clearance[i]) - 1e-6)
+            if not wrong.any():
+                results[i] = fitted[i]
+                continue
+            weights[i][ndimage.binary_dilation(wrong, iterations=neighbourhood[i])] *= _PIN_GROWTH
+            still_active.append(i)
+        active = still_active
+        if not active:
+            break
+    return results       # paths still active after the last iteration stay their polylines
 
 
 def menger_curvature(points: np.ndarray) -> np.ndarray:
@@ -232,6 +265,17 @@ def convert_path(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float 
     if conversion == "interpolating":
         return curvilinear_trajectory(waypoints_ras, step_mm)
     raise PlannerInputError(f"the trajectory conversion must be one of {CONVERSIONS}, got {conversion!r}")
+
+
+def evaluate_paths(waypoints_list: list[np.ndarray], grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
+                   kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM,
+                   conversion: str = DEFAULT_CONVERSION) -> list[tuple[np.ndarray, TrajectoryMetrics]]:
+    """:func:`evaluate_path` of several paths (the corridor fits them in one batch)."""
+    if conversion == "corridor":
+        trajectories = corridor_trajectories(waypoints_list, grid, step_mm)
+    else:
+        trajectories = [convert_path(waypoints, grid, step_mm, conversion) for waypoints in waypoints_list]
+    return [(points, trajectory_metrics(points, grid, kappa_max_per_mm, step_mm=step_mm)) for points in trajectories]
 
 
 def evaluate_path(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,

@@ -110,7 +110,7 @@ class GA3CPlanner:
         steps = 0
         dropout = self.dropout if batch > 1 else 0.0
         first_success_step = None
-        with torch.no_grad():
+        with torch.inference_mode():
             while steps < max_steps and "running" in status:
                 # Rollouts still running at twice the length of the first success are dropped:
                 # they would lose the ranking on length anyway and only cost forward passes.
@@ -181,18 +181,17 @@ class GA3CPlanner:
     def _rank(self, grid, paths: list[list[tuple]]) -> int:
         if len(paths) == 1:
             return 0
-        from ..evaluation.trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_path
+        from ..evaluation.trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
 
         kappa = self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM
         conversion = self.conversion or DEFAULT_CONVERSION
-        keys, measured = [], {}
-        for path in paths:
-            signature = tuple(path)        # a confident policy repeats itself: measure each path once
-            if signature not in measured:
-                _, metrics = evaluate_path(grid.index_to_ras_points(np.asarray(path, float)), grid,
-                                           kappa_max_per_mm=kappa, conversion=conversion)
-                measured[signature] = (not metrics.collision_free, metrics.smoothness_index, metrics.length_mm)
-            keys.append(measured[signature])
+        # A confident policy repeats itself: measure each distinct path once, all in one batch.
+        unique = list(dict.fromkeys(tuple(path) for path in paths))
+        evaluated = evaluate_paths([grid.index_to_ras_points(np.asarray(path, float)) for path in unique], grid,
+                                   kappa_max_per_mm=kappa, conversion=conversion)
+        measured = {signature: (not metrics.collision_free, metrics.smoothness_index, metrics.length_mm)
+                    for signature, (_, metrics) in zip(unique, evaluated)}
+        keys = [measured[tuple(path)] for path in paths]
         return int(min(range(len(paths)), key=lambda i: keys[i]))
 
     def _fallback(self, problem, cells, reason, clock, stats) -> PlanResult:

@@ -24,11 +24,11 @@ MODELS = Path(__file__).resolve().parents[1]
 PATIENTS = tuple(range(1, 8))
 
 
-def fold_config(dim: int, fold: int, total_steps: int | None) -> dict:
+def fold_config(dim: int, fold: int, total_steps: int | None, seed: int | None = None) -> dict:
     config = json.loads((MODELS / "configs" / f"ga3c_{dim}d.json").read_text())
     config["holdout_patient"] = fold
     config["train_patients"] = [p for p in PATIENTS if p != fold]
-    config["seed"] = int(config.get("seed", 0)) * 100 + fold
+    config["seed"] = int(config.get("seed", 0)) * 100 + fold if seed is None else int(seed)
     if total_steps:
         config["total_steps"] = int(total_steps)
     return config
@@ -40,6 +40,8 @@ def main(argv=None) -> int:
     parser.add_argument("--folds", default="1,2,3,4,5,6,7")
     parser.add_argument("--total-steps", type=int, help="override the shipped config's step budget")
     parser.add_argument("--runs", default="runs/folds")
+    parser.add_argument("--seed", type=int, help="override the fold's seed (<config seed> * 100 + fold), to retry "
+                                                 "a run that did not generalise; delete its model and run folder first")
     parser.add_argument("--ship-default", action="store_true", help="also copy fold 7 over the default model")
     args = parser.parse_args(argv)
     out = MODELS / "folds"
@@ -47,7 +49,7 @@ def main(argv=None) -> int:
     for fold in (int(f) for f in args.folds.split(",")):
         name = f"ga3c_{args.dim}d_fold{fold}"
         target = out / f"{name}.safetensors"
-        config = fold_config(args.dim, fold, args.total_steps)
+        config = fold_config(args.dim, fold, args.total_steps, args.seed)
         run = Path(args.runs) / name
         if target.exists():
             trained_steps = json.loads((out / f"{name}_card.json").read_text())["env_steps"]
