@@ -15,7 +15,7 @@ from typing import Callable, Sequence
 
 from . import __version__
 from .errors import InputReadError, PlannerInputError
-from .evaluation.trajectory import CONVERSIONS as CONVERSION_CHOICES
+from .evaluation.trajectory import CONVERSIONS as CONVERSION_CHOICES, DEFAULT_CONVERSION
 
 EXIT_BAD_INPUT = 2
 
@@ -144,6 +144,11 @@ def _run_cohort(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 # plan
 # --------------------------------------------------------------------------------------------
+def _add_conversion_argument(p) -> None:
+    p.add_argument("--conversion", choices=CONVERSION_CHOICES, default=DEFAULT_CONVERSION,
+                   help=f"how a planner's path becomes a curve (default {DEFAULT_CONVERSION}; see the README)")
+
+
 def _add_plan_parser(sub) -> None:
     p = sub.add_parser("plan", help="plan one trajectory on a grid built by 'grid'",
                        description="Plan one entry-to-target trajectory and measure it.")
@@ -157,8 +162,7 @@ def _add_plan_parser(sub) -> None:
     p.add_argument("--clearance-weight", type=float, default=0.0, help="A*: weight of the clearance cost (default 0)")
     p.add_argument("--kappa-max", type=float, default=None, help="catheter curvature limit, 1/mm (default 0.014)")
     p.add_argument("--step-mm", type=float, default=None, help="trajectory sampling step, mm (default 1)")
-    p.add_argument("--conversion", choices=CONVERSION_CHOICES, default="corridor",
-                   help="how the path becomes a curve (default corridor; see the README)")
+    _add_conversion_argument(p)
     p.add_argument("--out", help="write the trajectory as a Slicer Markups curve (.mrk.json)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_run_plan)
@@ -262,8 +266,7 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--planners", default="ga3c,astar,rrtstar")
     p.add_argument("--rrtstar-budget-s", type=float, default=1.0)
     p.add_argument("--fallback", choices=("astar",), help="complete or replace failed GA3C plans with A*")
-    p.add_argument("--conversion", choices=CONVERSION_CHOICES, default="corridor",
-                   help="how every planner's path becomes a curve (default corridor; see the README)")
+    _add_conversion_argument(p)
     p.add_argument("--out", required=True)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run_evaluate)

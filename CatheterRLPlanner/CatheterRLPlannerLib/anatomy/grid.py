@@ -226,13 +226,8 @@ class OccupancyGrid:
     def ras_to_index_points(self, ras: np.ndarray) -> np.ndarray:
         """Continuous grid indices of RAS points; for a 2D slice, of their projection onto the plane."""
         ras = np.asarray(ras, dtype=float)
-        # Planners call this per candidate path: the pseudo-inverse is computed once per matrix.
-        key = self.index_to_ras.tobytes()
-        cached = self.__dict__.get("_ras_to_index_cache")
-        if cached is None or cached[0] != key:
-            cached = (key, np.linalg.pinv(self.index_to_ras[:3, :self.ndim]).T)
-            self.__dict__["_ras_to_index_cache"] = cached
-        return (ras - self.index_to_ras[:3, self.ndim]) @ cached[1]
+        axes = self.index_to_ras[:3, :self.ndim]
+        return (ras - self.index_to_ras[:3, self.ndim]) @ np.linalg.pinv(axes).T
 
     def distance_from_plane_mm(self, ras: np.ndarray) -> np.ndarray:
         """How far RAS points lie from the grid (0 for 3D grids; out-of-plane distance for 2D)."""

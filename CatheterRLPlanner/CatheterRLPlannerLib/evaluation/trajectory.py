@@ -72,10 +72,16 @@ def curvilinear_trajectory(waypoints_ras: np.ndarray, step_mm: float = DEFAULT_S
     dense_parameter = np.concatenate([np.linspace(chord[i], chord[i + 1], _DENSE_SAMPLES_PER_SEGMENT, endpoint=False)
                                       for i in range(len(chord) - 1)] + [chord[-1:]])
     dense = spline(dense_parameter)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
-    count = max(1, int(np.ceil(arc[-1] / step_mm - 1e-9)))
-    targets = np.linspace(0.0, arc[-1], count + 1)
+    arc, targets = _arc_samples(dense, step_mm)
     return spline(np.interp(targets, arc, dense_parameter))
+
+
+def _arc_samples(points: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative arc length at each point, and the arc lengths every ``step_mm`` (or a little less,
+    to end exactly at the last point) from the first point to the last."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    count = max(1, int(np.ceil(arc[-1] / step_mm - 1e-9)))
+    return arc, np.linspace(0.0, arc[-1], count + 1)
 
 
 def resample_polyline(points: np.ndarray, step_mm: float) -> np.ndarray:
@@ -83,9 +89,7 @@ def resample_polyline(points: np.ndarray, step_mm: float) -> np.ndarray:
     points = _deduplicate(np.asarray(points, dtype=float).reshape(-1, 3))
     if len(points) < 2:
         return points.copy()
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    count = max(1, int(np.ceil(arc[-1] / step_mm - 1e-9)))
-    targets = np.linspace(0.0, arc[-1], count + 1)
+    arc, targets = _arc_samples(points, step_mm)
     return np.stack([np.interp(targets, arc, points[:, axis]) for axis in range(3)], axis=1)
 
 
@@ -257,30 +261,33 @@ def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None
                              point_count=len(points))
 
 
+def convert_paths(waypoints_list: list[np.ndarray], grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
+                  conversion: str = DEFAULT_CONVERSION) -> list[np.ndarray]:
+    """The shared curvilinear conversion of planners' waypoints (see the module docstring); the
+    corridor fits several paths in one batch."""
+    if conversion == "corridor":
+        return corridor_trajectories(waypoints_list, grid, step_mm)
+    if conversion == "interpolating":
+        return [curvilinear_trajectory(waypoints, step_mm) for waypoints in waypoints_list]
+    raise PlannerInputError(f"the trajectory conversion must be one of {CONVERSIONS}, got {conversion!r}")
+
+
 def convert_path(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
                  conversion: str = DEFAULT_CONVERSION) -> np.ndarray:
-    """The shared curvilinear conversion of one planner's waypoints (see the module docstring)."""
-    if conversion == "corridor":
-        return corridor_trajectory(waypoints_ras, grid, step_mm)
-    if conversion == "interpolating":
-        return curvilinear_trajectory(waypoints_ras, step_mm)
-    raise PlannerInputError(f"the trajectory conversion must be one of {CONVERSIONS}, got {conversion!r}")
+    """:func:`convert_paths` of one path."""
+    return convert_paths([waypoints_ras], grid, step_mm, conversion)[0]
 
 
 def evaluate_paths(waypoints_list: list[np.ndarray], grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
                    kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM,
                    conversion: str = DEFAULT_CONVERSION) -> list[tuple[np.ndarray, TrajectoryMetrics]]:
-    """:func:`evaluate_path` of several paths (the corridor fits them in one batch)."""
-    if conversion == "corridor":
-        trajectories = corridor_trajectories(waypoints_list, grid, step_mm)
-    else:
-        trajectories = [convert_path(waypoints, grid, step_mm, conversion) for waypoints in waypoints_list]
-    return [(points, trajectory_metrics(points, grid, kappa_max_per_mm, step_mm=step_mm)) for points in trajectories]
+    """The shared conversion and measurement of planners' waypoints."""
+    return [(points, trajectory_metrics(points, grid, kappa_max_per_mm, step_mm=step_mm))
+            for points in convert_paths(waypoints_list, grid, step_mm, conversion)]
 
 
 def evaluate_path(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
                   kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM,
                   conversion: str = DEFAULT_CONVERSION) -> tuple[np.ndarray, TrajectoryMetrics]:
-    """The shared conversion and measurement of one planner's waypoints."""
-    points = convert_path(waypoints_ras, grid, step_mm, conversion)
-    return points, trajectory_metrics(points, grid, kappa_max_per_mm, step_mm=step_mm)
+    """:func:`evaluate_paths` of one path."""
+    return evaluate_paths([waypoints_ras], grid, step_mm, kappa_max_per_mm, conversion)[0]
