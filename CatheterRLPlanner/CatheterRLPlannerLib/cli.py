@@ -149,6 +149,12 @@ def _add_conversion_argument(p) -> None:
                    help=f"how a planner's path becomes a curve (default {DEFAULT_CONVERSION}; see the README)")
 
 
+def _add_action_space_argument(p) -> None:
+    p.add_argument("--ga3c-action-space", choices=("grid", "steer"),
+                   help="which shipped GA3C models: 'steer' (bounded-curvature arcs; the 2D default) or 'grid' "
+                        "(the paper's cell moves; the 3D default); a --model file knows its own")
+
+
 def _add_plan_parser(sub) -> None:
     p = sub.add_parser("plan", help="plan one trajectory on a grid built by 'grid'",
                        description="Plan one entry-to-target trajectory and measure it.")
@@ -163,6 +169,8 @@ def _add_plan_parser(sub) -> None:
     p.add_argument("--kappa-max", type=float, default=None, help="catheter curvature limit, 1/mm (default 0.014)")
     p.add_argument("--step-mm", type=float, default=None, help="trajectory sampling step, mm (default 1)")
     _add_conversion_argument(p)
+    _add_action_space_argument(p)
+    p.add_argument("--model", help="ga3c: model file (default: the shipped model of --ga3c-action-space)")
     p.add_argument("--out", help="write the trajectory as a Slicer Markups curve (.mrk.json)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_run_plan)
@@ -181,6 +189,10 @@ def _run_plan(args: argparse.Namespace) -> int:
     entry = _float_list(args.entry, 3, "--entry")
     target = _float_list(args.target, 3, "--target")
     options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
+    if args.planner == "ga3c":
+        options = {"action_space": args.ga3c_action_space, "model_path": args.model, "conversion": args.conversion}
+    elif args.model:
+        raise PlannerInputError(f"--model is for the ga3c planner, not {args.planner}")
     planner = make_planner(args.planner, **options)
     grid = load_grid(args.grid)
     problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
@@ -259,7 +271,7 @@ def _add_evaluate_parser(sub) -> None:
                                    "Mann-Whitney U tests, box plots and a Markdown report.")
     p.add_argument("--dim", type=int, choices=(2, 3), required=True)
     p.add_argument("--model", help="GA3C model for the held-out patient (default: the shipped model)")
-    p.add_argument("--model-dir", help="folder of per-fold models ga3c_<dim>d_fold<N>.safetensors "
+    p.add_argument("--model-dir", help="folder of per-fold models ga3c[_steer]_<dim>d_fold<N>.safetensors "
                                        "(default: the shipped leave-one-out models, Resources/Models/folds)")
     p.add_argument("--pairs", type=int, default=20)
     p.add_argument("--folds", default="7", help="'all' (leave-one-out over the 7 patients) or patient ids, e.g. 7")
@@ -267,6 +279,7 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--rrtstar-budget-s", type=float, default=1.0)
     p.add_argument("--fallback", choices=("astar",), help="complete or replace failed GA3C plans with A*")
     _add_conversion_argument(p)
+    _add_action_space_argument(p)
     p.add_argument("--out", required=True)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run_evaluate)
@@ -285,13 +298,13 @@ def _evaluation_config(args: argparse.Namespace):
         if not Path(args.model_dir).is_dir():
             raise InputReadError(f"--model-dir '{args.model_dir}' is not a folder")
         for fold in folds:
-            candidate = fold_model_path(args.dim, fold, args.model_dir)
+            candidate = fold_model_path(args.dim, fold, args.model_dir, args.ga3c_action_space)
             if candidate.exists():
                 model_paths[fold] = str(candidate)
     planners = tuple(p.strip() for p in args.planners.split(",") if p.strip())
     return EvaluationConfig(dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
                             rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.fallback,
-                            conversion=args.conversion)
+                            conversion=args.conversion, ga3c_action_space=args.ga3c_action_space)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

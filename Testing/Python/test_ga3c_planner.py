@@ -106,17 +106,103 @@ def test_evaluation_needs_a_model_per_fold():
         run_evaluation(EvaluationConfig(dim=2, pairs=2, folds=(9,)), grids={9: synthetic_map((16, 16), seed=1)})
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-def test_shipped_leave_one_out_models_never_saw_their_patient(dim):
+# Greedy success on 300 random pairs of the held-out patient that a shipped model must reach. A
+# random policy reaches about 0.05; steering episodes from random free cells include many a
+# bounded-curvature tip cannot make, so its bar is lower.
+SHIPPED_HOLDOUT_SUCCESS = {"grid": 0.8, "steer": 0.5}
+
+
+@pytest.mark.parametrize("dim,action_space", [(2, "grid"), (3, "grid"), (2, "steer")])
+def test_shipped_leave_one_out_models_never_saw_their_patient(dim, action_space):
     """Each fold's model is found by the protocol, and its card says it was trained without that patient."""
     from CatheterRLPlannerLib.evaluation.protocol import fold_model_path
     from CatheterRLPlannerLib.rl.ga3c import card_path_for
 
     for fold in range(1, 8):
-        path = fold_model_path(dim, fold)
+        path = fold_model_path(dim, fold, action_space=action_space)
         assert path.exists(), f"missing {path}; train it with Resources/Models/configs/train_folds.py"
         card = json.loads(card_path_for(path).read_text())
         assert card["holdout_patient"] == fold
+        assert card["config"]["env"].get("action_space", "grid") == action_space
         trained = {entry["patient"] for entry in card["training_maps"]}
         assert trained == set(range(1, 8)) - {fold}
-        assert card["holdout_evaluation"]["success_rate"] >= 0.8, card["holdout_evaluation"]
+        assert card["holdout_evaluation"]["success_rate"] >= SHIPPED_HOLDOUT_SUCCESS[action_space], \
+            card["holdout_evaluation"]
+
+
+# --------------------------------------------------------------------------------------------
+# The steering action space: planner mechanics with a hand-set policy that always goes straight
+# --------------------------------------------------------------------------------------------
+def straight_steering_model(tmp_path, ndim):
+    """A steering model whose greedy choice is always the straight action (weights set by hand)."""
+    import torch
+    from safetensors.torch import save_file
+
+    from CatheterRLPlannerLib.rl.config import TrainConfig
+    from CatheterRLPlannerLib.rl.env import EnvConfig
+    from CatheterRLPlannerLib.rl.ga3c import card_path_for
+    from CatheterRLPlannerLib.rl.network import ActorCritic
+
+    env_config = EnvConfig(ndim=ndim, action_space="steer", kappa_max_per_mm=0.1, bend_levels=(0.5, 1.0),
+                           start_region="free", target_region="free")
+    config = TrainConfig(map_source="synthetic", env=env_config)
+    network = ActorCritic(env_config, config.network)
+    with torch.no_grad():
+        network.actor.weight.zero_()
+        network.actor.bias.zero_()
+        network.actor.bias[0] = 5.0
+    path = tmp_path / f"straight_{ndim}d.safetensors"
+    save_file({k: v.contiguous() for k, v in network.state_dict().items()}, str(path))
+    card_path_for(path).write_text(json.dumps({"config": config.to_dict()}))
+    return path
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_steering_planner_returns_the_arc_path_to_the_target(tmp_path, ndim):
+    from CatheterRLPlannerLib.evaluation.trajectory import menger_curvature
+
+    model = straight_steering_model(tmp_path, ndim)
+    shape = (40,) * ndim
+    grid = synthetic_map(shape, seed=0, obstacle_fraction=0.0)
+    start = (4,) + (20,) * (ndim - 1)
+    goal = (33,) + (24,) + (20,) * (ndim - 2)
+    for mode in ("greedy", "best_of_k"):
+        result = make_planner("ga3c", model_path=model, mode=mode, k=6).solve(PlanningProblem(grid, start, goal,
+                                                                                              seed=2))
+        assert result.success, result.reason
+        points = result.waypoints_ijk
+        assert np.allclose(points[0], start) and np.allclose(points[-1], goal)
+        # Rollout 0 heads straight at the target and the policy never bends: a straight line.
+        assert result.stats["chosen_rollout"] == 0
+        direction = (np.asarray(goal) - np.asarray(start)) / np.linalg.norm(np.subtract(goal, start))
+        offsets = points - np.asarray(start)
+        across = offsets - np.outer(offsets @ direction, direction)
+        assert np.abs(across).max() < 1e-6
+        points3 = np.zeros((len(points), 3))
+        points3[:, :ndim] = points
+        assert menger_curvature(points3).max() < 1e-6
+        assert result.stats["rollouts"] == (1 if mode == "greedy" else 6)
+
+
+def test_steering_planner_failure_and_fallback(tmp_path):
+    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+
+    model = straight_steering_model(tmp_path, 2)
+    empty = np.zeros((40, 40), bool)
+    wall = empty.copy()
+    wall[20, 5:35] = True                                     # a wall across the straight line
+    matrix = np.zeros((4, 3))
+    matrix[:2, :2] = np.eye(2)
+    matrix[3, 2] = 1.0
+    grid = assemble_grid({"outside_brain": empty, "vessels": wall, "cst": empty}, None, matrix, 0.0, {},
+                         entry_min_height_mm=None)
+    problem = PlanningProblem(grid, (4, 20), (34, 20))
+    failed = make_planner("ga3c", model_path=model, mode="greedy").solve(problem)
+    assert not failed.success and failed.reason.startswith("collision")
+    rescued = make_planner("ga3c", model_path=model, mode="greedy", fallback="astar").solve(problem)
+    assert rescued.success and rescued.stats["fallback"] == "astar-completed"
+    assert np.allclose(rescued.waypoints_ijk[0], (4, 20)) and np.allclose(rescued.waypoints_ijk[-1], (34, 20))
+    # The straight prefix ends before the wall, then A* goes round it through free cells.
+    assert rescued.stats["ga3c_prefix_cells"] > 5
+    cells = np.rint(rescued.waypoints_ijk).astype(int)
+    assert grid.free[tuple(cells.T)].all()

@@ -25,12 +25,15 @@ from scipy import stats
 from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path, write_json_atomic
 from ..planning.base import PlanningProblem, connectivity_labels, make_planner
+from ..planning.ga3c_planner import model_stem
 from .trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_path
 
 FEATURES = ("length_mm", "max_curvature_per_mm", "mean_clearance_mm", "min_clearance_mm")
 FEATURE_LABELS = {"length_mm": "path length", "max_curvature_per_mm": "maximum curvature",
                   "mean_clearance_mm": "mean distance from obstacles", "min_clearance_mm": "minimum distance from obstacles"}
 PLANNER_LABELS = {"ga3c": "GA3C", "astar": "A*", "rrtstar": "RRT*"}
+_ACTION_SPACE_LABELS = {"grid": "on the paper's cell moves",
+                        "steer": "in the bounded-curvature steering action space"}
 PLANNER_COLORS = {"ga3c": "#1a9e1a", "astar": "#c218c2", "rrtstar": "#e6b800"}
 # Segato et al. 2020, Tables II and III (one test map each).
 PAPER_TABLES = {
@@ -51,6 +54,7 @@ class EvaluationConfig:
     rrtstar_budget_s: float = 1.0
     ga3c_mode: str = "best_of_k"
     ga3c_k: int = 8
+    ga3c_action_space: str | None = None              # default per dimension (planning.ga3c_planner)
     fallback: str | None = None
     cohort_resolution: str = "reduced"
     grid_spacing_mm: float = 2.0
@@ -86,25 +90,27 @@ def fold_grid(patient_id: int, config: EvaluationConfig):
     return grid if config.dim == 3 else cohort.map2d_through_target(grid)
 
 
-def fold_model_path(dim: int, fold: int, model_dir=None) -> Path:
-    """The leave-one-out model of a fold: ``ga3c_<dim>d_fold<N>.safetensors`` (shipped in Resources/Models/folds)."""
+def fold_model_path(dim: int, fold: int, model_dir=None, action_space: str | None = None) -> Path:
+    """The leave-one-out model of a fold: ``ga3c[_steer]_<dim>d_fold<N>.safetensors`` (shipped in
+    Resources/Models/folds)."""
     from ..resources import models_dir
 
     folder = Path(model_dir) if model_dir else models_dir() / "folds"
-    return folder / f"ga3c_{dim}d_fold{fold}.safetensors"
+    return folder / f"{model_stem(dim, action_space)}_fold{fold}.safetensors"
 
 
 def _planner(name: str, config: EvaluationConfig, fold: int):
     if name == "ga3c":
         model = config.model_paths.get(fold)
         if model is None:
-            candidate = fold_model_path(config.dim, fold)
+            candidate = fold_model_path(config.dim, fold, action_space=config.ga3c_action_space)
             if candidate.exists():
                 model = str(candidate)
             elif fold != 7:
                 raise InputReadError(f"no GA3C model for fold {fold}: '{candidate}' does not exist; train it with "
                                      "Resources/Models/configs/train_folds.py or pass --model-dir")
         return make_planner("ga3c", model_path=model, mode=config.ga3c_mode, k=config.ga3c_k,
+                            action_space=config.ga3c_action_space,
                             fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm,
                             conversion=config.conversion)
     return make_planner(name)
@@ -130,6 +136,8 @@ def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None =
                 record = {"fold": fold, "pair": index, "planner": name, "entry_cell": list(entry),
                           "target_cell": list(target), "success": result.success, "reason": result.reason,
                           "time_s": result.time_s, "fallback": result.stats.get("fallback")}
+                if name == "ga3c":
+                    record["action_space"] = result.stats.get("action_space")
                 if result.success:
                     points, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=config.kappa_max_per_mm,
                                                     conversion=config.conversion)
@@ -273,6 +281,11 @@ def path_picture(grid, records: list[dict], path: Path, title: str) -> None:
     plt.close(figure)
 
 
+def _action_space_label(records: list[dict]) -> str:
+    used = sorted({record.get("action_space") for record in records if record["planner"] == "ga3c"} - {None})
+    return " and ".join(_ACTION_SPACE_LABELS[space] for space in used) if used else "(not run)"
+
+
 def _fmt(value, spec=".3f") -> str:
     return "-" if value is None else format(value, spec)
 
@@ -308,7 +321,8 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
     lines = [f"# GA3C evaluation, {dim}D ({folds})", "",
              f"{config.pairs} entry/target pairs per test patient, the same for every planner; each test patient "
              f"is planned by the GA3C model trained without it; RRT* budget "
-             f"{config.rrtstar_budget_s:g} s; GA3C mode {config.ga3c_mode} (K={config.ga3c_k}), fallback "
+             f"{config.rrtstar_budget_s:g} s; GA3C {_action_space_label(result['records'])}, mode "
+             f"{config.ga3c_mode} (K={config.ga3c_k}), fallback "
              f"{config.fallback or 'none'}; trajectory conversion '{config.conversion}'; smoothness index = "
              f"max curvature / {config.kappa_max_per_mm} mm^-1.", "",
              "## Computation time and smoothness (Tables II and III)", "",

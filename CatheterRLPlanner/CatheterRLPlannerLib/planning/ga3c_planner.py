@@ -13,6 +13,13 @@ The LSTM state is carried from step to step. A rollout fails on the step limit, 
 visited ``loop_visits`` times), or on a collision (a move the environment refused). With
 ``fallback="astar"`` a failed plan is completed by A* from the rollout's closest approach to the
 target, or replaced by A* entirely when that does not connect; the result says which.
+
+A model trained in the steering action space (``action_space="steer"``, :mod:`..rl.steer_env`)
+rolls out a continuous catheter tip instead: every step is a circular arc of bounded curvature,
+and the path is the tip's positions, ending on the target. Rollout 0 is inserted straight at the
+target; the other rollouts of ``best_of_k`` are inserted at headings drawn within the training
+cone around it (the insertion direction is the planner's choice). A steering rollout fails on the
+step limit or when no bend is admissible.
 """
 
 from __future__ import annotations
@@ -29,10 +36,22 @@ from ..resources import models_dir
 from .base import PlanningProblem, PlanResult, Stopwatch, register_planner
 
 MODES = ("greedy", "best_of_k")
+ACTION_SPACES = ("grid", "steer")
+# The shipped models each dimension uses by default: the action space whose leave-one-out
+# evaluation is best measured (README, "GA3C action spaces"); the other stays one option away.
+DEFAULT_ACTION_SPACES = {2: "steer", 3: "grid"}
 
 
-def default_model_path(ndim: int) -> Path:
-    return models_dir() / f"ga3c_{ndim}d.safetensors"
+def model_stem(ndim: int, action_space: str | None = None) -> str:
+    """The shipped models' file stem: ``ga3c_2d`` (the paper's cell moves) or ``ga3c_steer_2d``."""
+    action_space = action_space or DEFAULT_ACTION_SPACES[ndim]
+    if action_space not in ACTION_SPACES:
+        raise PlannerInputError(f"the GA3C action space must be one of {ACTION_SPACES}, got {action_space!r}")
+    return f"ga3c_{ndim}d" if action_space == "grid" else f"ga3c_{action_space}_{ndim}d"
+
+
+def default_model_path(ndim: int, action_space: str | None = None) -> Path:
+    return models_dir() / f"{model_stem(ndim, action_space)}.safetensors"
 
 
 @dataclass
@@ -47,6 +66,7 @@ class GA3CPlanner:
     fallback: str | None = None
     kappa_max_per_mm: float | None = None
     conversion: str | None = None              # the trajectory conversion used to rank rollouts
+    action_space: str | None = None            # which shipped model without model_path (default per dimension)
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -57,12 +77,14 @@ class GA3CPlanner:
             raise PlannerInputError(f"fallback must be 'astar' or none, got {self.fallback!r}")
         if self.k < 1:
             raise PlannerInputError(f"k must be >= 1, got {self.k}")
+        if self.action_space not in (None,) + ACTION_SPACES:
+            raise PlannerInputError(f"the GA3C action space must be one of {ACTION_SPACES}, got {self.action_space!r}")
 
     # --- model and environment (cached per grid) -----------------------------------------------
     def _network(self, ndim: int):
         from ..rl.ga3c import load_model
 
-        path = Path(self.model_path) if self.model_path else default_model_path(ndim)
+        path = Path(self.model_path) if self.model_path else default_model_path(ndim, self.action_space)
         key = ("model", str(path))
         if key not in self._cache:
             if not path.exists():
@@ -75,7 +97,7 @@ class GA3CPlanner:
         return self._cache[key]
 
     def _environment(self, grid, env_config, batch: int):
-        from ..rl.env import BatchedCatheterEnv, EnvConfig
+        from ..rl.env import EnvConfig, make_env
 
         key = ("env", id(grid), batch)
         cached = self._cache.get(key)
@@ -83,10 +105,18 @@ class GA3CPlanner:
             return cached[1]
         config = EnvConfig(**{**env_config.__dict__, "start_region": "free", "target_region": "free",
                               "max_steps": self.max_steps or env_config.max_steps})
-        env = BatchedCatheterEnv([grid], batch, config, seed=0, auto_reset=False, regions=False)
+        env = make_env([grid], batch, config, seed=0, auto_reset=False, regions=False)
         self._cache = {k: v for k, v in self._cache.items() if k[0] != "env"}   # one grid at a time
         self._cache[key] = (grid, env)
         return env
+
+    def _choose(self, logits: torch.Tensor, generator: torch.Generator) -> np.ndarray:
+        """Rollout 0 greedy, the others sampled at the temperature."""
+        if logits.shape[0] == 1:
+            return logits.argmax(dim=1).numpy()
+        actions = torch.multinomial(torch.softmax(logits / self.temperature, dim=1), 1, generator=generator).squeeze(1)
+        actions[0] = logits[0].argmax()
+        return actions.numpy()
 
     # --- planning ---------------------------------------------------------------------------------
     def solve(self, problem: PlanningProblem) -> PlanResult:
@@ -96,6 +126,8 @@ class GA3CPlanner:
         network, card = self._network(grid.ndim)
         batch = 1 if self.mode == "greedy" else self.k
         env = self._environment(grid, network.env_config, batch)
+        if network.env_config.action_space == "steer":
+            return self._solve_steering(problem, network, env, batch, clock)
         for rollout in range(batch):
             env.set_state(rollout, 0, problem.start_cell, problem.goal_cell)
         generator = torch.Generator().manual_seed(int(problem.seed))
@@ -118,13 +150,7 @@ class GA3CPlanner:
                     break
                 logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector),
                                             torch.from_numpy(env.action_mask), (h, c), dropout=dropout)
-                if batch > 1:
-                    actions = torch.multinomial(torch.softmax(logits / self.temperature, dim=1), 1,
-                                                generator=generator).squeeze(1)
-                    actions[0] = logits[0].argmax()
-                    actions = actions.numpy()
-                else:
-                    actions = logits.argmax(dim=1).numpy()
+                actions = self._choose(logits, generator)
                 before = trail[-1]
                 env.step(actions)
                 steps += 1
@@ -152,20 +178,112 @@ class GA3CPlanner:
                 status[rollout] = (f"step limit: {max_steps} steps without reaching the target" if first_success_step
                                    is None else "dropped: twice as long as the first successful rollout")
         cells = self._unflatten_trails(env, np.stack(trail), ends)
-        stats = {"mode": self.mode, "rollouts": batch, "steps": steps,
+        return self._finish(problem, [np.asarray(path, float) for path in cells], status, steps, clock, "grid")
+
+    def _finish(self, problem: PlanningProblem, paths: list[np.ndarray], status: list[str], steps: int,
+                clock: Stopwatch, action_space: str) -> PlanResult:
+        """Rank the successful rollouts, or report the failure (and fall back when asked)."""
+        grid = problem.grid
+        stats = {"mode": self.mode, "action_space": action_space, "rollouts": len(paths), "steps": steps,
                  "successful_rollouts": sum(s == "success" for s in status), "fallback": None,
-                 "model": str(self.model_path or default_model_path(grid.ndim))}
-        successes = [r for r in range(batch) if status[r] == "success"]
+                 "model": str(self.model_path or default_model_path(grid.ndim, self.action_space))}
+        successes = [r for r in range(len(paths)) if status[r] == "success"]
         if successes:
-            best = self._rank(grid, [cells[r] for r in successes])
+            best = self._rank(grid, [paths[r] for r in successes])
             stats["chosen_rollout"] = successes[best]
-            return PlanResult.from_waypoints(self.name, grid, np.asarray(cells[successes[best]]), clock.elapsed_s,
-                                             stats)
+            return PlanResult.from_waypoints(self.name, grid, paths[successes[best]], clock.elapsed_s, stats)
         reason = status[0]
         stats["failure_reasons"] = sorted(set(status))
         if self.fallback == "astar":
-            return self._fallback(problem, cells, reason, clock, stats)
+            return self._fallback(problem, paths, reason, clock, stats)
         return PlanResult.failure(self.name, grid, reason, clock.elapsed_s, stats)
+
+    def _initial_headings(self, grid, start: np.ndarray, goal: np.ndarray, batch: int, cone_deg: float,
+                          seed: int) -> np.ndarray:
+        """(batch, ndim) physical unit headings: rollout 0 straight at the target, the others drawn
+        uniformly within the training cone around it (the insertion direction is the planner's choice)."""
+        ndim = grid.ndim
+        towards = (goal - start) * grid.spacing_mm
+        towards = towards / np.linalg.norm(towards)
+        headings = np.tile(towards, (batch, 1))
+        rng = np.random.default_rng(seed)
+        cone = np.radians(cone_deg)
+        for rollout in range(1, batch):
+            if ndim == 2:
+                angle = rng.uniform(-cone, cone)
+                c, s = np.cos(angle), np.sin(angle)
+                headings[rollout] = (c * towards[0] - s * towards[1], s * towards[0] + c * towards[1])
+            else:
+                cos_theta = 1.0 - rng.uniform() * (1.0 - np.cos(cone))
+                phi = rng.uniform(0.0, 2.0 * np.pi)
+                helper = np.eye(3)[np.argmin(np.abs(towards))]
+                e1 = np.cross(towards, helper)
+                e1 /= np.linalg.norm(e1)
+                e2 = np.cross(towards, e1)
+                headings[rollout] = (cos_theta * towards + np.sqrt(1.0 - cos_theta ** 2)
+                                     * (np.cos(phi) * e1 + np.sin(phi) * e2))
+        return headings
+
+    def _solve_steering(self, problem: PlanningProblem, network, env, batch: int, clock: Stopwatch) -> PlanResult:
+        """Rollouts in the bounded-curvature steering MDP (rl.steer_env): continuous tips, arcs."""
+        grid = problem.grid
+        ndim = grid.ndim
+        start = np.asarray(problem.start_cell, float)
+        goal = np.asarray(problem.goal_cell, float)
+        headings = self._initial_headings(grid, start, goal, batch, network.env_config.heading_cone_deg,
+                                          int(problem.seed))
+        for rollout in range(batch):
+            env.set_state(rollout, 0, start, goal, heading=headings[rollout])
+        generator = torch.Generator().manual_seed(int(problem.seed))
+        h, c = network.initial_state(batch)
+        trail = [env.position[:, :ndim].copy()]
+        status = ["running"] * batch
+        ends = [0] * batch
+        steps = 0
+        dropout = self.dropout if batch > 1 else 0.0
+        first_success_step = None
+        with torch.inference_mode():
+            while steps < env.max_steps and "running" in status:
+                if first_success_step is not None and steps >= 2 * first_success_step:
+                    break
+                logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector),
+                                            torch.from_numpy(env.action_mask), (h, c), dropout=dropout)
+                actions = self._choose(logits, generator)
+                admissible = env.action_mask[np.arange(batch), actions].copy()
+                any_admissible = env.action_mask.sum(axis=1) > 1 | admissible
+                _, _, terminated, truncated, _ = env.step(actions)
+                steps += 1
+                trail.append(env.position[:, :ndim].copy())
+                for rollout in range(batch):
+                    if status[rollout] != "running":
+                        continue
+                    ends[rollout] = steps
+                    if terminated[rollout]:
+                        status[rollout] = "success"
+                        if first_success_step is None:
+                            first_success_step = steps
+                    elif truncated[rollout]:
+                        if not admissible[rollout] or not any_admissible[rollout]:
+                            status[rollout] = "collision: no admissible bend"
+                            ends[rollout] = steps - 1
+                        elif steps >= env.max_steps:
+                            status[rollout] = f"step limit: {env.max_steps} steps without reaching the target"
+                        else:
+                            status[rollout] = "missed: the target fell behind the catheter tip"
+        for rollout in range(batch):
+            if status[rollout] == "running":
+                status[rollout] = (f"step limit: {env.max_steps} steps without reaching the target"
+                                   if first_success_step is None else
+                                   "dropped: twice as long as the first successful rollout")
+        positions = np.stack(trail)                                  # (S + 1, K, ndim)
+        paths = []
+        for rollout in range(batch):
+            if status[rollout] == "success":
+                # The last step passed within the goal radius; the path ends on the target itself.
+                paths.append(np.vstack([positions[:ends[rollout], rollout], goal]))
+            else:
+                paths.append(positions[:ends[rollout] + 1, rollout])
+        return self._finish(problem, paths, status, steps, clock, "steer")
 
     @staticmethod
     def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:
@@ -178,7 +296,7 @@ class GA3CPlanner:
         ijk = ijk[..., :ndim] - maps.pad
         return [[tuple(int(v) for v in ijk[t, r]) for t in range(ends[r] + 1)] for r in range(trail.shape[1])]
 
-    def _rank(self, grid, paths: list[list[tuple]]) -> int:
+    def _rank(self, grid, paths: list[np.ndarray]) -> int:
         if len(paths) == 1:
             return 0
         from ..evaluation.trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
@@ -186,12 +304,14 @@ class GA3CPlanner:
         kappa = self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM
         conversion = self.conversion or DEFAULT_CONVERSION
         # A confident policy repeats itself: measure each distinct path once, all in one batch.
-        unique = list(dict.fromkeys(tuple(path) for path in paths))
-        evaluated = evaluate_paths([grid.index_to_ras_points(np.asarray(path, float)) for path in unique], grid,
+        signatures = [np.ascontiguousarray(path, float).tobytes() for path in paths]
+        unique = list(dict.fromkeys(signatures))
+        first = {signature: signatures.index(signature) for signature in unique}
+        evaluated = evaluate_paths([grid.index_to_ras_points(paths[first[signature]]) for signature in unique], grid,
                                    kappa_max_per_mm=kappa, conversion=conversion)
         measured = {signature: (not metrics.collision_free, metrics.smoothness_index, metrics.length_mm)
                     for signature, (_, metrics) in zip(unique, evaluated)}
-        keys = [measured[tuple(path)] for path in paths]
+        keys = [measured[signature] for signature in signatures]
         return int(min(range(len(paths)), key=lambda i: keys[i]))
 
     def _fallback(self, problem, cells, reason, clock, stats) -> PlanResult:
@@ -207,11 +327,14 @@ class GA3CPlanner:
             index = int(np.argmin(distances))
             if distances[index] < best_distance:
                 best_rollout, best_index, best_distance = rollout, index, float(distances[index])
-        prefix = cells[best_rollout][:best_index + 1]
+        prefix = np.asarray(cells[best_rollout][:best_index + 1], float)
         astar = AStarPlanner()
-        completion = astar.solve(PlanningProblem(grid, prefix[-1], problem.goal_cell))
+        # A steering tip is between cells: A* continues from the nearest one, when it is free.
+        join_cell = tuple(int(v) for v in np.rint(prefix[-1]))
+        joinable = all(0 <= v < n for v, n in zip(join_cell, grid.shape)) and not grid.occupancy[join_cell]
+        completion = astar.solve(PlanningProblem(grid, join_cell, problem.goal_cell)) if joinable else None
         stats["ga3c_failure"] = reason
-        if completion.success and best_index > 0:
+        if completion is not None and completion.success and best_index > 0:
             path = np.vstack([np.asarray(prefix[:-1]), completion.waypoints_ijk])
             stats["fallback"] = "astar-completed"
             stats["ga3c_prefix_cells"] = len(prefix)

@@ -58,6 +58,7 @@ from ..planning.base import connectivity_labels
 
 OBSERVATIONS = ("egocentric", "frame")
 REGIONS = ("entry", "target", "free")
+ACTION_SPACES = ("grid", "steer")
 
 
 @dataclass
@@ -78,6 +79,15 @@ class EnvConfig:
     k3: float = 1.0 / 2.0
     kobst: float = 1.0 / 2.0
     obstacle_distance_voxels: float = 1.0
+    # --- the steering action space (rl.steer_env; "grid" is the paper's cell moves) --------------
+    action_space: str = "grid"
+    kappa_max_per_mm: float = 0.014         # the catheter's curvature limit: the largest bend
+    bend_levels: tuple[float, ...] = (0.5, 1.0)   # bends, as fractions of kappa_max
+    step_voxels: float = 1.0                # arc length of one step
+    heading_cone_deg: float = 30.0          # episodes start heading within this cone of the target
+    k_bend: float = 0.1                     # the cost of a full bend (replaces beta)
+    k_progress: float = 0.5                 # reward per voxel of progress to the target (replaces k1 D)
+    lookahead_steps: int = 12               # how far the per-bend look-ahead feature looks
 
     def resolved(self) -> "EnvConfig":
         config = EnvConfig(**asdict(self))
@@ -94,14 +104,30 @@ class EnvConfig:
             config.frame_size = 64 if config.ndim == 2 else 32
         if config.patch_radius < 1 or config.frame_size < 4:
             raise PlannerInputError("patch_radius must be >= 1 and frame_size >= 4")
+        if config.action_space not in ACTION_SPACES:
+            raise PlannerInputError(f"action_space must be one of {ACTION_SPACES}, got {config.action_space!r}")
+        config.bend_levels = tuple(float(level) for level in config.bend_levels)
+        if config.action_space == "steer":
+            if not config.kappa_max_per_mm > 0 or not config.step_voxels > 0:
+                raise PlannerInputError("kappa_max_per_mm and step_voxels must be positive")
+            if not config.bend_levels or not all(0 < level <= 1 for level in config.bend_levels):
+                raise PlannerInputError(f"bend_levels must be fractions in (0, 1], got {config.bend_levels}")
+            if config.lookahead_steps < 1:
+                raise PlannerInputError(f"lookahead_steps must be >= 1, got {config.lookahead_steps}")
+            if not 0 <= config.heading_cone_deg < 90:
+                raise PlannerInputError(f"heading_cone_deg must be in [0, 90), got {config.heading_cone_deg}")
         return config
 
     @property
     def action_count(self) -> int:
+        if self.action_space == "steer":
+            return 1 + len(tuple(self.bend_levels)) * (2 if self.ndim == 2 else 6)
         return 8 if self.ndim == 2 else 26
 
     @property
     def vector_size(self) -> int:
+        if self.action_space == "steer":      # direction, distance, heading, offset in the cell; per action
+            return 3 * self.ndim + 1 + 3 * self.action_count     # the previous one-hot, look-ahead and aim
         return self.ndim + 1 + self.action_count
 
 
@@ -488,6 +514,9 @@ def _observe_all(mode, pad, moves, occupancy, clearance, offsets, padded_shape, 
 
 
 STATE_FIELDS = ("map_id", "position", "target", "previous_action", "steps", "episode_return", "rng_state")
+STATE_SPECS = {"map_id": ((), "int64"), "position": ((), "int64"), "target": ((), "int64"),
+               "previous_action": ((), "int64"), "steps": ((), "int64"), "episode_return": ((), "float64"),
+               "rng_state": ((), "uint64")}
 
 
 def _seed_state(seed: int) -> np.uint64:
@@ -495,8 +524,27 @@ def _seed_state(seed: int) -> np.uint64:
     return np.uint64(np.random.SeedSequence(int(seed)).generate_state(1, np.uint64)[0])
 
 
+def make_env(grids: Sequence[OccupancyGrid], n_envs: int, config: EnvConfig, seed: int | Sequence[int] = 0,
+             auto_reset: bool = True, regions: bool = True):
+    """The batched environment of the config's action space: cell moves or bounded-curvature steering."""
+    if config.action_space == "steer":
+        from .steer_env import SteeringCatheterEnv
+        return SteeringCatheterEnv(grids, n_envs, config, seed=seed, auto_reset=auto_reset, regions=regions)
+    return BatchedCatheterEnv(grids, n_envs, config, seed=seed, auto_reset=auto_reset, regions=regions)
+
+
+def state_specs(config: EnvConfig) -> dict:
+    """Per-environment state arrays (name -> (trailing shape, dtype)) of the config's environment."""
+    if config.action_space == "steer":
+        from .steer_env import STATE_SPECS as steering_specs
+        return steering_specs
+    return STATE_SPECS
+
+
 class BatchedCatheterEnv:
     """N environments stepping together on a set of maps (see the module docstring)."""
+
+    STATE_SPECS = STATE_SPECS
 
     def __init__(self, grids: Sequence[OccupancyGrid], n_envs: int, config: EnvConfig | None = None,
                  seed: int | Sequence[int] = 0, auto_reset: bool = True, regions: bool = True):

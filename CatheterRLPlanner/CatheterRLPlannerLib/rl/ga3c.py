@@ -1,7 +1,7 @@
 """GA3C (Babaeizadeh et al. 2017), as in NVlabs/GA3C: agents, a batching predictor, a batching trainer.
 
-* **Agents** are processes. Each steps a batch of environments (:class:`BatchedCatheterEnv`), puts a
-  prediction request on the shared queue and waits for the actions, and after ``t_max`` steps hands
+* **Agents** are processes. Each steps a batch of environments (:func:`~.env.make_env`: cell moves
+  or bounded-curvature steering), puts a prediction request on the shared queue and waits for the actions, and after ``t_max`` steps hands
   the segment to the trainer. Observations, actions and rewards live in shared memory, so queues
   carry only small messages.
 * The **predictor** thread batches the requests of several agents into one forward pass (MC dropout
@@ -48,7 +48,7 @@ from .. import __version__
 from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path, write_json_atomic
 from .config import TrainConfig, linear_schedule
-from .env import STATE_FIELDS, BatchedCatheterEnv, EnvConfig
+from .env import EnvConfig, make_env, state_specs
 from .maps import describe_maps, holdout_maps, training_maps
 from .network import ActorCritic
 
@@ -115,9 +115,7 @@ def buffer_specs(env_config: EnvConfig, n_envs: int, t_max: int) -> dict:
         "reward": ((t_max, n_envs), "float32"),
         "done": ((t_max, n_envs), "bool"),
         "prev_done": ((n_envs,), "bool"),
-        **{f"env_{name}": ((n_envs,), dtype) for name, dtype in
-           (("map_id", "int64"), ("position", "int64"), ("target", "int64"), ("previous_action", "int64"),
-            ("steps", "int64"), ("episode_return", "float64"), ("rng_state", "uint64"))},
+        **{f"env_{name}": ((n_envs,) + shape, dtype) for name, (shape, dtype) in state_specs(config).items()},
     }
 
 
@@ -133,9 +131,9 @@ def _agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_
     numba.set_num_threads(1)
     torch.set_num_threads(1)
     buffers = SharedArrays(buffer_specs(env_config, n_envs, t_max), shm_names)
-    env = BatchedCatheterEnv(grids, n_envs, env_config, seed=[seed + i for i in range(n_envs)])
+    env = make_env(grids, n_envs, env_config, seed=[seed + i for i in range(n_envs)])
     if restore_env:
-        env.load_state_dict({name: buffers[f"env_{name}"] for name in STATE_FIELDS})
+        env.load_state_dict({name: buffers[f"env_{name}"] for name in env.STATE_SPECS})
 
     def write_observation(slot: int) -> None:
         buffers["patch"][slot] = env.patch
@@ -288,6 +286,9 @@ class GA3C:
         return linear_schedule(c.dropout_start, c.dropout_end, self.counters["env_steps"], c.anneal_steps)
 
     # --- agents -----------------------------------------------------------------------------
+    def _env_snapshot(self, buffers) -> dict[str, np.ndarray]:
+        return {name: buffers[f"env_{name}"].copy() for name in state_specs(self.env_config)}
+
     def _start_agent(self, agent_id: int) -> None:
         context = mp.get_context("spawn")
         self.reply_queues[agent_id] = context.Queue()
@@ -386,7 +387,7 @@ class GA3C:
             h, c = self.hidden[agent_id]
             self.boundary[agent_id] = {"h": h.clone(), "c": c.clone(),
                                        "prev_done": buffers["done"][config.t_max - 1].copy(),
-                                       "env": {name: buffers[f"env_{name}"].copy() for name in STATE_FIELDS}}
+                                       "env": self._env_snapshot(buffers)}
             self.reply_queues[agent_id].put("released")
             self.stats.add(episode_stats["returns"], episode_stats["lengths"], episode_stats["successes"])
             pending.append(segment)
@@ -492,14 +493,14 @@ class GA3C:
         for agent_id, saved_agent in payload["agents"].items():
             agent_id = int(agent_id)
             buffers = self.buffers[agent_id]
-            for name in STATE_FIELDS:
+            for name in state_specs(self.env_config):
                 values = saved_agent["env"][name].numpy()
                 buffers[f"env_{name}"][:] = values.view(np.uint64) if name == "rng_state" else values
             buffers["prev_done"][:] = saved_agent["prev_done"].numpy()
             self.hidden[agent_id] = (saved_agent["h"].clone(), saved_agent["c"].clone())
             self.boundary[agent_id] = {"h": saved_agent["h"].clone(), "c": saved_agent["c"].clone(),
                                        "prev_done": saved_agent["prev_done"].numpy().copy(),
-                                       "env": {name: buffers[f"env_{name}"].copy() for name in STATE_FIELDS}}
+                                       "env": self._env_snapshot(buffers)}
             self.restore_env[agent_id] = True
         self.resumed_from_step = int(self.counters["env_steps"])
 
@@ -701,7 +702,7 @@ def load_model(model_path: str | os.PathLike) -> tuple[ActorCritic, dict]:
 def evaluate_policy(network: ActorCritic, grids, env_config: EnvConfig, episodes: int, seed: int = 0,
                     greedy: bool = True, random_policy: bool = False) -> dict:
     """Success rate of one episode per environment (start/target pairs drawn from the seed)."""
-    env = BatchedCatheterEnv(grids, episodes, env_config, seed=seed, auto_reset=False)
+    env = make_env(grids, episodes, env_config, seed=seed, auto_reset=False)
     finished = np.zeros(episodes, bool)
     success = np.zeros(episodes, bool)
     lengths = np.zeros(episodes, np.int64)

@@ -5,7 +5,8 @@
     import CatheterRLPlannerLib.rl                                     # or import once, then use the bare id:
     env = gym.make("CatheterRLPlanner/Catheter3D-v0", grids=[grid])   # your own maps
 
-The wrapper runs one :class:`~CatheterRLPlannerLib.rl.env.BatchedCatheterEnv` without auto-reset,
+The wrapper runs one batched environment (:func:`~CatheterRLPlannerLib.rl.env.make_env`: cell moves, or
+the steering action space with ``action_space="steer"``) without auto-reset,
 so an environment seeded with s gives exactly the episodes of batch member i seeded with s.
 Observations are a dict: ``patch`` (egocentric patch or paper frame), ``vector`` and
 ``action_mask`` (int8 0/1), as Stable-Baselines3's and RLlib's masking wrappers expect.
@@ -20,7 +21,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..anatomy.grid import OccupancyGrid
-from .env import BatchedCatheterEnv, EnvConfig
+from .env import EnvConfig, make_env
 
 ENV_IDS = {2: "CatheterRLPlanner/Catheter2D-v0", 3: "CatheterRLPlanner/Catheter3D-v0"}
 DEFAULT_TRAINING_PATIENTS = (1, 2, 3, 4, 5, 6)
@@ -43,7 +44,7 @@ class CatheterEnv(gym.Env):
         if config is None:
             config = EnvConfig(ndim=ndim, **config_overrides)
         self.grids = list(grids) if grids is not None else default_training_maps(config.ndim)
-        self._env = BatchedCatheterEnv(self.grids, 1, config, seed=0, auto_reset=False)
+        self._env = make_env(self.grids, 1, config, seed=0, auto_reset=False)
         config = self._env.config
         self.config = config
         self.action_space = spaces.Discrete(self._env.action_count)

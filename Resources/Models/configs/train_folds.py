@@ -1,14 +1,15 @@
 """Train the leave-one-out GA3C models: for each patient, a model that never saw that patient.
 
-    python Resources/Models/configs/train_folds.py --dim 2 [--folds 1,2,...] [--total-steps N]
+    python Resources/Models/configs/train_folds.py --dim 2 [--action-space steer|grid] [--folds 1,2,...]
+        [--total-steps N]
 
-Each fold's config is the shipped ``ga3c_<dim>d.json`` with that patient held out and the other
-six trained on. Runs go to ``runs/folds/ga3c_<dim>d_fold<N>/`` (resumable: a stopped run
-continues from its checkpoint, and a model trained for fewer steps than asked is continued), and
-the finished model and its card are copied to
-``Resources/Models/folds/ga3c_<dim>d_fold<N>.safetensors``, where ``evaluate --folds all``
-finds them. The fold of the shipped default model is patient 7, which is also copied to
-``Resources/Models/ga3c_<dim>d.safetensors`` with ``--ship-default``.
+Each fold's config is the shipped ``<stem>.json`` (``ga3c_steer_<dim>d`` for the steering action
+space, ``ga3c_<dim>d`` for the paper's cell moves) with that patient held out and the other six
+trained on. Runs go to ``runs/folds/<stem>_fold<N>/`` (resumable: a stopped run continues from its
+checkpoint, and a model trained for fewer steps than asked is continued), and the finished model
+and its card are copied to ``Resources/Models/folds/<stem>_fold<N>.safetensors``, where
+``evaluate --folds all`` finds them. The fold of the shipped default model is patient 7, which is
+also copied to ``Resources/Models/<stem>.safetensors`` with ``--ship-default``.
 """
 
 from __future__ import annotations
@@ -24,8 +25,13 @@ MODELS = Path(__file__).resolve().parents[1]
 PATIENTS = tuple(range(1, 8))
 
 
-def fold_config(dim: int, fold: int, total_steps: int | None, seed: int | None = None) -> dict:
-    config = json.loads((MODELS / "configs" / f"ga3c_{dim}d.json").read_text())
+def model_stem(dim: int, action_space: str) -> str:
+    return f"ga3c_{dim}d" if action_space == "grid" else f"ga3c_{action_space}_{dim}d"
+
+
+def fold_config(dim: int, fold: int, total_steps: int | None, seed: int | None = None,
+                action_space: str = "steer") -> dict:
+    config = json.loads((MODELS / "configs" / f"{model_stem(dim, action_space)}.json").read_text())
     config["holdout_patient"] = fold
     config["train_patients"] = [p for p in PATIENTS if p != fold]
     config["seed"] = int(config.get("seed", 0)) * 100 + fold if seed is None else int(seed)
@@ -37,6 +43,7 @@ def fold_config(dim: int, fold: int, total_steps: int | None, seed: int | None =
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dim", type=int, choices=(2, 3), required=True)
+    parser.add_argument("--action-space", choices=("steer", "grid"), default="steer")
     parser.add_argument("--folds", default="1,2,3,4,5,6,7")
     parser.add_argument("--total-steps", type=int, help="override the shipped config's step budget")
     parser.add_argument("--runs", default="runs/folds")
@@ -47,9 +54,10 @@ def main(argv=None) -> int:
     out = MODELS / "folds"
     out.mkdir(exist_ok=True)
     for fold in (int(f) for f in args.folds.split(",")):
-        name = f"ga3c_{args.dim}d_fold{fold}"
+        stem = model_stem(args.dim, args.action_space)
+        name = f"{stem}_fold{fold}"
         target = out / f"{name}.safetensors"
-        config = fold_config(args.dim, fold, args.total_steps, args.seed)
+        config = fold_config(args.dim, fold, args.total_steps, args.seed, args.action_space)
         run = Path(args.runs) / name
         if target.exists():
             trained_steps = json.loads((out / f"{name}_card.json").read_text())["env_steps"]
@@ -77,8 +85,8 @@ def main(argv=None) -> int:
         shutil.copyfile(run / "progress.csv", out / f"{name}_progress.csv")
         if fold == 7 and args.ship_default:
             for suffix in (".safetensors", "_card.json"):
-                shutil.copyfile(out / f"{name}{suffix}", MODELS / f"ga3c_{args.dim}d{suffix}")
-            shutil.copyfile(out / f"{name}_progress.csv", MODELS / f"ga3c_{args.dim}d_progress.csv")
+                shutil.copyfile(out / f"{name}{suffix}", MODELS / f"{stem}{suffix}")
+            shutil.copyfile(out / f"{name}_progress.csv", MODELS / f"{stem}_progress.csv")
         print(f"{name}: done -> {target}", flush=True)
     return 0
 

@@ -1,0 +1,637 @@
+"""A curvature-bounded steering MDP: the catheter's own kinematics as the action space.
+
+This goes beyond the paper. Its grid MDP (:mod:`.env`) moves between neighbouring cells, so a path
+can turn by 45 degrees in one cell, and the curvature limit only enters through the turn penalty
+beta. Here the catheter tip is a point with a heading that advances ``step_voxels`` of arc per
+step, and every action is a bend of bounded curvature:
+
+* 2D: go straight, or bend left or right at each fraction of ``kappa_max_per_mm`` in
+  ``bend_levels`` (5 actions with the default levels 0.5 and 1);
+* 3D: go straight, or bend towards one of the six grid axis directions (projected onto the plane
+  normal to the heading) at each level (13 actions). A direction within 20 degrees of the heading
+  has no stable projection and is masked.
+
+Each step follows the exact circular arc, so every trajectory the policy produces has curvature at
+most ``kappa_max_per_mm`` by construction: the catheter's limit is a property of the action space,
+not a reward to trade.
+
+An action is admissible when the arc stays inside the grid with clearance >= the catheter radius
+(the grid's clearance map, interpolated linearly) and in free cells, sampled at quarter steps. Taking a masked
+action ends the episode as a failure, as does the step limit. The episode succeeds (``terminated``)
+when the step's chord passes within the goal radius
+(``goal_tolerance_mm``, at least one voxel) of the target's centre. Failures are reported as
+``truncated``: the episode ended without reaching the target, and no value is bootstrapped past it.
+
+Reward (eq. 11's terms, with the curvature in place of the cell turn and progress in place of the
+distance): ``+kw`` on reaching the target, ``-kw - (k2 e + k_bend + kobst) D`` on a failure, otherwise
+``k_progress (D - D') - k2 exp(alpha / pi) - k_bend (kappa / kappa_max)^2 - kobst [clearance - radius
+<= 1 voxel]`` where D and D' are the distances to the target (voxels) before and after the step and
+alpha the angle between the step's chord and the direction to the target. The paper's ``-k1 D``
+charges every step by the distance left; with terminal failures that makes dying early cheaper
+than a long way round, so progress (a potential difference: its sum is the same on every path)
+takes its place, and a failure costs more than the worst per-step costs of a straight way on. The
+bend cost is convex, so a turn spread over many gentle steps costs less than the same turn taken
+sharply: the policy is paid for low curvature, not for few turns.
+
+Episodes: start and target cells are drawn as in the grid MDP; the initial heading is drawn
+uniformly within ``heading_cone_deg`` of the direction to the target (a planner sets it, see
+:class:`~CatheterRLPlannerLib.planning.ga3c_planner.GA3CPlanner`).
+
+Observation: the egocentric patch around the agent's nearest cell (as the grid MDP) and a vector:
+unit direction to the target, distance / 100 mm, heading, the tip's offset from its cell's centre
+(voxels), previous action one-hot, and per action the look-ahead: how many of the next
+``lookahead_steps`` steps the tip survives holding that bend, as a fraction, and the aim: the
+cosine between the heading after the bend and the direction to the target from there (-1 for an
+inadmissible bend). A tip that can only
+bend a little has to start avoiding an obstacle long before it, and the one-step mask cannot see
+that far. Positions are continuous grid indices; distances and angles are
+physical (mm).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numba
+import numpy as np
+
+from ..anatomy.grid import OccupancyGrid
+from ..errors import PlannerInputError
+from .env import EnvConfig, MapSet, _next_random, _seed_state, _unflatten
+
+_DEGENERATE_COS = math.cos(math.radians(20.0))
+_ARC_SAMPLES = 4
+
+
+def steering_actions(ndim: int, bend_levels: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """(A,) bend fractions of kappa_max and (A, 3) bend axes: 2D a sign in column 0 (+1 = towards
+    +j from +i, counter-clockwise), 3D a unit grid axis. Action 0 goes straight."""
+    fractions, axes = [0.0], [(0.0, 0.0, 0.0)]
+    for level in bend_levels:
+        if ndim == 2:
+            directions = [(1.0, 0.0, 0.0), (-1.0, 0.0, 0.0)]
+        else:
+            directions = [tuple(float(s) if i == axis else 0.0 for i in range(3))
+                          for axis in range(3) for s in (1, -1)]
+        for direction in directions:
+            fractions.append(float(level))
+            axes.append(direction)
+    return np.asarray(fractions, np.float64), np.asarray(axes, np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# Compiled kernels (physical frame: mm; positions in unpadded continuous grid indices)
+# --------------------------------------------------------------------------------------------
+@numba.njit(cache=True)
+def _clearance_at(clearance, offset, ps, pad, ndim, position, clip_mm):
+    """Clearance (mm) at a continuous index position, linear interpolation; -1 outside the grid (so
+    that even a zero catheter radius never leaves it)."""
+    base = np.empty(3, np.int64)
+    weight = np.empty(3)
+    for axis in range(3):
+        if axis == 2 and ndim == 2:
+            base[2] = 0
+            weight[2] = 0.0
+            continue
+        if position[axis] < 0.0 or position[axis] > ps[axis] - 2 * pad - 1:
+            return -1.0
+        x = position[axis] + pad
+        b = min(int(math.floor(x)), ps[axis] - 2)
+        base[axis] = b
+        weight[axis] = x - b
+    stride_i = ps[1] * ps[2]
+    value = 0.0
+    for di in (0, 1):
+        wi = weight[0] if di else 1.0 - weight[0]
+        for dj in (0, 1):
+            wj = weight[1] if dj else 1.0 - weight[1]
+            for dk in (0, 1):
+                if ndim == 2 and dk == 1:
+                    continue
+                wk = (weight[2] if dk else 1.0 - weight[2]) if ndim == 3 else 1.0
+                w = wi * wj * wk
+                if w == 0.0:
+                    continue
+                value += w * clearance[offset + (base[0] + di) * stride_i + (base[1] + dj) * ps[2] + base[2] + dk]
+    return value * clip_mm
+
+
+@numba.njit(cache=True)
+def _free_at(occupancy, clearance, offset, ps, pad, ndim, position, clip_mm, radius_mm):
+    """Clearance >= the catheter radius and the nearest cell free (which a zero radius needs)."""
+    if _clearance_at(clearance, offset, ps, pad, ndim, position, clip_mm) < radius_mm:
+        return False
+    flat = offset
+    stride = 1
+    for axis in (2, 1, 0):
+        if axis == 2 and ndim == 2:
+            stride = ps[2]
+            continue
+        flat += (int(math.floor(position[axis] + 0.5)) + pad) * stride
+        stride *= ps[axis]
+    return occupancy[flat] == 0
+
+
+@numba.njit(cache=True)
+def _bend_direction(ndim, axis_vector, heading, out):
+    """The unit bend direction normal to the heading; False when the axis is too close to it."""
+    if ndim == 2:
+        out[0] = -axis_vector[0] * heading[1]
+        out[1] = axis_vector[0] * heading[0]
+        out[2] = 0.0
+        return True
+    along = axis_vector[0] * heading[0] + axis_vector[1] * heading[1] + axis_vector[2] * heading[2]
+    if abs(along) > _DEGENERATE_COS:
+        return False
+    norm = 0.0
+    for axis in range(3):
+        out[axis] = axis_vector[axis] - along * heading[axis]
+        norm += out[axis] * out[axis]
+    norm = math.sqrt(norm)
+    for axis in range(3):
+        out[axis] /= norm
+    return True
+
+
+@numba.njit(cache=True)
+def _arc_point(position, heading, bend, kappa, arc_mm, spacing, ndim, out_position, out_heading):
+    """The tip after ``arc_mm`` of a circular arc of curvature ``kappa`` (1/mm) bending towards ``bend``."""
+    if kappa > 0.0:
+        angle = kappa * arc_mm
+        along, across = math.sin(angle) / kappa, (1.0 - math.cos(angle)) / kappa
+        c, s = math.cos(angle), math.sin(angle)
+    else:
+        along, across, c, s = arc_mm, 0.0, 1.0, 0.0
+    for axis in range(3):
+        if axis == 2 and ndim == 2:
+            out_position[2] = 0.0
+            out_heading[2] = 0.0
+            continue
+        out_position[axis] = position[axis] + (along * heading[axis] + across * bend[axis]) / spacing[axis]
+        out_heading[axis] = c * heading[axis] + s * bend[axis]
+    norm = math.sqrt(out_heading[0] ** 2 + out_heading[1] ** 2 + out_heading[2] ** 2)
+    for axis in range(3):
+        out_heading[axis] /= norm
+
+
+@numba.njit(cache=True)
+def _arc_admissible(a, fractions, axes, kappa_max, step_mm, position, heading, spacing, ndim, occupancy, clearance,
+                    offset, ps, pad, clip_mm, radius_mm, out_position, out_heading, bend, sample_position,
+                    sample_heading, samples):
+    """Whether action ``a``'s arc is clear at ``samples`` points along it; fills the arc's end
+    position and heading."""
+    if fractions[a] > 0.0:
+        if not _bend_direction(ndim, axes[a], heading, bend):
+            return False
+    else:
+        bend[:] = 0.0
+    kappa = fractions[a] * kappa_max
+    for sample in range(1, samples + 1):
+        _arc_point(position, heading, bend, kappa, step_mm * sample / samples, spacing, ndim, sample_position,
+                   sample_heading)
+        if not _free_at(occupancy, clearance, offset, ps, pad, ndim, sample_position, clip_mm, radius_mm):
+            return False
+    out_position[:] = sample_position
+    out_heading[:] = sample_heading
+    return True
+
+
+@numba.njit(cache=True)
+def _segment_distance_mm(start, end, point, spacing, ndim):
+    """Distance (mm) from ``point`` to the segment [start, end] (continuous indices)."""
+    ab_sq = 0.0
+    dot = 0.0
+    for axis in range(ndim):
+        ab = (end[axis] - start[axis]) * spacing[axis]
+        ap = (point[axis] - start[axis]) * spacing[axis]
+        ab_sq += ab * ab
+        dot += ab * ap
+    t = 0.0 if ab_sq == 0.0 else min(1.0, max(0.0, dot / ab_sq))
+    distance_sq = 0.0
+    for axis in range(ndim):
+        d = (start[axis] + t * (end[axis] - start[axis]) - point[axis]) * spacing[axis]
+        distance_sq += d * d
+    return math.sqrt(distance_sq)
+
+
+@numba.njit(cache=True)
+def _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance, offsets, padded_shape, spacing,
+             clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target, previous_action, patch_out,
+             vector_out, mask_out):
+    m = map_id[env]
+    offset = offsets[m]
+    ps = padded_shape[m]
+    action_count = fractions.shape[0]
+    scratch = np.empty((7, 3))
+    any_admissible = False
+    base_index = 3 * ndim + 1 + action_count
+    for a in range(action_count):
+        ok = _arc_admissible(a, fractions, axes, kappa_max, step_mm, position[env], heading[env], spacing[m], ndim,
+                             occupancy, clearance, offset, ps, pad, clip_mm, radius_mm[m], scratch[0], scratch[1],
+                             scratch[2], scratch[3], scratch[4], _ARC_SAMPLES)
+        mask_out[env, a] = ok
+        any_admissible = any_admissible or ok
+        # Aim: the cosine between the heading after this bend and the direction to the target from there.
+        aim = -1.0
+        if ok:
+            to_goal_sq = 0.0
+            dot = 0.0
+            for axis in range(ndim):
+                d = (target[env, axis] - scratch[0, axis]) * spacing[m, axis]
+                to_goal_sq += d * d
+                dot += d * scratch[1, axis]
+            aim = dot / math.sqrt(to_goal_sq) if to_goal_sq > 0.0 else 1.0
+        vector_out[env, base_index + action_count + a] = aim
+        # Look-ahead: how far the tip gets holding this bend (the catheter's view along each arc; a
+        # perception, checked at step ends only, where the mask checks every quarter step).
+        free_steps = 0
+        if ok:
+            free_steps = 1
+            scratch[5] = scratch[0]
+            scratch[6] = scratch[1]
+            while free_steps < lookahead_steps and _arc_admissible(
+                    a, fractions, axes, kappa_max, step_mm, scratch[5], scratch[6], spacing[m], ndim, occupancy,
+                    clearance, offset, ps, pad, clip_mm, radius_mm[m], scratch[0], scratch[1], scratch[2], scratch[3],
+                    scratch[4], 1):
+                scratch[5] = scratch[0]
+                scratch[6] = scratch[1]
+                free_steps += 1
+        vector_out[env, base_index + a] = free_steps / lookahead_steps
+    if not any_admissible:
+        mask_out[env, 0] = True     # a choice still has to be made; it ends the episode as a failure
+    # Vector: direction to target, distance / 100 mm, heading, offset from the cell, previous action.
+    norm = 0.0
+    for axis in range(ndim):
+        d = (target[env, axis] - position[env, axis]) * spacing[m, axis]
+        vector_out[env, axis] = d
+        norm += d * d
+    norm = math.sqrt(norm)
+    for axis in range(ndim):
+        vector_out[env, axis] = vector_out[env, axis] / norm if norm > 0 else 0.0
+    vector_out[env, ndim] = norm / 100.0
+    cell = np.empty(3, np.int64)
+    for axis in range(3):
+        cell[axis] = int(math.floor(position[env, axis] + 0.5)) if axis < ndim else 0
+    for axis in range(ndim):
+        vector_out[env, ndim + 1 + axis] = heading[env, axis]
+        vector_out[env, 2 * ndim + 1 + axis] = position[env, axis] - cell[axis]
+    for a in range(action_count):
+        vector_out[env, 3 * ndim + 1 + a] = 0.0
+    if previous_action[env] >= 0:
+        vector_out[env, 3 * ndim + 1 + previous_action[env]] = 1.0
+    # The patch around the nearest cell (clamped into the padded map).
+    radius = pad
+    side = 2 * radius + 1
+    k_radius = radius if ndim == 3 else 0
+    k_side = 2 * k_radius + 1
+    for axis in range(ndim):
+        cell[axis] = min(max(cell[axis], 0), ps[axis] - 2 * pad - 1)
+    stride_i = ps[1] * ps[2]
+    stride_j = ps[2]
+    centre = offset + (cell[0] + pad) * stride_i + (cell[1] + pad) * stride_j + (cell[2] + (pad if ndim == 3 else 0))
+    flat_patch = patch_out.reshape(patch_out.shape[0], 3, side * side * k_side)
+    out_index = 0
+    for di in range(-radius, radius + 1):
+        for dj in range(-radius, radius + 1):
+            row = centre + di * stride_i + dj * stride_j
+            for dk in range(-k_radius, k_radius + 1):
+                flat_patch[env, 0, out_index] = occupancy[row + dk]
+                flat_patch[env, 1, out_index] = clearance[row + dk]
+                flat_patch[env, 2, out_index] = 0.0
+                out_index += 1
+    inside = True
+    goal_index = 0
+    for axis in range(ndim):
+        goal_offset = int(math.floor(target[env, axis] + 0.5)) - cell[axis]
+        r = radius if axis < 2 else k_radius
+        if goal_offset < -r or goal_offset > r:
+            inside = False
+        goal_index = goal_index * (side if axis < 2 else k_side) + goal_offset + r
+    if inside:
+        flat_patch[env, 2, goal_index] = 1.0
+
+
+@numba.njit(cache=True)
+def _initial_heading(env, rng_state, position, target, spacing, ndim, cone_rad, out):
+    """A heading drawn uniformly within ``cone_rad`` of the direction to the target (mm frame)."""
+    u = np.zeros(3)
+    norm = 0.0
+    for axis in range(ndim):
+        u[axis] = (target[axis] - position[axis]) * spacing[axis]
+        norm += u[axis] * u[axis]
+    norm = math.sqrt(norm)
+    if norm == 0.0:
+        u[0] = 1.0
+    else:
+        u /= norm
+    if ndim == 2:
+        angle = (2.0 * _next_random(rng_state, env) - 1.0) * cone_rad
+        c, s = math.cos(angle), math.sin(angle)
+        out[0] = c * u[0] - s * u[1]
+        out[1] = s * u[0] + c * u[1]
+        out[2] = 0.0
+        return
+    cos_theta = 1.0 - _next_random(rng_state, env) * (1.0 - math.cos(cone_rad))
+    sin_theta = math.sqrt(max(0.0, 1.0 - cos_theta * cos_theta))
+    phi = 2.0 * math.pi * _next_random(rng_state, env)
+    # An orthonormal pair normal to u.
+    helper = np.zeros(3)
+    helper[np.argmin(np.abs(u))] = 1.0
+    e1 = np.cross(u, helper)
+    e1 /= math.sqrt(e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2)
+    e2 = np.cross(u, e1)
+    for axis in range(3):
+        out[axis] = cos_theta * u[axis] + sin_theta * (math.cos(phi) * e1[axis] + math.sin(phi) * e2[axis])
+
+
+@numba.njit(cache=True)
+def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cells, target_ranges, offsets,
+               padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position, heading, target,
+               previous_action, steps, episode_return):
+    m = int(_next_random(rng_state, env) * map_count)
+    ps = padded_shape[m]
+    lead = np.zeros(3, np.int64)
+    for axis in range(ndim):
+        lead[axis] = pad
+    cell = np.empty(3, np.int64)
+    begin, end = target_ranges[m, 0], target_ranges[m, 1]
+    _unflatten(target_cells[begin + int(_next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
+    for axis in range(3):
+        target[env, axis] = float(cell[axis] - lead[axis])
+    begin, end = start_ranges[m, 0], start_ranges[m, 1]
+    # A start already within the goal radius would end the episode before it begins: draw again.
+    for _ in range(64):
+        _unflatten(start_cells[begin + int(_next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
+        distance_sq = 0.0
+        for axis in range(3):
+            position[env, axis] = float(cell[axis] - lead[axis])
+            if axis < ndim:
+                distance_sq += ((position[env, axis] - target[env, axis]) * spacing[m, axis]) ** 2
+        if math.sqrt(distance_sq) > goal_radius_mm:
+            break
+    _initial_heading(env, rng_state, position[env], target[env], spacing[m], ndim, cone_rad, heading[env])
+    map_id[env] = m
+    previous_action[env] = -1
+    steps[env] = 0
+    episode_return[env] = 0.0
+
+
+@numba.njit(cache=True, parallel=True)
+def _step_all(actions, pad, fractions, axes, occupancy, clearance, offsets, padded_shape, spacing, radius_mm, ndim,
+              start_cells, start_ranges, target_cells, target_ranges, rng_state, map_id, position, heading, target,
+              previous_action, steps, episode_return, finished, max_steps, params, auto_reset, reward_out,
+              terminated_out, truncated_out, final_return, final_length, final_success, patch_out, vector_out,
+              mask_out):
+    """params: kw, k_progress, k2, k_bend, kobst, obstacle voxels, goal radius mm, clip mm, kappa max, step mm,
+    cone rad, look-ahead steps."""
+    kw, k_progress, k2, k_bend, kobst = params[0], params[1], params[2], params[3], params[4]
+    obstacle_voxels, goal_radius_mm, clip_mm = params[5], params[6], params[7]
+    kappa_max, step_mm, cone_rad, lookahead_steps = params[8], params[9], params[10], int(params[11])
+    for env in numba.prange(actions.shape[0]):
+        if finished[env]:                      # without auto-reset an ended episode stays where it ended
+            reward_out[env] = 0.0
+            terminated_out[env] = False
+            truncated_out[env] = False
+            final_length[env] = 0
+            continue
+        m = map_id[env]
+        ps = padded_shape[m]
+        voxel = 0.0
+        for axis in range(ndim):
+            voxel += spacing[m, axis]
+        voxel /= ndim
+        a = actions[env]
+        scratch = np.empty((5, 3))
+        new_position, new_heading = scratch[0], scratch[1]
+        admissible = _arc_admissible(a, fractions, axes, kappa_max, step_mm, position[env], heading[env], spacing[m],
+                                     ndim, occupancy, clearance, offsets[m], ps, pad, clip_mm, radius_mm[m],
+                                     new_position, new_heading, scratch[2], scratch[3], scratch[4], _ARC_SAMPLES)
+        terminated = False
+        failed = False
+        if admissible:
+            passed = _segment_distance_mm(position[env], new_position, target[env], spacing[m], ndim)
+            to_goal_sq = 0.0
+            chord_sq = 0.0
+            dot_goal = 0.0
+            remaining_sq = 0.0
+            for axis in range(ndim):
+                to_goal = (target[env, axis] - position[env, axis]) * spacing[m, axis]
+                chord = (new_position[axis] - position[env, axis]) * spacing[m, axis]
+                remaining = (target[env, axis] - new_position[axis]) * spacing[m, axis]
+                to_goal_sq += to_goal * to_goal
+                chord_sq += chord * chord
+                dot_goal += chord * to_goal
+                remaining_sq += remaining * remaining
+            progress_voxels = (math.sqrt(to_goal_sq) - math.sqrt(remaining_sq)) / voxel
+            if passed <= goal_radius_mm:
+                reward = kw
+                terminated = True
+            else:
+                alpha = 0.0
+                if to_goal_sq > 0.0 and chord_sq > 0.0:
+                    alpha = math.acos(min(1.0, max(-1.0, dot_goal / math.sqrt(chord_sq * to_goal_sq))))
+                reward = (k_progress * progress_voxels - k2 * math.exp(alpha / math.pi)
+                          - k_bend * fractions[a] * fractions[a])
+                clearance_mm = _clearance_at(clearance, offsets[m], ps, pad, ndim, new_position, clip_mm)
+                if clearance_mm - radius_mm[m] <= obstacle_voxels * voxel + 1e-4:
+                    reward -= kobst
+            for axis in range(3):
+                position[env, axis] = new_position[axis]
+                heading[env, axis] = new_heading[axis]
+            previous_action[env] = a
+        else:
+            failed = True
+            to_goal_sq = 0.0
+            for axis in range(ndim):
+                to_goal_sq += ((target[env, axis] - position[env, axis]) * spacing[m, axis]) ** 2
+            # More than the per-step costs a straight way to the target would pay at their worst:
+            # ending an episode is never cheaper than going on.
+            reward = -kw - (k2 * math.e + k_bend + kobst) * math.sqrt(to_goal_sq) / voxel
+        steps[env] += 1
+        episode_return[env] += reward
+        reward_out[env] = reward
+        truncated = (not terminated) and (failed or steps[env] >= max_steps)
+        terminated_out[env] = terminated
+        truncated_out[env] = truncated
+        if terminated or truncated:
+            final_return[env] = episode_return[env]
+            final_length[env] = steps[env]
+            final_success[env] = terminated
+            if auto_reset:
+                _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
+                           offsets, padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position,
+                           heading, target, previous_action, steps, episode_return)
+            else:
+                finished[env] = True
+        else:
+            final_length[env] = 0
+        _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance, offsets, padded_shape, spacing,
+                 clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target, previous_action,
+                 patch_out, vector_out, mask_out)
+
+
+@numba.njit(cache=True, parallel=True)
+def _reset_selected(selected, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance, offsets, padded_shape,
+                    spacing, clip_mm, radius_mm, ndim, lookahead_steps, cone_rad, goal_radius_mm, start_cells,
+                    start_ranges, target_cells, target_ranges, rng_state, map_id, position, heading, target,
+                    previous_action, steps, episode_return, finished, patch_out, vector_out, mask_out):
+    for env in numba.prange(selected.shape[0]):
+        if selected[env]:
+            _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
+                       offsets, padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position, heading,
+                       target, previous_action, steps, episode_return)
+            finished[env] = False
+            _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance, offsets, padded_shape,
+                     spacing, clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target,
+                     previous_action, patch_out, vector_out, mask_out)
+
+
+STATE_SPECS = {"map_id": ((), "int64"), "position": ((3,), "float64"), "heading": ((3,), "float64"),
+               "target": ((3,), "float64"), "previous_action": ((), "int64"), "steps": ((), "int64"),
+               "episode_return": ((), "float64"), "finished": ((), "bool"), "rng_state": ((), "uint64")}
+
+
+class SteeringCatheterEnv:
+    """N bounded-curvature steering environments stepping together (see the module docstring).
+
+    The same interface as :class:`~CatheterRLPlannerLib.rl.env.BatchedCatheterEnv`: ``patch``,
+    ``vector``, ``action_mask``, ``reset``, ``step``, ``state_dict`` / ``load_state_dict``.
+    """
+
+    STATE_SPECS = STATE_SPECS
+
+    def __init__(self, grids: Sequence[OccupancyGrid], n_envs: int, config: EnvConfig | None = None,
+                 seed: int | Sequence[int] = 0, auto_reset: bool = True, regions: bool = True):
+        config = (config or EnvConfig(ndim=grids[0].ndim if grids else 2, action_space="steer")).resolved()
+        if config.action_space != "steer":
+            raise PlannerInputError("SteeringCatheterEnv needs an EnvConfig with action_space='steer'")
+        if config.observation != "egocentric":
+            raise PlannerInputError("the steering action space uses the egocentric observation; "
+                                    f"got observation={config.observation!r}")
+        if n_envs < 1:
+            raise PlannerInputError(f"n_envs must be >= 1, got {n_envs}")
+        self.config = config
+        self.maps = MapSet.from_grids(grids, config, regions=regions)
+        self.n_envs = int(n_envs)
+        self.auto_reset = bool(auto_reset)
+        self.ndim = config.ndim
+        self.fractions, self.axes = steering_actions(config.ndim, config.bend_levels)
+        self.action_count = len(self.fractions)
+        voxel_mm = float(self.maps.spacing[:, :config.ndim].mean())
+        self.step_mm = config.step_voxels * voxel_mm
+        self.goal_radius_mm = max(config.goal_tolerance_mm, voxel_mm)
+        if config.max_steps is None:
+            diagonal = float(np.linalg.norm(self.maps.shape[:, :config.ndim], axis=1).max())
+            self.max_steps = int(np.ceil(1.5 * diagonal / config.step_voxels))
+        else:
+            self.max_steps = int(config.max_steps)
+        self.max_distance_per_100mm = float(np.linalg.norm(self.maps.shape * self.maps.spacing, axis=1).max()) / 100.0
+        side = 2 * config.patch_radius + 1
+        self.patch_shape = (3,) + (side,) * config.ndim
+        n = self.n_envs
+        self.patch = np.zeros((n,) + self.patch_shape, np.float32)
+        self.vector = np.zeros((n, config.vector_size), np.float32)
+        self.action_mask = np.zeros((n, self.action_count), np.bool_)
+        for name, (shape, dtype) in STATE_SPECS.items():
+            setattr(self, name, np.zeros((n,) + shape, dtype))
+        self.previous_action[:] = -1
+        self.reward = np.zeros(n, np.float64)
+        self.terminated = np.zeros(n, np.bool_)
+        self.truncated = np.zeros(n, np.bool_)
+        self.final_return = np.zeros(n, np.float64)
+        self.final_length = np.zeros(n, np.int64)
+        self.final_success = np.zeros(n, np.bool_)
+        self.cone_rad = math.radians(config.heading_cone_deg)
+        self.params = np.array([config.kw, config.k_progress, config.k2, config.k_bend, config.kobst,
+                                config.obstacle_distance_voxels, self.goal_radius_mm, config.clearance_clip_mm,
+                                config.kappa_max_per_mm, self.step_mm, self.cone_rad, config.lookahead_steps],
+                               np.float64)
+        self.reset(seed)
+
+    def _kinematics(self):
+        maps = self.maps
+        return (maps.pad, self.fractions, self.axes, self.config.kappa_max_per_mm, self.step_mm, maps.occupancy,
+                maps.clearance, maps.offsets, maps.padded_shape, maps.spacing, self.config.clearance_clip_mm,
+                maps.catheter_radius_mm, self.ndim, self.config.lookahead_steps)
+
+    def _observe_env(self, env: int) -> None:
+        _observe(env, *self._kinematics(), self.map_id, self.position, self.heading, self.target,
+                 self.previous_action, self.patch, self.vector, self.action_mask)
+
+    def observation(self) -> dict:
+        return {"patch": self.patch, "vector": self.vector, "action_mask": self.action_mask}
+
+    def reset(self, seed: int | Sequence[int] | None = None, env_mask: np.ndarray | None = None) -> dict:
+        selected = np.ones(self.n_envs, np.bool_) if env_mask is None else np.asarray(env_mask, np.bool_)
+        if seed is not None:
+            seeds = [int(seed) + i for i in range(self.n_envs)] if np.isscalar(seed) else [int(s) for s in seed]
+            if len(seeds) != self.n_envs:
+                raise PlannerInputError(f"{len(seeds)} seeds for {self.n_envs} environments")
+            for env in np.flatnonzero(selected):
+                self.rng_state[env] = _seed_state(seeds[env])
+        maps = self.maps
+        _reset_selected(selected, *self._kinematics(), self.cone_rad, self.goal_radius_mm, maps.start_cells,
+                        maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
+                        self.position, self.heading, self.target, self.previous_action, self.steps,
+                        self.episode_return, self.finished, self.patch, self.vector, self.action_mask)
+        return self.observation()
+
+    def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
+        actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs)
+        if actions.min() < 0 or actions.max() >= self.action_count:
+            raise PlannerInputError(f"actions must be in 0..{self.action_count - 1}")
+        maps = self.maps
+        _step_all(actions, maps.pad, self.fractions, self.axes, maps.occupancy, maps.clearance, maps.offsets,
+                  maps.padded_shape, maps.spacing, maps.catheter_radius_mm, self.ndim, maps.start_cells,
+                  maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
+                  self.position, self.heading, self.target, self.previous_action, self.steps, self.episode_return,
+                  self.finished, self.max_steps, self.params, self.auto_reset, self.reward, self.terminated,
+                  self.truncated, self.final_return, self.final_length, self.final_success, self.patch, self.vector,
+                  self.action_mask)
+        done = self.terminated | self.truncated
+        info = {"episode_return": self.final_return, "episode_length": self.final_length,
+                "episode_success": self.final_success, "done": done}
+        return self.observation(), self.reward, self.terminated, self.truncated, info
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name).copy() for name in STATE_SPECS}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> dict:
+        for name, (shape, _) in STATE_SPECS.items():
+            values = np.asarray(state[name])
+            if values.shape != (self.n_envs,) + shape:
+                raise PlannerInputError(f"saved environment state '{name}' has shape {values.shape}, not "
+                                        f"{(self.n_envs,) + shape}")
+            getattr(self, name)[:] = values.astype(getattr(self, name).dtype)
+        for env in range(self.n_envs):
+            self._observe_env(env)
+        return self.observation()
+
+    def set_state(self, env: int, map_index: int, position_ijk, target_ijk, heading=None,
+                  previous_action: int = -1) -> None:
+        """Place a tip (continuous grid indices), its target and heading (physical unit vector;
+        default: straight at the target)."""
+        ndim = self.ndim
+        position = np.zeros(3)
+        position[:ndim] = np.asarray(position_ijk, float)[:ndim]
+        target = np.zeros(3)
+        target[:ndim] = np.asarray(target_ijk, float)[:ndim]
+        spacing = self.maps.spacing[map_index]
+        if heading is None:
+            heading = (target - position) * spacing
+        heading = np.asarray(heading, float).reshape(-1)
+        direction = np.zeros(3)
+        direction[:ndim] = heading[:ndim]
+        norm = np.linalg.norm(direction)
+        if not norm > 0:
+            raise PlannerInputError("the initial heading must be a non-zero vector (the tip is on the target?)")
+        self.map_id[env] = map_index
+        self.position[env] = position
+        self.target[env] = target
+        self.heading[env] = direction / norm
+        self.previous_action[env] = previous_action
+        self.steps[env] = 0
+        self.episode_return[env] = 0.0
+        self.finished[env] = False
+        self._observe_env(env)

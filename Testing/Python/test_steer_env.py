@@ -1,0 +1,182 @@
+"""The bounded-curvature steering MDP: kinematics, admissibility, reward, reproducibility."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from CatheterRLPlannerLib.errors import PlannerInputError
+from CatheterRLPlannerLib.evaluation.trajectory import menger_curvature
+from CatheterRLPlannerLib.rl.env import EnvConfig, make_env
+from CatheterRLPlannerLib.rl.maps import synthetic_map
+from CatheterRLPlannerLib.rl.steer_env import SteeringCatheterEnv, steering_actions
+
+KAPPA = 0.1
+
+
+def steer_config(ndim, **overrides):
+    values = dict(ndim=ndim, action_space="steer", start_region="free", target_region="free",
+                  kappa_max_per_mm=KAPPA, bend_levels=(0.5, 1.0))
+    values.update(overrides)
+    return EnvConfig(**values)
+
+
+def empty_map(shape):
+    return synthetic_map(shape, seed=0, obstacle_fraction=0.0)
+
+
+def test_action_sets_and_sizes():
+    fractions, axes = steering_actions(2, (0.5, 1.0))
+    assert fractions.tolist() == [0.0, 0.5, 0.5, 1.0, 1.0] and axes[1:, 0].tolist() == [1, -1, 1, -1]
+    fractions, axes = steering_actions(3, (0.25, 0.5, 1.0))
+    assert len(fractions) == 19 == steer_config(3, bend_levels=(0.25, 0.5, 1.0)).action_count
+    assert np.allclose(np.abs(axes[1:]).sum(axis=1), 1.0)
+    config = steer_config(3)
+    env = make_env([empty_map((24, 24, 24))], 3, config, seed=0)
+    assert isinstance(env, SteeringCatheterEnv)
+    assert env.vector.shape == (3, config.vector_size) and env.action_mask.shape == (3, config.action_count)
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_holding_a_bend_follows_a_circle_of_the_bend_radius(ndim):
+    shape = (80, 80) if ndim == 2 else (80, 80, 80)
+    env = make_env([empty_map(shape)], 1, steer_config(ndim), seed=0, auto_reset=False)
+    start = np.full(ndim, 40.0)
+    start[0] = 5.0
+    goal = start.copy()
+    goal[0] = 75.0
+    env.set_state(0, 0, start, goal)
+    action = 3 if ndim == 2 else 9                  # full bend towards +j
+    points = [env.position[0, :ndim].copy()]
+    for _ in range(12):
+        assert env.action_mask[0, action]
+        env.step(np.array([action]))
+        points.append(env.position[0, :ndim].copy())
+        assert math.isclose(np.linalg.norm(env.heading[0]), 1.0, rel_tol=1e-9)
+    points = np.asarray(points)
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    chord = 2.0 / KAPPA * math.sin(KAPPA * env.step_mm / 2.0)
+    assert np.allclose(steps, chord, rtol=1e-9)
+    points3 = np.zeros((len(points), 3))
+    points3[:, :ndim] = points
+    assert np.allclose(menger_curvature(points3), KAPPA, rtol=1e-6)
+    # The bend turned the heading towards +j, staying in the i-j plane.
+    assert env.heading[0, 1] > 0 and abs(env.heading[0, 2]) < 1e-12
+
+
+def test_mask_is_the_clearance_of_the_arc(tmp_path):
+    grid = synthetic_map((40, 40), seed=4, obstacle_fraction=0.2, catheter_radius_mm=0.6)
+    config = steer_config(2)
+    env = make_env([grid], 64, config, seed=1, auto_reset=False)
+    fractions, axes = env.fractions, env.axes
+    checked = 0
+    for env_index in range(env.n_envs):
+        position, heading = env.position[env_index, :2], env.heading[env_index, :2]
+        for action in range(env.action_count):
+            kappa = fractions[action] * KAPPA
+            bend = axes[action, 0] * np.array([-heading[1], heading[0]])
+            samples = []
+            for arc in env.step_mm * np.arange(1, 5) / 4:
+                if kappa > 0:
+                    offset = heading * math.sin(kappa * arc) / kappa + bend * (1 - math.cos(kappa * arc)) / kappa
+                else:
+                    offset = heading * arc
+                samples.append(position + offset)
+            samples = np.asarray(samples)
+            inside = np.all((samples >= 0) & (samples <= np.asarray(grid.shape) - 1))
+            clearance = ndimage.map_coordinates(grid.clearance_mm, samples.T, order=1, mode="nearest")
+            expected = bool(inside and clearance.min() >= grid.catheter_radius_mm)
+            if env.action_mask[env_index].sum() > 1 or expected:
+                assert env.action_mask[env_index, action] == expected
+                checked += 1
+    assert checked > 200
+
+
+def test_reaching_the_target_and_failing():
+    grid = empty_map((40, 40))
+    env = make_env([grid], 2, steer_config(2), seed=0, auto_reset=False)
+    env.set_state(0, 0, (10.0, 20.0), (11.5, 20.0))              # the next straight step passes the target
+    env.set_state(1, 0, (0.5, 20.0), (30.0, 20.0), heading=(-1.0, 0.0))   # facing the grid's edge
+    assert not env.action_mask[1, 1:].any()                       # no bend avoids the edge
+    _, reward, terminated, truncated, info = env.step(np.array([0, 0]))
+    assert terminated.tolist() == [True, False] and truncated.tolist() == [False, True]
+    config = env.config
+    assert reward[0] == pytest.approx(config.kw)
+    distance_voxels = 30.0 - 0.5
+    assert reward[1] == pytest.approx(-config.kw - (config.k2 * math.e + config.k_bend + config.kobst)
+                                      * distance_voxels)
+    assert info["episode_success"].tolist() == [True, False]
+    # Without auto-reset an ended episode stays put.
+    before = env.position.copy()
+    env.step(np.array([0, 0]))
+    assert np.array_equal(env.position, before)
+
+
+def test_rollouts_never_exceed_the_curvature_limit():
+    grid = synthetic_map((48, 48), seed=7, obstacle_fraction=0.12)
+    env = make_env([grid], 32, steer_config(2), seed=5, auto_reset=False)
+    rng = np.random.default_rng(0)
+    trails = [env.position[:, :2].copy()]
+    alive = np.ones(env.n_envs, bool)
+    lengths = np.zeros(env.n_envs, int)
+    for step in range(30):
+        actions = (rng.random(env.action_mask.shape) * env.action_mask).argmax(axis=1)
+        _, _, terminated, truncated, _ = env.step(actions)
+        trails.append(env.position[:, :2].copy())
+        lengths[alive] += 1
+        alive &= ~(terminated | truncated)
+    trails = np.stack(trails)
+    checked = 0
+    for env_index in range(env.n_envs):
+        path = trails[:lengths[env_index] + 1, env_index]
+        if len(path) >= 3:
+            points = np.zeros((len(path), 3))
+            points[:, :2] = path
+            assert menger_curvature(points).max() <= KAPPA * (1 + 1e-6)
+            checked += 1
+    assert checked >= 10
+
+
+def test_batch_members_match_single_environments_and_state_round_trips():
+    grids = [synthetic_map((32, 32), seed=s) for s in (1, 2)]
+    config = steer_config(2)
+    batch = make_env(grids, 4, config, seed=[10, 11, 12, 13])
+    single = make_env(grids, 1, config, seed=[12])
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        actions = (rng.random(batch.action_mask.shape) * batch.action_mask).argmax(axis=1)
+        batch.step(actions)
+        single.step(actions[2:3])
+        assert np.allclose(batch.position[2], single.position[0]) and np.allclose(batch.vector[2], single.vector[0])
+    saved = batch.state_dict()
+    copy = make_env(grids, 4, config, seed=0)
+    copy.load_state_dict(saved)
+    assert np.array_equal(copy.vector, batch.vector) and np.array_equal(copy.action_mask, batch.action_mask)
+    actions = np.zeros(4, int)
+    assert np.allclose(copy.step(actions)[1], batch.step(actions)[1])
+
+
+def test_bad_steering_settings_are_refused():
+    with pytest.raises(PlannerInputError, match="bend_levels"):
+        steer_config(2, bend_levels=(0.5, 2.0)).resolved()
+    with pytest.raises(PlannerInputError, match="action_space"):
+        EnvConfig(action_space="teleport").resolved()
+    with pytest.raises(PlannerInputError, match="egocentric"):
+        SteeringCatheterEnv([empty_map((16, 16))], 1, steer_config(2, observation="frame"))
+    env = make_env([empty_map((16, 16))], 1, steer_config(2), seed=0)
+    with pytest.raises(PlannerInputError, match="heading"):
+        env.set_state(0, 0, (4.0, 4.0), (4.0, 4.0))
+
+
+def test_gymnasium_wrapper_runs_the_steering_action_space():
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+    from CatheterRLPlannerLib.rl import gym_env
+
+    grid = synthetic_map((24, 24), seed=2, obstacle_fraction=0.1)
+    env = gym.make(gym_env.ENV_IDS[2], grids=[grid], action_space="steer", kappa_max_per_mm=KAPPA,
+                   bend_levels=(0.5, 1.0), start_region="free", target_region="free", max_steps=30)
+    check_env(env.unwrapped, skip_render_check=True)
+    observation, _ = env.reset(seed=4)
+    assert env.observation_space.contains(observation) and env.action_space.n == 5
