@@ -206,3 +206,35 @@ def test_steering_planner_failure_and_fallback(tmp_path):
     assert rescued.stats["ga3c_prefix_cells"] > 5
     cells = np.rint(rescued.waypoints_ijk).astype(int)
     assert grid.free[tuple(cells.T)].all()
+
+
+def test_steering_paths_land_on_the_target_without_a_kink():
+    from CatheterRLPlannerLib.evaluation.trajectory import menger_curvature
+    from CatheterRLPlannerLib.planning.ga3c_planner import _land_on_target
+
+    grid = synthetic_map((60, 60), seed=0, obstacle_fraction=0.0)
+    # A straight tip path along i at j = 30 that passes the target 0.8 voxel to the side.
+    tip = np.stack([np.arange(5.0, 46.0), np.full(41, 30.0)], axis=1)
+    goal = np.array([44.5, 30.8])
+    landed = _land_on_target(grid, tip, goal, landing_mm=20.0)
+    assert np.allclose(landed[-1], goal)
+    assert np.allclose(landed[:20], tip[:20])                    # untouched before the landing stretch
+    assert np.abs(landed[:, 1] - 30.0).max() <= 0.8 + 1e-9       # never further from the tip's path than the miss
+    points = np.zeros((len(landed), 3))
+    points[:, :2] = landed
+    joined = np.zeros((len(tip), 3))
+    joined[:, :2] = np.vstack([tip[:-1], goal])
+    # Spread over 20 mm, the 0.8 mm miss bends the path far less than joining the target directly.
+    assert menger_curvature(points).max() < 0.02 < menger_curvature(joined).max()
+    # Next to an obstacle the landing would cut into, the path joins the target straight instead.
+    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+    empty = np.zeros((60, 60), bool)
+    wall = empty.copy()
+    wall[30:44, 31:] = True
+    matrix = np.zeros((4, 3))
+    matrix[:2, :2] = np.eye(2)
+    matrix[3, 2] = 1.0
+    walled = assemble_grid({"outside_brain": empty, "vessels": wall, "cst": empty}, None, matrix, 0.9, {},
+                           entry_min_height_mm=None)
+    fallback = _land_on_target(walled, tip, np.array([44.5, 30.3]), landing_mm=20.0)
+    assert np.allclose(fallback, np.vstack([tip[:-1], [44.5, 30.3]]))

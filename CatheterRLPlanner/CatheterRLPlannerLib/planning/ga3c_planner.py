@@ -67,6 +67,7 @@ class GA3CPlanner:
     kappa_max_per_mm: float | None = None
     conversion: str | None = None              # the trajectory conversion used to rank rollouts
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
+    landing_mm: float = 20.0                   # steering: the tip's last miss of the target is spread over this
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -279,8 +280,8 @@ class GA3CPlanner:
         paths = []
         for rollout in range(batch):
             if status[rollout] == "success":
-                # The last step passed within the goal radius; the path ends on the target itself.
-                paths.append(np.vstack([positions[:ends[rollout], rollout], goal]))
+                paths.append(_land_on_target(grid, positions[:ends[rollout] + 1, rollout], goal,
+                                             self.landing_mm))
             else:
                 paths.append(positions[:ends[rollout] + 1, rollout])
         return self._finish(problem, paths, status, steps, clock, "steer")
@@ -345,6 +346,41 @@ class GA3CPlanner:
             path = replacement.waypoints_ijk
             stats["fallback"] = "astar-replaced"
         return PlanResult.from_waypoints(self.name, grid, path, clock.elapsed_s, stats)
+
+
+def _land_on_target(grid, tip_path: np.ndarray, goal: np.ndarray, landing_mm: float) -> np.ndarray:
+    """A successful steering path, ending exactly on the target.
+
+    The tip's last step passed within the goal radius of the target: the path is cut at the
+    closest point of that step, and the remaining miss (at most the goal radius) is spread over the
+    last ``landing_mm`` of the path with a smoothstep weight, so that ending on the target adds a
+    curvature of about 6 miss / landing^2 instead of a kink. When a shifted point would lose the
+    catheter's clearance, the path instead joins the target straight from the tip's last position.
+    """
+    from ..evaluation.trajectory import clearance_along
+
+    spacing = grid.spacing_mm
+    before, after = tip_path[-2], tip_path[-1]
+    chord = (after - before) * spacing
+    t = float(np.clip(np.dot((goal - before) * spacing, chord) / max(np.dot(chord, chord), 1e-12), 0.0, 1.0))
+    path = np.vstack([tip_path[:-1], before + t * (after - before)])
+    miss = goal - path[-1]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0) * spacing, axis=1))])
+    fraction = np.clip((arc - (arc[-1] - landing_mm)) / landing_mm, 0.0, 1.0) if landing_mm > 0 else arc * 0
+    weight = fraction * fraction * (3.0 - 2.0 * fraction)
+    weight[-1] = 1.0
+    landed = path + weight[:, None] * miss
+    moved = weight > 0
+    if moved.any():
+        points = landed[moved]
+        cells = np.rint(points).astype(int)
+        inside = np.all((cells >= 0) & (cells < np.asarray(grid.shape)), axis=1)
+        # (NaN: interpolated infinite clearance, a map without obstacles.)
+        safe = inside.all() and not grid.occupancy[tuple(cells.T)].any() and not bool(
+            np.any(clearance_along(grid, grid.index_to_ras_points(points)) < grid.catheter_radius_mm))
+        if not safe:
+            return np.vstack([tip_path[:-1], goal])
+    return landed
 
 
 @register_planner("ga3c")
