@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -106,3 +107,33 @@ def trained_small_model(tmp_path_factory):
                                    random_policy=True)
     summary = trainer.train()
     return {"run": run, "config": config, "summary": summary, "random_level": random_level}
+
+
+def _straight_steering_model(tmp_path, ndim):
+    """A steering model whose greedy choice is always the straight action (weights set by hand)."""
+    import torch
+    from safetensors.torch import save_file
+
+    from CatheterRLPlannerLib.rl.config import TrainConfig
+    from CatheterRLPlannerLib.rl.env import EnvConfig
+    from CatheterRLPlannerLib.rl.ga3c import card_path_for
+    from CatheterRLPlannerLib.rl.network import ActorCritic
+
+    env_config = EnvConfig(ndim=ndim, action_space="steer", kappa_max_per_mm=0.1, bend_levels=(0.5, 1.0),
+                           start_region="free", target_region="free")
+    config = TrainConfig(map_source="synthetic", env=env_config)
+    network = ActorCritic(env_config, config.network)
+    with torch.no_grad():
+        network.actor.weight.zero_()
+        network.actor.bias.zero_()
+        network.actor.bias[0] = 5.0
+    path = tmp_path / f"straight_{ndim}d.safetensors"
+    save_file({k: v.contiguous() for k, v in network.state_dict().items()}, str(path))
+    card_path_for(path).write_text(json.dumps({"config": config.to_dict()}))
+    return path
+
+
+@pytest.fixture
+def straight_steering_model():
+    """``make(tmp_path, ndim)`` -> the path of a steering model that always goes straight."""
+    return _straight_steering_model

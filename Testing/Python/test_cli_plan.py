@@ -85,3 +85,17 @@ def test_plan_bad_arguments(grid_dir, tmp_path, capsys):
     assert "unknown planner" in capsys.readouterr().err
     assert main(["plan", "--grid", str(folder), "--entry", "1,2,3", "--target", "1,2,3", "--out", "x.json"]) == 2
     assert ".mrk.json" in capsys.readouterr().err
+
+
+def test_plan_with_a_ga3c_model_file(grid_dir, tmp_path, capsys, straight_steering_model):
+    folder, grid = grid_dir
+    model = straight_steering_model(tmp_path, 3)
+    arguments = ["plan", "--grid", str(folder), "--entry", ras(grid, (10, 18, 25)), "--target",
+                 ras(grid, (30, 18, 25))]
+    code = main(arguments + ["--planner", "ga3c", "--model", str(model), "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert code == 0 and result["success"], result["reason"]
+    assert result["stats"]["action_space"] == "steer" and result["stats"]["model"] == str(model)
+    assert result["length_mm"] == pytest.approx(20.0, abs=0.01)      # straight over the slab
+    assert main(arguments + ["--planner", "astar", "--model", str(model)]) == 2
+    assert "--model is for the ga3c planner" in capsys.readouterr().err

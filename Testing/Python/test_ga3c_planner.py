@@ -132,33 +132,10 @@ def test_shipped_leave_one_out_models_never_saw_their_patient(dim, action_space)
 
 # --------------------------------------------------------------------------------------------
 # The steering action space: planner mechanics with a hand-set policy that always goes straight
+# (the straight_steering_model fixture of conftest.py)
 # --------------------------------------------------------------------------------------------
-def straight_steering_model(tmp_path, ndim):
-    """A steering model whose greedy choice is always the straight action (weights set by hand)."""
-    import torch
-    from safetensors.torch import save_file
-
-    from CatheterRLPlannerLib.rl.config import TrainConfig
-    from CatheterRLPlannerLib.rl.env import EnvConfig
-    from CatheterRLPlannerLib.rl.ga3c import card_path_for
-    from CatheterRLPlannerLib.rl.network import ActorCritic
-
-    env_config = EnvConfig(ndim=ndim, action_space="steer", kappa_max_per_mm=0.1, bend_levels=(0.5, 1.0),
-                           start_region="free", target_region="free")
-    config = TrainConfig(map_source="synthetic", env=env_config)
-    network = ActorCritic(env_config, config.network)
-    with torch.no_grad():
-        network.actor.weight.zero_()
-        network.actor.bias.zero_()
-        network.actor.bias[0] = 5.0
-    path = tmp_path / f"straight_{ndim}d.safetensors"
-    save_file({k: v.contiguous() for k, v in network.state_dict().items()}, str(path))
-    card_path_for(path).write_text(json.dumps({"config": config.to_dict()}))
-    return path
-
-
 @pytest.mark.parametrize("ndim", [2, 3])
-def test_steering_planner_returns_the_arc_path_to_the_target(tmp_path, ndim):
+def test_steering_planner_returns_the_arc_path_to_the_target(tmp_path, ndim, straight_steering_model):
     from CatheterRLPlannerLib.evaluation.trajectory import menger_curvature
 
     model = straight_steering_model(tmp_path, ndim)
@@ -184,7 +161,7 @@ def test_steering_planner_returns_the_arc_path_to_the_target(tmp_path, ndim):
         assert result.stats["rollouts"] == (1 if mode == "greedy" else 6)
 
 
-def test_steering_planner_failure_and_fallback(tmp_path):
+def test_steering_planner_failure_and_fallback(tmp_path, straight_steering_model):
     from CatheterRLPlannerLib.anatomy.grid import assemble_grid
 
     model = straight_steering_model(tmp_path, 2)

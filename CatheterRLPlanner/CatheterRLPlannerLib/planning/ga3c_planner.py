@@ -250,8 +250,6 @@ class GA3CPlanner:
                 logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector),
                                             torch.from_numpy(env.action_mask), (h, c), dropout=dropout)
                 actions = self._choose(logits, generator)
-                admissible = env.action_mask[np.arange(batch), actions].copy()
-                any_admissible = env.action_mask.sum(axis=1) > 1 | admissible
                 _, _, terminated, truncated, _ = env.step(actions)
                 steps += 1
                 trail.append(env.position[:, :ndim].copy())
@@ -264,13 +262,12 @@ class GA3CPlanner:
                         if first_success_step is None:
                             first_success_step = steps
                     elif truncated[rollout]:
-                        if not admissible[rollout] or not any_admissible[rollout]:
-                            status[rollout] = "collision: no admissible bend"
-                            ends[rollout] = steps - 1
-                        elif steps >= env.max_steps:
+                        # A steering episode ends unreached at the step limit or at a dead end.
+                        if steps >= env.max_steps:
                             status[rollout] = f"step limit: {env.max_steps} steps without reaching the target"
                         else:
-                            status[rollout] = "missed: the target fell behind the catheter tip"
+                            status[rollout] = "collision: no admissible bend (a dead end)"
+                            ends[rollout] = steps - 1
         for rollout in range(batch):
             if status[rollout] == "running":
                 status[rollout] = (f"step limit: {env.max_steps} steps without reaching the target"
