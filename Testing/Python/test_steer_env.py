@@ -180,3 +180,18 @@ def test_gymnasium_wrapper_runs_the_steering_action_space():
     check_env(env.unwrapped, skip_render_check=True)
     observation, _ = env.reset(seed=4)
     assert env.observation_space.contains(observation) and env.action_space.n == 5
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_drawn_headings_lie_in_the_cone_and_follow_the_seed(ndim):
+    env = make_env([empty_map((32,) * ndim)], 40, steer_config(ndim, heading_cone_deg=25.0), seed=0,
+                   auto_reset=False)
+    for index in range(env.n_envs):
+        env.set_state(index, 0, (5.0,) * ndim, (25.0,) * ndim)
+    env.draw_headings(range(1, env.n_envs), seed=3)
+    towards = np.ones(ndim) / math.sqrt(ndim)
+    angles = np.degrees(np.arccos(np.clip(env.heading[:, :ndim] @ towards, -1.0, 1.0)))
+    assert angles[0] < 1e-4 and angles.max() <= 25.0 + 1e-6 and angles[1:].std() > 2.0
+    first = env.heading.copy()
+    env.draw_headings(range(1, env.n_envs), seed=3)
+    assert np.array_equal(env.heading, first)

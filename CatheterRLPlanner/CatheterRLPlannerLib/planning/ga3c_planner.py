@@ -199,42 +199,17 @@ class GA3CPlanner:
             return self._fallback(problem, paths, reason, clock, stats)
         return PlanResult.failure(self.name, grid, reason, clock.elapsed_s, stats)
 
-    def _initial_headings(self, grid, start: np.ndarray, goal: np.ndarray, batch: int, cone_deg: float,
-                          seed: int) -> np.ndarray:
-        """(batch, ndim) physical unit headings: rollout 0 straight at the target, the others drawn
-        uniformly within the training cone around it (the insertion direction is the planner's choice)."""
-        ndim = grid.ndim
-        towards = (goal - start) * grid.spacing_mm
-        towards = towards / np.linalg.norm(towards)
-        headings = np.tile(towards, (batch, 1))
-        rng = np.random.default_rng(seed)
-        cone = np.radians(cone_deg)
-        for rollout in range(1, batch):
-            if ndim == 2:
-                angle = rng.uniform(-cone, cone)
-                c, s = np.cos(angle), np.sin(angle)
-                headings[rollout] = (c * towards[0] - s * towards[1], s * towards[0] + c * towards[1])
-            else:
-                cos_theta = 1.0 - rng.uniform() * (1.0 - np.cos(cone))
-                phi = rng.uniform(0.0, 2.0 * np.pi)
-                helper = np.eye(3)[np.argmin(np.abs(towards))]
-                e1 = np.cross(towards, helper)
-                e1 /= np.linalg.norm(e1)
-                e2 = np.cross(towards, e1)
-                headings[rollout] = (cos_theta * towards + np.sqrt(1.0 - cos_theta ** 2)
-                                     * (np.cos(phi) * e1 + np.sin(phi) * e2))
-        return headings
-
     def _solve_steering(self, problem: PlanningProblem, network, env, batch: int, clock: Stopwatch) -> PlanResult:
         """Rollouts in the bounded-curvature steering MDP (rl.steer_env): continuous tips, arcs."""
         grid = problem.grid
         ndim = grid.ndim
         start = np.asarray(problem.start_cell, float)
         goal = np.asarray(problem.goal_cell, float)
-        headings = self._initial_headings(grid, start, goal, batch, network.env_config.heading_cone_deg,
-                                          int(problem.seed))
+        # Rollout 0 is inserted straight at the target, the others within the training cone: the
+        # insertion direction is the planner's choice.
         for rollout in range(batch):
-            env.set_state(rollout, 0, start, goal, heading=headings[rollout])
+            env.set_state(rollout, 0, start, goal)
+        env.draw_headings(range(1, batch), int(problem.seed))
         generator = torch.Generator().manual_seed(int(problem.seed))
         h, c = network.initial_state(batch)
         trail = [env.position[:, :ndim].copy()]

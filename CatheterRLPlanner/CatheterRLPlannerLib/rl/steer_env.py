@@ -608,6 +608,15 @@ class SteeringCatheterEnv:
             self._observe_env(env)
         return self.observation()
 
+    def draw_headings(self, envs: Sequence[int], seed: int) -> None:
+        """New headings within ``heading_cone_deg`` of the direction to the target, as episodes
+        start with, for the given environments (each from its own stream, seeded from ``seed``)."""
+        for env in envs:
+            self.rng_state[env] = _seed_state(int(seed) * 7919 + int(env))
+            _initial_heading(env, self.rng_state, self.position[env], self.target[env],
+                             self.maps.spacing[self.map_id[env]], self.ndim, self.cone_rad, self.heading[env])
+            self._observe_env(env)
+
     def set_state(self, env: int, map_index: int, position_ijk, target_ijk, heading=None,
                   previous_action: int = -1) -> None:
         """Place a tip (continuous grid indices), its target and heading (physical unit vector;
