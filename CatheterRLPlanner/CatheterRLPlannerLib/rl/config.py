@@ -16,6 +16,10 @@ class NetworkConfig:
     conv_channels: tuple[int, int] = (16, 32)
     fc_size: int = 128
     lstm_size: int = 64
+    # Steering only: score each bend from its own look-ahead and aim with one small network shared
+    # by all bends, added to the actor's logits (the bends share their meaning; the actor alone
+    # would have to learn each bend's features separately).
+    action_feature_head: bool = False
 
 
 @dataclass

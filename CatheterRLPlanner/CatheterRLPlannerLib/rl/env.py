@@ -513,7 +513,6 @@ def _observe_all(mode, pad, moves, occupancy, clearance, offsets, padded_shape, 
                  position, target, previous_action, patch_out, vector_out, mask_out, cell, goal)
 
 
-STATE_FIELDS = ("map_id", "position", "target", "previous_action", "steps", "episode_return", "rng_state")
 STATE_SPECS = {"map_id": ((), "int64"), "position": ((), "int64"), "target": ((), "int64"),
                "previous_action": ((), "int64"), "steps": ((), "int64"), "episode_return": ((), "float64"),
                "rng_state": ((), "uint64")}
@@ -541,53 +540,111 @@ def state_specs(config: EnvConfig) -> dict:
     return STATE_SPECS
 
 
-class BatchedCatheterEnv:
-    """N environments stepping together on a set of maps (see the module docstring)."""
+class BatchedEnvironmentBase:
+    """What both batched environments share: per-environment state arrays (``STATE_SPECS``), the
+    observation and step outputs, seeding, action checks and checkpoints. Subclasses run kernels."""
 
-    STATE_SPECS = STATE_SPECS
+    STATE_SPECS: dict = {}
+    n_envs: int
+    action_count: int
 
-    def __init__(self, grids: Sequence[OccupancyGrid], n_envs: int, config: EnvConfig | None = None,
-                 seed: int | Sequence[int] = 0, auto_reset: bool = True, regions: bool = True):
-        self.config = (config or EnvConfig(ndim=grids[0].ndim if grids else 2)).resolved()
+    def _attach_maps(self, grids, n_envs: int, config: EnvConfig, auto_reset: bool, regions: bool) -> None:
         if n_envs < 1:
             raise PlannerInputError(f"n_envs must be >= 1, got {n_envs}")
-        self.maps = MapSet.from_grids(grids, self.config, regions=regions)
+        self.config = config
+        self.maps = MapSet.from_grids(grids, config, regions=regions)
         self.n_envs = int(n_envs)
         self.auto_reset = bool(auto_reset)
-        config = self.config
-        moves = neighbour_offsets(config.ndim)
-        self.moves = np.zeros((len(moves), 3), np.int64)
-        self.moves[:, :config.ndim] = moves
-        self.action_count = len(moves)
-        if config.max_steps is None:
-            diagonal = float(np.linalg.norm(self.maps.shape[:, :config.ndim], axis=1).max())
-            self.max_steps = int(np.ceil(3 * diagonal))
-        else:
-            self.max_steps = int(config.max_steps)
         self.max_distance_per_100mm = float(np.linalg.norm(self.maps.shape * self.maps.spacing, axis=1).max()) / 100.0
-        self.mode = 0 if config.observation == "egocentric" else 1
-        if self.mode == 0:
-            side = 2 * config.patch_radius + 1
-            self.patch_shape = (3,) + (side,) * config.ndim
-        else:
-            self.patch_shape = (3,) + (config.frame_size,) * config.ndim
+
+    def _step_limit(self, steps_per_diagonal_voxel: float) -> int:
+        """``config.max_steps``, by default this many steps per voxel of the largest map's diagonal."""
+        if self.config.max_steps is not None:
+            return int(self.config.max_steps)
+        diagonal = float(np.linalg.norm(self.maps.shape[:, :self.config.ndim], axis=1).max())
+        return int(np.ceil(steps_per_diagonal_voxel * diagonal))
+
+    def _allocate(self, patch_shape: tuple[int, ...], vector_size: int) -> None:
         n = self.n_envs
-        self.patch = np.zeros((n,) + self.patch_shape, np.float32)
-        self.vector = np.zeros((n, config.vector_size), np.float32)
+        self.patch = np.zeros((n,) + patch_shape, np.float32)
+        self.vector = np.zeros((n, vector_size), np.float32)
         self.action_mask = np.zeros((n, self.action_count), np.bool_)
-        self.map_id = np.zeros(n, np.int64)
-        self.position = np.zeros(n, np.int64)
-        self.target = np.zeros(n, np.int64)
-        self.previous_action = np.full(n, -1, np.int64)
-        self.steps = np.zeros(n, np.int64)
-        self.episode_return = np.zeros(n, np.float64)
-        self.rng_state = np.zeros(n, np.uint64)
+        for name, (shape, dtype) in self.STATE_SPECS.items():
+            setattr(self, name, np.zeros((n,) + shape, dtype))
+        self.previous_action[:] = -1
         self.reward = np.zeros(n, np.float64)
         self.terminated = np.zeros(n, np.bool_)
         self.truncated = np.zeros(n, np.bool_)
         self.final_return = np.zeros(n, np.float64)
         self.final_length = np.zeros(n, np.int64)
         self.final_success = np.zeros(n, np.bool_)
+
+    def observation(self) -> dict:
+        return {"patch": self.patch, "vector": self.vector, "action_mask": self.action_mask}
+
+    def _selected(self, seed, env_mask) -> np.ndarray:
+        """The environments to reset; ``seed`` reseeds their random streams."""
+        selected = np.ones(self.n_envs, np.bool_) if env_mask is None else np.asarray(env_mask, np.bool_)
+        if seed is not None:
+            seeds = [int(seed) + i for i in range(self.n_envs)] if np.isscalar(seed) else [int(s) for s in seed]
+            if len(seeds) != self.n_envs:
+                raise PlannerInputError(f"{len(seeds)} seeds for {self.n_envs} environments")
+            for env in np.flatnonzero(selected):
+                self.rng_state[env] = _seed_state(seeds[env])
+        return selected
+
+    def _checked_actions(self, actions) -> np.ndarray:
+        actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs)
+        if actions.min() < 0 or actions.max() >= self.action_count:
+            raise PlannerInputError(f"actions must be in 0..{self.action_count - 1}")
+        return actions
+
+    def _step_result(self) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
+        done = self.terminated | self.truncated
+        info = {"episode_return": self.final_return, "episode_length": self.final_length,
+                "episode_success": self.final_success, "done": done}
+        return self.observation(), self.reward, self.terminated, self.truncated, info
+
+    # --- saving and restoring (checkpoints) --------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything that defines the environments' future: episodes in progress and random streams."""
+        return {name: getattr(self, name).copy() for name in self.STATE_SPECS}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> dict:
+        for name, (shape, _) in self.STATE_SPECS.items():
+            values = np.asarray(state[name])
+            if values.shape != (self.n_envs,) + shape:
+                raise PlannerInputError(f"saved environment state '{name}' has shape {values.shape}, not "
+                                        f"{(self.n_envs,) + shape}")
+            getattr(self, name)[:] = values.astype(getattr(self, name).dtype)
+        self._observe_all()
+        return self.observation()
+
+    def _observe_all(self) -> None:
+        raise NotImplementedError
+
+
+class BatchedCatheterEnv(BatchedEnvironmentBase):
+    """N environments stepping together on a set of maps (see the module docstring)."""
+
+    STATE_SPECS = STATE_SPECS
+
+    def __init__(self, grids: Sequence[OccupancyGrid], n_envs: int, config: EnvConfig | None = None,
+                 seed: int | Sequence[int] = 0, auto_reset: bool = True, regions: bool = True):
+        config = (config or EnvConfig(ndim=grids[0].ndim if grids else 2)).resolved()
+        self._attach_maps(grids, n_envs, config, auto_reset, regions)
+        moves = neighbour_offsets(config.ndim)
+        self.moves = np.zeros((len(moves), 3), np.int64)
+        self.moves[:, :config.ndim] = moves
+        self.action_count = len(moves)
+        self.max_steps = self._step_limit(3.0)
+        self.mode = 0 if config.observation == "egocentric" else 1
+        if self.mode == 0:
+            side = 2 * config.patch_radius + 1
+            self.patch_shape = (3,) + (side,) * config.ndim
+        else:
+            self.patch_shape = (3,) + (config.frame_size,) * config.ndim
+        self._allocate(self.patch_shape, config.vector_size)
         self.params = np.array([config.kw, config.k1, config.k2, config.k3, config.kobst,
                                 config.obstacle_distance_voxels, config.invalid_action_penalty,
                                 config.goal_tolerance_mm, config.clearance_clip_mm], np.float64)
@@ -604,49 +661,23 @@ class BatchedCatheterEnv:
         return (maps.start_cells, maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state,
                 self.map_id, self.position, self.target, self.previous_action, self.steps, self.episode_return)
 
-    def observation(self) -> dict:
-        return {"patch": self.patch, "vector": self.vector, "action_mask": self.action_mask}
-
     def reset(self, seed: int | Sequence[int] | None = None, env_mask: np.ndarray | None = None) -> dict:
         """Start new episodes (all, or where ``env_mask``); ``seed`` reseeds those environments."""
-        selected = np.ones(self.n_envs, np.bool_) if env_mask is None else np.asarray(env_mask, np.bool_)
-        if seed is not None:
-            seeds = [int(seed) + i for i in range(self.n_envs)] if np.isscalar(seed) else [int(s) for s in seed]
-            if len(seeds) != self.n_envs:
-                raise PlannerInputError(f"{len(seeds)} seeds for {self.n_envs} environments")
-            for env in np.flatnonzero(selected):
-                self.rng_state[env] = _seed_state(seeds[env])
+        selected = self._selected(seed, env_mask)
         _reset_selected(selected, *self._map_args(), *self._region_args(), self.patch, self.vector, self.action_mask)
         return self.observation()
 
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
-        actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs)
-        if actions.min() < 0 or actions.max() >= self.action_count:
-            raise PlannerInputError(f"actions must be in 0..{self.action_count - 1}")
+        actions = self._checked_actions(actions)
         maps = self.maps
         _step_all(actions, *self._map_args(), maps.catheter_radius_mm, *self._region_args(), self.max_steps,
                   self.params, self.auto_reset, self.reward, self.terminated, self.truncated, self.final_return,
                   self.final_length, self.final_success, self.patch, self.vector, self.action_mask)
-        done = self.terminated | self.truncated
-        info = {"episode_return": self.final_return, "episode_length": self.final_length,
-                "episode_success": self.final_success, "done": done}
-        return self.observation(), self.reward, self.terminated, self.truncated, info
+        return self._step_result()
 
-    # --- saving and restoring (checkpoints) --------------------------------------------------
-    def state_dict(self) -> dict[str, np.ndarray]:
-        """Everything that defines the environments' future: episodes in progress and random streams."""
-        return {name: getattr(self, name).copy() for name in STATE_FIELDS}
-
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> dict:
-        for name in STATE_FIELDS:
-            values = np.asarray(state[name])
-            if values.shape != (self.n_envs,):
-                raise PlannerInputError(f"saved environment state '{name}' is for {values.shape} environments, "
-                                        f"not {self.n_envs}")
-            getattr(self, name)[:] = values.astype(getattr(self, name).dtype)
+    def _observe_all(self) -> None:
         _observe_all(*self._map_args(), self.map_id, self.position, self.target, self.previous_action, self.patch,
                      self.vector, self.action_mask)
-        return self.observation()
 
     # --- introspection (for planners, tests and pictures) -----------------------------------
     def cells(self) -> tuple[np.ndarray, np.ndarray]:

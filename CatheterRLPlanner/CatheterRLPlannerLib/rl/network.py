@@ -50,6 +50,11 @@ class ActorCritic(nn.Module):
         head_size = network_config.lstm_size + network_config.fc_size
         self.actor = nn.Linear(head_size, env_config.action_count)
         self.critic = nn.Linear(head_size, 1)
+        self.action_scorer = None
+        if network_config.action_feature_head and env_config.action_space == "steer":
+            # The vector ends with the per-bend look-ahead and aim (rl.steer_env): (B, A) each.
+            self.bend_features_at = env_config.vector_size - 2 * env_config.action_count
+            self.action_scorer = nn.Sequential(nn.Linear(2, 16), nn.ReLU(), nn.Linear(16, 1))
         # Running mean and standard deviation of the returns: the critic predicts normalised values,
         # so the tanh-bounded LSTM never has to saturate to reach returns of -100 or so.
         self.register_buffer("return_mean", torch.zeros(()))
@@ -73,8 +78,18 @@ class ActorCritic(nn.Module):
             hidden = F.dropout(hidden, p=dropout, training=True)
         h, c = self.lstm(hidden, state)
         head = torch.cat([h, hidden], dim=1)
-        logits = self.actor(head).masked_fill(~mask, NEG_INF)
+        logits = self._with_bend_scores(self.actor(head), vector).masked_fill(~mask, NEG_INF)
         return logits, self.critic(head).squeeze(1), (h, c)
+
+    def _with_bend_scores(self, logits: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
+        """(..., A) logits plus the shared per-bend score of (look-ahead, aim), when the head is on."""
+        if self.action_scorer is None:
+            return logits
+        actions = logits.shape[-1]
+        start = self.bend_features_at
+        features = torch.stack([vector[..., start:start + actions], vector[..., start + actions:start + 2 * actions]],
+                               dim=-1)                                                    # (..., A, 2)
+        return logits + self.action_scorer(features).squeeze(-1)
 
     def forward_sequence(self, patch: torch.Tensor, vector: torch.Tensor, mask: torch.Tensor,
                          state: tuple[torch.Tensor, torch.Tensor], done: torch.Tensor, dropout: float = 0.0
@@ -99,7 +114,7 @@ class ActorCritic(nn.Module):
                 keep = (~done[t]).float().unsqueeze(1)
                 h, c = h * keep, c * keep
         head = torch.cat([torch.stack(outputs), hidden], dim=2)
-        logits = self.actor(head).masked_fill(~mask, NEG_INF)
+        logits = self._with_bend_scores(self.actor(head), vector).masked_fill(~mask, NEG_INF)
         return logits, self.critic(head).squeeze(2)
 
     def denormalise(self, value: torch.Tensor) -> torch.Tensor:

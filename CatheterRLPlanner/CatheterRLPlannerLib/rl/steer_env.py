@@ -58,7 +58,7 @@ import numpy as np
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
-from .env import EnvConfig, MapSet, _next_random, _seed_state, _unflatten
+from .env import BatchedEnvironmentBase, EnvConfig, _next_random, _seed_state, _unflatten
 
 _DEGENERATE_COS = math.cos(math.radians(20.0))
 _ARC_SAMPLES = 4
@@ -492,7 +492,7 @@ STATE_SPECS = {"map_id": ((), "int64"), "position": ((3,), "float64"), "heading"
                "episode_return": ((), "float64"), "finished": ((), "bool"), "rng_state": ((), "uint64")}
 
 
-class SteeringCatheterEnv:
+class SteeringCatheterEnv(BatchedEnvironmentBase):
     """N bounded-curvature steering environments stepping together (see the module docstring).
 
     The same interface as :class:`~CatheterRLPlannerLib.rl.env.BatchedCatheterEnv`: ``patch``,
@@ -509,39 +509,17 @@ class SteeringCatheterEnv:
         if config.observation != "egocentric":
             raise PlannerInputError("the steering action space uses the egocentric observation; "
                                     f"got observation={config.observation!r}")
-        if n_envs < 1:
-            raise PlannerInputError(f"n_envs must be >= 1, got {n_envs}")
-        self.config = config
-        self.maps = MapSet.from_grids(grids, config, regions=regions)
-        self.n_envs = int(n_envs)
-        self.auto_reset = bool(auto_reset)
+        self._attach_maps(grids, n_envs, config, auto_reset, regions)
         self.ndim = config.ndim
         self.fractions, self.axes = steering_actions(config.ndim, config.bend_levels)
         self.action_count = len(self.fractions)
         voxel_mm = float(self.maps.spacing[:, :config.ndim].mean())
         self.step_mm = config.step_voxels * voxel_mm
         self.goal_radius_mm = max(config.goal_tolerance_mm, voxel_mm)
-        if config.max_steps is None:
-            diagonal = float(np.linalg.norm(self.maps.shape[:, :config.ndim], axis=1).max())
-            self.max_steps = int(np.ceil(1.5 * diagonal / config.step_voxels))
-        else:
-            self.max_steps = int(config.max_steps)
-        self.max_distance_per_100mm = float(np.linalg.norm(self.maps.shape * self.maps.spacing, axis=1).max()) / 100.0
+        self.max_steps = self._step_limit(1.5 / config.step_voxels)
         side = 2 * config.patch_radius + 1
         self.patch_shape = (3,) + (side,) * config.ndim
-        n = self.n_envs
-        self.patch = np.zeros((n,) + self.patch_shape, np.float32)
-        self.vector = np.zeros((n, config.vector_size), np.float32)
-        self.action_mask = np.zeros((n, self.action_count), np.bool_)
-        for name, (shape, dtype) in STATE_SPECS.items():
-            setattr(self, name, np.zeros((n,) + shape, dtype))
-        self.previous_action[:] = -1
-        self.reward = np.zeros(n, np.float64)
-        self.terminated = np.zeros(n, np.bool_)
-        self.truncated = np.zeros(n, np.bool_)
-        self.final_return = np.zeros(n, np.float64)
-        self.final_length = np.zeros(n, np.int64)
-        self.final_success = np.zeros(n, np.bool_)
+        self._allocate(self.patch_shape, config.vector_size)
         self.cone_rad = math.radians(config.heading_cone_deg)
         self.params = np.array([config.kw, config.k_progress, config.k2, config.k_bend, config.kobst,
                                 config.obstacle_distance_voxels, self.goal_radius_mm, config.clearance_clip_mm,
@@ -559,17 +537,12 @@ class SteeringCatheterEnv:
         _observe(env, *self._kinematics(), self.map_id, self.position, self.heading, self.target,
                  self.previous_action, self.patch, self.vector, self.action_mask)
 
-    def observation(self) -> dict:
-        return {"patch": self.patch, "vector": self.vector, "action_mask": self.action_mask}
+    def _observe_all(self) -> None:
+        for env in range(self.n_envs):
+            self._observe_env(env)
 
     def reset(self, seed: int | Sequence[int] | None = None, env_mask: np.ndarray | None = None) -> dict:
-        selected = np.ones(self.n_envs, np.bool_) if env_mask is None else np.asarray(env_mask, np.bool_)
-        if seed is not None:
-            seeds = [int(seed) + i for i in range(self.n_envs)] if np.isscalar(seed) else [int(s) for s in seed]
-            if len(seeds) != self.n_envs:
-                raise PlannerInputError(f"{len(seeds)} seeds for {self.n_envs} environments")
-            for env in np.flatnonzero(selected):
-                self.rng_state[env] = _seed_state(seeds[env])
+        selected = self._selected(seed, env_mask)
         maps = self.maps
         _reset_selected(selected, *self._kinematics(), self.cone_rad, self.goal_radius_mm, maps.start_cells,
                         maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
@@ -578,9 +551,7 @@ class SteeringCatheterEnv:
         return self.observation()
 
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
-        actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs)
-        if actions.min() < 0 or actions.max() >= self.action_count:
-            raise PlannerInputError(f"actions must be in 0..{self.action_count - 1}")
+        actions = self._checked_actions(actions)
         maps = self.maps
         _step_all(actions, maps.pad, self.fractions, self.axes, maps.occupancy, maps.clearance, maps.offsets,
                   maps.padded_shape, maps.spacing, maps.catheter_radius_mm, self.ndim, maps.start_cells,
@@ -589,24 +560,7 @@ class SteeringCatheterEnv:
                   self.finished, self.max_steps, self.params, self.auto_reset, self.reward, self.terminated,
                   self.truncated, self.final_return, self.final_length, self.final_success, self.patch, self.vector,
                   self.action_mask)
-        done = self.terminated | self.truncated
-        info = {"episode_return": self.final_return, "episode_length": self.final_length,
-                "episode_success": self.final_success, "done": done}
-        return self.observation(), self.reward, self.terminated, self.truncated, info
-
-    def state_dict(self) -> dict[str, np.ndarray]:
-        return {name: getattr(self, name).copy() for name in STATE_SPECS}
-
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> dict:
-        for name, (shape, _) in STATE_SPECS.items():
-            values = np.asarray(state[name])
-            if values.shape != (self.n_envs,) + shape:
-                raise PlannerInputError(f"saved environment state '{name}' has shape {values.shape}, not "
-                                        f"{(self.n_envs,) + shape}")
-            getattr(self, name)[:] = values.astype(getattr(self, name).dtype)
-        for env in range(self.n_envs):
-            self._observe_env(env)
-        return self.observation()
+        return self._step_result()
 
     def draw_headings(self, envs: Sequence[int], seed: int) -> None:
         """New headings within ``heading_cone_deg`` of the direction to the target, as episodes
