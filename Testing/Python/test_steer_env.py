@@ -195,3 +195,27 @@ def test_drawn_headings_lie_in_the_cone_and_follow_the_seed(ndim):
     first = env.heading.copy()
     env.draw_headings(range(1, env.n_envs), seed=3)
     assert np.array_equal(env.heading, first)
+
+
+def test_the_shared_bend_scorer_reads_each_bend_by_its_own_features():
+    import torch
+
+    from CatheterRLPlannerLib.rl.config import NetworkConfig
+    from CatheterRLPlannerLib.rl.network import ActorCritic
+
+    config = steer_config(3).resolved()
+    network = ActorCritic(config, NetworkConfig(action_feature_head=True))
+    actions = config.action_count
+    vector = torch.rand(4, config.vector_size)
+    look = slice(config.vector_size - 2 * actions, config.vector_size - actions)
+    aim = slice(config.vector_size - actions, config.vector_size)
+    vector[:, look][:, 2] = vector[:, look][:, 5]
+    vector[:, aim][:, 2] = vector[:, aim][:, 5]
+    scores = network._with_bend_scores(torch.zeros(4, actions), vector)
+    assert torch.allclose(scores[:, 2], scores[:, 5])               # same features, same score, any bend
+    swapped = vector.clone()
+    swapped[:, look] = vector[:, look].flip(1)
+    swapped[:, aim] = vector[:, aim].flip(1)
+    assert torch.allclose(network._with_bend_scores(torch.zeros(4, actions), swapped), scores.flip(1))
+    plain = ActorCritic(config, NetworkConfig())
+    assert plain.action_scorer is None and torch.equal(plain._with_bend_scores(scores, vector), scores)
