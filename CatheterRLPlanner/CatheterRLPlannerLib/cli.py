@@ -280,6 +280,7 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--fallback", choices=("astar",), help="complete or replace failed GA3C plans with A*")
     _add_conversion_argument(p)
     _add_action_space_argument(p)
+    p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default 16 steering, 8 grid)")
     p.add_argument("--out", required=True)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run_evaluate)
@@ -304,7 +305,8 @@ def _evaluation_config(args: argparse.Namespace):
     planners = tuple(p.strip() for p in args.planners.split(",") if p.strip())
     return EvaluationConfig(dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
                             rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.fallback,
-                            conversion=args.conversion, ga3c_action_space=args.ga3c_action_space)
+                            conversion=args.conversion, ga3c_action_space=args.ga3c_action_space,
+                            ga3c_k=args.ga3c_k)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

@@ -215,3 +215,16 @@ def test_steering_paths_land_on_the_target_without_a_kink():
                            entry_min_height_mm=None)
     fallback = _land_on_target(walled, tip, np.array([44.5, 30.3]), landing_mm=20.0)
     assert np.allclose(fallback, np.vstack([tip[:-1], [44.5, 30.3]]))
+
+
+@pytest.mark.parametrize("dim,action_space", [(2, "grid"), (3, "grid"), (2, "steer"), (3, "steer")])
+def test_shipped_default_models_hold_out_patient_7(dim, action_space):
+    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
+    from CatheterRLPlannerLib.rl.ga3c import load_model
+
+    path = default_model_path(dim, action_space)
+    network, card = load_model(path)
+    assert network.env_config.ndim == dim and network.env_config.action_space == action_space
+    assert card["holdout_patient"] == 7
+    assert {entry["patient"] for entry in card["training_maps"]} == {1, 2, 3, 4, 5, 6}
+    assert card["holdout_evaluation"]["success_rate"] >= SHIPPED_HOLDOUT_SUCCESS[action_space]

@@ -53,7 +53,7 @@ class EvaluationConfig:
     model_paths: dict = field(default_factory=dict)      # fold -> model file; default: the shipped model
     rrtstar_budget_s: float = 1.0
     ga3c_mode: str = "best_of_k"
-    ga3c_k: int = 8
+    ga3c_k: int | None = None                         # default: the planner's, per action space
     ga3c_action_space: str | None = None              # default per dimension (planning.ga3c_planner)
     fallback: str | None = None
     cohort_resolution: str = "reduced"
@@ -138,6 +138,7 @@ def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None =
                           "time_s": result.time_s, "fallback": result.stats.get("fallback")}
                 if name == "ga3c":
                     record["action_space"] = result.stats.get("action_space")
+                    record["rollouts"] = result.stats.get("rollouts")
                 if result.success:
                     points, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=config.kappa_max_per_mm,
                                                     conversion=config.conversion)
@@ -281,6 +282,11 @@ def path_picture(grid, records: list[dict], path: Path, title: str) -> None:
     plt.close(figure)
 
 
+def _k_label(records: list[dict]) -> str:
+    rollouts = sorted({record.get("rollouts") for record in records if record["planner"] == "ga3c"} - {None})
+    return "/".join(str(k) for k in rollouts) or "-"
+
+
 def _action_space_label(records: list[dict]) -> str:
     used = sorted({record.get("action_space") for record in records if record["planner"] == "ga3c"} - {None})
     return " and ".join(_ACTION_SPACE_LABELS[space] for space in used) if used else "(not run)"
@@ -322,7 +328,7 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
              f"{config.pairs} entry/target pairs per test patient, the same for every planner; each test patient "
              f"is planned by the GA3C model trained without it; RRT* budget "
              f"{config.rrtstar_budget_s:g} s; GA3C {_action_space_label(result['records'])}, mode "
-             f"{config.ga3c_mode} (K={config.ga3c_k}), fallback "
+             f"{config.ga3c_mode} (K={_k_label(result['records'])}), fallback "
              f"{config.fallback or 'none'}; trajectory conversion '{config.conversion}'; smoothness index = "
              f"max curvature / {config.kappa_max_per_mm} mm^-1.", "",
              "## Computation time and smoothness (Tables II and III)", "",

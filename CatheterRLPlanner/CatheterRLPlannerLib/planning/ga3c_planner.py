@@ -40,6 +40,9 @@ ACTION_SPACES = ("grid", "steer")
 # The shipped models each dimension uses by default: the action space whose leave-one-out
 # evaluation is best measured (README, "GA3C action spaces"); the other stays one option away.
 DEFAULT_ACTION_SPACES = {2: "steer", 3: "grid"}
+# Rollouts of best_of_k. A steering rollout's insertion heading is part of the plan, and more of
+# them is what carries steering success past 95 % on held-out patients (README).
+DEFAULT_K = {"grid": 8, "steer": 16}
 
 
 def model_stem(ndim: int, action_space: str | None = None) -> str:
@@ -58,7 +61,7 @@ def default_model_path(ndim: int, action_space: str | None = None) -> Path:
 class GA3CPlanner:
     model_path: str | os.PathLike | None = None
     mode: str = "best_of_k"
-    k: int = 8
+    k: int | None = None                       # rollouts of best_of_k; default DEFAULT_K per action space
     temperature: float = 1.0
     dropout: float = 0.1
     max_steps: int | None = None
@@ -76,7 +79,7 @@ class GA3CPlanner:
             raise PlannerInputError(f"GA3C mode must be one of {MODES}, got {self.mode!r}")
         if self.fallback not in (None, "astar"):
             raise PlannerInputError(f"fallback must be 'astar' or none, got {self.fallback!r}")
-        if self.k < 1:
+        if self.k is not None and self.k < 1:
             raise PlannerInputError(f"k must be >= 1, got {self.k}")
         if self.action_space not in (None,) + ACTION_SPACES:
             raise PlannerInputError(f"the GA3C action space must be one of {ACTION_SPACES}, got {self.action_space!r}")
@@ -125,7 +128,7 @@ class GA3CPlanner:
         clock = Stopwatch()
         grid = problem.grid
         network, card = self._network(grid.ndim)
-        batch = 1 if self.mode == "greedy" else self.k
+        batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space])
         env = self._environment(grid, network.env_config, batch)
         if network.env_config.action_space == "steer":
             return self._solve_steering(problem, network, env, batch, clock)
