@@ -324,6 +324,47 @@ def _move_free(position, moves, a, stride_i, stride_j, occupancy):
     return True
 
 
+@numba.njit(cache=True, inline="always")
+def _write_direction(env, ndim, to_target_mm, vector_out):
+    """The vector's first ndim + 1 entries: unit direction to the target and distance / 100 mm."""
+    norm = 0.0
+    for axis in range(ndim):
+        norm += to_target_mm[axis] * to_target_mm[axis]
+    norm = math.sqrt(norm)
+    for axis in range(ndim):
+        vector_out[env, axis] = to_target_mm[axis] / norm if norm > 0 else 0.0
+    vector_out[env, ndim] = norm / 100.0
+
+
+@numba.njit(cache=True)
+def _copy_patch(env, centre, pad, ndim, stride_i, stride_j, occupancy, clearance, goal_offset, patch_out):
+    """The egocentric patch around flat (padded) index ``centre``: occupancy, clearance, and the
+    target channel marking the target cell (``goal_offset`` cells from the centre) when inside."""
+    radius = pad
+    side = 2 * radius + 1
+    k_radius = radius if ndim == 3 else 0
+    k_side = 2 * k_radius + 1
+    flat_patch = patch_out.reshape(patch_out.shape[0], 3, side * side * k_side)
+    out_index = 0
+    for di in range(-radius, radius + 1):
+        for dj in range(-radius, radius + 1):
+            row = centre + di * stride_i + dj * stride_j
+            for dk in range(-k_radius, k_radius + 1):
+                flat_patch[env, 0, out_index] = occupancy[row + dk]
+                flat_patch[env, 1, out_index] = clearance[row + dk]
+                flat_patch[env, 2, out_index] = 0.0
+                out_index += 1
+    inside = True
+    goal_index = 0
+    for axis in range(ndim):
+        r = radius if axis < 2 else k_radius
+        if goal_offset[axis] < -r or goal_offset[axis] > r:
+            inside = False
+        goal_index = goal_index * (side if axis < 2 else k_side) + goal_offset[axis] + r
+    if inside:
+        flat_patch[env, 2, goal_index] = 1.0
+
+
 @numba.njit(cache=True)
 def _observe(env, mode, pad, moves, occupancy, clearance, offsets, padded_shape, shape, spacing, frames,
              map_id, position, target, previous_action, patch_out, vector_out, mask_out, cell, goal):
@@ -339,48 +380,18 @@ def _observe(env, mode, pad, moves, occupancy, clearance, offsets, padded_shape,
     for a in range(moves.shape[0]):
         mask_out[env, a] = _move_free(position[env], moves, a, stride_i, stride_j, occupancy)
     # Vector: direction to target (unit, mm), distance / 100 mm, previous move one-hot.
-    norm = 0.0
+    to_target_mm = np.empty(3)
+    goal_offset = np.empty(3, np.int64)
     for axis in range(ndim):
-        d = (goal[axis] - cell[axis]) * spacing[m, axis]
-        vector_out[env, axis] = d
-        norm += d * d
-    norm = math.sqrt(norm)
-    for axis in range(ndim):
-        vector_out[env, axis] = vector_out[env, axis] / norm if norm > 0 else 0.0
-    vector_out[env, ndim] = norm / 100.0
+        to_target_mm[axis] = (goal[axis] - cell[axis]) * spacing[m, axis]
+        goal_offset[axis] = goal[axis] - cell[axis]
+    _write_direction(env, ndim, to_target_mm, vector_out)
     for a in range(moves.shape[0]):
         vector_out[env, ndim + 1 + a] = 0.0
     if previous_action[env] >= 0:
         vector_out[env, ndim + 1 + previous_action[env]] = 1.0
     if mode == 0:
-        radius = pad
-        side = 2 * radius + 1
-        k_radius = radius if ndim == 3 else 0
-        k_side = 2 * k_radius + 1
-        base = position[env]
-        flat_patch = patch_out.reshape(patch_out.shape[0], 3, side * side * k_side)
-        out_index = 0
-        for di in range(-radius, radius + 1):
-            for dj in range(-radius, radius + 1):
-                row = base + di * stride_i + dj * stride_j
-                for dk in range(-k_radius, k_radius + 1):
-                    source = row + dk
-                    flat_patch[env, 0, out_index] = occupancy[source]
-                    flat_patch[env, 1, out_index] = clearance[source]
-                    flat_patch[env, 2, out_index] = 0.0
-                    out_index += 1
-        # The target channel marks this episode's target cell when it lies inside the patch.
-        inside = True
-        goal_index = 0
-        for axis in range(3):
-            if axis == 2 and ndim == 2:
-                continue
-            offset = goal[axis] - cell[axis]
-            if offset < -radius or offset > radius:
-                inside = False
-            goal_index = goal_index * (side if axis < 2 else k_side) + offset + (radius if axis < 2 else k_radius)
-        if inside:
-            flat_patch[env, 2, goal_index] = 1.0
+        _copy_patch(env, position[env], pad, ndim, stride_i, stride_j, occupancy, clearance, goal_offset, patch_out)
     else:
         size = frames.shape[1]
         frame = frames[m].ravel()
@@ -397,6 +408,26 @@ def _observe(env, mode, pad, moves, occupancy, clearance, offsets, padded_shape,
             goal_index = goal_index * size + (unpadded_goal * size) // shape[m, axis]
         flat_frame[env, 1, agent_index] = 1.0
         flat_frame[env, 2, goal_index] = 1.0
+
+
+@numba.njit(cache=True, inline="always")
+def _record_step(env, reward, terminated, failed, max_steps, steps, episode_return, reward_out, terminated_out,
+                 truncated_out, final_return, final_length, final_success):
+    """One step's reward and episode bookkeeping; True when the episode ended (reached, failed or
+    at the step limit), with its return, length and success in the ``final_*`` outputs."""
+    steps[env] += 1
+    episode_return[env] += reward
+    reward_out[env] = reward
+    truncated = (not terminated) and (failed or steps[env] >= max_steps)
+    terminated_out[env] = terminated
+    truncated_out[env] = truncated
+    if terminated or truncated:
+        final_return[env] = episode_return[env]
+        final_length[env] = steps[env]
+        final_success[env] = terminated
+        return True
+    final_length[env] = 0
+    return False
 
 
 @numba.njit(cache=True, parallel=True)
@@ -470,21 +501,10 @@ def _step_all(actions, mode, pad, moves, occupancy, clearance, offsets, padded_s
                     reward -= kobst
             position[env] = next_position
             previous_action[env] = a
-        steps[env] += 1
-        episode_return[env] += reward
-        reward_out[env] = reward
-        truncated = (not terminated) and steps[env] >= max_steps
-        terminated_out[env] = terminated
-        truncated_out[env] = truncated
-        if terminated or truncated:
-            final_return[env] = episode_return[env]
-            final_length[env] = steps[env]
-            final_success[env] = terminated
-            if auto_reset:
-                _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
-                           offsets, padded_shape, map_id, position, target, previous_action, steps, episode_return)
-        else:
-            final_length[env] = 0
+        if _record_step(env, reward, terminated, False, max_steps, steps, episode_return, reward_out, terminated_out,
+                        truncated_out, final_return, final_length, final_success) and auto_reset:
+            _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
+                       offsets, padded_shape, map_id, position, target, previous_action, steps, episode_return)
         _observe(env, mode, pad, moves, occupancy, clearance, offsets, padded_shape, shape, spacing,
                  frames, map_id, position, target, previous_action, patch_out, vector_out, mask_out, cell, goal)
 

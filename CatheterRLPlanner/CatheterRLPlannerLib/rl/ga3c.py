@@ -1,8 +1,8 @@
 """GA3C (Babaeizadeh et al. 2017), as in NVlabs/GA3C: agents, a batching predictor, a batching trainer.
 
 * **Agents** are processes. Each steps a batch of environments (:func:`~.env.make_env`: cell moves
-  or bounded-curvature steering), puts a prediction request on the shared queue and waits for the actions, and after ``t_max`` steps hands
-  the segment to the trainer. Observations, actions and rewards live in shared memory, so queues
+  or bounded-curvature steering), puts a prediction request on the shared queue and waits for the
+  actions, and after ``t_max`` steps hands the segment to the trainer. Observations, actions and rewards live in shared memory, so queues
   carry only small messages.
 * The **predictor** thread batches the requests of several agents into one forward pass (MC dropout
   at the annealed rate, Boltzmann sampling at the annealed temperature, masked to admissible moves)

@@ -58,7 +58,8 @@ import numpy as np
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
-from .env import BatchedEnvironmentBase, EnvConfig, _next_random, _seed_state, _unflatten
+from .env import (BatchedEnvironmentBase, EnvConfig, _copy_patch, _next_random, _record_step, _seed_state,
+                  _unflatten, _write_direction)
 
 _DEGENERATE_COS = math.cos(math.radians(20.0))
 _ARC_SAMPLES = 4
@@ -261,15 +262,10 @@ def _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance
     if not any_admissible:
         mask_out[env, 0] = True     # a choice still has to be made; it ends the episode as a failure
     # Vector: direction to target, distance / 100 mm, heading, offset from the cell, previous action.
-    norm = 0.0
+    to_target_mm = np.empty(3)
     for axis in range(ndim):
-        d = (target[env, axis] - position[env, axis]) * spacing[m, axis]
-        vector_out[env, axis] = d
-        norm += d * d
-    norm = math.sqrt(norm)
-    for axis in range(ndim):
-        vector_out[env, axis] = vector_out[env, axis] / norm if norm > 0 else 0.0
-    vector_out[env, ndim] = norm / 100.0
+        to_target_mm[axis] = (target[env, axis] - position[env, axis]) * spacing[m, axis]
+    _write_direction(env, ndim, to_target_mm, vector_out)
     cell = np.empty(3, np.int64)
     for axis in range(3):
         cell[axis] = int(math.floor(position[env, axis] + 0.5)) if axis < ndim else 0
@@ -281,35 +277,14 @@ def _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance
     if previous_action[env] >= 0:
         vector_out[env, 3 * ndim + 1 + previous_action[env]] = 1.0
     # The patch around the nearest cell (clamped into the padded map).
-    radius = pad
-    side = 2 * radius + 1
-    k_radius = radius if ndim == 3 else 0
-    k_side = 2 * k_radius + 1
+    goal_offset = np.empty(3, np.int64)
     for axis in range(ndim):
         cell[axis] = min(max(cell[axis], 0), ps[axis] - 2 * pad - 1)
-    stride_i = ps[1] * ps[2]
-    stride_j = ps[2]
-    centre = offset + (cell[0] + pad) * stride_i + (cell[1] + pad) * stride_j + (cell[2] + (pad if ndim == 3 else 0))
-    flat_patch = patch_out.reshape(patch_out.shape[0], 3, side * side * k_side)
-    out_index = 0
-    for di in range(-radius, radius + 1):
-        for dj in range(-radius, radius + 1):
-            row = centre + di * stride_i + dj * stride_j
-            for dk in range(-k_radius, k_radius + 1):
-                flat_patch[env, 0, out_index] = occupancy[row + dk]
-                flat_patch[env, 1, out_index] = clearance[row + dk]
-                flat_patch[env, 2, out_index] = 0.0
-                out_index += 1
-    inside = True
-    goal_index = 0
     for axis in range(ndim):
-        goal_offset = int(math.floor(target[env, axis] + 0.5)) - cell[axis]
-        r = radius if axis < 2 else k_radius
-        if goal_offset < -r or goal_offset > r:
-            inside = False
-        goal_index = goal_index * (side if axis < 2 else k_side) + goal_offset + r
-    if inside:
-        flat_patch[env, 2, goal_index] = 1.0
+        goal_offset[axis] = int(math.floor(target[env, axis] + 0.5)) - cell[axis]
+    stride_i = ps[1] * ps[2]
+    centre = offset + (cell[0] + pad) * stride_i + (cell[1] + pad) * ps[2] + (cell[2] + (pad if ndim == 3 else 0))
+    _copy_patch(env, centre, pad, ndim, stride_i, ps[2], occupancy, clearance, goal_offset, patch_out)
 
 
 @numba.njit(cache=True)
@@ -448,24 +423,14 @@ def _step_all(actions, pad, fractions, axes, occupancy, clearance, offsets, padd
             # More than the per-step costs a straight way to the target would pay at their worst:
             # ending an episode is never cheaper than going on.
             reward = -kw - (k2 * math.e + k_bend + kobst) * math.sqrt(to_goal_sq) / voxel
-        steps[env] += 1
-        episode_return[env] += reward
-        reward_out[env] = reward
-        truncated = (not terminated) and (failed or steps[env] >= max_steps)
-        terminated_out[env] = terminated
-        truncated_out[env] = truncated
-        if terminated or truncated:
-            final_return[env] = episode_return[env]
-            final_length[env] = steps[env]
-            final_success[env] = terminated
+        if _record_step(env, reward, terminated, failed, max_steps, steps, episode_return, reward_out, terminated_out,
+                        truncated_out, final_return, final_length, final_success):
             if auto_reset:
                 _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
                            offsets, padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position,
                            heading, target, previous_action, steps, episode_return)
             else:
                 finished[env] = True
-        else:
-            final_length[env] = 0
         _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance, offsets, padded_shape, spacing,
                  clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target, previous_action,
                  patch_out, vector_out, mask_out)
