@@ -35,6 +35,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/rl/gym_env.py
   CatheterRLPlannerLib/rl/maps.py
   CatheterRLPlannerLib/rl/network.py
+  CatheterRLPlannerLib/rl/steer_env.py
   )
 
 set(MODULE_PYTHON_RESOURCES

@@ -98,7 +98,10 @@ class TrainConfig:
             bad = set(values["env"]) - env_known
             if bad:
                 raise PlannerInputError(f"unknown env settings: {', '.join(sorted(bad))}")
-            values["env"] = EnvConfig(**values["env"])
+            env = dict(values["env"])
+            if "bend_levels" in env:
+                env["bend_levels"] = tuple(env["bend_levels"])      # JSON has lists; the config holds tuples
+            values["env"] = EnvConfig(**env)
         if "network" in values:
             network = dict(values["network"])
             if "conv_channels" in network:
