@@ -40,6 +40,22 @@ def test_ga3c_planner_modes_reach_the_target(small_model):
     assert successes["best_of_k"] >= 7
 
 
+def test_a_plan_is_a_function_of_its_problem_and_seed(small_model):
+    import torch
+
+    grid = synthetic_map((32, 32), seed=20_002)
+    free = np.argwhere(grid.free)
+    problem = PlanningProblem(grid, tuple(free[0]), tuple(free[-1]), seed=5)
+    planner = make_planner("ga3c", model_path=small_model, mode="best_of_k", k=8, dropout=0.3)
+    outside = torch.get_rng_state()
+    first = planner.solve(problem)
+    assert torch.equal(torch.get_rng_state(), outside)           # the caller's stream is left alone
+    torch.manual_seed(123)                                        # whatever the global stream holds
+    second = planner.solve(problem)
+    assert first.success == second.success and np.array_equal(first.waypoints_ijk, second.waypoints_ijk)
+    assert first.stats["chosen_rollout"] == second.stats["chosen_rollout"] if first.success else True
+
+
 def test_fallback_completes_failed_rollouts(small_model):
     # A wall with one gap far from the straight line: a short step limit makes GA3C fail.
     shape = (32, 32)

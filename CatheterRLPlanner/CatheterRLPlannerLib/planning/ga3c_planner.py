@@ -94,7 +94,8 @@ class GA3CPlanner:
             if not path.exists():
                 raise InputReadError(f"GA3C model '{path}' does not exist; train one with 'catheter-rl-planner "
                                      "train' or pass --model")
-            network, card = load_model(path)
+            with torch.random.fork_rng(devices=[]):      # building the network draws random weights
+                network, card = load_model(path)
             if network.env_config.ndim != ndim:
                 raise PlannerInputError(f"model '{path}' is a {network.env_config.ndim}D model; the grid is {ndim}D")
             self._cache[key] = (network, card)
@@ -126,8 +127,15 @@ class GA3CPlanner:
     def solve(self, problem: PlanningProblem) -> PlanResult:
         problem.validate()
         clock = Stopwatch()
+        network, _ = self._network(problem.grid.ndim)
+        # MC dropout draws from torch's global generator: seed it from the problem (without
+        # disturbing the caller's stream), so that a plan is a function of its problem and seed.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(problem.seed))
+            return self._solve(problem, network, clock)
+
+    def _solve(self, problem: PlanningProblem, network, clock: Stopwatch) -> PlanResult:
         grid = problem.grid
-        network, card = self._network(grid.ndim)
         batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space])
         env = self._environment(grid, network.env_config, batch)
         if network.env_config.action_space == "steer":
