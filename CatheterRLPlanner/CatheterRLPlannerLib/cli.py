@@ -280,7 +280,7 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--fallback", choices=("astar",), help="complete or replace failed GA3C plans with A*")
     _add_conversion_argument(p)
     _add_action_space_argument(p)
-    p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default 16 steering, 8 grid)")
+    p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default 32 steering, 8 grid)")
     p.add_argument("--out", required=True)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run_evaluate)

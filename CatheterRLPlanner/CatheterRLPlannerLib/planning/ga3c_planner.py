@@ -42,7 +42,7 @@ ACTION_SPACES = ("grid", "steer")
 DEFAULT_ACTION_SPACES = {2: "steer", 3: "grid"}
 # Rollouts of best_of_k. A steering rollout's insertion heading is part of the plan, and more of
 # them is what carries steering success past 95 % on held-out patients (README).
-DEFAULT_K = {"grid": 8, "steer": 16}
+DEFAULT_K = {"grid": 8, "steer": 32}
 
 
 def model_stem(ndim: int, action_space: str | None = None) -> str:
