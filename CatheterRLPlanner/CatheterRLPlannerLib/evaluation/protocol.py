@@ -282,13 +282,17 @@ def path_picture(grid, records: list[dict], path: Path, title: str) -> None:
     plt.close(figure)
 
 
+def _ga3c_values(records: list[dict], key: str) -> list:
+    """The distinct values of a GA3C record field (what the evaluated models and planner used)."""
+    return sorted({record.get(key) for record in records if record["planner"] == "ga3c"} - {None})
+
+
 def _k_label(records: list[dict]) -> str:
-    rollouts = sorted({record.get("rollouts") for record in records if record["planner"] == "ga3c"} - {None})
-    return "/".join(str(k) for k in rollouts) or "-"
+    return "/".join(str(k) for k in _ga3c_values(records, "rollouts")) or "-"
 
 
 def _action_space_label(records: list[dict]) -> str:
-    used = sorted({record.get("action_space") for record in records if record["planner"] == "ga3c"} - {None})
+    used = _ga3c_values(records, "action_space")
     return " and ".join(_ACTION_SPACE_LABELS[space] for space in used) if used else "(not run)"
 
 

@@ -185,10 +185,7 @@ class GA3CPlanner:
                         visits[rollout][flat] = count
                         if count >= self.loop_visits:
                             status[rollout] = f"loop: a cell visited {self.loop_visits} times"
-        for rollout in range(batch):
-            if status[rollout] == "running":
-                status[rollout] = (f"step limit: {max_steps} steps without reaching the target" if first_success_step
-                                   is None else "dropped: twice as long as the first successful rollout")
+        _close_running(status, max_steps, first_success_step)
         cells = self._unflatten_trails(env, np.stack(trail), ends)
         return self._finish(problem, [np.asarray(path, float) for path in cells], status, steps, clock, "grid")
 
@@ -250,15 +247,11 @@ class GA3CPlanner:
                     elif truncated[rollout]:
                         # A steering episode ends unreached at the step limit or at a dead end.
                         if steps >= env.max_steps:
-                            status[rollout] = f"step limit: {env.max_steps} steps without reaching the target"
+                            status[rollout] = _step_limit_reason(env.max_steps)
                         else:
                             status[rollout] = "collision: no admissible bend (a dead end)"
                             ends[rollout] = steps - 1
-        for rollout in range(batch):
-            if status[rollout] == "running":
-                status[rollout] = (f"step limit: {env.max_steps} steps without reaching the target"
-                                   if first_success_step is None else
-                                   "dropped: twice as long as the first successful rollout")
+        _close_running(status, env.max_steps, first_success_step)
         positions = np.stack(trail)                                  # (S + 1, K, ndim)
         paths = []
         for rollout in range(batch):
@@ -289,9 +282,8 @@ class GA3CPlanner:
         conversion = self.conversion or DEFAULT_CONVERSION
         # A confident policy repeats itself: measure each distinct path once, all in one batch.
         signatures = [np.ascontiguousarray(path, float).tobytes() for path in paths]
-        unique = list(dict.fromkeys(signatures))
-        first = {signature: signatures.index(signature) for signature in unique}
-        evaluated = evaluate_paths([grid.index_to_ras_points(paths[first[signature]]) for signature in unique], grid,
+        unique = dict(zip(signatures, paths))                # one path per signature, first seen first
+        evaluated = evaluate_paths([grid.index_to_ras_points(path) for path in unique.values()], grid,
                                    kappa_max_per_mm=kappa, conversion=conversion)
         measured = {signature: (not metrics.collision_free, metrics.smoothness_index, metrics.length_mm)
                     for signature, (_, metrics) in zip(unique, evaluated)}
@@ -315,7 +307,7 @@ class GA3CPlanner:
         astar = AStarPlanner()
         # A steering tip is between cells: A* continues from the nearest one, when it is free.
         join_cell = tuple(int(v) for v in np.rint(prefix[-1]))
-        joinable = all(0 <= v < n for v, n in zip(join_cell, grid.shape)) and not grid.occupancy[join_cell]
+        joinable = bool(grid.contains_index(np.asarray(join_cell))[0]) and not grid.occupancy[join_cell]
         completion = astar.solve(PlanningProblem(grid, join_cell, problem.goal_cell)) if joinable else None
         stats["ga3c_failure"] = reason
         if completion is not None and completion.success and best_index > 0:
@@ -329,6 +321,18 @@ class GA3CPlanner:
             path = replacement.waypoints_ijk
             stats["fallback"] = "astar-replaced"
         return PlanResult.from_waypoints(self.name, grid, path, clock.elapsed_s, stats)
+
+
+def _step_limit_reason(max_steps: int) -> str:
+    return f"step limit: {max_steps} steps without reaching the target"
+
+
+def _close_running(status: list[str], max_steps: int, first_success_step: int | None) -> None:
+    """Rollouts still running when the loop ended: at the step limit, or dropped for length."""
+    for rollout, state in enumerate(status):
+        if state == "running":
+            status[rollout] = (_step_limit_reason(max_steps) if first_success_step is None else
+                               "dropped: twice as long as the first successful rollout")
 
 
 def _land_on_target(grid, tip_path: np.ndarray, goal: np.ndarray, landing_mm: float) -> np.ndarray:

@@ -121,7 +121,8 @@ class EnvConfig:
     @property
     def action_count(self) -> int:
         if self.action_space == "steer":
-            return 1 + len(tuple(self.bend_levels)) * (2 if self.ndim == 2 else 6)
+            from .steer_env import steering_actions
+            return len(steering_actions(self.ndim, self.bend_levels)[0])
         return 8 if self.ndim == 2 else 26
 
     @property
@@ -543,21 +544,23 @@ def _seed_state(seed: int) -> np.uint64:
     return np.uint64(np.random.SeedSequence(int(seed)).generate_state(1, np.uint64)[0])
 
 
-def make_env(grids: Sequence[OccupancyGrid], n_envs: int, config: EnvConfig, seed: int | Sequence[int] = 0,
-             auto_reset: bool = True, regions: bool = True):
-    """The batched environment of the config's action space: cell moves or bounded-curvature steering."""
+def env_class(config: EnvConfig):
+    """The batched environment class of the config's action space: cell moves or steering."""
     if config.action_space == "steer":
         from .steer_env import SteeringCatheterEnv
-        return SteeringCatheterEnv(grids, n_envs, config, seed=seed, auto_reset=auto_reset, regions=regions)
-    return BatchedCatheterEnv(grids, n_envs, config, seed=seed, auto_reset=auto_reset, regions=regions)
+        return SteeringCatheterEnv
+    return BatchedCatheterEnv
+
+
+def make_env(grids: Sequence[OccupancyGrid], n_envs: int, config: EnvConfig, seed: int | Sequence[int] = 0,
+             auto_reset: bool = True, regions: bool = True):
+    """The batched environment of the config's action space."""
+    return env_class(config)(grids, n_envs, config, seed=seed, auto_reset=auto_reset, regions=regions)
 
 
 def state_specs(config: EnvConfig) -> dict:
     """Per-environment state arrays (name -> (trailing shape, dtype)) of the config's environment."""
-    if config.action_space == "steer":
-        from .steer_env import STATE_SPECS as steering_specs
-        return steering_specs
-    return STATE_SPECS
+    return env_class(config).STATE_SPECS
 
 
 class BatchedEnvironmentBase:

@@ -2,8 +2,8 @@
 
 * **Agents** are processes. Each steps a batch of environments (:func:`~.env.make_env`: cell moves
   or bounded-curvature steering), puts a prediction request on the shared queue and waits for the
-  actions, and after ``t_max`` steps hands the segment to the trainer. Observations, actions and rewards live in shared memory, so queues
-  carry only small messages.
+  actions, and after ``t_max`` steps hands the segment to the trainer. Observations, actions and
+  rewards live in shared memory, so queues carry only small messages.
 * The **predictor** thread batches the requests of several agents into one forward pass (MC dropout
   at the annealed rate, Boltzmann sampling at the annealed temperature, masked to admissible moves)
   and keeps every environment's LSTM state, reset with ``(1 - done)`` at each step.
@@ -493,9 +493,9 @@ class GA3C:
         for agent_id, saved_agent in payload["agents"].items():
             agent_id = int(agent_id)
             buffers = self.buffers[agent_id]
-            for name in state_specs(self.env_config):
-                values = saved_agent["env"][name].numpy()
-                buffers[f"env_{name}"][:] = values.view(np.uint64) if name == "rng_state" else values
+            for name, (_, dtype) in state_specs(self.env_config).items():
+                values = saved_agent["env"][name].numpy()       # uint64 arrays are saved as int64 views
+                buffers[f"env_{name}"][:] = values.view(np.uint64) if dtype == "uint64" else values
             buffers["prev_done"][:] = saved_agent["prev_done"].numpy()
             self.hidden[agent_id] = (saved_agent["h"].clone(), saved_agent["c"].clone())
             self.boundary[agent_id] = {"h": saved_agent["h"].clone(), "c": saved_agent["c"].clone(),

@@ -21,12 +21,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+from CatheterRLPlannerLib.planning.ga3c_planner import model_stem
+
 MODELS = Path(__file__).resolve().parents[1]
 PATIENTS = tuple(range(1, 8))
-
-
-def model_stem(dim: int, action_space: str) -> str:
-    return f"ga3c_{dim}d" if action_space == "grid" else f"ga3c_{action_space}_{dim}d"
 
 
 def fold_config(dim: int, fold: int, total_steps: int | None, seed: int | None = None,
