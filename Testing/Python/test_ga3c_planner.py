@@ -231,6 +231,54 @@ def test_steering_paths_land_on_the_target_without_a_kink():
                            entry_min_height_mm=None)
     fallback = _land_on_target(walled, tip, np.array([44.5, 30.3]), landing_mm=20.0)
     assert np.allclose(fallback, np.vstack([tip[:-1], [44.5, 30.3]]))
+    # When the straight join loses the clearance too (here the target itself is too close to an
+    # obstacle), there is no safe landing.
+    beside = empty.copy()
+    beside[45, 32] = True
+    crowded = assemble_grid({"outside_brain": empty, "vessels": beside, "cst": empty}, None, matrix, 1.5, {},
+                            entry_min_height_mm=None)
+    assert _land_on_target(crowded, tip, goal, landing_mm=20.0) is None
+
+
+def test_landing_is_checked_between_its_points_not_only_at_them():
+    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+    from CatheterRLPlannerLib.evaluation.trajectory import clearance_along
+    from CatheterRLPlannerLib.planning.ga3c_planner import _keeps_clearance
+
+    empty = np.zeros((60, 60), bool)
+    wall = empty.copy()
+    wall[30, 33] = True                           # one obstacle cell beside the segment's middle
+    matrix = np.zeros((4, 3))
+    matrix[:2, :2] = np.eye(2)
+    matrix[3, 2] = 1.0
+    grid = assemble_grid({"outside_brain": empty, "vessels": wall, "cst": empty}, None, matrix, 2.0, {},
+                         entry_min_height_mm=None)
+    segment = np.array([[20.0, 31.3], [40.0, 31.3]])
+    assert grid.free[20:41, 31].all()                          # the cells it passes through are free
+    # Both ends are far from the obstacle; its middle passes 1.7 mm from it, inside the 2 mm radius.
+    assert (clearance_along(grid, grid.index_to_ras_points(segment)) >= grid.catheter_radius_mm).all()
+    assert not _keeps_clearance(grid, segment)
+    assert _keeps_clearance(grid, segment + [0.0, -6.0])
+
+
+def test_ranking_never_chooses_a_trajectory_that_loses_clearance():
+    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+    from CatheterRLPlannerLib.planning.ga3c_planner import GA3CPlanner
+
+    empty = np.zeros((60, 60), bool)
+    wall = empty.copy()
+    wall[30, 33] = True
+    matrix = np.zeros((4, 3))
+    matrix[:2, :2] = np.eye(2)
+    matrix[3, 2] = 1.0
+    grid = assemble_grid({"outside_brain": empty, "vessels": wall, "cst": empty}, None, matrix, 2.0, {},
+                         entry_min_height_mm=None)
+    straight_but_too_close = np.stack([np.arange(20.0, 41.0), np.full(21, 31.3)], axis=1)
+    detour = np.vstack([[20.0, 31.3], [25.0, 26.0], [35.0, 26.0], [40.0, 31.3]])
+    planner = GA3CPlanner()
+    # The straight path is smoother and shorter, but only the detour keeps the catheter clear.
+    assert planner._rank(grid, [straight_but_too_close, detour]) == 1
+    assert planner._rank(grid, [straight_but_too_close]) is None
 
 
 @pytest.mark.parametrize("dim,action_space", [(2, "grid"), (3, "grid"), (2, "steer"), (3, "steer")])

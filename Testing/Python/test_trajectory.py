@@ -199,3 +199,14 @@ def test_batched_corridor_equals_one_path_at_a_time():
     batched = corridor_trajectories(paths, grid)
     for path, together in zip(paths, batched):
         np.testing.assert_allclose(together, corridor_trajectory(path, grid), atol=1e-12)
+
+
+def test_clearance_on_a_map_without_obstacles_is_infinite_and_collision_free():
+    from CatheterRLPlannerLib.evaluation.trajectory import clearance_along, evaluate_path
+    from CatheterRLPlannerLib.rl.maps import synthetic_map
+
+    grid = synthetic_map((40, 40), seed=0, obstacle_fraction=0.0)
+    points = grid.index_to_ras_points(np.array([[4.0, 20.0], [33.0, 24.0]]))
+    assert np.isinf(clearance_along(grid, points)).all()
+    _, metrics = evaluate_path(points, grid)
+    assert metrics.collision_free and metrics.feasible

@@ -210,9 +210,12 @@ def menger_curvature(points: np.ndarray) -> np.ndarray:
 
 
 def clearance_along(grid: OccupancyGrid, points_ras: np.ndarray) -> np.ndarray:
-    """Clearance (mm) at RAS points, linearly interpolated; 0 outside the grid."""
+    """Clearance (mm) at RAS points, linearly interpolated; 0 outside the grid, inf on a map
+    without obstacles."""
     index = grid.ras_to_index_points(points_ras)
     values = ndimage.map_coordinates(grid.clearance_mm, index.T, order=1, mode="nearest")
+    # An infinite clearance (no obstacle at all) times a zero interpolation weight is NaN.
+    values[np.isnan(values)] = np.inf
     outside = ~grid.contains_index(index)
     values[outside] = 0.0
     return values

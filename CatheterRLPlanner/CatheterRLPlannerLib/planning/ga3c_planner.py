@@ -5,8 +5,9 @@ Modes:
 * ``greedy``: one rollout, the most probable admissible move at each step;
 * ``best_of_k``: K stochastic rollouts in one batch (one forward pass per step for all K), sampling
   at ``temperature`` with MC dropout at ``dropout``; the successful rollouts are converted to
-  curvilinear trajectories and ranked by the metrics (collision-free first, then the smoothness
-  index, then length). The greedy rollout is always rollout 0 of the batch. Rollouts still running
+  curvilinear trajectories and ranked by the metrics (the smoothness index, then length), among
+  those that keep the catheter's clearance: a reached target whose trajectory loses it is a
+  failure, not a success. The greedy rollout is always rollout 0 of the batch. Rollouts still running
   at twice the step count of the first successful one are dropped.
 
 The LSTM state is carried from step to step. A rollout fails on the step limit, on a loop (a cell
@@ -71,6 +72,7 @@ class GA3CPlanner:
     conversion: str | None = None              # the trajectory conversion used to rank rollouts
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
     landing_mm: float = 20.0                   # steering: the tip's last miss of the target is spread over this
+    bend_caps: tuple[float, ...] | None = None   # steering: per-rollout caps on the bend (fractions of the model's max)
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -199,8 +201,11 @@ class GA3CPlanner:
         successes = [r for r in range(len(paths)) if status[r] == "success"]
         if successes:
             best = self._rank(grid, [paths[r] for r in successes])
-            stats["chosen_rollout"] = successes[best]
-            return PlanResult.from_waypoints(self.name, grid, paths[successes[best]], clock.elapsed_s, stats)
+            if best is not None:
+                stats["chosen_rollout"] = successes[best]
+                return PlanResult.from_waypoints(self.name, grid, paths[successes[best]], clock.elapsed_s, stats)
+            for rollout in successes:
+                status[rollout] = "collision: the reached trajectory loses the catheter's clearance"
         reason = status[0]
         stats["failure_reasons"] = sorted(set(status))
         if self.fallback == "astar":
@@ -220,6 +225,8 @@ class GA3CPlanner:
         env.draw_headings(range(1, batch), int(problem.seed))
         generator = torch.Generator().manual_seed(int(problem.seed))
         h, c = network.initial_state(batch)
+        caps = self._rollout_caps(env, batch)                                   # (K,)
+        within_cap = torch.from_numpy(env.fractions[None, :] <= caps[:, None] + 1e-9)   # (K, A)
         trail = [env.position[:, :ndim].copy()]
         status = ["running"] * batch
         ends = [0] * batch
@@ -230,8 +237,16 @@ class GA3CPlanner:
             while steps < env.max_steps and "running" in status:
                 if first_success_step is not None and steps >= 2 * first_success_step:
                     break
-                logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector),
-                                            torch.from_numpy(env.action_mask), (h, c), dropout=dropout)
+                admissible = torch.from_numpy(env.action_mask)
+                mask = admissible & within_cap
+                stuck = ~mask.any(dim=1)
+                for rollout in np.flatnonzero(stuck.numpy()):
+                    if status[rollout] == "running":
+                        status[rollout] = "collision: no admissible bend within the rollout's bend cap"
+                        ends[rollout] = steps
+                mask = torch.where(stuck[:, None], admissible, mask)    # finished rollouts still step
+                logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector), mask,
+                                            (h, c), dropout=dropout)
                 actions = self._choose(logits, generator)
                 _, _, terminated, truncated, _ = env.step(actions)
                 steps += 1
@@ -255,12 +270,23 @@ class GA3CPlanner:
         positions = np.stack(trail)                                  # (S + 1, K, ndim)
         paths = []
         for rollout in range(batch):
+            landed = None
             if status[rollout] == "success":
-                paths.append(_land_on_target(grid, positions[:ends[rollout] + 1, rollout], goal,
-                                             self.landing_mm))
+                landed = _land_on_target(grid, positions[:ends[rollout] + 1, rollout], goal, self.landing_mm)
+                if landed is None:
+                    status[rollout] = "collision: no landing on the target keeps the catheter's clearance"
+            if landed is not None:
+                paths.append(landed)
             else:
                 paths.append(positions[:ends[rollout] + 1, rollout])
         return self._finish(problem, paths, status, steps, clock, "steer")
+
+    def _rollout_caps(self, env, batch: int) -> np.ndarray:
+        """(K,) the largest bend fraction each rollout may use; rollouts cycle through the caps."""
+        caps = np.ones(batch)
+        if self.bend_caps:
+            caps = np.resize(np.asarray(self.bend_caps, float), batch)
+        return caps
 
     @staticmethod
     def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:
@@ -273,9 +299,9 @@ class GA3CPlanner:
         ijk = ijk[..., :ndim] - maps.pad
         return [[tuple(int(v) for v in ijk[t, r]) for t in range(ends[r] + 1)] for r in range(trail.shape[1])]
 
-    def _rank(self, grid, paths: list[np.ndarray]) -> int:
-        if len(paths) == 1:
-            return 0
+    def _rank(self, grid, paths: list[np.ndarray]) -> int | None:
+        """The best path's index: smoothest, then shortest, among those whose measured trajectory
+        keeps the catheter's clearance (None when none does: a success must be a safe one)."""
         from ..evaluation.trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
 
         kappa = self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM
@@ -285,10 +311,12 @@ class GA3CPlanner:
         unique = dict(zip(signatures, paths))                # one path per signature, first seen first
         evaluated = evaluate_paths([grid.index_to_ras_points(path) for path in unique.values()], grid,
                                    kappa_max_per_mm=kappa, conversion=conversion)
-        measured = {signature: (not metrics.collision_free, metrics.smoothness_index, metrics.length_mm)
-                    for signature, (_, metrics) in zip(unique, evaluated)}
-        keys = [measured[signature] for signature in signatures]
-        return int(min(range(len(paths)), key=lambda i: keys[i]))
+        measured = {signature: (metrics.smoothness_index, metrics.length_mm)
+                    for signature, (_, metrics) in zip(unique, evaluated) if metrics.collision_free}
+        safe = [i for i in range(len(paths)) if signatures[i] in measured]
+        if not safe:
+            return None
+        return int(min(safe, key=lambda i: measured[signatures[i]]))
 
     def _fallback(self, problem, cells, reason, clock, stats) -> PlanResult:
         from .astar import AStarPlanner
@@ -335,17 +363,17 @@ def _close_running(status: list[str], max_steps: int, first_success_step: int | 
                                "dropped: twice as long as the first successful rollout")
 
 
-def _land_on_target(grid, tip_path: np.ndarray, goal: np.ndarray, landing_mm: float) -> np.ndarray:
-    """A successful steering path, ending exactly on the target.
+def _land_on_target(grid, tip_path: np.ndarray, goal: np.ndarray, landing_mm: float) -> np.ndarray | None:
+    """A successful steering path, ending exactly on the target, or None when no landing is safe.
 
     The tip's last step passed within the goal radius of the target: the path is cut at the
     closest point of that step, and the remaining miss (at most the goal radius) is spread over the
     last ``landing_mm`` of the path with a smoothstep weight, so that ending on the target adds a
-    curvature of about 6 miss / landing^2 instead of a kink. When a shifted point would lose the
-    catheter's clearance, the path instead joins the target straight from the tip's last position.
+    curvature of about 6 miss / landing^2 instead of a kink. When the shifted curve would lose the
+    catheter's clearance anywhere along it (checked every tenth of a voxel, not only at its
+    points), the path instead joins the target straight from the tip's last position; when that
+    loses it too, there is no safe landing.
     """
-    from ..evaluation.trajectory import clearance_along
-
     spacing = grid.spacing_mm
     before, after = tip_path[-2], tip_path[-1]
     chord = (after - before) * spacing
@@ -357,17 +385,27 @@ def _land_on_target(grid, tip_path: np.ndarray, goal: np.ndarray, landing_mm: fl
     weight = fraction * fraction * (3.0 - 2.0 * fraction)
     weight[-1] = 1.0
     landed = path + weight[:, None] * miss
-    moved = weight > 0
-    if moved.any():
-        points = landed[moved]
-        cells = np.rint(points).astype(int)
-        inside = np.all((cells >= 0) & (cells < np.asarray(grid.shape)), axis=1)
-        # (NaN: interpolated infinite clearance, a map without obstacles.)
-        safe = inside.all() and not grid.occupancy[tuple(cells.T)].any() and not bool(
-            np.any(clearance_along(grid, grid.index_to_ras_points(points)) < grid.catheter_radius_mm))
-        if not safe:
-            return np.vstack([tip_path[:-1], goal])
-    return landed
+    # Only the stretch from the last unmoved point on changed; the tip's arcs before it are safe.
+    first_moved = max(int(np.argmax(weight > 0)) - 1, 0)
+    if _keeps_clearance(grid, landed[first_moved:]):
+        return landed
+    joined = np.vstack([tip_path[:-1], goal])
+    if _keeps_clearance(grid, joined[-2:]):
+        return joined
+    return None
+
+
+def _keeps_clearance(grid, points_ijk: np.ndarray) -> bool:
+    """Whether the polyline through these grid-index points stays in the grid, in free cells and at
+    least the catheter radius from every obstacle, sampled every tenth of a voxel."""
+    from ..evaluation.trajectory import clearance_along, resample_polyline
+
+    samples_ras = resample_polyline(grid.index_to_ras_points(np.asarray(points_ijk, float)),
+                                    0.1 * float(np.min(grid.spacing_mm)))
+    cells = np.rint(grid.ras_to_index_points(samples_ras)).astype(int)
+    if not grid.contains_index(cells).all() or grid.occupancy[tuple(cells.T)].any():
+        return False
+    return not bool(np.any(clearance_along(grid, samples_ras) < grid.catheter_radius_mm))
 
 
 @register_planner("ga3c")
