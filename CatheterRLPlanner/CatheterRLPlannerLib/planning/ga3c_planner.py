@@ -72,7 +72,6 @@ class GA3CPlanner:
     conversion: str | None = None              # the trajectory conversion used to rank rollouts
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
     landing_mm: float = 20.0                   # steering: the tip's last miss of the target is spread over this
-    bend_caps: tuple[float, ...] | None = None   # steering: per-rollout caps on the bend (fractions of the model's max)
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -225,8 +224,6 @@ class GA3CPlanner:
         env.draw_headings(range(1, batch), int(problem.seed))
         generator = torch.Generator().manual_seed(int(problem.seed))
         h, c = network.initial_state(batch)
-        caps = self._rollout_caps(env, batch)                                   # (K,)
-        within_cap = torch.from_numpy(env.fractions[None, :] <= caps[:, None] + 1e-9)   # (K, A)
         trail = [env.position[:, :ndim].copy()]
         status = ["running"] * batch
         ends = [0] * batch
@@ -237,16 +234,8 @@ class GA3CPlanner:
             while steps < env.max_steps and "running" in status:
                 if first_success_step is not None and steps >= 2 * first_success_step:
                     break
-                admissible = torch.from_numpy(env.action_mask)
-                mask = admissible & within_cap
-                stuck = ~mask.any(dim=1)
-                for rollout in np.flatnonzero(stuck.numpy()):
-                    if status[rollout] == "running":
-                        status[rollout] = "collision: no admissible bend within the rollout's bend cap"
-                        ends[rollout] = steps
-                mask = torch.where(stuck[:, None], admissible, mask)    # finished rollouts still step
-                logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector), mask,
-                                            (h, c), dropout=dropout)
+                logits, _, (h, c) = network(torch.from_numpy(env.patch), torch.from_numpy(env.vector),
+                                            torch.from_numpy(env.action_mask), (h, c), dropout=dropout)
                 actions = self._choose(logits, generator)
                 _, _, terminated, truncated, _ = env.step(actions)
                 steps += 1
@@ -280,13 +269,6 @@ class GA3CPlanner:
             else:
                 paths.append(positions[:ends[rollout] + 1, rollout])
         return self._finish(problem, paths, status, steps, clock, "steer")
-
-    def _rollout_caps(self, env, batch: int) -> np.ndarray:
-        """(K,) the largest bend fraction each rollout may use; rollouts cycle through the caps."""
-        caps = np.ones(batch)
-        if self.bend_caps:
-            caps = np.resize(np.asarray(self.bend_caps, float), batch)
-        return caps
 
     @staticmethod
     def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:
