@@ -149,6 +149,8 @@ def test_problem_validation():
         PlanningProblem(grid, (0, 0, 0), (1, 1)).validate()
     with pytest.raises(PlannerInputError, match="unknown planner"):
         make_planner("dijkstra")
+    with pytest.raises(PlannerInputError, match="has no option 'itterations'"):
+        make_planner("rrtstar", itterations=10)
     assert {"astar", "rrtstar"} <= set(planner_names())
 
 

@@ -100,7 +100,14 @@ def make_planner(name: str, **options) -> Planner:
     _load_builtin_planners()
     if name not in _REGISTRY:
         raise PlannerInputError(f"unknown planner '{name}'; choose one of {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name](**options)
+    try:
+        return _REGISTRY[name](**options)
+    except TypeError as error:
+        if "unexpected keyword argument" not in str(error):
+            raise
+        unknown = str(error).split("unexpected keyword argument")[-1].strip()
+        raise PlannerInputError(f"planner '{name}' has no option {unknown}; check its spelling against the "
+                                "planner's documentation") from None
 
 
 def _load_builtin_planners() -> None:
