@@ -149,10 +149,21 @@ def _add_conversion_argument(p) -> None:
                    help=f"how a planner's path becomes a curve (default {DEFAULT_CONVERSION}; see the README)")
 
 
-def _add_action_space_argument(p) -> None:
+def _add_ga3c_arguments(p) -> None:
     p.add_argument("--ga3c-action-space", choices=("grid", "steer"),
                    help="which shipped GA3C models: 'steer' (bounded-curvature arcs; the 2D default) or 'grid' "
                         "(the paper's cell moves; the 3D default); a --model file knows its own")
+    p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default: 64 steering in 2D, 32 in 3D; 8 grid)")
+    p.add_argument("--ga3c-reversed", type=float,
+                   help="fraction of the steering rollouts planned from the target back to the entry (default 0.5)")
+
+
+def _ga3c_options(args: argparse.Namespace) -> dict:
+    """The GA3C planner's options the command line sets (unset ones keep the planner's defaults)."""
+    options = {"action_space": args.ga3c_action_space, "k": args.ga3c_k}
+    if args.ga3c_reversed is not None:
+        options["reversed_fraction"] = args.ga3c_reversed
+    return options
 
 
 def _add_plan_parser(sub) -> None:
@@ -169,7 +180,7 @@ def _add_plan_parser(sub) -> None:
     p.add_argument("--kappa-max", type=float, default=None, help="catheter curvature limit, 1/mm (default 0.014)")
     p.add_argument("--step-mm", type=float, default=None, help="trajectory sampling step, mm (default 1)")
     _add_conversion_argument(p)
-    _add_action_space_argument(p)
+    _add_ga3c_arguments(p)
     p.add_argument("--model", help="ga3c: model file (default: the shipped model of --ga3c-action-space)")
     p.add_argument("--out", help="write the trajectory as a Slicer Markups curve (.mrk.json)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -190,7 +201,7 @@ def _run_plan(args: argparse.Namespace) -> int:
     target = _float_list(args.target, 3, "--target")
     options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
     if args.planner == "ga3c":
-        options = {"action_space": args.ga3c_action_space, "model_path": args.model, "conversion": args.conversion}
+        options = {**_ga3c_options(args), "model_path": args.model, "conversion": args.conversion}
     elif args.model:
         raise PlannerInputError(f"--model is for the ga3c planner, not {args.planner}")
     planner = make_planner(args.planner, **options)
@@ -279,8 +290,7 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--rrtstar-budget-s", type=float, default=1.0)
     p.add_argument("--fallback", choices=("astar",), help="complete or replace failed GA3C plans with A*")
     _add_conversion_argument(p)
-    _add_action_space_argument(p)
-    p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default 32 steering, 8 grid)")
+    _add_ga3c_arguments(p)
     p.add_argument("--out", required=True)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run_evaluate)
@@ -306,7 +316,7 @@ def _evaluation_config(args: argparse.Namespace):
     return EvaluationConfig(dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
                             rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.fallback,
                             conversion=args.conversion, ga3c_action_space=args.ga3c_action_space,
-                            ga3c_k=args.ga3c_k)
+                            ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

@@ -177,6 +177,30 @@ def test_steering_planner_returns_the_arc_path_to_the_target(tmp_path, ndim, str
         assert result.stats["rollouts"] == (1 if mode == "greedy" else 6)
 
 
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_reversed_steering_rollouts_are_read_from_the_entry_to_the_target(tmp_path, ndim, straight_steering_model):
+    model = straight_steering_model(tmp_path, ndim)
+    grid = synthetic_map((40,) * ndim, seed=0, obstacle_fraction=0.0)
+    start = (4,) + (20,) * (ndim - 1)
+    goal = (33,) + (24,) + (20,) * (ndim - 2)
+    result = make_planner("ga3c", model_path=model, k=2, reversed_fraction=1.0).solve(
+        PlanningProblem(grid, start, goal, seed=0))
+    assert result.success, result.reason
+    assert result.stats["reversed_rollouts"] == 2 and result.stats["chosen_reversed"]
+    points = result.waypoints_ijk
+    # Rollout 0 leaves the target straight at the entry: the same straight line, entry first.
+    assert np.allclose(points[0], start) and np.allclose(points[-1], goal)
+    direction = (np.asarray(goal) - np.asarray(start)) / np.linalg.norm(np.subtract(goal, start))
+    offsets = points - np.asarray(start)
+    assert np.abs(offsets - np.outer(offsets @ direction, direction)).max() < 1e-6
+    assert np.all(np.diff(offsets @ direction) > 0)               # monotone from the entry on
+    # Half reversed is the default; a fraction outside [0, 1] is refused.
+    default = make_planner("ga3c", model_path=model, k=6).solve(PlanningProblem(grid, start, goal, seed=0))
+    assert default.stats["reversed_rollouts"] == 3
+    with pytest.raises(PlannerInputError, match="reversed rollouts"):
+        make_planner("ga3c", model_path=model, reversed_fraction=1.5)
+
+
 def test_steering_planner_failure_and_fallback(tmp_path, straight_steering_model):
     from CatheterRLPlannerLib.anatomy.grid import assemble_grid
 
@@ -197,6 +221,10 @@ def test_steering_planner_failure_and_fallback(tmp_path, straight_steering_model
     assert np.allclose(rescued.waypoints_ijk[0], (4, 20)) and np.allclose(rescued.waypoints_ijk[-1], (34, 20))
     # The straight prefix ends before the wall, then A* goes round it through free cells.
     assert rescued.stats["ga3c_prefix_cells"] > 5
+    # With reversed rollouts in the batch (they fail too), the prefix is still a forward one.
+    batch = make_planner("ga3c", model_path=model, k=4, reversed_fraction=0.5, fallback="astar").solve(problem)
+    assert batch.success and batch.stats["fallback"] == "astar-completed" and batch.stats["ga3c_prefix_cells"] > 5
+    assert np.allclose(batch.waypoints_ijk[0], (4, 20)) and np.allclose(batch.waypoints_ijk[-1], (34, 20))
     cells = np.rint(rescued.waypoints_ijk).astype(int)
     assert grid.free[tuple(cells.T)].all()
 

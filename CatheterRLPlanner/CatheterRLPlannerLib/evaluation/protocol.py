@@ -55,6 +55,7 @@ class EvaluationConfig:
     ga3c_mode: str = "best_of_k"
     ga3c_k: int | None = None                         # default: the planner's, per action space
     ga3c_action_space: str | None = None              # default per dimension (planning.ga3c_planner)
+    ga3c_reversed_fraction: float | None = None       # steering rollouts run target -> entry (default the planner's)
     fallback: str | None = None
     cohort_resolution: str = "reduced"
     grid_spacing_mm: float = 2.0
@@ -109,10 +110,11 @@ def _planner(name: str, config: EvaluationConfig, fold: int):
             elif fold != 7:
                 raise InputReadError(f"no GA3C model for fold {fold}: '{candidate}' does not exist; train it with "
                                      "Resources/Models/configs/train_folds.py or pass --model-dir")
+        options = {} if config.ga3c_reversed_fraction is None else {"reversed_fraction": config.ga3c_reversed_fraction}
         return make_planner("ga3c", model_path=model, mode=config.ga3c_mode, k=config.ga3c_k,
                             action_space=config.ga3c_action_space,
                             fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm,
-                            conversion=config.conversion)
+                            conversion=config.conversion, **options)
     return make_planner(name)
 
 
@@ -139,6 +141,7 @@ def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None =
                 if name == "ga3c":
                     record["action_space"] = result.stats.get("action_space")
                     record["rollouts"] = result.stats.get("rollouts")
+                    record["reversed_rollouts"] = result.stats.get("reversed_rollouts", 0)
                 if result.success:
                     points, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=config.kappa_max_per_mm,
                                                     conversion=config.conversion)
@@ -288,7 +291,11 @@ def _ga3c_values(records: list[dict], key: str) -> list:
 
 
 def _k_label(records: list[dict]) -> str:
-    return "/".join(str(k) for k in _ga3c_values(records, "rollouts")) or "-"
+    label = "/".join(str(k) for k in _ga3c_values(records, "rollouts")) or "-"
+    reversed_counts = [count for count in _ga3c_values(records, "reversed_rollouts") if count]
+    if reversed_counts:
+        label += f", {'/'.join(str(count) for count in reversed_counts)} of them reversed"
+    return label
 
 
 def _action_space_label(records: list[dict]) -> str:

@@ -21,6 +21,14 @@ and the path is the tip's positions, ending on the target. Rollout 0 is inserted
 target; the other rollouts of ``best_of_k`` are inserted at headings drawn within the training
 cone around it (the insertion direction is the planner's choice). A steering rollout fails on the
 step limit or when no bend is admissible.
+
+Steering rollouts can also run backwards: with ``reversed_fraction`` (default one half), that share
+of the K rollouts starts at the target and steers to the entry, and its path is read in reverse.
+Curvature and clearance do not depend on the direction a curve is traced, so a reversed path is
+as valid a catheter trajectory as a forward one. It helps because the crowded end of a path is the
+target's: a rollout that ends there must arrive at whatever heading it has, one that starts there
+may leave at any heading in the cone. On the 2D leave-one-out pairs, 64 rollouts with half of them
+reversed are smoother than 64 forward ones (README).
 """
 
 from __future__ import annotations
@@ -41,9 +49,14 @@ ACTION_SPACES = ("grid", "steer")
 # The shipped models each dimension uses by default: the action space whose leave-one-out
 # evaluation is best measured (README, "GA3C action spaces"); the other stays one option away.
 DEFAULT_ACTION_SPACES = {2: "steer", 3: "grid"}
-# Rollouts of best_of_k. A steering rollout's insertion heading is part of the plan, and more of
-# them is what carries steering success past 95 % on held-out patients (README).
-DEFAULT_K = {"grid": 8, "steer": 32}
+# Rollouts of best_of_k per (action space, dimension). A steering rollout's insertion heading is
+# part of the plan; in 2D, 64 rollouts with half of them reversed are what make the plans smoother
+# than RRT*'s on held-out patients (README). 3D steering keeps 32 for time.
+DEFAULT_K = {("grid", 2): 8, ("grid", 3): 8, ("steer", 2): 64, ("steer", 3): 32}
+# The fraction of steering rollouts planned from the target back to the entry (see the module
+# docstring): the crowded end of a path is near the target, and a rollout that starts there may
+# leave it at any heading, where one that ends there must arrive at whatever heading it has.
+DEFAULT_REVERSED_FRACTION = 0.5
 
 
 def model_stem(ndim: int, action_space: str | None = None) -> str:
@@ -62,7 +75,7 @@ def default_model_path(ndim: int, action_space: str | None = None) -> Path:
 class GA3CPlanner:
     model_path: str | os.PathLike | None = None
     mode: str = "best_of_k"
-    k: int | None = None                       # rollouts of best_of_k; default DEFAULT_K per action space
+    k: int | None = None                       # rollouts of best_of_k; default DEFAULT_K per action space, dim
     temperature: float = 1.0
     dropout: float = 0.1
     max_steps: int | None = None
@@ -72,6 +85,7 @@ class GA3CPlanner:
     conversion: str | None = None              # the trajectory conversion used to rank rollouts
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
     landing_mm: float = 20.0                   # steering: the tip's last miss of the target is spread over this
+    reversed_fraction: float = DEFAULT_REVERSED_FRACTION   # steering: rollouts planned target -> entry
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -82,6 +96,8 @@ class GA3CPlanner:
             raise PlannerInputError(f"fallback must be 'astar' or none, got {self.fallback!r}")
         if self.k is not None and self.k < 1:
             raise PlannerInputError(f"k must be >= 1, got {self.k}")
+        if not 0.0 <= self.reversed_fraction <= 1.0:
+            raise PlannerInputError(f"the fraction of reversed rollouts must be in [0, 1], got {self.reversed_fraction}")
         if self.action_space not in (None,) + ACTION_SPACES:
             raise PlannerInputError(f"the GA3C action space must be one of {ACTION_SPACES}, got {self.action_space!r}")
 
@@ -137,7 +153,7 @@ class GA3CPlanner:
 
     def _solve(self, problem: PlanningProblem, network, clock: Stopwatch) -> PlanResult:
         grid = problem.grid
-        batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space])
+        batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space, grid.ndim])
         env = self._environment(grid, network.env_config, batch)
         if network.env_config.action_space == "steer":
             return self._solve_steering(problem, network, env, batch, clock)
@@ -217,11 +233,16 @@ class GA3CPlanner:
         ndim = grid.ndim
         start = np.asarray(problem.start_cell, float)
         goal = np.asarray(problem.goal_cell, float)
-        # Rollout 0 is inserted straight at the target, the others within the training cone: the
-        # insertion direction is the planner's choice.
+        # Forward rollouts go from the entry to the target, reversed ones (the last of the batch)
+        # from the target to the entry. The first of each kind starts straight at its goal, the
+        # others at headings within the training cone: the heading is the planner's choice.
+        reversed_count = int(round(self.reversed_fraction * batch)) if batch > 1 else 0
+        first_reversed = batch - reversed_count
+        is_reversed = np.arange(batch) >= first_reversed
         for rollout in range(batch):
-            env.set_state(rollout, 0, start, goal)
-        env.draw_headings(range(1, batch), int(problem.seed))
+            tip, aim = (goal, start) if is_reversed[rollout] else (start, goal)
+            env.set_state(rollout, 0, tip, aim)
+        env.draw_headings([r for r in range(batch) if r not in (0, first_reversed)], int(problem.seed))
         generator = torch.Generator().manual_seed(int(problem.seed))
         h, c = network.initial_state(batch)
         trail = [env.position[:, :ndim].copy()]
@@ -261,14 +282,22 @@ class GA3CPlanner:
         for rollout in range(batch):
             landed = None
             if status[rollout] == "success":
-                landed = _land_on_target(grid, positions[:ends[rollout] + 1, rollout], goal, self.landing_mm)
+                aim = start if is_reversed[rollout] else goal
+                landed = _land_on_target(grid, positions[:ends[rollout] + 1, rollout], aim, self.landing_mm)
                 if landed is None:
                     status[rollout] = "collision: no landing on the target keeps the catheter's clearance"
             if landed is not None:
-                paths.append(landed)
+                paths.append(landed[::-1].copy() if is_reversed[rollout] else landed)
+            elif is_reversed[rollout]:
+                # A failed reversed rollout is no prefix from the entry: the fallback gets the entry.
+                paths.append(start[None, :].copy())
             else:
                 paths.append(positions[:ends[rollout] + 1, rollout])
-        return self._finish(problem, paths, status, steps, clock, "steer")
+        result = self._finish(problem, paths, status, steps, clock, "steer")
+        result.stats["reversed_rollouts"] = reversed_count
+        if "chosen_rollout" in result.stats:
+            result.stats["chosen_reversed"] = bool(is_reversed[result.stats["chosen_rollout"]])
+        return result
 
     @staticmethod
     def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:
