@@ -12,6 +12,18 @@ from CatheterRLPlannerLib.rl.ga3c import MODEL_NAME
 from CatheterRLPlannerLib.rl.maps import synthetic_map
 
 
+def vessel_grid_2d(vessels: np.ndarray, radius_mm: float):
+    """A 2D grid of 1 mm cells whose only obstacles are these vessel cells."""
+    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+
+    empty = np.zeros(vessels.shape, bool)
+    matrix = np.zeros((4, 3))
+    matrix[:2, :2] = np.eye(2)
+    matrix[3, 2] = 1.0
+    return assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, matrix, radius_mm, {},
+                         entry_min_height_mm=None)
+
+
 @pytest.fixture(scope="session")
 def small_model(trained_small_model):
     return trained_small_model["run"] / MODEL_NAME
@@ -202,17 +214,10 @@ def test_reversed_steering_rollouts_are_read_from_the_entry_to_the_target(tmp_pa
 
 
 def test_steering_planner_failure_and_fallback(tmp_path, straight_steering_model):
-    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
-
     model = straight_steering_model(tmp_path, 2)
-    empty = np.zeros((40, 40), bool)
-    wall = empty.copy()
+    wall = np.zeros((40, 40), bool)
     wall[20, 5:35] = True                                     # a wall across the straight line
-    matrix = np.zeros((4, 3))
-    matrix[:2, :2] = np.eye(2)
-    matrix[3, 2] = 1.0
-    grid = assemble_grid({"outside_brain": empty, "vessels": wall, "cst": empty}, None, matrix, 0.0, {},
-                         entry_min_height_mm=None)
+    grid = vessel_grid_2d(wall, 0.0)
     problem = PlanningProblem(grid, (4, 20), (34, 20))
     failed = make_planner("ga3c", model_path=model, mode="greedy").solve(problem)
     assert not failed.success and failed.reason.startswith("collision")
@@ -248,39 +253,26 @@ def test_steering_paths_land_on_the_target_without_a_kink():
     # Spread over 20 mm, the 0.8 mm miss bends the path far less than joining the target directly.
     assert menger_curvature(points).max() < 0.02 < menger_curvature(joined).max()
     # Next to an obstacle the landing would cut into, the path joins the target straight instead.
-    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
-    empty = np.zeros((60, 60), bool)
-    wall = empty.copy()
+    wall = np.zeros((60, 60), bool)
     wall[30:44, 31:] = True
-    matrix = np.zeros((4, 3))
-    matrix[:2, :2] = np.eye(2)
-    matrix[3, 2] = 1.0
-    walled = assemble_grid({"outside_brain": empty, "vessels": wall, "cst": empty}, None, matrix, 0.9, {},
-                           entry_min_height_mm=None)
+    walled = vessel_grid_2d(wall, 0.9)
     fallback = _land_on_target(walled, tip, np.array([44.5, 30.3]), landing_mm=20.0)
     assert np.allclose(fallback, np.vstack([tip[:-1], [44.5, 30.3]]))
     # When the straight join loses the clearance too (here the target itself is too close to an
     # obstacle), there is no safe landing.
-    beside = empty.copy()
+    beside = np.zeros((60, 60), bool)
     beside[45, 32] = True
-    crowded = assemble_grid({"outside_brain": empty, "vessels": beside, "cst": empty}, None, matrix, 1.5, {},
-                            entry_min_height_mm=None)
+    crowded = vessel_grid_2d(beside, 1.5)
     assert _land_on_target(crowded, tip, goal, landing_mm=20.0) is None
 
 
 def test_landing_is_checked_between_its_points_not_only_at_them():
-    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
     from CatheterRLPlannerLib.evaluation.trajectory import clearance_along
     from CatheterRLPlannerLib.planning.ga3c_planner import _keeps_clearance
 
-    empty = np.zeros((60, 60), bool)
-    wall = empty.copy()
+    wall = np.zeros((60, 60), bool)
     wall[30, 33] = True                           # one obstacle cell beside the segment's middle
-    matrix = np.zeros((4, 3))
-    matrix[:2, :2] = np.eye(2)
-    matrix[3, 2] = 1.0
-    grid = assemble_grid({"outside_brain": empty, "vessels": wall, "cst": empty}, None, matrix, 2.0, {},
-                         entry_min_height_mm=None)
+    grid = vessel_grid_2d(wall, 2.0)
     segment = np.array([[20.0, 31.3], [40.0, 31.3]])
     assert grid.free[20:41, 31].all()                          # the cells it passes through are free
     # Both ends are far from the obstacle; its middle passes 1.7 mm from it, inside the 2 mm radius.
@@ -290,17 +282,11 @@ def test_landing_is_checked_between_its_points_not_only_at_them():
 
 
 def test_ranking_never_chooses_a_trajectory_that_loses_clearance():
-    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
     from CatheterRLPlannerLib.planning.ga3c_planner import GA3CPlanner
 
-    empty = np.zeros((60, 60), bool)
-    wall = empty.copy()
+    wall = np.zeros((60, 60), bool)
     wall[30, 33] = True
-    matrix = np.zeros((4, 3))
-    matrix[:2, :2] = np.eye(2)
-    matrix[3, 2] = 1.0
-    grid = assemble_grid({"outside_brain": empty, "vessels": wall, "cst": empty}, None, matrix, 2.0, {},
-                         entry_min_height_mm=None)
+    grid = vessel_grid_2d(wall, 2.0)
     straight_but_too_close = np.stack([np.arange(20.0, 41.0), np.full(21, 31.3)], axis=1)
     detour = np.vstack([[20.0, 31.3], [25.0, 26.0], [35.0, 26.0], [40.0, 31.3]])
     planner = GA3CPlanner()
