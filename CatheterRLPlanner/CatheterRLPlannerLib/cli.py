@@ -202,8 +202,11 @@ def _run_plan(args: argparse.Namespace) -> int:
     options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
     if args.planner == "ga3c":
         options = {**_ga3c_options(args), "model_path": args.model, "conversion": args.conversion}
-    elif args.model:
-        raise PlannerInputError(f"--model is for the ga3c planner, not {args.planner}")
+    else:
+        for flag, value in (("--model", args.model), ("--ga3c-k", args.ga3c_k), ("--ga3c-reversed", args.ga3c_reversed),
+                            ("--ga3c-action-space", args.ga3c_action_space)):
+            if value is not None:
+                raise PlannerInputError(f"{flag} is for the ga3c planner, not {args.planner}")
     planner = make_planner(args.planner, **options)
     grid = load_grid(args.grid)
     problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,

@@ -99,3 +99,13 @@ def test_plan_with_a_ga3c_model_file(grid_dir, tmp_path, capsys, straight_steeri
     assert result["length_mm"] == pytest.approx(20.0, abs=0.01)      # straight over the slab
     assert main(arguments + ["--planner", "astar", "--model", str(model)]) == 2
     assert "--model is for the ga3c planner" in capsys.readouterr().err
+    # The rollouts: how many, and how many of them run from the target back to the entry.
+    assert main(arguments + ["--planner", "ga3c", "--model", str(model), "--ga3c-k", "4", "--ga3c-reversed", "1",
+                             "--json"]) == 0
+    stats = json.loads(capsys.readouterr().out)["stats"]
+    assert stats["rollouts"] == 4 and stats["reversed_rollouts"] == 4 and stats["chosen_reversed"]
+    assert main(arguments + ["--planner", "ga3c", "--model", str(model), "--ga3c-reversed", "2"]) == 2
+    error = capsys.readouterr().err
+    assert "reversed rollouts must be in [0, 1]" in error and "Traceback" not in error
+    assert main(arguments + ["--planner", "rrtstar", "--ga3c-k", "4"]) == 2
+    assert "--ga3c-k is for the ga3c planner" in capsys.readouterr().err
