@@ -151,9 +151,9 @@ def _add_conversion_argument(p) -> None:
 
 def _add_ga3c_arguments(p) -> None:
     p.add_argument("--ga3c-action-space", choices=("grid", "steer"),
-                   help="which shipped GA3C models: 'steer' (bounded-curvature arcs; the 2D default) or 'grid' "
-                        "(the paper's cell moves; the 3D default); a --model file knows its own")
-    p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default: 64 steering in 2D, 32 in 3D; 8 grid)")
+                   help="which shipped GA3C models: 'steer' (bounded-curvature arcs; the default) or 'grid' "
+                        "(the paper's cell moves); a --model file knows its own")
+    p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default: 64 steering, 8 grid)")
     p.add_argument("--ga3c-reversed", type=float,
                    help="fraction of the steering rollouts planned from the target back to the entry (default 0.5)")
 

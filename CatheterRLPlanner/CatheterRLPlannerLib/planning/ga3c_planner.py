@@ -48,11 +48,11 @@ MODES = ("greedy", "best_of_k")
 ACTION_SPACES = ("grid", "steer")
 # The shipped models each dimension uses by default: the action space whose leave-one-out
 # evaluation is best measured (README, "GA3C action spaces"); the other stays one option away.
-DEFAULT_ACTION_SPACES = {2: "steer", 3: "grid"}
+DEFAULT_ACTION_SPACES = {2: "steer", 3: "steer"}
 # Rollouts of best_of_k per (action space, dimension). A steering rollout's insertion heading is
-# part of the plan; in 2D, 64 rollouts with half of them reversed are what make the plans smoother
-# than RRT*'s on held-out patients (README). 3D steering keeps 32 for time.
-DEFAULT_K = {("grid", 2): 8, ("grid", 3): 8, ("steer", 2): 64, ("steer", 3): 32}
+# part of the plan; 64 rollouts with half of them reversed are what make the plans smoother than
+# RRT*'s on held-out patients, in 2D and 3D (README).
+DEFAULT_K = {("grid", 2): 8, ("grid", 3): 8, ("steer", 2): 64, ("steer", 3): 64}
 # The fraction of steering rollouts planned from the target back to the entry (see the module
 # docstring): the crowded end of a path is near the target, and a rollout that starts there may
 # leave it at any heading, where one that ends there must arrive at whatever heading it has.
