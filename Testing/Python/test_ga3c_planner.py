@@ -140,7 +140,7 @@ def test_evaluation_needs_a_model_per_fold():
 SHIPPED_HOLDOUT_SUCCESS = {"grid": 0.8, "steer": 0.5}
 
 
-@pytest.mark.parametrize("dim,action_space", [(2, "grid"), (3, "grid"), (2, "steer")])
+@pytest.mark.parametrize("dim,action_space", [(2, "grid"), (3, "grid"), (2, "steer"), (3, "steer")])
 def test_shipped_leave_one_out_models_never_saw_their_patient(dim, action_space):
     """Each fold's model is found by the protocol, and its card says it was trained without that patient."""
     from CatheterRLPlannerLib.evaluation.protocol import fold_model_path
