@@ -20,7 +20,7 @@ from CatheterRLPlannerLib.rl.env import EnvConfig
 from CatheterRLPlannerLib.rl.ga3c import CARD_NAME, CHECKPOINT_NAME, GA3C, MODEL_NAME, evaluate_policy, load_model, n_step_returns
 from CatheterRLPlannerLib.rl.maps import holdout_maps
 
-from conftest import small_training_config
+from conftest import SMALL_MODEL_HOLDOUT_SUCCESS, small_training_config
 
 
 def small_config(**overrides) -> TrainConfig:
@@ -50,9 +50,9 @@ def test_ga3c_learns_to_reach_unseen_targets(trained_small_model):
     greedy = evaluate_policy(network, unseen, config.env, 300, seed=21, greedy=True)
     print(f"random policy {random_level['success_rate']:.1%}, trained {trained['success_rate']:.1%} "
           f"(greedy {greedy['success_rate']:.1%}) after {summary['env_steps']} steps in {summary['wall_time_s']:.0f} s;"
-          f" weights: {card['weights']}")
+          f" weights: {card['weights']}; training runs: {trained_small_model['attempts']}")
     assert random_level["success_rate"] < 0.3
-    assert trained["success_rate"] >= 0.8
+    assert trained["success_rate"] >= SMALL_MODEL_HOLDOUT_SUCCESS
     assert summary["policy_lag"] >= 0 and summary["predictor_batch"] >= config.envs_per_agent
 
 
