@@ -1,0 +1,84 @@
+"""Benchmark: GA3C planning time per plan, for each action space and rollout count, side by side in one run.
+
+    .venv/bin/python Testing/Benchmarks/bench_ga3c_planning.py [--dim 3] [--patient 7] [--pairs 20]
+                                                               [--repeats 3] [--out FILE.json]
+
+On the evaluation's grid of one held-out patient (``evaluate``'s map and pairs, the shipped models
+trained without that patient), every configuration plans the same pairs ``--repeats`` times, the
+configurations interleaved pair by pair so that a noisy machine slows them alike. Each plan's time
+is the planner's own (model loading excluded: the planner caches its network, and one plan per
+configuration warms it and the compiled kernels up first). A* on the same pairs is the reference.
+
+Printed per configuration: success, the median and 90th-percentile time per plan, and the ratios
+median / A* median and median / the issue's 3D target (50 ms per plan; the paper's GA3C took 109 ms
+on a Titan XP GPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+
+import numpy as np
+
+from CatheterRLPlannerLib.evaluation import protocol
+from CatheterRLPlannerLib.io_utils import write_json_atomic
+from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+
+TARGET_S = 0.050
+CONFIGURATIONS = {
+    "grid, K=8": {"action_space": "grid", "k": 8},
+    "steer, K=16, half reversed": {"action_space": "steer", "k": 16},
+    "steer, K=32, half reversed": {"action_space": "steer", "k": 32},
+    "steer, K=64, half reversed (default)": {"action_space": "steer", "k": 64},
+}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dim", type=int, choices=(2, 3), default=3)
+    parser.add_argument("--patient", type=int, default=7)
+    parser.add_argument("--pairs", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", help="write the results as JSON")
+    args = parser.parse_args(argv)
+
+    config = protocol.EvaluationConfig(dim=args.dim)
+    grid = protocol.fold_grid(args.patient, config)
+    pairs = protocol.draw_pairs(grid, args.pairs, config.seed + args.patient)
+    planners = {"A*": make_planner("astar")}
+    for label, options in CONFIGURATIONS.items():
+        model = protocol.fold_model_path(args.dim, args.patient, action_space=options["action_space"])
+        planners[label] = make_planner("ga3c", model_path=str(model), **options)
+    for planner in planners.values():                        # warm-up: model, kernels, caches
+        planner.solve(PlanningProblem(grid, *pairs[0], seed=0))
+    times = {label: [] for label in planners}
+    successes = {label: 0 for label in planners}
+    for _ in range(args.repeats):
+        for index, (entry, target) in enumerate(pairs):
+            for label, planner in planners.items():
+                result = planner.solve(PlanningProblem(grid, entry, target, seed=index))
+                times[label].append(result.time_s)
+                successes[label] += bool(result.success)
+    reference = statistics.median(times["A*"])
+    rows = []
+    print(f"{args.dim}D, patient {args.patient}, {len(pairs)} pairs x {args.repeats} repeats")
+    print(f"{'planner':40s} {'success':>8s} {'median':>9s} {'p90':>9s} {'/ A*':>8s} {'/ 50 ms':>8s}")
+    for label in planners:
+        median = statistics.median(times[label])
+        p90 = float(np.percentile(times[label], 90))
+        success = successes[label] / len(times[label])
+        row = {"planner": label, "success_rate": success, "time_s_median": median, "time_s_p90": p90,
+               "ratio_to_astar": median / reference, "ratio_to_target": median / TARGET_S}
+        rows.append(row)
+        print(f"{label:40s} {success:8.1%} {median * 1e3:7.1f}ms {p90 * 1e3:7.1f}ms {row['ratio_to_astar']:8.1f} "
+              f"{row['ratio_to_target']:8.2f}")
+    if args.out:
+        write_json_atomic(args.out, {"dim": args.dim, "patient": args.patient, "pairs": len(pairs),
+                                     "repeats": args.repeats, "target_s": TARGET_S, "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
