@@ -158,14 +158,6 @@ def _add_ga3c_arguments(p) -> None:
                    help="fraction of the steering rollouts planned from the target back to the entry (default 0.5)")
 
 
-def _ga3c_options(args: argparse.Namespace) -> dict:
-    """The GA3C planner's options the command line sets (unset ones keep the planner's defaults)."""
-    options = {"action_space": args.ga3c_action_space, "k": args.ga3c_k}
-    if args.ga3c_reversed is not None:
-        options["reversed_fraction"] = args.ga3c_reversed
-    return options
-
-
 def _add_plan_parser(sub) -> None:
     p = sub.add_parser("plan", help="plan one trajectory on a grid built by 'grid'",
                        description="Plan one entry-to-target trajectory and measure it.")
@@ -201,7 +193,8 @@ def _run_plan(args: argparse.Namespace) -> int:
     target = _float_list(args.target, 3, "--target")
     options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
     if args.planner == "ga3c":
-        options = {**_ga3c_options(args), "model_path": args.model, "conversion": args.conversion}
+        options = {"action_space": args.ga3c_action_space, "k": args.ga3c_k, "reversed_fraction": args.ga3c_reversed,
+                   "model_path": args.model, "conversion": args.conversion}
     else:
         for flag, value in (("--model", args.model), ("--ga3c-k", args.ga3c_k), ("--ga3c-reversed", args.ga3c_reversed),
                             ("--ga3c-action-space", args.ga3c_action_space)):

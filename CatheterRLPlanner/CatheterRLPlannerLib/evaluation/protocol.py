@@ -110,11 +110,10 @@ def _planner(name: str, config: EvaluationConfig, fold: int):
             elif fold != 7:
                 raise InputReadError(f"no GA3C model for fold {fold}: '{candidate}' does not exist; train it with "
                                      "Resources/Models/configs/train_folds.py or pass --model-dir")
-        options = {} if config.ga3c_reversed_fraction is None else {"reversed_fraction": config.ga3c_reversed_fraction}
         return make_planner("ga3c", model_path=model, mode=config.ga3c_mode, k=config.ga3c_k,
-                            action_space=config.ga3c_action_space,
+                            action_space=config.ga3c_action_space, reversed_fraction=config.ga3c_reversed_fraction,
                             fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm,
-                            conversion=config.conversion, **options)
+                            conversion=config.conversion)
     return make_planner(name)
 
 

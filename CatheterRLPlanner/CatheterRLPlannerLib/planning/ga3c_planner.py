@@ -85,7 +85,7 @@ class GA3CPlanner:
     conversion: str | None = None              # the trajectory conversion used to rank rollouts
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
     landing_mm: float = 20.0                   # steering: the tip's last miss of the target is spread over this
-    reversed_fraction: float = DEFAULT_REVERSED_FRACTION   # steering: rollouts planned target -> entry
+    reversed_fraction: float | None = None     # steering: share run target -> entry (DEFAULT_REVERSED_FRACTION)
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -96,7 +96,7 @@ class GA3CPlanner:
             raise PlannerInputError(f"fallback must be 'astar' or none, got {self.fallback!r}")
         if self.k is not None and self.k < 1:
             raise PlannerInputError(f"k must be >= 1, got {self.k}")
-        if not 0.0 <= self.reversed_fraction <= 1.0:
+        if self.reversed_fraction is not None and not 0.0 <= self.reversed_fraction <= 1.0:
             raise PlannerInputError(f"the fraction of reversed rollouts must be in [0, 1], got {self.reversed_fraction}")
         if self.action_space not in (None,) + ACTION_SPACES:
             raise PlannerInputError(f"the GA3C action space must be one of {ACTION_SPACES}, got {self.action_space!r}")
@@ -236,7 +236,8 @@ class GA3CPlanner:
         # Forward rollouts go from the entry to the target, reversed ones (the last of the batch)
         # from the target to the entry. The first of each kind starts straight at its goal, the
         # others at headings within the training cone: the heading is the planner's choice.
-        reversed_count = int(round(self.reversed_fraction * batch)) if batch > 1 else 0
+        fraction = DEFAULT_REVERSED_FRACTION if self.reversed_fraction is None else self.reversed_fraction
+        reversed_count = int(round(fraction * batch)) if batch > 1 else 0
         first_reversed = batch - reversed_count
         is_reversed = np.arange(batch) >= first_reversed
         for rollout in range(batch):
