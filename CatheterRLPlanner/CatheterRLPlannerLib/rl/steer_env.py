@@ -84,118 +84,122 @@ def steering_actions(ndim: int, bend_levels: Sequence[float]) -> tuple[np.ndarra
 # --------------------------------------------------------------------------------------------
 # Compiled kernels (physical frame: mm; positions in unpadded continuous grid indices)
 # --------------------------------------------------------------------------------------------
+# The look-ahead evaluates a few hundred arc points per rollout and step. These kernels take and
+# return scalars (a point is x0, x1, x2): array views made in that loop cost a reference count
+# each, and the two threads stepping rollouts in parallel would contend for the shared arrays'.
 @numba.njit(cache=True)
-def _clearance_at(clearance, offset, ps, pad, ndim, position, clip_mm):
+def _clearance_at(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm):
     """Clearance (mm) at a continuous index position, linear interpolation; -1 outside the grid (so
     that even a zero catheter radius never leaves it)."""
-    base = np.empty(3, np.int64)
-    weight = np.empty(3)
-    for axis in range(3):
-        if axis == 2 and ndim == 2:
-            base[2] = 0
-            weight[2] = 0.0
-            continue
-        if position[axis] < 0.0 or position[axis] > ps[axis] - 2 * pad - 1:
+    if x0 < 0.0 or x0 > ps0 - 2 * pad - 1 or x1 < 0.0 or x1 > ps1 - 2 * pad - 1:
+        return -1.0
+    x0 += pad
+    base_i = min(int(math.floor(x0)), ps0 - 2)
+    weight_i = x0 - base_i
+    x1 += pad
+    base_j = min(int(math.floor(x1)), ps1 - 2)
+    weight_j = x1 - base_j
+    base_k, weight_k = 0, 0.0
+    if ndim == 3:
+        if x2 < 0.0 or x2 > ps2 - 2 * pad - 1:
             return -1.0
-        x = position[axis] + pad
-        b = min(int(math.floor(x)), ps[axis] - 2)
-        base[axis] = b
-        weight[axis] = x - b
-    stride_i = ps[1] * ps[2]
+        x2 += pad
+        base_k = min(int(math.floor(x2)), ps2 - 2)
+        weight_k = x2 - base_k
+    stride_i = ps1 * ps2
     value = 0.0
     for di in (0, 1):
-        wi = weight[0] if di else 1.0 - weight[0]
+        wi = weight_i if di else 1.0 - weight_i
         for dj in (0, 1):
-            wj = weight[1] if dj else 1.0 - weight[1]
+            wj = weight_j if dj else 1.0 - weight_j
             for dk in (0, 1):
                 if ndim == 2 and dk == 1:
                     continue
-                wk = (weight[2] if dk else 1.0 - weight[2]) if ndim == 3 else 1.0
+                wk = (weight_k if dk else 1.0 - weight_k) if ndim == 3 else 1.0
                 w = wi * wj * wk
                 if w == 0.0:
                     continue
-                value += w * clearance[offset + (base[0] + di) * stride_i + (base[1] + dj) * ps[2] + base[2] + dk]
+                value += w * clearance[offset + (base_i + di) * stride_i + (base_j + dj) * ps2 + base_k + dk]
     return value * clip_mm
 
 
 @numba.njit(cache=True)
-def _free_at(occupancy, clearance, offset, ps, pad, ndim, position, clip_mm, radius_mm):
+def _free_at(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm, radius_mm):
     """Clearance >= the catheter radius and the nearest cell free (which a zero radius needs)."""
-    if _clearance_at(clearance, offset, ps, pad, ndim, position, clip_mm) < radius_mm:
+    if _clearance_at(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm) < radius_mm:
         return False
-    flat = offset
-    stride = 1
-    for axis in (2, 1, 0):
-        if axis == 2 and ndim == 2:
-            stride = ps[2]
-            continue
-        flat += (int(math.floor(position[axis] + 0.5)) + pad) * stride
-        stride *= ps[axis]
+    flat = offset + ((int(math.floor(x0 + 0.5)) + pad) * ps1 + int(math.floor(x1 + 0.5)) + pad) * ps2
+    if ndim == 3:
+        flat += int(math.floor(x2 + 0.5)) + pad
     return occupancy[flat] == 0
 
 
 @numba.njit(cache=True)
-def _bend_direction(ndim, axis_vector, heading, out):
-    """The unit bend direction normal to the heading; False when the axis is too close to it."""
+def _bend_direction(ndim, a0, a1, a2, h0, h1, h2):
+    """(ok, unit bend direction normal to the heading); not ok when the axis is too close to it."""
     if ndim == 2:
-        out[0] = -axis_vector[0] * heading[1]
-        out[1] = axis_vector[0] * heading[0]
-        out[2] = 0.0
-        return True
-    along = axis_vector[0] * heading[0] + axis_vector[1] * heading[1] + axis_vector[2] * heading[2]
+        return True, -a0 * h1, a0 * h0, 0.0
+    along = a0 * h0 + a1 * h1 + a2 * h2
     if abs(along) > _DEGENERATE_COS:
-        return False
-    norm = 0.0
-    for axis in range(3):
-        out[axis] = axis_vector[axis] - along * heading[axis]
-        norm += out[axis] * out[axis]
-    norm = math.sqrt(norm)
-    for axis in range(3):
-        out[axis] /= norm
-    return True
+        return False, 0.0, 0.0, 0.0
+    b0, b1, b2 = a0 - along * h0, a1 - along * h1, a2 - along * h2
+    norm = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    return True, b0 / norm, b1 / norm, b2 / norm
 
 
 @numba.njit(cache=True)
-def _arc_point(position, heading, bend, kappa, arc_mm, spacing, ndim, out_position, out_heading):
-    """The tip after ``arc_mm`` of a circular arc of curvature ``kappa`` (1/mm) bending towards ``bend``."""
-    if kappa > 0.0:
-        angle = kappa * arc_mm
-        along, across = math.sin(angle) / kappa, (1.0 - math.cos(angle)) / kappa
-        c, s = math.cos(angle), math.sin(angle)
-    else:
-        along, across, c, s = arc_mm, 0.0, 1.0, 0.0
-    for axis in range(3):
-        if axis == 2 and ndim == 2:
-            out_position[2] = 0.0
-            out_heading[2] = 0.0
-            continue
-        out_position[axis] = position[axis] + (along * heading[axis] + across * bend[axis]) / spacing[axis]
-        out_heading[axis] = c * heading[axis] + s * bend[axis]
-    norm = math.sqrt(out_heading[0] ** 2 + out_heading[1] ** 2 + out_heading[2] ** 2)
-    for axis in range(3):
-        out_heading[axis] /= norm
+def _arc_table(fractions, kappa_max, step_mm, samples):
+    """(A, samples, 4): per action and sample along a step (at arc length ``step_mm * (sample + 1) /
+    samples``) the arc's advance along the heading and across it (mm), and the cosine and sine of
+    its turn. Every arc of one action and step length is the same circle, so its trigonometry is
+    computed once per environment, not at every sample of every look-ahead."""
+    table = np.empty((fractions.shape[0], samples, 4))
+    for a in range(fractions.shape[0]):
+        kappa = fractions[a] * kappa_max
+        for sample in range(1, samples + 1):
+            arc_mm = step_mm * sample / samples
+            if kappa > 0.0:
+                angle = kappa * arc_mm
+                table[a, sample - 1, 0] = math.sin(angle) / kappa
+                table[a, sample - 1, 1] = (1.0 - math.cos(angle)) / kappa
+                table[a, sample - 1, 2] = math.cos(angle)
+                table[a, sample - 1, 3] = math.sin(angle)
+            else:
+                table[a, sample - 1, 0] = arc_mm
+                table[a, sample - 1, 1] = 0.0
+                table[a, sample - 1, 2] = 1.0
+                table[a, sample - 1, 3] = 0.0
+    return table
 
 
 @numba.njit(cache=True)
-def _arc_admissible(a, fractions, axes, kappa_max, step_mm, position, heading, spacing, ndim, occupancy, clearance,
-                    offset, ps, pad, clip_mm, radius_mm, out_position, out_heading, bend, sample_position,
-                    sample_heading, samples):
-    """Whether action ``a``'s arc is clear at ``samples`` points along it; fills the arc's end
-    position and heading."""
+def _arc_admissible(a, fractions, axes, arc_table, first_sample, ndim, x0, x1, x2, h0, h1, h2, s0, s1, s2,
+                    occupancy, clearance, offset, ps0, ps1, ps2, pad, clip_mm, radius_mm):
+    """Action ``a``'s arc from the tip (x, heading h; spacing s): (clear at its samples from
+    ``first_sample`` on, the last being the step's end; the end position; the end heading)."""
+    b0, b1, b2 = 0.0, 0.0, 0.0
     if fractions[a] > 0.0:
-        if not _bend_direction(ndim, axes[a], heading, bend):
-            return False
-    else:
-        bend[:] = 0.0
-    kappa = fractions[a] * kappa_max
-    for sample in range(1, samples + 1):
-        _arc_point(position, heading, bend, kappa, step_mm * sample / samples, spacing, ndim, sample_position,
-                   sample_heading)
-        if not _free_at(occupancy, clearance, offset, ps, pad, ndim, sample_position, clip_mm, radius_mm):
-            return False
-    out_position[:] = sample_position
-    out_heading[:] = sample_heading
-    return True
+        ok, b0, b1, b2 = _bend_direction(ndim, axes[a, 0], axes[a, 1], axes[a, 2], h0, h1, h2)
+        if not ok:
+            return False, x0, x1, x2, h0, h1, h2
+    y0, y1, y2, g0, g1, g2 = x0, x1, x2, h0, h1, h2
+    for sample in range(first_sample, arc_table.shape[1]):
+        along, across = arc_table[a, sample, 0], arc_table[a, sample, 1]
+        c, s = arc_table[a, sample, 2], arc_table[a, sample, 3]
+        y0 = x0 + (along * h0 + across * b0) / s0
+        y1 = x1 + (along * h1 + across * b1) / s1
+        g0 = c * h0 + s * b0
+        g1 = c * h1 + s * b1
+        if ndim == 3:
+            y2 = x2 + (along * h2 + across * b2) / s2
+            g2 = c * h2 + s * b2
+        else:
+            y2, g2 = 0.0, 0.0
+        norm = math.sqrt(g0 ** 2 + g1 ** 2 + g2 ** 2)
+        g0, g1, g2 = g0 / norm, g1 / norm, g2 / norm
+        if not _free_at(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, y0, y1, y2, clip_mm, radius_mm):
+            return False, y0, y1, y2, g0, g1, g2
+    return True, y0, y1, y2, g0, g1, g2
 
 
 @numba.njit(cache=True)
@@ -217,31 +221,37 @@ def _segment_distance_mm(start, end, point, spacing, ndim):
 
 
 @numba.njit(cache=True)
-def _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance, offsets, padded_shape, spacing,
+def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
              clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target, previous_action, patch_out,
              vector_out, mask_out):
     m = map_id[env]
     offset = offsets[m]
-    ps = padded_shape[m]
+    ps0, ps1, ps2 = padded_shape[m, 0], padded_shape[m, 1], padded_shape[m, 2]
+    s0, s1, s2 = spacing[m, 0], spacing[m, 1], spacing[m, 2]
+    x0, x1, x2 = position[env, 0], position[env, 1], position[env, 2]
+    h0, h1, h2 = heading[env, 0], heading[env, 1], heading[env, 2]
+    t0, t1, t2 = target[env, 0], target[env, 1], target[env, 2]
+    radius = radius_mm[m]
+    end_sample = arc_table.shape[1] - 1
     action_count = fractions.shape[0]
-    scratch = np.empty((7, 3))
     any_admissible = False
     base_index = 3 * ndim + 1 + action_count
     for a in range(action_count):
-        ok = _arc_admissible(a, fractions, axes, kappa_max, step_mm, position[env], heading[env], spacing[m], ndim,
-                             occupancy, clearance, offset, ps, pad, clip_mm, radius_mm[m], scratch[0], scratch[1],
-                             scratch[2], scratch[3], scratch[4], _ARC_SAMPLES)
+        ok, y0, y1, y2, g0, g1, g2 = _arc_admissible(a, fractions, axes, arc_table, 0, ndim, x0, x1, x2, h0, h1, h2,
+                                                     s0, s1, s2, occupancy, clearance, offset, ps0, ps1, ps2, pad,
+                                                     clip_mm, radius)
         mask_out[env, a] = ok
         any_admissible = any_admissible or ok
         # Aim: the cosine between the heading after this bend and the direction to the target from there.
         aim = -1.0
         if ok:
-            to_goal_sq = 0.0
-            dot = 0.0
-            for axis in range(ndim):
-                d = (target[env, axis] - scratch[0, axis]) * spacing[m, axis]
-                to_goal_sq += d * d
-                dot += d * scratch[1, axis]
+            d0, d1 = (t0 - y0) * s0, (t1 - y1) * s1
+            to_goal_sq = d0 * d0 + d1 * d1
+            dot = d0 * g0 + d1 * g1
+            if ndim == 3:
+                d2 = (t2 - y2) * s2
+                to_goal_sq += d2 * d2
+                dot += d2 * g2
             aim = dot / math.sqrt(to_goal_sq) if to_goal_sq > 0.0 else 1.0
         vector_out[env, base_index + action_count + a] = aim
         # Look-ahead: how far the tip gets holding this bend (the catheter's view along each arc; a
@@ -249,14 +259,12 @@ def _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance
         free_steps = 0
         if ok:
             free_steps = 1
-            scratch[5] = scratch[0]
-            scratch[6] = scratch[1]
-            while free_steps < lookahead_steps and _arc_admissible(
-                    a, fractions, axes, kappa_max, step_mm, scratch[5], scratch[6], spacing[m], ndim, occupancy,
-                    clearance, offset, ps, pad, clip_mm, radius_mm[m], scratch[0], scratch[1], scratch[2], scratch[3],
-                    scratch[4], 1):
-                scratch[5] = scratch[0]
-                scratch[6] = scratch[1]
+            while free_steps < lookahead_steps:
+                ok, y0, y1, y2, g0, g1, g2 = _arc_admissible(a, fractions, axes, arc_table, end_sample, ndim, y0, y1,
+                                                             y2, g0, g1, g2, s0, s1, s2, occupancy, clearance, offset,
+                                                             ps0, ps1, ps2, pad, clip_mm, radius)
+                if not ok:
+                    break
                 free_steps += 1
         vector_out[env, base_index + a] = free_steps / lookahead_steps
     if not any_admissible:
@@ -277,6 +285,7 @@ def _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance
     if previous_action[env] >= 0:
         vector_out[env, 3 * ndim + 1 + previous_action[env]] = 1.0
     # The patch around the nearest cell (clamped into the padded map).
+    ps = padded_shape[m]
     goal_offset = np.empty(3, np.int64)
     for axis in range(ndim):
         cell[axis] = min(max(cell[axis], 0), ps[axis] - 2 * pad - 1)
@@ -353,7 +362,7 @@ def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cell
 
 
 @numba.njit(cache=True, parallel=True)
-def _step_all(actions, pad, fractions, axes, occupancy, clearance, offsets, padded_shape, spacing, radius_mm, ndim,
+def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing, radius_mm, ndim,
               start_cells, start_ranges, target_cells, target_ranges, rng_state, map_id, position, heading, target,
               previous_action, steps, episode_return, finished, max_steps, params, auto_reset, reward_out,
               terminated_out, truncated_out, final_return, final_length, final_success, patch_out, vector_out,
@@ -362,7 +371,7 @@ def _step_all(actions, pad, fractions, axes, occupancy, clearance, offsets, padd
     cone rad, look-ahead steps."""
     kw, k_progress, k2, k_bend, kobst = params[0], params[1], params[2], params[3], params[4]
     obstacle_voxels, goal_radius_mm, clip_mm = params[5], params[6], params[7]
-    kappa_max, step_mm, cone_rad, lookahead_steps = params[8], params[9], params[10], int(params[11])
+    cone_rad, lookahead_steps = params[10], int(params[11])
     for env in numba.prange(actions.shape[0]):
         if finished[env]:                      # without auto-reset an ended episode stays where it ended
             reward_out[env] = 0.0
@@ -371,17 +380,18 @@ def _step_all(actions, pad, fractions, axes, occupancy, clearance, offsets, padd
             final_length[env] = 0
             continue
         m = map_id[env]
-        ps = padded_shape[m]
+        ps0, ps1, ps2 = padded_shape[m, 0], padded_shape[m, 1], padded_shape[m, 2]
         voxel = 0.0
         for axis in range(ndim):
             voxel += spacing[m, axis]
         voxel /= ndim
         a = actions[env]
-        scratch = np.empty((5, 3))
-        new_position, new_heading = scratch[0], scratch[1]
-        admissible = _arc_admissible(a, fractions, axes, kappa_max, step_mm, position[env], heading[env], spacing[m],
-                                     ndim, occupancy, clearance, offsets[m], ps, pad, clip_mm, radius_mm[m],
-                                     new_position, new_heading, scratch[2], scratch[3], scratch[4], _ARC_SAMPLES)
+        new_position, new_heading = np.empty(3), np.empty(3)
+        admissible, new_position[0], new_position[1], new_position[2], new_heading[0], new_heading[1], \
+            new_heading[2] = _arc_admissible(a, fractions, axes, arc_table, 0, ndim, position[env, 0],
+                                             position[env, 1], position[env, 2], heading[env, 0], heading[env, 1],
+                                             heading[env, 2], spacing[m, 0], spacing[m, 1], spacing[m, 2], occupancy,
+                                             clearance, offsets[m], ps0, ps1, ps2, pad, clip_mm, radius_mm[m])
         terminated = False
         failed = False
         if admissible:
@@ -408,7 +418,8 @@ def _step_all(actions, pad, fractions, axes, occupancy, clearance, offsets, padd
                     alpha = math.acos(min(1.0, max(-1.0, dot_goal / math.sqrt(chord_sq * to_goal_sq))))
                 reward = (k_progress * progress_voxels - k2 * math.exp(alpha / math.pi)
                           - k_bend * fractions[a] * fractions[a])
-                clearance_mm = _clearance_at(clearance, offsets[m], ps, pad, ndim, new_position, clip_mm)
+                clearance_mm = _clearance_at(clearance, offsets[m], ps0, ps1, ps2, pad, ndim, new_position[0],
+                                             new_position[1], new_position[2], clip_mm)
                 if clearance_mm - radius_mm[m] <= obstacle_voxels * voxel + 1e-4:
                     reward -= kobst
             for axis in range(3):
@@ -431,13 +442,13 @@ def _step_all(actions, pad, fractions, axes, occupancy, clearance, offsets, padd
                            heading, target, previous_action, steps, episode_return)
             else:
                 finished[env] = True
-        _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance, offsets, padded_shape, spacing,
+        _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
                  clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target, previous_action,
                  patch_out, vector_out, mask_out)
 
 
 @numba.njit(cache=True, parallel=True)
-def _reset_selected(selected, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance, offsets, padded_shape,
+def _reset_selected(selected, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape,
                     spacing, clip_mm, radius_mm, ndim, lookahead_steps, cone_rad, goal_radius_mm, start_cells,
                     start_ranges, target_cells, target_ranges, rng_state, map_id, position, heading, target,
                     previous_action, steps, episode_return, finished, patch_out, vector_out, mask_out):
@@ -447,7 +458,7 @@ def _reset_selected(selected, pad, fractions, axes, kappa_max, step_mm, occupanc
                        offsets, padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position, heading,
                        target, previous_action, steps, episode_return)
             finished[env] = False
-            _observe(env, pad, fractions, axes, kappa_max, step_mm, occupancy, clearance, offsets, padded_shape,
+            _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape,
                      spacing, clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target,
                      previous_action, patch_out, vector_out, mask_out)
 
@@ -480,6 +491,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         self.action_count = len(self.fractions)
         voxel_mm = float(self.maps.spacing[:, :config.ndim].mean())
         self.step_mm = config.step_voxels * voxel_mm
+        self.arc_table = _arc_table(self.fractions, config.kappa_max_per_mm, self.step_mm, _ARC_SAMPLES)
         self.goal_radius_mm = max(config.goal_tolerance_mm, voxel_mm)
         self.max_steps = self._step_limit(1.5 / config.step_voxels)
         side = 2 * config.patch_radius + 1
@@ -494,7 +506,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
 
     def _kinematics(self):
         maps = self.maps
-        return (maps.pad, self.fractions, self.axes, self.config.kappa_max_per_mm, self.step_mm, maps.occupancy,
+        return (maps.pad, self.fractions, self.axes, self.arc_table, maps.occupancy,
                 maps.clearance, maps.offsets, maps.padded_shape, maps.spacing, self.config.clearance_clip_mm,
                 maps.catheter_radius_mm, self.ndim, self.config.lookahead_steps)
 
@@ -518,7 +530,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = self._checked_actions(actions)
         maps = self.maps
-        _step_all(actions, maps.pad, self.fractions, self.axes, maps.occupancy, maps.clearance, maps.offsets,
+        _step_all(actions, maps.pad, self.fractions, self.axes, self.arc_table, maps.occupancy, maps.clearance, maps.offsets,
                   maps.padded_shape, maps.spacing, maps.catheter_radius_mm, self.ndim, maps.start_cells,
                   maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
                   self.position, self.heading, self.target, self.previous_action, self.steps, self.episode_return,
