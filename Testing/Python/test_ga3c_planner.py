@@ -306,3 +306,95 @@ def test_shipped_default_models_hold_out_patient_7(dim, action_space):
     assert card["holdout_patient"] == 7
     assert {entry["patient"] for entry in card["training_maps"]} == {1, 2, 3, 4, 5, 6}
     assert card["holdout_evaluation"]["success_rate"] >= SHIPPED_HOLDOUT_SUCCESS[action_space]
+
+
+def _rollout_actions(model_path, grid, start, goal, batch, steps, drop=None):
+    """Actions (steps, batch) of the planner's rollout policy from one start, all rollouts running
+    except rollout ``drop[0]`` from step ``drop[1]`` on."""
+    import torch
+
+    from CatheterRLPlannerLib.planning.ga3c_planner import _RolloutPolicy
+    from CatheterRLPlannerLib.rl.env import EnvConfig, make_env
+    from CatheterRLPlannerLib.rl.ga3c import load_model
+
+    network, _ = load_model(model_path)
+    config = EnvConfig(**{**network.env_config.__dict__, "start_region": "free", "target_region": "free"})
+    env = make_env([grid], batch, config, seed=0, auto_reset=False, regions=False)
+    for rollout in range(batch):
+        env.set_state(rollout, 0, start, goal)
+    policy = _RolloutPolicy(network, batch, temperature=1.0, dropout=0.2 if batch > 1 else 0.0, seed=11)
+    history = []
+    with torch.inference_mode():
+        for step in range(steps):
+            running = np.arange(batch)
+            if drop is not None and step >= drop[1]:
+                running = running[running != drop[0]]
+            actions = policy.act(env, running)
+            env.step(actions)
+            history.append(actions)
+    return np.array(history)
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_rollout_zero_of_best_of_k_is_the_greedy_plan(ndim):
+    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
+
+    grid = synthetic_map((40, 40) if ndim == 2 else (24, 24, 24), seed=5, obstacle_fraction=0.05)
+    free = np.argwhere(grid.free)
+    start, goal = free[len(free) // 10], free[-len(free) // 10]
+    model = default_model_path(ndim, "steer")
+    greedy = _rollout_actions(model, grid, start, goal, batch=1, steps=12)
+    batch = _rollout_actions(model, grid, start, goal, batch=6, steps=12)
+    assert np.array_equal(batch[:, 0], greedy[:, 0])
+    assert not np.array_equal(batch[:, 1:], np.repeat(batch[:, :1], 5, axis=1))   # the others sample
+
+
+def test_a_rollouts_choices_do_not_depend_on_which_others_still_run():
+    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
+
+    grid = synthetic_map((40, 40), seed=6, obstacle_fraction=0.05)
+    free = np.argwhere(grid.free)
+    start, goal = free[len(free) // 10], free[-len(free) // 10]
+    model = default_model_path(2, "steer")
+    everyone = _rollout_actions(model, grid, start, goal, batch=5, steps=15)
+    one_ended = _rollout_actions(model, grid, start, goal, batch=5, steps=15, drop=(2, 4))
+    assert np.array_equal(np.delete(everyone, 2, axis=1), np.delete(one_ended, 2, axis=1))
+    assert np.all(one_ended[4:, 2] == 0)
+
+
+def test_the_split_forward_pass_matches_the_fused_sequence_pass():
+    import torch
+
+    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
+    from CatheterRLPlannerLib.rl.ga3c import load_model
+
+    network, _ = load_model(default_model_path(3, "steer"))
+    generator = torch.Generator().manual_seed(0)
+    batch = 5
+    patch = torch.rand((batch,) + network.patch_shape, generator=generator)
+    vector = torch.rand(batch, network.env_config.vector_size, generator=generator)
+    mask = torch.rand(batch, network.env_config.action_count, generator=generator) > 0.3
+    state = network.initial_state(batch)
+    with torch.inference_mode():
+        logits, value, (h, c) = network(patch, vector, mask, state)
+        sequence_logits, sequence_value = network.forward_sequence(patch[None], vector[None], mask[None], state,
+                                                                   torch.zeros(0, batch, dtype=torch.bool))
+    assert torch.allclose(logits, sequence_logits[0], atol=1e-5) and torch.allclose(value, sequence_value[0], atol=1e-5)
+
+
+def test_batched_clearance_checks_match_single_ones():
+    from CatheterRLPlannerLib.planning.ga3c_planner import _keep_clearance, _keeps_clearance, _land_on_targets
+
+    vessels = np.zeros((60, 60), bool)
+    vessels[30, 20:40] = True
+    grid = vessel_grid_2d(vessels, radius_mm=1.5)
+    polylines = [np.array([[10.0, 10.0], [50.0, 10.0]]), np.array([[10.0, 30.0], [50.0, 30.0]]),
+                 np.array([[25.0, 45.0], [35.0, 50.0], [45.0, 45.0]])]
+    assert list(_keep_clearance(grid, polylines)) == [_keeps_clearance(grid, p) for p in polylines] == [True, False, True]
+    tips = [np.array([[10.0, 5.0 + 2 * i] for i in range(12)]), np.array([[20.0 + 2 * i, 27.0] for i in range(6)])]
+    goals = [np.array([11.0, 27.5]), np.array([31.0, 28.4])]
+    batched = _land_on_targets(grid, tips, goals, landing_mm=20.0)
+    single = [_land_on_targets(grid, [tip], [goal], 20.0)[0] for tip, goal in zip(tips, goals)]
+    for one, other in zip(batched, single):
+        assert (one is None and other is None) or np.array_equal(one, other)
+    assert batched[0] is not None and batched[1] is None

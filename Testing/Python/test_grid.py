@@ -173,3 +173,14 @@ def test_parse_target_forms(tmp_path):
 def test_load_grid_rejects_non_grid_folder(tmp_path):
     with pytest.raises(InputReadError, match="no grid.json"):
         load_grid(tmp_path)
+
+
+def test_ras_to_index_follows_a_changed_index_to_ras():
+    from CatheterRLPlannerLib.rl.maps import synthetic_map
+
+    grid = synthetic_map((16, 16, 16), seed=0)
+    point = np.array([[3.0, 4.0, 5.0]])
+    assert np.allclose(grid.ras_to_index_points(grid.index_to_ras_points(point)), point)
+    grid.index_to_ras = grid.index_to_ras.copy()
+    grid.index_to_ras[:3, :3] *= 2.0                  # new spacing: the cached inverse must not be reused
+    assert np.allclose(grid.ras_to_index_points(grid.index_to_ras_points(point)), point)

@@ -219,3 +219,30 @@ def test_the_shared_bend_scorer_reads_each_bend_by_its_own_features():
     assert torch.allclose(network._with_bend_scores(torch.zeros(4, actions), swapped), scores.flip(1))
     plain = ActorCritic(config, NetworkConfig())
     assert plain.action_scorer is None and torch.equal(plain._with_bend_scores(scores, vector), scores)
+
+
+@pytest.mark.parametrize("action_space,ndim", [("steer", 2), ("steer", 3), ("grid", 2), ("grid", 3)])
+def test_equal_patch_keys_mean_equal_patches(action_space, ndim):
+    # Planners compute each distinct patch's encoding once per plan, keyed by patch_keys().
+    shape = (24, 24) if ndim == 2 else (16, 16, 16)
+    grids = [synthetic_map(shape, seed=s) for s in (3, 4)]
+    config = steer_config(ndim) if action_space == "steer" else EnvConfig(ndim=ndim, start_region="free",
+                                                                           target_region="free")
+    env = make_env(grids, 32, config, seed=7)
+    rng = np.random.default_rng(0)
+    patches, keys = [], []
+    for _ in range(25):
+        actions = (rng.random(env.action_mask.shape) * env.action_mask).argmax(axis=1)
+        env.step(actions)
+        patches.append(env.patch.copy())
+        keys.append(env.patch_keys().copy())
+    patches, keys = np.concatenate(patches), np.concatenate(keys)
+    order = np.argsort(keys, kind="stable")
+    same = keys[order][1:] == keys[order][:-1]
+    assert same.sum() > 10                          # rollouts do share cells, or the cache is pointless
+    first, second = order[:-1][same], order[1:][same]
+    assert all(np.array_equal(patches[a], patches[b]) for a, b in zip(first, second))
+    distinct = keys[order][1:] != keys[order][:-1]
+    differing = [not np.array_equal(patches[a], patches[b])
+                 for a, b in zip(order[:-1][distinct], order[1:][distinct])]
+    assert np.mean(differing) > 0.5                 # and keys are not a constant

@@ -226,8 +226,17 @@ class OccupancyGrid:
     def ras_to_index_points(self, ras: np.ndarray) -> np.ndarray:
         """Continuous grid indices of RAS points; for a 2D slice, of their projection onto the plane."""
         ras = np.asarray(ras, dtype=float)
-        axes = self.index_to_ras[:3, :self.ndim]
-        return (ras - self.index_to_ras[:3, self.ndim]) @ np.linalg.pinv(axes).T
+        return (ras - self.index_to_ras[:3, self.ndim]) @ self._ras_to_index_axes()
+
+    def _ras_to_index_axes(self) -> np.ndarray:
+        """The pseudo-inverse of the index axes (transposed), kept until ``index_to_ras`` changes:
+        planners convert points thousands of times per plan, and the inverse is most of the cost."""
+        key = (self.index_to_ras.shape, self.index_to_ras.tobytes())
+        cached = self.__dict__.get("_ras_to_index_cache")
+        if cached is None or cached[0] != key:
+            cached = (key, np.linalg.pinv(self.index_to_ras[:3, :self.ndim]).T)
+            self.__dict__["_ras_to_index_cache"] = cached
+        return cached[1]
 
     def distance_from_plane_mm(self, ras: np.ndarray) -> np.ndarray:
         """How far RAS points lie from the grid (0 for 3D grids; out-of-plane distance for 2D)."""

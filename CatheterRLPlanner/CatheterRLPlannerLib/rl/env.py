@@ -646,6 +646,11 @@ class BatchedEnvironmentBase:
     def _observe_all(self) -> None:
         raise NotImplementedError
 
+    def patch_keys(self) -> np.ndarray:
+        """(N,) int64: environments with equal keys observe equal patches (a planner's rollouts
+        share their encodings)."""
+        raise NotImplementedError
+
 
 class BatchedCatheterEnv(BatchedEnvironmentBase):
     """N environments stepping together on a set of maps (see the module docstring)."""
@@ -703,6 +708,10 @@ class BatchedCatheterEnv(BatchedEnvironmentBase):
                      self.vector, self.action_mask)
 
     # --- introspection (for planners, tests and pictures) -----------------------------------
+    def patch_keys(self) -> np.ndarray:
+        # Both observations are functions of the agent's and the target's flat cells alone.
+        return self.position * self.maps.occupancy.shape[0] + self.target
+
     def cells(self) -> tuple[np.ndarray, np.ndarray]:
         """Agent and target cells (unpadded grid indices, ndim columns) of every environment."""
         ndim, pad = self.config.ndim, self.maps.pad

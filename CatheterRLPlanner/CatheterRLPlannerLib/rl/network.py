@@ -42,8 +42,8 @@ class ActorCritic(nn.Module):
         self.patch_shape = (3,) + (side,) * ndim
         self.conv = _conv_stack(ndim, tuple(network_config.conv_channels), side, frame)
         with torch.no_grad():
-            conv_size = self.conv(torch.zeros((1,) + self.patch_shape)).numel()
-        self.fc = nn.Linear(conv_size + env_config.vector_size, network_config.fc_size)
+            self.conv_size = self.conv(torch.zeros((1,) + self.patch_shape)).numel()
+        self.fc = nn.Linear(self.conv_size + env_config.vector_size, network_config.fc_size)
         self.lstm = nn.LSTMCell(network_config.fc_size, network_config.lstm_size)
         # The heads see the LSTM output and, through a skip connection, the current features: the
         # memory adds context without being the only path from the observation to the action.
@@ -72,14 +72,31 @@ class ActorCritic(nn.Module):
                 state: tuple[torch.Tensor, torch.Tensor], dropout: float = 0.0
                 ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
         """(B, ...) -> masked logits (B, A), value (B,), new LSTM state."""
-        features = self.conv(patch).flatten(1)
-        hidden = F.relu(self.fc(torch.cat([features, vector], dim=1)))
-        if dropout > 0:
+        logits, head, state = self.step_encoded(self.encode_patch(patch), vector, mask, state, dropout=dropout)
+        return logits, self.critic(head).squeeze(1), state
+
+    def encode_patch(self, patch: torch.Tensor) -> torch.Tensor:
+        """(B, ...) patch -> (B, fc_size): the convolutions and the patch's share of the fully
+        connected layer, before its bias. A planner keeps them: the patch is a function of the
+        cell and the target, which many rollouts of one plan share."""
+        return F.linear(self.conv(patch).flatten(1), self.fc.weight[:, :self.conv_size])
+
+    def step_encoded(self, encoding: torch.Tensor, vector: torch.Tensor, mask: torch.Tensor,
+                     state: tuple[torch.Tensor, torch.Tensor], dropout: float = 0.0,
+                     keep: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """One step from :meth:`encode_patch`'s (B, fc_size) -> masked logits (B, A), the heads'
+        input (B, lstm + fc) and the new LSTM state. MC dropout either at rate ``dropout`` or with
+        the given scaled ``keep`` mask (B, fc_size) (a planner draws its own, per rollout)."""
+        hidden = F.relu(encoding + F.linear(vector, self.fc.weight[:, self.conv_size:], self.fc.bias))
+        if keep is not None:
+            hidden = hidden * keep
+        elif dropout > 0:
             hidden = F.dropout(hidden, p=dropout, training=True)
         h, c = self.lstm(hidden, state)
         head = torch.cat([h, hidden], dim=1)
         logits = self._with_bend_scores(self.actor(head), vector).masked_fill(~mask, NEG_INF)
-        return logits, self.critic(head).squeeze(1), (h, c)
+        return logits, head, (h, c)
 
     def _with_bend_scores(self, logits: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
         """(..., A) logits plus the shared per-bend score of (look-ahead, aim), when the head is on."""

@@ -223,7 +223,7 @@ def _segment_distance_mm(start, end, point, spacing, ndim):
 @numba.njit(cache=True)
 def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
              clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target, previous_action, patch_out,
-             vector_out, mask_out):
+             vector_out, mask_out, key_out):
     m = map_id[env]
     offset = offsets[m]
     ps0, ps1, ps2 = padded_shape[m, 0], padded_shape[m, 1], padded_shape[m, 2]
@@ -294,6 +294,11 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
     stride_i = ps[1] * ps[2]
     centre = offset + (cell[0] + pad) * stride_i + (cell[1] + pad) * ps[2] + (cell[2] + (pad if ndim == 3 else 0))
     _copy_patch(env, centre, pad, ndim, stride_i, ps[2], occupancy, clearance, goal_offset, patch_out)
+    # The patch is a function of its centre and the target's offset from it: one key for both.
+    goal_flat = centre
+    for axis in range(ndim):
+        goal_flat += goal_offset[axis] * (stride_i if axis == 0 else (ps[2] if axis == 1 else 1))
+    key_out[env] = centre * occupancy.shape[0] + goal_flat
 
 
 @numba.njit(cache=True)
@@ -366,7 +371,7 @@ def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, of
               start_cells, start_ranges, target_cells, target_ranges, rng_state, map_id, position, heading, target,
               previous_action, steps, episode_return, finished, max_steps, params, auto_reset, reward_out,
               terminated_out, truncated_out, final_return, final_length, final_success, patch_out, vector_out,
-              mask_out):
+              mask_out, key_out):
     """params: kw, k_progress, k2, k_bend, kobst, obstacle voxels, goal radius mm, clip mm, kappa max, step mm,
     cone rad, look-ahead steps."""
     kw, k_progress, k2, k_bend, kobst = params[0], params[1], params[2], params[3], params[4]
@@ -444,14 +449,14 @@ def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, of
                 finished[env] = True
         _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
                  clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target, previous_action,
-                 patch_out, vector_out, mask_out)
+                 patch_out, vector_out, mask_out, key_out)
 
 
 @numba.njit(cache=True, parallel=True)
 def _reset_selected(selected, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape,
                     spacing, clip_mm, radius_mm, ndim, lookahead_steps, cone_rad, goal_radius_mm, start_cells,
                     start_ranges, target_cells, target_ranges, rng_state, map_id, position, heading, target,
-                    previous_action, steps, episode_return, finished, patch_out, vector_out, mask_out):
+                    previous_action, steps, episode_return, finished, patch_out, vector_out, mask_out, key_out):
     for env in numba.prange(selected.shape[0]):
         if selected[env]:
             _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
@@ -460,7 +465,7 @@ def _reset_selected(selected, pad, fractions, axes, arc_table, occupancy, cleara
             finished[env] = False
             _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape,
                      spacing, clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target,
-                     previous_action, patch_out, vector_out, mask_out)
+                     previous_action, patch_out, vector_out, mask_out, key_out)
 
 
 STATE_SPECS = {"map_id": ((), "int64"), "position": ((3,), "float64"), "heading": ((3,), "float64"),
@@ -497,6 +502,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         side = 2 * config.patch_radius + 1
         self.patch_shape = (3,) + (side,) * config.ndim
         self._allocate(self.patch_shape, config.vector_size)
+        self._patch_key = np.zeros(self.n_envs, np.int64)
         self.cone_rad = math.radians(config.heading_cone_deg)
         self.params = np.array([config.kw, config.k_progress, config.k2, config.k_bend, config.kobst,
                                 config.obstacle_distance_voxels, self.goal_radius_mm, config.clearance_clip_mm,
@@ -512,7 +518,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
 
     def _observe_env(self, env: int) -> None:
         _observe(env, *self._kinematics(), self.map_id, self.position, self.heading, self.target,
-                 self.previous_action, self.patch, self.vector, self.action_mask)
+                 self.previous_action, self.patch, self.vector, self.action_mask, self._patch_key)
 
     def _observe_all(self) -> None:
         for env in range(self.n_envs):
@@ -524,7 +530,8 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         _reset_selected(selected, *self._kinematics(), self.cone_rad, self.goal_radius_mm, maps.start_cells,
                         maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
                         self.position, self.heading, self.target, self.previous_action, self.steps,
-                        self.episode_return, self.finished, self.patch, self.vector, self.action_mask)
+                        self.episode_return, self.finished, self.patch, self.vector, self.action_mask,
+                        self._patch_key)
         return self.observation()
 
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -536,8 +543,12 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
                   self.position, self.heading, self.target, self.previous_action, self.steps, self.episode_return,
                   self.finished, self.max_steps, self.params, self.auto_reset, self.reward, self.terminated,
                   self.truncated, self.final_return, self.final_length, self.final_success, self.patch, self.vector,
-                  self.action_mask)
+                  self.action_mask, self._patch_key)
         return self._step_result()
+
+    def patch_keys(self) -> np.ndarray:
+        """(N,) int64: environments with equal keys observe equal patches."""
+        return self._patch_key
 
     def draw_headings(self, envs: Sequence[int], seed: int) -> None:
         """New headings within ``heading_cone_deg`` of the direction to the target, as episodes
