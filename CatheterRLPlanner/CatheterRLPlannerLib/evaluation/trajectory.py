@@ -240,8 +240,9 @@ class TrajectoryMetrics:
 
 def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None,
                        kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM, catheter_radius_mm: float | None = None,
-                       step_mm: float = float("nan")) -> TrajectoryMetrics:
-    """Metrics of already-resampled trajectory points (clearance needs the grid)."""
+                       step_mm: float = float("nan"), clearance_mm: np.ndarray | None = None) -> TrajectoryMetrics:
+    """Metrics of already-resampled trajectory points (clearance needs the grid; ``clearance_mm``
+    is :func:`clearance_along` at the points, when the caller has it already)."""
     if not kappa_max_per_mm > 0:
         raise PlannerInputError(f"kappa_max must be positive, got {kappa_max_per_mm} 1/mm")
     points = np.asarray(points_ras, dtype=float).reshape(-1, 3)
@@ -249,7 +250,7 @@ def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None
     curvature = menger_curvature(points)
     max_curvature = float(curvature.max()) if len(curvature) else 0.0
     if grid is not None:
-        clearance = clearance_along(grid, points)
+        clearance = clearance_along(grid, points) if clearance_mm is None else np.asarray(clearance_mm, float)
         radius = grid.catheter_radius_mm if catheter_radius_mm is None else catheter_radius_mm
         min_clearance, mean_clearance = float(clearance.min()), float(clearance.mean())
         collision_free = bool(min_clearance >= radius - 1e-6)
@@ -284,9 +285,16 @@ def convert_path(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float 
 def evaluate_paths(waypoints_list: list[np.ndarray], grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
                    kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM,
                    conversion: str = DEFAULT_CONVERSION) -> list[tuple[np.ndarray, TrajectoryMetrics]]:
-    """The shared conversion and measurement of planners' waypoints."""
-    return [(points, trajectory_metrics(points, grid, kappa_max_per_mm, step_mm=step_mm))
-            for points in convert_paths(waypoints_list, grid, step_mm, conversion)]
+    """The shared conversion and measurement of planners' waypoints (the clearance of all of them
+    looked up in one batch)."""
+    converted = convert_paths(waypoints_list, grid, step_mm, conversion)
+    if not converted:
+        return []
+    bounds = np.cumsum([0] + [len(points) for points in converted])
+    clearance = clearance_along(grid, np.vstack([np.asarray(points, float).reshape(-1, 3) for points in converted]))
+    return [(points, trajectory_metrics(points, grid, kappa_max_per_mm, step_mm=step_mm,
+                                        clearance_mm=clearance[bounds[i]:bounds[i + 1]]))
+            for i, points in enumerate(converted)]
 
 
 def evaluate_path(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
