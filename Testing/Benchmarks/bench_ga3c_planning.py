@@ -25,14 +25,22 @@ import numpy as np
 from CatheterRLPlannerLib.evaluation import protocol
 from CatheterRLPlannerLib.io_utils import write_json_atomic
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+from CatheterRLPlannerLib.planning.ga3c_planner import DEFAULT_K
 
 TARGET_S = 0.050
-CONFIGURATIONS = {
-    "grid, K=8": {"action_space": "grid", "k": 8},
-    "steer, K=16, half reversed": {"action_space": "steer", "k": 16},
-    "steer, K=32, half reversed": {"action_space": "steer", "k": 32},
-    "steer, K=64, half reversed (default)": {"action_space": "steer", "k": 64},
-}
+STEERING_ROLLOUTS = (16, 32, 64)
+
+
+def configurations(dim: int) -> dict[str, dict]:
+    """The cell-move models at their default K, and steering at several K (the default marked)."""
+    def label(action_space: str, k: int) -> str:
+        kind = "grid" if action_space == "grid" else "steer, half reversed,"
+        return f"{kind} K={k}" + (" (default)" if DEFAULT_K[action_space, dim] == k else "")
+
+    options = {label("grid", DEFAULT_K["grid", dim]): {"action_space": "grid", "k": DEFAULT_K["grid", dim]}}
+    for k in STEERING_ROLLOUTS:
+        options[label("steer", k)] = {"action_space": "steer", "k": k}
+    return options
 
 
 def main(argv=None) -> int:
@@ -48,7 +56,7 @@ def main(argv=None) -> int:
     grid = protocol.fold_grid(args.patient, config)
     pairs = protocol.draw_pairs(grid, args.pairs, config.seed + args.patient)
     planners = {"A*": make_planner("astar")}
-    for label, options in CONFIGURATIONS.items():
+    for label, options in configurations(args.dim).items():
         model = protocol.fold_model_path(args.dim, args.patient, action_space=options["action_space"])
         planners[label] = make_planner("ga3c", model_path=str(model), **options)
     for planner in planners.values():                        # warm-up: model, kernels, caches

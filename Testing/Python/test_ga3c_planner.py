@@ -93,6 +93,10 @@ def test_planner_errors(small_model, tmp_path):
         make_planner("ga3c", model_path=tmp_path / "missing.safetensors").solve(problem)
     with pytest.raises(PlannerInputError, match="mode"):
         make_planner("ga3c", mode="beam")
+    with pytest.raises(PlannerInputError, match="dropout"):
+        make_planner("ga3c", dropout=1.0)
+    with pytest.raises(PlannerInputError, match="temperature"):
+        make_planner("ga3c", temperature=0.0)
     grid3d = synthetic_map((8, 8, 8), seed=3)
     free3 = np.argwhere(grid3d.free)
     with pytest.raises(PlannerInputError, match="2D model"):

@@ -3,12 +3,14 @@
 Modes:
 
 * ``greedy``: one rollout, the most probable admissible move at each step;
-* ``best_of_k``: K stochastic rollouts in one batch (one forward pass per step for all K), sampling
-  at ``temperature`` with MC dropout at ``dropout``; the successful rollouts are converted to
-  curvilinear trajectories and ranked by the metrics (the smoothness index, then length), among
-  those that keep the catheter's clearance: a reached target whose trajectory loses it is a
-  failure, not a success. The greedy rollout is always rollout 0 of the batch. Rollouts still running
-  at 1.5 times the step count of the first successful one are dropped (``DROP_AFTER_FIRST_SUCCESS``).
+* ``best_of_k``: K stochastic rollouts in one batch (one forward pass per step for those still
+  running), sampling at ``temperature`` with MC dropout at ``dropout``; the successful rollouts are
+  converted to curvilinear trajectories and ranked by the metrics (the smoothness index, then
+  length), among those that keep the catheter's clearance: a reached target whose trajectory loses
+  it is a failure, not a success. Rollout 0 is the greedy rollout (no sampling, no dropout), so
+  the greedy plan is always a candidate. Each rollout's randomness comes from the plan's seed and
+  its own index, whatever the other rollouts do. Rollouts still running at 1.5 times the step
+  count of the first successful one are dropped (``DROP_AFTER_FIRST_SUCCESS``).
 
 The LSTM state is carried from step to step. A rollout fails on the step limit, on a loop (a cell
 visited ``loop_visits`` times), or on a collision (a move the environment refused). With
@@ -101,6 +103,10 @@ class GA3CPlanner:
             raise PlannerInputError(f"fallback must be 'astar' or none, got {self.fallback!r}")
         if self.k is not None and self.k < 1:
             raise PlannerInputError(f"k must be >= 1, got {self.k}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise PlannerInputError(f"the MC-dropout rate must be in [0, 1), got {self.dropout}")
+        if not self.temperature > 0:
+            raise PlannerInputError(f"the sampling temperature must be positive, got {self.temperature}")
         if self.reversed_fraction is not None and not 0.0 <= self.reversed_fraction <= 1.0:
             raise PlannerInputError(f"the fraction of reversed rollouts must be in [0, 1], got {self.reversed_fraction}")
         if self.action_space not in (None,) + ACTION_SPACES:
@@ -370,7 +376,8 @@ class _RolloutPolicy:
         self.temperature = temperature
         self.dropout = dropout
         self.rng = np.random.default_rng(seed)
-        self.h, self.c = network.initial_state(batch)
+        self.h = np.zeros((batch, network.lstm_size), np.float32)         # LSTM state per rollout
+        self.c = np.zeros((batch, network.lstm_size), np.float32)
         self.encoding_rows: dict[int, int] = {}
         self.encodings = np.empty((4 * batch, network.fc.out_features), np.float32)
 
@@ -383,12 +390,12 @@ class _RolloutPolicy:
             keep = (draws[running] >= self.dropout) * np.float32(1.0 / (1.0 - self.dropout))
             if running[0] == 0:
                 keep[0] = 1.0
-        rows = torch.from_numpy(running)
         logits, _, (h, c) = self.network.step_encoded(
             torch.from_numpy(self._encodings(env, running)), torch.from_numpy(env.vector[running]),
-            torch.from_numpy(env.action_mask[running]), (self.h[rows], self.c[rows]),
+            torch.from_numpy(env.action_mask[running]),
+            (torch.from_numpy(self.h[running]), torch.from_numpy(self.c[running])),
             keep=None if keep is None else torch.from_numpy(keep))
-        self.h[rows], self.c[rows] = h, c
+        self.h[running], self.c[running] = h.numpy(), c.numpy()
         logits = logits.numpy()
         chosen = np.argmax(logits, axis=1)
         if self.batch > 1:
