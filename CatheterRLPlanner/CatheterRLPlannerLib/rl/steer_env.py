@@ -367,16 +367,16 @@ def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cell
 
 
 @numba.njit(cache=True, parallel=True)
-def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing, radius_mm, ndim,
-              start_cells, start_ranges, target_cells, target_ranges, rng_state, map_id, position, heading, target,
-              previous_action, steps, episode_return, finished, max_steps, params, auto_reset, reward_out,
+def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
+              radius_mm, ndim, start_cells, start_ranges, target_cells, target_ranges, rng_state, map_id, position,
+              heading, target, previous_action, steps, episode_return, finished, max_steps, params, auto_reset, reward_out,
               terminated_out, truncated_out, final_return, final_length, final_success, patch_out, vector_out,
               mask_out, key_out):
-    """params: kw, k_progress, k2, k_bend, kobst, obstacle voxels, goal radius mm, clip mm, kappa max, step mm,
-    cone rad, look-ahead steps."""
+    """params: kw, k_progress, k2, k_bend, kobst, obstacle voxels, goal radius mm, clip mm, cone rad,
+    look-ahead steps (the arcs' curvature and length are in ``arc_table``)."""
     kw, k_progress, k2, k_bend, kobst = params[0], params[1], params[2], params[3], params[4]
     obstacle_voxels, goal_radius_mm, clip_mm = params[5], params[6], params[7]
-    cone_rad, lookahead_steps = params[10], int(params[11])
+    cone_rad, lookahead_steps = params[8], int(params[9])
     for env in numba.prange(actions.shape[0]):
         if finished[env]:                      # without auto-reset an ended episode stays where it ended
             reward_out[env] = 0.0
@@ -506,7 +506,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         self.cone_rad = math.radians(config.heading_cone_deg)
         self.params = np.array([config.kw, config.k_progress, config.k2, config.k_bend, config.kobst,
                                 config.obstacle_distance_voxels, self.goal_radius_mm, config.clearance_clip_mm,
-                                config.kappa_max_per_mm, self.step_mm, self.cone_rad, config.lookahead_steps],
+                                self.cone_rad, config.lookahead_steps],
                                np.float64)
         self.reset(seed)
 
@@ -537,8 +537,8 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = self._checked_actions(actions)
         maps = self.maps
-        _step_all(actions, maps.pad, self.fractions, self.axes, self.arc_table, maps.occupancy, maps.clearance, maps.offsets,
-                  maps.padded_shape, maps.spacing, maps.catheter_radius_mm, self.ndim, maps.start_cells,
+        _step_all(actions, maps.pad, self.fractions, self.axes, self.arc_table, maps.occupancy, maps.clearance,
+                  maps.offsets, maps.padded_shape, maps.spacing, maps.catheter_radius_mm, self.ndim, maps.start_cells,
                   maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
                   self.position, self.heading, self.target, self.previous_action, self.steps, self.episode_return,
                   self.finished, self.max_steps, self.params, self.auto_reset, self.reward, self.terminated,
