@@ -156,6 +156,13 @@ def _add_ga3c_arguments(p) -> None:
     p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default: 64 steering, 8 grid)")
     p.add_argument("--ga3c-reversed", type=float,
                    help="fraction of the steering rollouts planned from the target back to the entry (default 0.5)")
+    p.add_argument("--ga3c-meet", choices=("on", "off"),
+                   help="join forward and reversed steering rollouts where they meet, and stop there "
+                        "(default: on in 3D, off in 2D)")
+
+
+def _on_off(value: str | None) -> bool | None:
+    return None if value is None else value == "on"
 
 
 def _add_plan_parser(sub) -> None:
@@ -194,10 +201,10 @@ def _run_plan(args: argparse.Namespace) -> int:
     options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
     if args.planner == "ga3c":
         options = {"action_space": args.ga3c_action_space, "k": args.ga3c_k, "reversed_fraction": args.ga3c_reversed,
-                   "model_path": args.model, "conversion": args.conversion}
+                   "meet": _on_off(args.ga3c_meet), "model_path": args.model, "conversion": args.conversion}
     else:
         for flag, value in (("--model", args.model), ("--ga3c-k", args.ga3c_k), ("--ga3c-reversed", args.ga3c_reversed),
-                            ("--ga3c-action-space", args.ga3c_action_space)):
+                            ("--ga3c-meet", args.ga3c_meet), ("--ga3c-action-space", args.ga3c_action_space)):
             if value is not None:
                 raise PlannerInputError(f"{flag} is for the ga3c planner, not {args.planner}")
     planner = make_planner(args.planner, **options)
@@ -312,7 +319,8 @@ def _evaluation_config(args: argparse.Namespace):
     return EvaluationConfig(dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
                             rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.fallback,
                             conversion=args.conversion, ga3c_action_space=args.ga3c_action_space,
-                            ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed)
+                            ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed,
+                            ga3c_meet=_on_off(args.ga3c_meet))
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

@@ -45,6 +45,7 @@ import torch
 from ..errors import InputReadError, PlannerInputError
 from ..resources import models_dir
 from .base import PlanningProblem, PlanResult, Stopwatch, register_planner
+from .meetings import MeetingSearch, join_at_meeting
 
 MODES = ("greedy", "best_of_k")
 ACTION_SPACES = ("grid", "steer")
@@ -64,6 +65,18 @@ DEFAULT_REVERSED_FRACTION = 0.5
 # patient with seed 9000 + patient, the fold models, 2D and 3D), the chosen rollout was at most 1.12
 # times the shortest successful one in 3D, and beyond 1.5 times in one 2D plan of 69.
 DROP_AFTER_FIRST_SUCCESS = 1.5
+# Meeting rollouts (planning.meetings), per dimension: a forward and a reversed trail that pass
+# within MEETING_GAP_VOXELS of each other with headings within MEETING_ANGLE_DEG make a path. Once
+# MEETING_PAIRS pairs have met, the best MEETING_CANDIDATES joins are measured with the successes
+# and the rollouts stop, when one of them keeps the clearance (else the rollouts go on). On 140
+# validation plans in 3D (20 pairs per patient, seed 9000 + patient, the fold models) this took
+# 0.58 of the rollout steps and lowered the median smoothness index from 0.58 to 0.46; in 2D it
+# made the upper quartile rougher (3.3 against 2.5), so 2D plans run their rollouts to the end.
+DEFAULT_MEET = {2: False, 3: True}
+MEETING_GAP_VOXELS = 2.0
+MEETING_ANGLE_DEG = 30.0
+MEETING_PAIRS = 16
+MEETING_CANDIDATES = 16
 
 
 def model_stem(ndim: int, action_space: str | None = None) -> str:
@@ -93,6 +106,7 @@ class GA3CPlanner:
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
     landing_mm: float = 20.0                   # steering: the tip's last miss of the target is spread over this
     reversed_fraction: float | None = None     # steering: share run target -> entry (DEFAULT_REVERSED_FRACTION)
+    meet: bool | None = None                   # steering: join meeting forward and reversed rollouts (DEFAULT_MEET)
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -203,18 +217,27 @@ class GA3CPlanner:
         return self._finish(problem, [np.asarray(path, float) for path in cells], status, steps, clock, "grid")
 
     def _finish(self, problem: PlanningProblem, paths: list[np.ndarray], status: list[str], steps: int,
-                clock: Stopwatch, action_space: str) -> PlanResult:
-        """Rank the successful rollouts, or report the failure (and fall back when asked)."""
+                clock: Stopwatch, action_space: str, meetings: list | None = None,
+                measured: dict | None = None) -> PlanResult:
+        """Rank the successful rollouts (and the paths of meeting rollouts), or report the failure
+        (and fall back when asked)."""
         grid = problem.grid
         stats = {"mode": self.mode, "action_space": action_space, "rollouts": len(paths), "steps": steps,
                  "successful_rollouts": sum(s == "success" for s in status), "fallback": None,
                  "model": str(self.model_path or default_model_path(grid.ndim, self.action_space))}
         successes = [r for r in range(len(paths)) if status[r] == "success"]
-        if successes:
-            best = self._rank(grid, [paths[r] for r in successes])
+        meetings = meetings or []
+        candidates = [paths[r] for r in successes] + [path for _, path in meetings]
+        if candidates:
+            best = self._rank(grid, candidates, measured)
             if best is not None:
-                stats["chosen_rollout"] = successes[best]
-                return PlanResult.from_waypoints(self.name, grid, paths[successes[best]], clock.elapsed_s, stats)
+                if best < len(successes):
+                    stats["chosen_rollout"] = successes[best]
+                else:
+                    forward, backward, forward_steps, backward_steps = meetings[best - len(successes)][0]
+                    stats["chosen_meeting"] = {"forward_rollout": forward, "reversed_rollout": backward,
+                                               "forward_steps": forward_steps, "reversed_steps": backward_steps}
+                return PlanResult.from_waypoints(self.name, grid, candidates[best], clock.elapsed_s, stats)
             for rollout in successes:
                 status[rollout] = "collision: the reached trajectory loses the catheter's clearance"
         reason = status[0]
@@ -241,22 +264,31 @@ class GA3CPlanner:
             env.set_state(rollout, 0, tip, aim)
         env.draw_headings([r for r in range(batch) if r not in (0, first_reversed)], int(problem.seed))
         policy = self._policy(network, batch, int(problem.seed))
-        trail = [env.position[:, :ndim].copy()]
+        meet = (DEFAULT_MEET[ndim] if self.meet is None else self.meet) and 0 < reversed_count < batch
+        voxel_mm = float(np.mean(grid.spacing_mm))
+        trails = MeetingSearch(batch, first_reversed, env.max_steps, grid.spacing_mm, MEETING_GAP_VOXELS * voxel_mm,
+                               MEETING_ANGLE_DEG)
+        trails.record(0, env.position[:, :ndim], env.heading[:, :ndim], np.ones(batch, bool))
         status = ["running"] * batch
         ends = [0] * batch
         steps = 0
         first_success_step = None
+        # A small batch has fewer pairs than MEETING_PAIRS: it tries once all of its pairs have met.
+        meeting_pairs = min(MEETING_PAIRS, first_reversed * reversed_count)
+        next_meeting_try = meeting_pairs
+        met = None
+        measured: dict = {}
         with torch.inference_mode():
             while steps < env.max_steps and "running" in status:
                 if _past_drop(steps, first_success_step):
                     break
-                actions = policy.act(env, _running(status))
+                running = _running(status)
+                actions = policy.act(env, running)
                 _, _, terminated, truncated, _ = env.step(actions)
                 steps += 1
-                trail.append(env.position[:, :ndim].copy())
-                for rollout in range(batch):
-                    if status[rollout] != "running":
-                        continue
+                moved = np.zeros(batch, bool)
+                moved[running] = True
+                for rollout in running.tolist():
                     ends[rollout] = steps
                     if terminated[rollout]:
                         status[rollout] = "success"
@@ -269,12 +301,22 @@ class GA3CPlanner:
                         else:
                             status[rollout] = "collision: no admissible bend (a dead end)"
                             ends[rollout] = steps - 1
+                            moved[rollout] = False      # its tip did not move: the trail ends before
+                trails.record(steps, env.position[:, :ndim], env.heading[:, :ndim], moved)
+                if meet and trails.pairs >= next_meeting_try and "running" in status:
+                    met = self._meeting_paths(grid, trails)
+                    if met and self._rank(grid, [path for _, path in met], measured) is not None:
+                        break
+                    met = None
+                    next_meeting_try = trails.pairs + meeting_pairs
+        for rollout, state in enumerate(status):
+            if met and state == "running":
+                status[rollout] = "stopped: the plan was made of meeting rollouts"
         _close_running(status, env.max_steps, first_success_step)
-        positions = np.stack(trail)                                  # (S + 1, K, ndim)
         reached = [r for r in range(batch) if status[r] == "success"]
         landings = dict(zip(reached, _land_on_targets(
-            grid, [positions[:ends[r] + 1, r] for r in reached], [start if is_reversed[r] else goal for r in reached],
-            self.landing_mm)))
+            grid, [trails.positions[:ends[r] + 1, r] for r in reached],
+            [start if is_reversed[r] else goal for r in reached], self.landing_mm)))
         paths = []
         for rollout in range(batch):
             landed = landings.get(rollout)
@@ -286,12 +328,22 @@ class GA3CPlanner:
                 # A failed reversed rollout is no prefix from the entry: the fallback gets the entry.
                 paths.append(start[None, :].copy())
             else:
-                paths.append(positions[:ends[rollout] + 1, rollout])
-        result = self._finish(problem, paths, status, steps, clock, "steer")
+                paths.append(trails.positions[:ends[rollout] + 1, rollout].copy())
+        result = self._finish(problem, paths, status, steps, clock, "steer", meetings=met, measured=measured)
         result.stats["reversed_rollouts"] = reversed_count
+        result.stats["meeting_pairs"] = trails.pairs if meet else None
         if "chosen_rollout" in result.stats:
             result.stats["chosen_reversed"] = bool(is_reversed[result.stats["chosen_rollout"]])
         return result
+
+    def _meeting_paths(self, grid, trails: MeetingSearch) -> list[tuple[tuple[int, int, int, int], np.ndarray]]:
+        """The best ``MEETING_CANDIDATES`` meetings joined into paths, those whose join keeps the
+        catheter's clearance (checked as the landing is: every tenth of a voxel)."""
+        joined = [(meeting, *join_at_meeting(trails.trail(meeting[0]), trails.trail(meeting[1]), meeting[2],
+                                             meeting[3], grid.spacing_mm, self.landing_mm))
+                  for meeting in trails.best(MEETING_CANDIDATES)]
+        safe = _keep_clearance(grid, [moved for _, _, moved in joined])
+        return [(meeting, path) for (meeting, path, _), ok in zip(joined, safe) if ok]
 
     @staticmethod
     def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:
@@ -304,21 +356,23 @@ class GA3CPlanner:
         ijk = ijk[..., :ndim] - maps.pad
         return [[tuple(int(v) for v in ijk[t, r]) for t in range(ends[r] + 1)] for r in range(trail.shape[1])]
 
-    def _rank(self, grid, paths: list[np.ndarray]) -> int | None:
+    def _rank(self, grid, paths: list[np.ndarray], measured: dict | None = None) -> int | None:
         """The best path's index: smoothest, then shortest, among those whose measured trajectory
-        keeps the catheter's clearance (None when none does: a success must be a safe one)."""
+        keeps the catheter's clearance (None when none does: a success must be a safe one).
+        ``measured`` keeps each path's measurement (None when unsafe) for a later ranking."""
         from ..evaluation.trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
 
         kappa = self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM
         conversion = self.conversion or DEFAULT_CONVERSION
+        measured = {} if measured is None else measured
         # A confident policy repeats itself: measure each distinct path once, all in one batch.
         signatures = [np.ascontiguousarray(path, float).tobytes() for path in paths]
-        unique = dict(zip(signatures, paths))                # one path per signature, first seen first
-        evaluated = evaluate_paths([grid.index_to_ras_points(path) for path in unique.values()], grid,
+        unmeasured = {signature: path for signature, path in zip(signatures, paths) if signature not in measured}
+        evaluated = evaluate_paths([grid.index_to_ras_points(path) for path in unmeasured.values()], grid,
                                    kappa_max_per_mm=kappa, conversion=conversion)
-        measured = {signature: (metrics.smoothness_index, metrics.length_mm)
-                    for signature, (_, metrics) in zip(unique, evaluated) if metrics.collision_free}
-        safe = [i for i in range(len(paths)) if signatures[i] in measured]
+        for signature, (_, metrics) in zip(unmeasured, evaluated):
+            measured[signature] = (metrics.smoothness_index, metrics.length_mm) if metrics.collision_free else None
+        safe = [i for i in range(len(paths)) if measured[signatures[i]] is not None]
         if not safe:
             return None
         return int(min(safe, key=lambda i: measured[signatures[i]]))
