@@ -246,3 +246,51 @@ def test_equal_patch_keys_mean_equal_patches(action_space, ndim):
     differing = [not np.array_equal(patches[a], patches[b])
                  for a, b in zip(order[:-1][distinct], order[1:][distinct])]
     assert np.mean(differing) > 0.5                 # and keys are not a constant
+
+
+def test_largest_neighbour_step_is_the_largest_difference_between_touching_cells():
+    from CatheterRLPlannerLib.rl.env import largest_neighbour_step
+
+    rng = np.random.default_rng(3)
+    for shape in [(5, 6, 7), (6, 5, 1)]:
+        values = rng.random(shape).astype(np.float32)
+        padded = np.pad(values.astype(float), 1, constant_values=np.nan)
+        expected = 0.0
+        for offset in np.ndindex(3, 3, 3):
+            steps = np.abs(padded[tuple(slice(o, o + n) for o, n in zip(offset, shape))] - values)
+            if not np.isnan(steps).all():             # a flat array has no neighbours across its thin axis
+                expected = max(expected, float(np.nanmax(steps)))
+        assert largest_neighbour_step(values) == pytest.approx(expected, rel=1e-6)
+
+
+@pytest.mark.parametrize("clearance_kind", ["distance", "random"])
+def test_the_sure_free_shortcut_never_changes_a_free_check(clearance_kind):
+    """_free_at skips the interpolation where the nearest cell's clearance proves the point free;
+    on a distance map (where it fires) and on an arbitrary one (where the bound is loose), its
+    answers are those of the full check at every point."""
+    from CatheterRLPlannerLib.rl.steer_env import _clearance_at, _free_at
+
+    grid = synthetic_map((24, 24, 24), seed=5, obstacle_fraction=0.08)
+    if clearance_kind == "random":
+        grid.clearance_mm = np.random.default_rng(0).random(grid.shape).astype(np.float32) * 12.0
+    env = make_env([grid], 1, steer_config(3), seed=0, auto_reset=False, regions=False)
+    maps = env.maps
+    ps = maps.padded_shape[0]
+    clip, radius, sure_free = env.config.clearance_clip_mm, maps.catheter_radius_mm[0], maps.clearance_sure_free[0]
+    points = np.random.default_rng(1).uniform(-1.0, 24.0, size=(20000, 3))
+    shortcut = full = 0
+    for x in points:
+        fast = _free_at(maps.occupancy, maps.clearance, 0, ps[0], ps[1], ps[2], maps.pad, 3, x[0], x[1], x[2], clip,
+                        radius, sure_free)
+        slow = _free_at(maps.occupancy, maps.clearance, 0, ps[0], ps[1], ps[2], maps.pad, 3, x[0], x[1], x[2], clip,
+                        radius, np.inf)
+        interpolated = _clearance_at(maps.clearance, 0, ps[0], ps[1], ps[2], maps.pad, 3, x[0], x[1], x[2], clip)
+        assert fast == slow
+        nearest = tuple(np.floor(x + 0.5).astype(int))
+        inside = bool(np.all(x >= 0) and np.all(x <= 23))
+        assert slow == (inside and interpolated >= radius and not grid.occupancy[nearest])
+        if inside:
+            shortcut += maps.clearance[np.ravel_multi_index(tuple(np.add(nearest, maps.pad)), tuple(ps))] >= sure_free
+            full += 1
+    if clearance_kind == "distance":
+        assert shortcut > 0.3 * full            # the shortcut does fire on a distance map

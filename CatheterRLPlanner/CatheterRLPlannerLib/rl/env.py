@@ -180,6 +180,10 @@ class MapSet:
     target_ranges: np.ndarray
     frames: np.ndarray          # (M, F, F[, F]) float32 downsampled occupancy
     catheter_radius_mm: np.ndarray  # (M,)
+    # (M,) a stored (normalised) clearance at least this large at a cell proves every point whose
+    # interpolation uses that cell at least the catheter radius away: the radius plus the largest
+    # step between neighbouring cells of the map (rl.steer_env._free_at).
+    clearance_sure_free: np.ndarray
     pad: int
     grids: list = field(default_factory=list, repr=False)
 
@@ -192,6 +196,7 @@ class MapSet:
         pad = config.patch_radius if config.observation == "egocentric" else 1
         occupancy, clearance, starts, targets, frames = [], [], [], [], []
         offsets, padded_shapes, shapes, spacings, start_ranges, target_ranges, radii = [], [], [], [], [], [], []
+        sure_free = []
         total = 0
         for index, grid in enumerate(grids):
             if grid.ndim != config.ndim:
@@ -206,8 +211,8 @@ class MapSet:
             to3 = (lambda a: a[..., None]) if grid.ndim == 2 else (lambda a: a)
             pad_width = [(pad, pad)] * grid.ndim + ([(0, 0)] if grid.ndim == 2 else [])
             occ = np.pad(to3(grid.occupancy.astype(np.uint8)), pad_width, constant_values=1)
-            clr = np.pad(to3(np.minimum(grid.clearance_mm, config.clearance_clip_mm) / config.clearance_clip_mm),
-                         pad_width, constant_values=0.0).astype(np.float32)
+            stored = to3(np.minimum(grid.clearance_mm, config.clearance_clip_mm) / config.clearance_clip_mm)
+            clr = np.pad(stored, pad_width, constant_values=0.0).astype(np.float32)
             padded_shape = np.asarray(occ.shape)
             strides = np.array([padded_shape[1] * padded_shape[2], padded_shape[2], 1])
             lead = np.array([pad] * grid.ndim + ([0] if grid.ndim == 2 else []))
@@ -228,6 +233,9 @@ class MapSet:
             shapes.append(list(grid.shape) + ([1] if grid.ndim == 2 else []))
             spacings.append(list(grid.spacing_mm) + ([1.0] if grid.ndim == 2 else []))
             radii.append(grid.catheter_radius_mm)
+            # A little above the bound, so that rounding in the interpolation can never matter.
+            sure_free.append(grid.catheter_radius_mm / config.clearance_clip_mm
+                             + largest_neighbour_step(stored.astype(np.float32)) + 1e-6)
             total += occ.size
         return cls(occupancy=np.concatenate(occupancy), clearance=np.concatenate(clearance),
                    offsets=np.asarray(offsets, np.int64),
@@ -235,7 +243,8 @@ class MapSet:
                    spacing=np.asarray(spacings, np.float64), start_cells=np.concatenate(starts),
                    start_ranges=np.asarray(start_ranges, np.int64), target_cells=np.concatenate(targets),
                    target_ranges=np.asarray(target_ranges, np.int64), frames=np.stack(frames).astype(np.float32),
-                   catheter_radius_mm=np.asarray(radii, np.float64), pad=pad, grids=list(grids))
+                   catheter_radius_mm=np.asarray(radii, np.float64),
+                   clearance_sure_free=np.asarray(sure_free, np.float64), pad=pad, grids=list(grids))
 
 
 def _regions(grid: OccupancyGrid, free: np.ndarray, config: EnvConfig, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -256,6 +265,36 @@ def _regions(grid: OccupancyGrid, free: np.ndarray, config: EnvConfig, index: in
         raise PlannerInputError(f"map {index} has no reachable {config.start_region} or "
                                 f"{config.target_region} cells; pick other regions or another map")
     return start_region, goal_region
+
+
+def largest_neighbour_step(values: np.ndarray) -> float:
+    """The largest absolute difference between two cells of a 3D array that touch (26-neighbours)."""
+    return float(_largest_neighbour_step(np.ascontiguousarray(values)))
+
+
+@numba.njit(cache=True, parallel=True)
+def _largest_neighbour_step(values):
+    n0, n1, n2 = values.shape
+    per_slice = np.zeros(n0)
+    for i in numba.prange(n0):
+        largest = 0.0
+        for j in range(n1):
+            for k in range(n2):
+                v = values[i, j, k]
+                # Each touching pair once: the 13 neighbours "after" this cell.
+                for di in range(0, 2):
+                    for dj in range(-1, 2):
+                        for dk in range(-1, 2):
+                            if di == 0 and (dj < 0 or (dj == 0 and dk <= 0)):
+                                continue
+                            a, b, c = i + di, j + dj, k + dk
+                            if a >= n0 or b < 0 or b >= n1 or c < 0 or c >= n2:
+                                continue
+                            step = abs(values[a, b, c] - v)
+                            if step > largest:
+                                largest = step
+        per_slice[i] = largest
+    return per_slice.max() if n0 > 0 else 0.0
 
 
 def _downsample_max(occupancy: np.ndarray, size: int) -> np.ndarray:

@@ -124,13 +124,25 @@ def _clearance_at(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_
 
 
 @numba.njit(cache=True)
-def _free_at(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm, radius_mm):
-    """Clearance >= the catheter radius and the nearest cell free (which a zero radius needs)."""
-    if _clearance_at(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm) < radius_mm:
+def _free_at(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm, radius_mm, sure_free):
+    """Clearance >= the catheter radius and the nearest cell free (which a zero radius needs).
+
+    ``sure_free`` (the map's ``MapSet.clearance_sure_free``): a stored clearance at the nearest cell
+    at least this large proves the interpolated one >= the radius, since the nearest cell is one of
+    the interpolation's corners and no two neighbouring cells differ by more than the map's largest
+    step. The answer is the same; the interpolation is skipped wherever the tip is far from obstacles.
+    """
+    if x0 < 0.0 or x0 > ps0 - 2 * pad - 1 or x1 < 0.0 or x1 > ps1 - 2 * pad - 1:
+        return False
+    if ndim == 3 and (x2 < 0.0 or x2 > ps2 - 2 * pad - 1):
         return False
     flat = offset + ((int(math.floor(x0 + 0.5)) + pad) * ps1 + int(math.floor(x1 + 0.5)) + pad) * ps2
     if ndim == 3:
         flat += int(math.floor(x2 + 0.5)) + pad
+    if clearance[flat] >= sure_free:
+        return occupancy[flat] == 0
+    if _clearance_at(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm) < radius_mm:
+        return False
     return occupancy[flat] == 0
 
 
@@ -174,7 +186,7 @@ def _arc_table(fractions, kappa_max, step_mm, samples):
 
 @numba.njit(cache=True)
 def _arc_admissible(a, fractions, axes, arc_table, first_sample, ndim, x0, x1, x2, h0, h1, h2, s0, s1, s2,
-                    occupancy, clearance, offset, ps0, ps1, ps2, pad, clip_mm, radius_mm):
+                    occupancy, clearance, offset, ps0, ps1, ps2, pad, clip_mm, radius_mm, sure_free):
     """Action ``a``'s arc from the tip (x, heading h; spacing s): (clear at its samples from
     ``first_sample`` on, the last being the step's end; the end position; the end heading)."""
     b0, b1, b2 = 0.0, 0.0, 0.0
@@ -197,7 +209,8 @@ def _arc_admissible(a, fractions, axes, arc_table, first_sample, ndim, x0, x1, x
             y2, g2 = 0.0, 0.0
         norm = math.sqrt(g0 ** 2 + g1 ** 2 + g2 ** 2)
         g0, g1, g2 = g0 / norm, g1 / norm, g2 / norm
-        if not _free_at(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, y0, y1, y2, clip_mm, radius_mm):
+        if not _free_at(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, y0, y1, y2, clip_mm, radius_mm,
+                        sure_free):
             return False, y0, y1, y2, g0, g1, g2
     return True, y0, y1, y2, g0, g1, g2
 
@@ -222,8 +235,8 @@ def _segment_distance_mm(start, end, point, spacing, ndim):
 
 @numba.njit(cache=True)
 def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
-             clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target, previous_action, patch_out,
-             vector_out, mask_out, key_out):
+             clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target, previous_action,
+             patch_out, vector_out, mask_out, key_out):
     m = map_id[env]
     offset = offsets[m]
     ps0, ps1, ps2 = padded_shape[m, 0], padded_shape[m, 1], padded_shape[m, 2]
@@ -232,6 +245,7 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
     h0, h1, h2 = heading[env, 0], heading[env, 1], heading[env, 2]
     t0, t1, t2 = target[env, 0], target[env, 1], target[env, 2]
     radius = radius_mm[m]
+    free_above = sure_free[m]
     end_sample = arc_table.shape[1] - 1
     action_count = fractions.shape[0]
     any_admissible = False
@@ -239,7 +253,7 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
     for a in range(action_count):
         ok, y0, y1, y2, g0, g1, g2 = _arc_admissible(a, fractions, axes, arc_table, 0, ndim, x0, x1, x2, h0, h1, h2,
                                                      s0, s1, s2, occupancy, clearance, offset, ps0, ps1, ps2, pad,
-                                                     clip_mm, radius)
+                                                     clip_mm, radius, free_above)
         mask_out[env, a] = ok
         any_admissible = any_admissible or ok
         # Aim: the cosine between the heading after this bend and the direction to the target from there.
@@ -262,7 +276,7 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
             while free_steps < lookahead_steps:
                 ok, y0, y1, y2, g0, g1, g2 = _arc_admissible(a, fractions, axes, arc_table, end_sample, ndim, y0, y1,
                                                              y2, g0, g1, g2, s0, s1, s2, occupancy, clearance, offset,
-                                                             ps0, ps1, ps2, pad, clip_mm, radius)
+                                                             ps0, ps1, ps2, pad, clip_mm, radius, free_above)
                 if not ok:
                     break
                 free_steps += 1
@@ -368,7 +382,8 @@ def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cell
 
 @numba.njit(cache=True, parallel=True)
 def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
-              radius_mm, ndim, start_cells, start_ranges, target_cells, target_ranges, rng_state, map_id, position,
+              radius_mm, sure_free, ndim, start_cells, start_ranges, target_cells, target_ranges, rng_state, map_id,
+              position,
               heading, target, previous_action, steps, episode_return, finished, max_steps, params, auto_reset, reward_out,
               terminated_out, truncated_out, final_return, final_length, final_success, patch_out, vector_out,
               mask_out, key_out):
@@ -396,7 +411,8 @@ def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, of
             new_heading[2] = _arc_admissible(a, fractions, axes, arc_table, 0, ndim, position[env, 0],
                                              position[env, 1], position[env, 2], heading[env, 0], heading[env, 1],
                                              heading[env, 2], spacing[m, 0], spacing[m, 1], spacing[m, 2], occupancy,
-                                             clearance, offsets[m], ps0, ps1, ps2, pad, clip_mm, radius_mm[m])
+                                             clearance, offsets[m], ps0, ps1, ps2, pad, clip_mm, radius_mm[m],
+                                             sure_free[m])
         terminated = False
         failed = False
         if admissible:
@@ -448,13 +464,13 @@ def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, of
             else:
                 finished[env] = True
         _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
-                 clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target, previous_action,
-                 patch_out, vector_out, mask_out, key_out)
+                 clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target,
+                 previous_action, patch_out, vector_out, mask_out, key_out)
 
 
 @numba.njit(cache=True, parallel=True)
 def _reset_selected(selected, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape,
-                    spacing, clip_mm, radius_mm, ndim, lookahead_steps, cone_rad, goal_radius_mm, start_cells,
+                    spacing, clip_mm, radius_mm, sure_free, ndim, lookahead_steps, cone_rad, goal_radius_mm, start_cells,
                     start_ranges, target_cells, target_ranges, rng_state, map_id, position, heading, target,
                     previous_action, steps, episode_return, finished, patch_out, vector_out, mask_out, key_out):
     for env in numba.prange(selected.shape[0]):
@@ -464,7 +480,7 @@ def _reset_selected(selected, pad, fractions, axes, arc_table, occupancy, cleara
                        target, previous_action, steps, episode_return)
             finished[env] = False
             _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape,
-                     spacing, clip_mm, radius_mm, ndim, lookahead_steps, map_id, position, heading, target,
+                     spacing, clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target,
                      previous_action, patch_out, vector_out, mask_out, key_out)
 
 
@@ -514,7 +530,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         maps = self.maps
         return (maps.pad, self.fractions, self.axes, self.arc_table, maps.occupancy,
                 maps.clearance, maps.offsets, maps.padded_shape, maps.spacing, self.config.clearance_clip_mm,
-                maps.catheter_radius_mm, self.ndim, self.config.lookahead_steps)
+                maps.catheter_radius_mm, maps.clearance_sure_free, self.ndim, self.config.lookahead_steps)
 
     def _observe_env(self, env: int) -> None:
         _observe(env, *self._kinematics(), self.map_id, self.position, self.heading, self.target,
@@ -538,7 +554,8 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         actions = self._checked_actions(actions)
         maps = self.maps
         _step_all(actions, maps.pad, self.fractions, self.axes, self.arc_table, maps.occupancy, maps.clearance,
-                  maps.offsets, maps.padded_shape, maps.spacing, maps.catheter_radius_mm, self.ndim, maps.start_cells,
+                  maps.offsets, maps.padded_shape, maps.spacing, maps.catheter_radius_mm, maps.clearance_sure_free,
+                  self.ndim, maps.start_cells,
                   maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
                   self.position, self.heading, self.target, self.previous_action, self.steps, self.episode_return,
                   self.finished, self.max_steps, self.params, self.auto_reset, self.reward, self.terminated,
