@@ -294,3 +294,18 @@ def test_the_sure_free_shortcut_never_changes_a_free_check(clearance_kind):
             full += 1
     if clearance_kind == "distance":
         assert shortcut > 0.3 * full            # the shortcut does fire on a distance map
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_placing_environments_together_observes_as_placing_them_one_by_one(ndim):
+    grid = synthetic_map((24,) * ndim, seed=2, obstacle_fraction=0.05)
+    free = np.argwhere(grid.free)[::7][:12].astype(float)
+    starts, targets = free[:6], free[6:12]
+    together = make_env([grid], 6, steer_config(ndim), seed=0, auto_reset=False, regions=False)
+    one_by_one = make_env([grid], 6, steer_config(ndim), seed=0, auto_reset=False, regions=False)
+    together.set_states(range(6), 0, starts, targets)
+    for env in range(6):
+        one_by_one.set_state(env, 0, starts[env], targets[env])
+    for name in ("position", "heading", "target", "patch", "vector", "action_mask"):
+        assert np.array_equal(getattr(together, name), getattr(one_by_one, name)), name
+    assert np.array_equal(together.patch_keys(), one_by_one.patch_keys())

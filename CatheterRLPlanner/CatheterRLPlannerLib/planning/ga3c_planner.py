@@ -259,9 +259,8 @@ class GA3CPlanner:
         reversed_count = int(round(fraction * batch)) if batch > 1 else 0
         first_reversed = batch - reversed_count
         is_reversed = np.arange(batch) >= first_reversed
-        for rollout in range(batch):
-            tip, aim = (goal, start) if is_reversed[rollout] else (start, goal)
-            env.set_state(rollout, 0, tip, aim)
+        env.set_states(range(batch), 0, np.where(is_reversed[:, None], goal, start),
+                       np.where(is_reversed[:, None], start, goal))
         env.draw_headings([r for r in range(batch) if r not in (0, first_reversed)], int(problem.seed))
         policy = self._policy(network, batch, int(problem.seed))
         meet = (DEFAULT_MEET[ndim] if self.meet is None else self.meet) and 0 < reversed_count < batch

@@ -315,6 +315,16 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
     key_out[env] = centre * occupancy.shape[0] + goal_flat
 
 
+@numba.njit(cache=True, parallel=True)
+def _observe_selected(envs, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
+                      clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target,
+                      previous_action, patch_out, vector_out, mask_out, key_out):
+    for index in numba.prange(envs.shape[0]):
+        _observe(envs[index], pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
+                 clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target,
+                 previous_action, patch_out, vector_out, mask_out, key_out)
+
+
 @numba.njit(cache=True)
 def _initial_heading(env, rng_state, position, target, spacing, ndim, cone_rad, out):
     """A heading drawn uniformly within ``cone_rad`` of the direction to the target (mm frame)."""
@@ -537,8 +547,13 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
                  self.previous_action, self.patch, self.vector, self.action_mask, self._patch_key)
 
     def _observe_all(self) -> None:
-        for env in range(self.n_envs):
-            self._observe_env(env)
+        self._observe_envs(np.arange(self.n_envs))
+
+    def _observe_envs(self, envs: np.ndarray) -> None:
+        """Observe several environments in one parallel call (a planner places 64 at a time)."""
+        _observe_selected(np.asarray(envs, np.int64), *self._kinematics(), self.map_id, self.position, self.heading,
+                          self.target, self.previous_action, self.patch, self.vector, self.action_mask,
+                          self._patch_key)
 
     def reset(self, seed: int | Sequence[int] | None = None, env_mask: np.ndarray | None = None) -> dict:
         selected = self._selected(seed, env_mask)
@@ -570,16 +585,30 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
     def draw_headings(self, envs: Sequence[int], seed: int) -> None:
         """New headings within ``heading_cone_deg`` of the direction to the target, as episodes
         start with, for the given environments (each from its own stream, seeded from ``seed``)."""
+        envs = [int(env) for env in envs]
         for env in envs:
-            self.rng_state[env] = _seed_state(int(seed) * 7919 + int(env))
+            self.rng_state[env] = _seed_state(int(seed) * 7919 + env)
             _initial_heading(env, self.rng_state, self.position[env], self.target[env],
                              self.maps.spacing[self.map_id[env]], self.ndim, self.cone_rad, self.heading[env])
-            self._observe_env(env)
+        self._observe_envs(np.asarray(envs, np.int64))
 
     def set_state(self, env: int, map_index: int, position_ijk, target_ijk, heading=None,
                   previous_action: int = -1) -> None:
         """Place a tip (continuous grid indices), its target and heading (physical unit vector;
         default: straight at the target)."""
+        self._place(env, map_index, position_ijk, target_ijk, heading, previous_action)
+        self._observe_env(env)
+
+    def set_states(self, envs: Sequence[int], map_index: int, positions_ijk, targets_ijk) -> None:
+        """:meth:`set_state` of several environments, each headed straight at its target, observed
+        in one parallel call."""
+        envs = [int(env) for env in envs]
+        positions, targets = np.asarray(positions_ijk, float), np.asarray(targets_ijk, float)
+        for index, env in enumerate(envs):
+            self._place(env, map_index, positions[index], targets[index], None, -1)
+        self._observe_envs(np.asarray(envs, np.int64))
+
+    def _place(self, env: int, map_index: int, position_ijk, target_ijk, heading, previous_action: int) -> None:
         ndim = self.ndim
         position = np.zeros(3)
         position[:ndim] = np.asarray(position_ijk, float)[:ndim]
@@ -602,4 +631,3 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         self.steps[env] = 0
         self.episode_return[env] = 0.0
         self.finished[env] = False
-        self._observe_env(env)
