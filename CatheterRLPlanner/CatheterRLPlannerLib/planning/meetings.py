@@ -23,13 +23,15 @@ import numpy as np
 
 
 @numba.njit(cache=True)
-def _update_meetings(positions, headings, step, last, forward_count, spacing, max_gap_mm, min_cos, max_angle_rad,
-                     score, meeting_at):
+def _update_meetings(positions, headings, step, last, low, high, forward_count, spacing, max_gap_mm, min_cos,
+                     max_angle_rad, score, meeting_at):
     """Pairs involving the trail points added at ``step``; returns how many pairs met for the first time.
 
     positions, headings: (S + 1, K, D) tips (grid indices) and unit headings (physical) per step;
-    last: (K,) each rollout's last valid trail index; score: (F, K - F) best meeting score per
-    pair, inf before the first; meeting_at: (F, K - F, 2) its (forward index, reversed index).
+    last: (K,) each rollout's last valid trail index; low, high: (K, D) the bounding box of each
+    trail (a trail whose box is farther than the gap from a new point cannot meet it, and most are,
+    until the rollouts approach each other); score: (F, K - F) best meeting score per pair, inf
+    before the first; meeting_at: (F, K - F, 2) its (forward index, reversed index).
     """
     rollouts, ndim = positions.shape[1], positions.shape[2]
     max_gap_sq = max_gap_mm * max_gap_mm
@@ -43,6 +45,13 @@ def _update_meetings(positions, headings, step, last, forward_count, spacing, ma
             for side in range(2):
                 new, other = (f, r) if side == 0 else (r, f)
                 if last[new] < step:
+                    continue
+                box_gap_sq = 0.0
+                for axis in range(ndim):
+                    x = positions[step, new, axis]
+                    outside = max(low[other, axis] - x, x - high[other, axis], 0.0) * spacing[axis]
+                    box_gap_sq += outside * outside
+                if box_gap_sq > max_gap_sq:
                     continue
                 other_end = min(last[other], step if side == 0 else step - 1)
                 for index in range(other_end + 1):
@@ -78,6 +87,8 @@ class MeetingSearch:
         self.positions = np.zeros((max_steps + 1, batch, ndim))
         self.headings = np.zeros((max_steps + 1, batch, ndim))
         self.last = np.zeros(batch, np.int64)
+        self.low = np.full((batch, ndim), np.inf)
+        self.high = np.full((batch, ndim), -np.inf)
         self.score = np.full((forward_count, batch - forward_count), np.inf)
         self.meeting_at = np.zeros((forward_count, batch - forward_count, 2), np.int64)
         self.pairs = 0
@@ -89,9 +100,12 @@ class MeetingSearch:
         self.positions[step] = positions
         self.headings[step] = headings
         self.last[moved] = step
+        self.low[moved] = np.minimum(self.low[moved], positions[moved])
+        self.high[moved] = np.maximum(self.high[moved], positions[moved])
         if step == 0 or self.forward_count in (0, len(self.last)):
             return
-        self.pairs += _update_meetings(self.positions, self.headings, step, self.last, self.forward_count,
+        self.pairs += _update_meetings(self.positions, self.headings, step, self.last, self.low, self.high,
+                                       self.forward_count,
                                        self.spacing_mm, self.max_gap_mm, math.cos(self.max_angle_rad),
                                        self.max_angle_rad, self.score, self.meeting_at)
 
