@@ -326,6 +326,13 @@ def _observe_selected(envs, pad, fractions, axes, arc_table, occupancy, clearanc
 
 
 @numba.njit(cache=True)
+def _initial_headings(envs, rng_state, position, target, spacing, map_id, ndim, cone_rad, heading):
+    for env in envs:
+        _initial_heading(env, rng_state, position[env], target[env], spacing[map_id[env]], ndim, cone_rad,
+                         heading[env])
+
+
+@numba.njit(cache=True)
 def _initial_heading(env, rng_state, position, target, spacing, ndim, cone_rad, out):
     """A heading drawn uniformly within ``cone_rad`` of the direction to the target (mm frame)."""
     u = np.zeros(3)
@@ -585,28 +592,45 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
     def draw_headings(self, envs: Sequence[int], seed: int) -> None:
         """New headings within ``heading_cone_deg`` of the direction to the target, as episodes
         start with, for the given environments (each from its own stream, seeded from ``seed``)."""
-        envs = [int(env) for env in envs]
-        for env in envs:
+        envs = np.asarray([int(env) for env in envs], np.int64)
+        for env in envs.tolist():
             self.rng_state[env] = _seed_state(int(seed) * 7919 + env)
-            _initial_heading(env, self.rng_state, self.position[env], self.target[env],
-                             self.maps.spacing[self.map_id[env]], self.ndim, self.cone_rad, self.heading[env])
-        self._observe_envs(np.asarray(envs, np.int64))
+        _initial_headings(envs, self.rng_state, self.position, self.target, self.maps.spacing, self.map_id, self.ndim,
+                          self.cone_rad, self.heading)
+        self._observe_envs(envs)
 
     def set_state(self, env: int, map_index: int, position_ijk, target_ijk, heading=None,
                   previous_action: int = -1) -> None:
         """Place a tip (continuous grid indices), its target and heading (physical unit vector;
         default: straight at the target)."""
+        if heading is None and previous_action == -1:
+            self.set_states([env], map_index, [position_ijk], [target_ijk])      # the same arithmetic
+            return
         self._place(env, map_index, position_ijk, target_ijk, heading, previous_action)
         self._observe_env(env)
 
     def set_states(self, envs: Sequence[int], map_index: int, positions_ijk, targets_ijk) -> None:
         """:meth:`set_state` of several environments, each headed straight at its target, observed
         in one parallel call."""
-        envs = [int(env) for env in envs]
-        positions, targets = np.asarray(positions_ijk, float), np.asarray(targets_ijk, float)
-        for index, env in enumerate(envs):
-            self._place(env, map_index, positions[index], targets[index], None, -1)
-        self._observe_envs(np.asarray(envs, np.int64))
+        envs = np.asarray([int(env) for env in envs], np.int64)
+        ndim = self.ndim
+        positions = np.zeros((len(envs), 3))
+        targets = np.zeros((len(envs), 3))
+        positions[:, :ndim] = np.asarray(positions_ijk, float).reshape(len(envs), -1)[:, :ndim]
+        targets[:, :ndim] = np.asarray(targets_ijk, float).reshape(len(envs), -1)[:, :ndim]
+        directions = (targets - positions) * self.maps.spacing[map_index]
+        norms = np.linalg.norm(directions, axis=1)
+        if not np.all(norms > 0):
+            raise PlannerInputError("the initial heading must be a non-zero vector (the tip is on the target?)")
+        self.map_id[envs] = map_index
+        self.position[envs] = positions
+        self.target[envs] = targets
+        self.heading[envs] = directions / norms[:, None]
+        self.previous_action[envs] = -1
+        self.steps[envs] = 0
+        self.episode_return[envs] = 0.0
+        self.finished[envs] = False
+        self._observe_envs(envs)
 
     def _place(self, env: int, map_index: int, position_ijk, target_ijk, heading, previous_action: int) -> None:
         ndim = self.ndim
