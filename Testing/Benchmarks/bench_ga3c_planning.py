@@ -25,21 +25,29 @@ import numpy as np
 from CatheterRLPlannerLib.evaluation import protocol
 from CatheterRLPlannerLib.io_utils import write_json_atomic
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
-from CatheterRLPlannerLib.planning.ga3c_planner import DEFAULT_K
+from CatheterRLPlannerLib.planning.ga3c_planner import DEFAULT_K, DEFAULT_MEET
 
 TARGET_S = 0.050
 STEERING_ROLLOUTS = (16, 32, 64)
 
 
 def configurations(dim: int) -> dict[str, dict]:
-    """The cell-move models at their default K, and steering at several K (the default marked)."""
-    def label(action_space: str, k: int) -> str:
-        kind = "grid" if action_space == "grid" else "steer, half reversed,"
-        return f"{kind} K={k}" + (" (default)" if DEFAULT_K[action_space, dim] == k else "")
+    """The cell-move models at their default K; steering at several K, with meeting rollouts as the
+    dimension's default has them (the default marked), and the default K the other way too."""
+    meet = DEFAULT_MEET[dim]
+
+    def label(action_space: str, k: int, meeting: bool = meet) -> str:
+        if action_space == "grid":
+            return f"grid K={k}" + (" (default)" if DEFAULT_K[action_space, dim] == k else "")
+        kind = "steer, half reversed, " + ("meeting" if meeting else "run to the end")
+        default = DEFAULT_K[action_space, dim] == k and meeting == meet
+        return f"{kind}, K={k}" + (" (default)" if default else "")
 
     options = {label("grid", DEFAULT_K["grid", dim]): {"action_space": "grid", "k": DEFAULT_K["grid", dim]}}
     for k in STEERING_ROLLOUTS:
-        options[label("steer", k)] = {"action_space": "steer", "k": k}
+        options[label("steer", k)] = {"action_space": "steer", "k": k, "meet": meet}
+    k = DEFAULT_K["steer", dim]
+    options[label("steer", k, not meet)] = {"action_space": "steer", "k": k, "meet": not meet}
     return options
 
 
@@ -72,7 +80,7 @@ def main(argv=None) -> int:
     reference = statistics.median(times["A*"])
     rows = []
     print(f"{args.dim}D, patient {args.patient}, {len(pairs)} pairs x {args.repeats} repeats")
-    print(f"{'planner':40s} {'success':>8s} {'median':>9s} {'p90':>9s} {'/ A*':>8s} {'/ 50 ms':>8s}")
+    print(f"{'planner':48s} {'success':>8s} {'median':>9s} {'p90':>9s} {'/ A*':>8s} {'/ 50 ms':>8s}")
     for label in planners:
         median = statistics.median(times[label])
         p90 = float(np.percentile(times[label], 90))
@@ -80,7 +88,7 @@ def main(argv=None) -> int:
         row = {"planner": label, "success_rate": success, "time_s_median": median, "time_s_p90": p90,
                "ratio_to_astar": median / reference, "ratio_to_target": median / TARGET_S}
         rows.append(row)
-        print(f"{label:40s} {success:8.1%} {median * 1e3:7.1f}ms {p90 * 1e3:7.1f}ms {row['ratio_to_astar']:8.1f} "
+        print(f"{label:48s} {success:8.1%} {median * 1e3:7.1f}ms {p90 * 1e3:7.1f}ms {row['ratio_to_astar']:8.1f} "
               f"{row['ratio_to_target']:8.2f}")
     if args.out:
         write_json_atomic(args.out, {"dim": args.dim, "patient": args.patient, "pairs": len(pairs),

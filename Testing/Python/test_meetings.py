@@ -121,6 +121,28 @@ def test_meeting_rollouts_plan_a_path_from_the_entry_to_the_target(tmp_path, str
     assert np.array_equal(again.waypoints_ijk, points)
 
 
+def test_rollouts_run_on_until_a_meeting_is_feasible(tmp_path, straight_steering_model, monkeypatch):
+    """With no path feasible enough to stop at, the rollouts run to their ends, and the plan is the
+    best of the meetings and the finished rollouts: never worse than running them through."""
+    from CatheterRLPlannerLib.evaluation.trajectory import evaluate_path
+
+    model = straight_steering_model(tmp_path, 3)
+    grid = synthetic_map((40, 40, 40), seed=0, obstacle_fraction=0.0)
+    problem = PlanningProblem(grid, (4, 20, 20), (33, 24, 20), seed=1)
+    monkeypatch.setattr(ga3c_planner, "MEETING_PAIRS", 1)
+    stopped = make_planner("ga3c", model_path=model, k=8).solve(problem)
+    monkeypatch.setattr(ga3c_planner, "MEETING_FEASIBLE_INDEX", -1.0)
+    ran_on = make_planner("ga3c", model_path=model, k=8).solve(problem)
+    through = make_planner("ga3c", model_path=model, k=8, meet=False).solve(problem)
+    assert stopped.stats["steps"] < ran_on.stats["steps"] == through.stats["steps"]
+    assert ran_on.success and ran_on.stats["meeting_pairs"] > stopped.stats["meeting_pairs"]
+
+    def index(result):
+        return evaluate_path(result.waypoints_ras, grid)[1].smoothness_index
+
+    assert index(ran_on) <= index(through) + 1e-9
+
+
 def _vessel_grid_3d(vessels: np.ndarray, radius_mm: float):
     """A 3D grid of 1 mm cells whose only obstacles are these vessel cells."""
     from CatheterRLPlannerLib.anatomy.grid import assemble_grid

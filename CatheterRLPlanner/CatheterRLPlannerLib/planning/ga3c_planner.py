@@ -31,6 +31,14 @@ as valid a catheter trajectory as a forward one. It helps because the crowded en
 target's: a rollout that ends there must arrive at whatever heading it has, one that starts there
 may leave at any heading in the cone. On the 2D leave-one-out pairs, 64 rollouts with half of them
 reversed are smoother than 64 forward ones (README).
+
+In 3D the forward and the reversed rollouts also meet (``meet``, ``DEFAULT_MEET``;
+:mod:`.meetings`): a forward trail and a reversed trail that pass close to each other, heading
+the same way, join into a path from the entry to the target, so that each rollout only has to go
+about half of the way. Once enough pairs have met, their best joins are measured, and the
+rollouts stop as soon as the best path so far keeps the catheter's clearance and is feasible
+(smoothness index <= 1); otherwise they run on, meeting more and reaching their goals, and the
+plan is the best of everything measured.
 """
 
 from __future__ import annotations
@@ -67,16 +75,22 @@ DEFAULT_REVERSED_FRACTION = 0.5
 DROP_AFTER_FIRST_SUCCESS = 1.5
 # Meeting rollouts (planning.meetings), per dimension: a forward and a reversed trail that pass
 # within MEETING_GAP_VOXELS of each other with headings within MEETING_ANGLE_DEG make a path. Once
-# MEETING_PAIRS pairs have met, the best MEETING_CANDIDATES joins are measured with the successes
-# and the rollouts stop, when one of them keeps the clearance (else the rollouts go on). On 140
-# validation plans in 3D (20 pairs per patient, seed 9000 + patient, the fold models) this took
-# 0.58 of the rollout steps and lowered the median smoothness index from 0.58 to 0.46; in 2D it
-# made the upper quartile rougher (3.3 against 2.5), so 2D plans run their rollouts to the end.
+# MEETING_PAIRS pairs have met, the best MEETING_CANDIDATES joins are measured, and again after
+# each MEETING_PAIRS more, until one is feasible (MEETING_FEASIBLE_INDEX). On 280
+# validation plans in 3D (20 pairs per patient with seeds 8000 + and 9000 + patient, the fold
+# models) this took 0.58 of the rollout steps, about half the time, for a median index of 0.52
+# against 0.56 with the rollouts run to the end (upper quartiles 1.18 and 1.18). In 2D it made the
+# upper quartile rougher (3.3 against 2.5 on 140 plans), so 2D plans run their rollouts to the end.
 DEFAULT_MEET = {2: False, 3: True}
 MEETING_GAP_VOXELS = 2.0
 MEETING_ANGLE_DEG = 30.0
 MEETING_PAIRS = 16
 MEETING_CANDIDATES = 16
+# The rollouts stop at a try whose best path so far is feasible (smoothness index <= 1: its
+# curvature within the catheter's limit); a plan without one goes on meeting, and its rollouts
+# reaching their goals. On the 280 validation plans, 72 % stopped at a try, the median plan's
+# rollout steps did not change, and the upper quartile of the index fell from 1.18 to 1.08.
+MEETING_FEASIBLE_INDEX = 1.0
 
 
 def model_stem(ndim: int, action_space: str | None = None) -> str:
@@ -275,7 +289,8 @@ class GA3CPlanner:
         # A small batch has fewer pairs than MEETING_PAIRS: it tries once all of its pairs have met.
         meeting_pairs = min(MEETING_PAIRS, first_reversed * reversed_count)
         next_meeting_try = meeting_pairs
-        met = None
+        met: dict = {}                       # meeting -> joined path, of every try
+        stopped = False
         measured: dict = {}
         with torch.inference_mode():
             while steps < env.max_steps and "running" in status:
@@ -303,13 +318,13 @@ class GA3CPlanner:
                             moved[rollout] = False      # its tip did not move: the trail ends before
                 trails.record(steps, env.position[:, :ndim], env.heading[:, :ndim], moved)
                 if meet and trails.pairs >= next_meeting_try and "running" in status:
-                    met = self._meeting_paths(grid, trails)
-                    if met and self._rank(grid, [path for _, path in met], measured) is not None:
+                    met.update(self._meeting_paths(grid, trails))
+                    if self._feasible_among(grid, list(met.values()), measured):
+                        stopped = True
                         break
-                    met = None
                     next_meeting_try = trails.pairs + meeting_pairs
         for rollout, state in enumerate(status):
-            if met and state == "running":
+            if stopped and state == "running":
                 status[rollout] = "stopped: the plan was made of meeting rollouts"
         _close_running(status, env.max_steps, first_success_step)
         reached = [r for r in range(batch) if status[r] == "success"]
@@ -328,12 +343,21 @@ class GA3CPlanner:
                 paths.append(start[None, :].copy())
             else:
                 paths.append(trails.positions[:ends[rollout] + 1, rollout].copy())
-        result = self._finish(problem, paths, status, steps, clock, "steer", meetings=met, measured=measured)
+        result = self._finish(problem, paths, status, steps, clock, "steer", meetings=list(met.items()),
+                              measured=measured)
         result.stats["reversed_rollouts"] = reversed_count
         result.stats["meeting_pairs"] = trails.pairs if meet else None
         if "chosen_rollout" in result.stats:
             result.stats["chosen_reversed"] = bool(is_reversed[result.stats["chosen_rollout"]])
         return result
+
+    def _feasible_among(self, grid, paths: list[np.ndarray], measured: dict) -> bool:
+        """Whether the best of these paths keeps the clearance and is feasible: its smoothness
+        index at most MEETING_FEASIBLE_INDEX (measurements kept in ``measured``)."""
+        best = self._rank(grid, paths, measured) if paths else None
+        if best is None:
+            return False
+        return measured[_signature(paths[best])][0] <= MEETING_FEASIBLE_INDEX
 
     def _meeting_paths(self, grid, trails: MeetingSearch) -> list[tuple[tuple[int, int, int, int], np.ndarray]]:
         """The best ``MEETING_CANDIDATES`` meetings joined into paths, those whose join keeps the
@@ -365,7 +389,7 @@ class GA3CPlanner:
         conversion = self.conversion or DEFAULT_CONVERSION
         measured = {} if measured is None else measured
         # A confident policy repeats itself: measure each distinct path once, all in one batch.
-        signatures = [np.ascontiguousarray(path, float).tobytes() for path in paths]
+        signatures = [_signature(path) for path in paths]
         unmeasured = {signature: path for signature, path in zip(signatures, paths) if signature not in measured}
         evaluated = evaluate_paths([grid.index_to_ras_points(path) for path in unmeasured.values()], grid,
                                    kappa_max_per_mm=kappa, conversion=conversion)
@@ -475,6 +499,10 @@ class _RolloutPolicy:
             self.encodings[count - len(fresh):count] = self.network.encode_patch(
                 torch.from_numpy(env.patch[running[fresh]])).numpy()
         return self.encodings[rows]
+
+
+def _signature(path: np.ndarray) -> bytes:
+    return np.ascontiguousarray(path, float).tobytes()
 
 
 def _past_drop(steps: int, first_success_step: int | None) -> bool:
