@@ -292,32 +292,33 @@ class GA3CPlanner:
         met: dict = {}                       # meeting -> joined path, of every try
         stopped = False
         measured: dict = {}
+        alive = np.ones(batch, bool)                # the rollouts whose status is "running"
         with torch.inference_mode():
-            while steps < env.max_steps and "running" in status:
+            while steps < env.max_steps and alive.any():
                 if _past_drop(steps, first_success_step):
                     break
-                running = _running(status)
+                running = np.flatnonzero(alive)
                 actions = policy.act(env, running)
                 _, _, terminated, truncated, _ = env.step(actions)
                 steps += 1
-                moved = np.zeros(batch, bool)
-                moved[running] = True
+                moved = alive.copy()
                 for rollout in running.tolist():
                     ends[rollout] = steps
+                for rollout in running[terminated[running] | truncated[running]].tolist():
+                    alive[rollout] = False
                     if terminated[rollout]:
                         status[rollout] = "success"
                         if first_success_step is None:
                             first_success_step = steps
-                    elif truncated[rollout]:
+                    elif steps >= env.max_steps:
                         # A steering episode ends unreached at the step limit or at a dead end.
-                        if steps >= env.max_steps:
-                            status[rollout] = _step_limit_reason(env.max_steps)
-                        else:
-                            status[rollout] = "collision: no admissible bend (a dead end)"
-                            ends[rollout] = steps - 1
-                            moved[rollout] = False      # its tip did not move: the trail ends before
+                        status[rollout] = _step_limit_reason(env.max_steps)
+                    else:
+                        status[rollout] = "collision: no admissible bend (a dead end)"
+                        ends[rollout] = steps - 1
+                        moved[rollout] = False          # its tip did not move: the trail ends before
                 trails.record(steps, env.position[:, :ndim], env.heading[:, :ndim], moved)
-                if meet and trails.pairs >= next_meeting_try and "running" in status:
+                if meet and trails.pairs >= next_meeting_try and alive.any():
                     met.update(self._meeting_paths(grid, trails))
                     if self._feasible_among(grid, list(met.values()), measured):
                         stopped = True
