@@ -1,10 +1,10 @@
 """Benchmark: GA3C planning time per plan, for each action space and rollout count, side by side in one run.
 
-    .venv/bin/python Testing/Benchmarks/bench_ga3c_planning.py [--dim 3] [--patient 7] [--pairs 20]
-                                                               [--repeats 3] [--out FILE.json]
+    .venv/bin/python Testing/Benchmarks/bench_ga3c_planning.py [--dim 3] [--patients 7|all|1,2,...]
+                                                               [--pairs 20] [--repeats 3] [--out FILE.json]
 
-On the evaluation's grid of one held-out patient (``evaluate``'s map and pairs, the shipped models
-trained without that patient), every configuration plans the same pairs ``--repeats`` times, the
+On the evaluation's grids of held-out patients (``evaluate``'s maps and pairs, each patient's fold
+models trained without it), every configuration plans the same pairs ``--repeats`` times, the
 configurations interleaved pair by pair so that a noisy machine slows them alike. Each plan's time
 is the planner's own (model loading excluded: the planner caches its network, and one plan per
 configuration warms it and the compiled kernels up first). A* on the same pairs is the reference.
@@ -54,34 +54,37 @@ def configurations(dim: int) -> dict[str, dict]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dim", type=int, choices=(2, 3), default=3)
-    parser.add_argument("--patient", type=int, default=7)
+    parser.add_argument("--patients", default="7", help="held-out patients: 'all' or a comma list (default 7)")
     parser.add_argument("--pairs", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", help="write the results as JSON")
     args = parser.parse_args(argv)
 
+    patients = list(range(1, 8)) if args.patients == "all" else [int(p) for p in args.patients.split(",")]
     config = protocol.EvaluationConfig(dim=args.dim)
-    grid = protocol.fold_grid(args.patient, config)
-    pairs = protocol.draw_pairs(grid, args.pairs, config.seed + args.patient)
-    planners = {"A*": make_planner("astar")}
-    for label, options in configurations(args.dim).items():
-        model = protocol.fold_model_path(args.dim, args.patient, action_space=options["action_space"])
-        planners[label] = make_planner("ga3c", model_path=str(model), **options)
-    for planner in planners.values():                        # warm-up: model, kernels, caches
-        planner.solve(PlanningProblem(grid, *pairs[0], seed=0))
-    times = {label: [] for label in planners}
-    successes = {label: 0 for label in planners}
-    for _ in range(args.repeats):
-        for index, (entry, target) in enumerate(pairs):
-            for label, planner in planners.items():
-                result = planner.solve(PlanningProblem(grid, entry, target, seed=index))
-                times[label].append(result.time_s)
-                successes[label] += bool(result.success)
+    labels = ["A*"] + list(configurations(args.dim))
+    times = {label: [] for label in labels}
+    successes = {label: 0 for label in labels}
+    for patient in patients:
+        grid = protocol.fold_grid(patient, config)
+        pairs = protocol.draw_pairs(grid, args.pairs, config.seed + patient)
+        planners = {"A*": make_planner("astar")}
+        for label, options in configurations(args.dim).items():
+            model = protocol.fold_model_path(args.dim, patient, action_space=options["action_space"])
+            planners[label] = make_planner("ga3c", model_path=str(model), **options)
+        for planner in planners.values():                    # warm-up: model, kernels, caches
+            planner.solve(PlanningProblem(grid, *pairs[0], seed=0))
+        for _ in range(args.repeats):
+            for index, (entry, target) in enumerate(pairs):
+                for label, planner in planners.items():
+                    result = planner.solve(PlanningProblem(grid, entry, target, seed=index))
+                    times[label].append(result.time_s)
+                    successes[label] += bool(result.success)
     reference = statistics.median(times["A*"])
     rows = []
-    print(f"{args.dim}D, patient {args.patient}, {len(pairs)} pairs x {args.repeats} repeats")
+    print(f"{args.dim}D, patients {','.join(map(str, patients))}, {args.pairs} pairs each x {args.repeats} repeats")
     print(f"{'planner':48s} {'success':>8s} {'median':>9s} {'p90':>9s} {'/ A*':>8s} {'/ 50 ms':>8s}")
-    for label in planners:
+    for label in labels:
         median = statistics.median(times[label])
         p90 = float(np.percentile(times[label], 90))
         success = successes[label] / len(times[label])
@@ -91,7 +94,7 @@ def main(argv=None) -> int:
         print(f"{label:48s} {success:8.1%} {median * 1e3:7.1f}ms {p90 * 1e3:7.1f}ms {row['ratio_to_astar']:8.1f} "
               f"{row['ratio_to_target']:8.2f}")
     if args.out:
-        write_json_atomic(args.out, {"dim": args.dim, "patient": args.patient, "pairs": len(pairs),
+        write_json_atomic(args.out, {"dim": args.dim, "patients": patients, "pairs": args.pairs,
                                      "repeats": args.repeats, "target_s": TARGET_S, "rows": rows})
     return 0
 
