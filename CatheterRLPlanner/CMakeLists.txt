@@ -25,6 +25,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/planning/astar.py
   CatheterRLPlannerLib/planning/base.py
   CatheterRLPlannerLib/planning/ga3c_planner.py
+  CatheterRLPlannerLib/planning/meetings.py
   CatheterRLPlannerLib/planning/rrtstar.py
   CatheterRLPlannerLib/render.py
   CatheterRLPlannerLib/resources.py
