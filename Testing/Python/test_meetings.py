@@ -161,6 +161,9 @@ def test_meeting_joins_that_lose_clearance_are_not_candidates(tmp_path, straight
         trails.record(step, np.array([[4.0 + step, 20, 20], [7.0 - step, 26, 20]]), heading, np.ones(2, bool))
     assert trails.pairs == 1
     vessels = np.zeros((40, 40, 40), bool)
-    assert len(planner._meeting_paths(_vessel_grid_3d(vessels, 0.5), trails)) == 1     # free: the join is safe
+    free = planner._meeting_paths(_vessel_grid_3d(vessels, 0.5), trails)
+    assert len(free) == 1 and all(path is not None for path in free.values())       # free: the join is safe
     vessels[:, 23, 20] = True                                             # a vessel between the two trails
-    assert planner._meeting_paths(_vessel_grid_3d(vessels, 0.5), trails) == []
+    blocked = planner._meeting_paths(_vessel_grid_3d(vessels, 0.5), trails)
+    assert list(blocked) == list(free) and all(path is None for path in blocked.values())
+    assert planner._meeting_paths(_vessel_grid_3d(vessels, 0.5), trails, tried=blocked) == {}   # never redone

@@ -277,10 +277,9 @@ class GA3CPlanner:
                        np.where(is_reversed[:, None], start, goal))
         env.draw_headings([r for r in range(batch) if r not in (0, first_reversed)], int(problem.seed))
         policy = self._policy(network, batch, int(problem.seed))
-        meet = (DEFAULT_MEET[ndim] if self.meet is None else self.meet) and 0 < reversed_count < batch
         voxel_mm = float(np.mean(grid.spacing_mm))
         trails = MeetingSearch(batch, first_reversed, env.max_steps, grid.spacing_mm, MEETING_GAP_VOXELS * voxel_mm,
-                               MEETING_ANGLE_DEG)
+                               MEETING_ANGLE_DEG, DEFAULT_MEET[ndim] if self.meet is None else self.meet)
         trails.record(0, env.position[:, :ndim], env.heading[:, :ndim], np.ones(batch, bool))
         status = ["running"] * batch
         ends = [0] * batch
@@ -289,7 +288,7 @@ class GA3CPlanner:
         # A small batch has fewer pairs than MEETING_PAIRS: it tries once all of its pairs have met.
         meeting_pairs = min(MEETING_PAIRS, first_reversed * reversed_count)
         next_meeting_try = meeting_pairs
-        met: dict = {}                       # meeting -> joined path, of every try
+        met: dict = {}                       # meeting -> joined path (None when unsafe), of every try
         stopped = False
         measured: dict = {}
         alive = np.ones(batch, bool)                # the rollouts whose status is "running"
@@ -318,14 +317,14 @@ class GA3CPlanner:
                         ends[rollout] = steps - 1
                         moved[rollout] = False          # its tip did not move: the trail ends before
                 trails.record(steps, env.position[:, :ndim], env.heading[:, :ndim], moved)
-                if meet and trails.pairs >= next_meeting_try and alive.any():
-                    met.update(self._meeting_paths(grid, trails))
-                    if self._feasible_among(grid, list(met.values()), measured):
+                if trails.find_meetings and trails.pairs >= next_meeting_try and alive.any():
+                    met.update(self._meeting_paths(grid, trails, met))
+                    if self._feasible_among(grid, [path for path in met.values() if path is not None], measured):
                         stopped = True
                         break
                     next_meeting_try = trails.pairs + meeting_pairs
-        for rollout, state in enumerate(status):
-            if stopped and state == "running":
+        if stopped:
+            for rollout in np.flatnonzero(alive).tolist():
                 status[rollout] = "stopped: the plan was made of meeting rollouts"
         _close_running(status, env.max_steps, first_success_step)
         reached = [r for r in range(batch) if status[r] == "success"]
@@ -344,10 +343,10 @@ class GA3CPlanner:
                 paths.append(start[None, :].copy())
             else:
                 paths.append(trails.positions[:ends[rollout] + 1, rollout].copy())
-        result = self._finish(problem, paths, status, steps, clock, "steer", meetings=list(met.items()),
-                              measured=measured)
+        meetings = [(meeting, path) for meeting, path in met.items() if path is not None]
+        result = self._finish(problem, paths, status, steps, clock, "steer", meetings=meetings, measured=measured)
         result.stats["reversed_rollouts"] = reversed_count
-        result.stats["meeting_pairs"] = trails.pairs if meet else None
+        result.stats["meeting_pairs"] = trails.pairs if trails.find_meetings else None
         if "chosen_rollout" in result.stats:
             result.stats["chosen_reversed"] = bool(is_reversed[result.stats["chosen_rollout"]])
         return result
@@ -360,14 +359,15 @@ class GA3CPlanner:
             return False
         return measured[_signature(paths[best])][0] <= MEETING_FEASIBLE_INDEX
 
-    def _meeting_paths(self, grid, trails: MeetingSearch) -> list[tuple[tuple[int, int, int, int], np.ndarray]]:
-        """The best ``MEETING_CANDIDATES`` meetings joined into paths, those whose join keeps the
-        catheter's clearance (checked as the landing is: every tenth of a voxel)."""
+    def _meeting_paths(self, grid, trails: MeetingSearch, tried=()) -> dict:
+        """The best ``MEETING_CANDIDATES`` meetings not in ``tried``, joined: meeting -> path, or
+        None where the join loses the catheter's clearance (checked as the landing is: every tenth
+        of a voxel). A meeting's join never changes, so an earlier try's need not be redone."""
         joined = [(meeting, *join_at_meeting(trails.trail(meeting[0]), trails.trail(meeting[1]), meeting[2],
                                              meeting[3], grid.spacing_mm, self.landing_mm))
-                  for meeting in trails.best(MEETING_CANDIDATES)]
+                  for meeting in trails.best(MEETING_CANDIDATES) if meeting not in tried]
         safe = _keep_clearance(grid, [moved for _, _, moved in joined])
-        return [(meeting, path) for (meeting, path, _), ok in zip(joined, safe) if ok]
+        return {meeting: path if ok else None for (meeting, path, _), ok in zip(joined, safe)}
 
     @staticmethod
     def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:

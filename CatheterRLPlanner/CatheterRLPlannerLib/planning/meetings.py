@@ -74,13 +74,14 @@ def _update_meetings(positions, headings, step, last, low, high, forward_count, 
 
 
 class MeetingSearch:
-    """The trails of a plan's rollouts (the first ``forward_count`` forward, the rest reversed) and
-    the best meeting of every (forward, reversed) pair."""
+    """The trails of a plan's rollouts (the first ``forward_count`` forward, the rest reversed) and,
+    when ``find_meetings``, the best meeting of every (forward, reversed) pair."""
 
     def __init__(self, batch: int, forward_count: int, max_steps: int, spacing_mm, max_gap_mm: float,
-                 max_angle_deg: float):
+                 max_angle_deg: float, find_meetings: bool = True):
         ndim = len(spacing_mm)
         self.forward_count = forward_count
+        self.find_meetings = find_meetings and 0 < forward_count < batch
         self.spacing_mm = np.asarray(spacing_mm, np.float64)
         self.max_gap_mm = float(max_gap_mm)
         self.max_angle_rad = math.radians(max_angle_deg)
@@ -102,7 +103,7 @@ class MeetingSearch:
         self.last[moved] = step
         self.low[moved] = np.minimum(self.low[moved], positions[moved])
         self.high[moved] = np.maximum(self.high[moved], positions[moved])
-        if step == 0 or self.forward_count in (0, len(self.last)):
+        if step == 0 or not self.find_meetings:
             return
         self.pairs += _update_meetings(self.positions, self.headings, step, self.last, self.low, self.high,
                                        self.forward_count,

@@ -88,11 +88,25 @@ def steering_actions(ndim: int, bend_levels: Sequence[float]) -> tuple[np.ndarra
 # return scalars (a point is x0, x1, x2): array views made in that loop cost a reference count
 # each, and the two threads stepping rollouts in parallel would contend for the shared arrays'.
 @numba.njit(cache=True)
+def _outside(ps0, ps1, ps2, pad, ndim, x0, x1, x2):
+    """Whether a continuous index position is outside the (unpadded) grid."""
+    if x0 < 0.0 or x0 > ps0 - 2 * pad - 1 or x1 < 0.0 or x1 > ps1 - 2 * pad - 1:
+        return True
+    return ndim == 3 and (x2 < 0.0 or x2 > ps2 - 2 * pad - 1)
+
+
+@numba.njit(cache=True)
 def _clearance_at(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm):
     """Clearance (mm) at a continuous index position, linear interpolation; -1 outside the grid (so
     that even a zero catheter radius never leaves it)."""
-    if x0 < 0.0 or x0 > ps0 - 2 * pad - 1 or x1 < 0.0 or x1 > ps1 - 2 * pad - 1:
+    if _outside(ps0, ps1, ps2, pad, ndim, x0, x1, x2):
         return -1.0
+    return _interpolated_clearance(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm)
+
+
+@numba.njit(cache=True)
+def _interpolated_clearance(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm):
+    """:func:`_clearance_at` of a position known to be inside the grid."""
     x0 += pad
     base_i = min(int(math.floor(x0)), ps0 - 2)
     weight_i = x0 - base_i
@@ -101,8 +115,6 @@ def _clearance_at(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_
     weight_j = x1 - base_j
     base_k, weight_k = 0, 0.0
     if ndim == 3:
-        if x2 < 0.0 or x2 > ps2 - 2 * pad - 1:
-            return -1.0
         x2 += pad
         base_k = min(int(math.floor(x2)), ps2 - 2)
         weight_k = x2 - base_k
@@ -132,16 +144,14 @@ def _free_at(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2,
     the interpolation's corners and no two neighbouring cells differ by more than the map's largest
     step. The answer is the same; the interpolation is skipped wherever the tip is far from obstacles.
     """
-    if x0 < 0.0 or x0 > ps0 - 2 * pad - 1 or x1 < 0.0 or x1 > ps1 - 2 * pad - 1:
-        return False
-    if ndim == 3 and (x2 < 0.0 or x2 > ps2 - 2 * pad - 1):
+    if _outside(ps0, ps1, ps2, pad, ndim, x0, x1, x2):
         return False
     flat = offset + ((int(math.floor(x0 + 0.5)) + pad) * ps1 + int(math.floor(x1 + 0.5)) + pad) * ps2
     if ndim == 3:
         flat += int(math.floor(x2 + 0.5)) + pad
     if clearance[flat] >= sure_free:
         return occupancy[flat] == 0
-    if _clearance_at(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm) < radius_mm:
+    if _interpolated_clearance(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm) < radius_mm:
         return False
     return occupancy[flat] == 0
 
@@ -549,10 +559,6 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
                 maps.clearance, maps.offsets, maps.padded_shape, maps.spacing, self.config.clearance_clip_mm,
                 maps.catheter_radius_mm, maps.clearance_sure_free, self.ndim, self.config.lookahead_steps)
 
-    def _observe_env(self, env: int) -> None:
-        _observe(env, *self._kinematics(), self.map_id, self.position, self.heading, self.target,
-                 self.previous_action, self.patch, self.vector, self.action_mask, self._patch_key)
-
     def _observe_all(self) -> None:
         self._observe_envs(np.arange(self.n_envs))
 
@@ -603,22 +609,23 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
                   previous_action: int = -1) -> None:
         """Place a tip (continuous grid indices), its target and heading (physical unit vector;
         default: straight at the target)."""
-        if heading is None and previous_action == -1:
-            self.set_states([env], map_index, [position_ijk], [target_ijk])      # the same arithmetic
-            return
-        self._place(env, map_index, position_ijk, target_ijk, heading, previous_action)
-        self._observe_env(env)
+        self.set_states([env], map_index, [position_ijk], [target_ijk], None if heading is None else [heading],
+                        previous_action)
 
-    def set_states(self, envs: Sequence[int], map_index: int, positions_ijk, targets_ijk) -> None:
-        """:meth:`set_state` of several environments, each headed straight at its target, observed
-        in one parallel call."""
+    def set_states(self, envs: Sequence[int], map_index: int, positions_ijk, targets_ijk, headings=None,
+                   previous_action: int = -1) -> None:
+        """:meth:`set_state` of several environments (``headings`` one per environment, default
+        straight at each target), observed in one parallel call."""
         envs = np.asarray([int(env) for env in envs], np.int64)
         ndim = self.ndim
-        positions = np.zeros((len(envs), 3))
-        targets = np.zeros((len(envs), 3))
-        positions[:, :ndim] = np.asarray(positions_ijk, float).reshape(len(envs), -1)[:, :ndim]
-        targets[:, :ndim] = np.asarray(targets_ijk, float).reshape(len(envs), -1)[:, :ndim]
-        directions = (targets - positions) * self.maps.spacing[map_index]
+
+        def rows(values):
+            out = np.zeros((len(envs), 3))
+            out[:, :ndim] = np.asarray(values, float).reshape(len(envs), -1)[:, :ndim]
+            return out
+
+        positions, targets = rows(positions_ijk), rows(targets_ijk)
+        directions = (targets - positions) * self.maps.spacing[map_index] if headings is None else rows(headings)
         norms = np.linalg.norm(directions, axis=1)
         if not np.all(norms > 0):
             raise PlannerInputError("the initial heading must be a non-zero vector (the tip is on the target?)")
@@ -626,32 +633,8 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         self.position[envs] = positions
         self.target[envs] = targets
         self.heading[envs] = directions / norms[:, None]
-        self.previous_action[envs] = -1
+        self.previous_action[envs] = previous_action
         self.steps[envs] = 0
         self.episode_return[envs] = 0.0
         self.finished[envs] = False
         self._observe_envs(envs)
-
-    def _place(self, env: int, map_index: int, position_ijk, target_ijk, heading, previous_action: int) -> None:
-        ndim = self.ndim
-        position = np.zeros(3)
-        position[:ndim] = np.asarray(position_ijk, float)[:ndim]
-        target = np.zeros(3)
-        target[:ndim] = np.asarray(target_ijk, float)[:ndim]
-        spacing = self.maps.spacing[map_index]
-        if heading is None:
-            heading = (target - position) * spacing
-        heading = np.asarray(heading, float).reshape(-1)
-        direction = np.zeros(3)
-        direction[:ndim] = heading[:ndim]
-        norm = np.linalg.norm(direction)
-        if not norm > 0:
-            raise PlannerInputError("the initial heading must be a non-zero vector (the tip is on the target?)")
-        self.map_id[env] = map_index
-        self.position[env] = position
-        self.target[env] = target
-        self.heading[env] = direction / norm
-        self.previous_action[env] = previous_action
-        self.steps[env] = 0
-        self.episode_return[env] = 0.0
-        self.finished[env] = False
