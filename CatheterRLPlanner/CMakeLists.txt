@@ -13,30 +13,46 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/anatomy/rasterize.py
   CatheterRLPlannerLib/anatomy/readers.py
   CatheterRLPlannerLib/anatomy/segmentation.py
+  CatheterRLPlannerLib/anatomy/synthetic.py
   CatheterRLPlannerLib/cli.py
   CatheterRLPlannerLib/demo.py
   CatheterRLPlannerLib/errors.py
   CatheterRLPlannerLib/evaluation/__init__.py
   CatheterRLPlannerLib/evaluation/protocol.py
-  CatheterRLPlannerLib/evaluation/trajectory.py
   CatheterRLPlannerLib/io_utils.py
   CatheterRLPlannerLib/markups.py
+  CatheterRLPlannerLib/model/__init__.py
+  CatheterRLPlannerLib/model/config.py
+  CatheterRLPlannerLib/model/model_io.py
+  CatheterRLPlannerLib/model/network.py
   CatheterRLPlannerLib/planning/__init__.py
   CatheterRLPlannerLib/planning/astar.py
-  CatheterRLPlannerLib/planning/base.py
+  CatheterRLPlannerLib/planning/contract.py
   CatheterRLPlannerLib/planning/ga3c_planner.py
+  CatheterRLPlannerLib/planning/measure.py
   CatheterRLPlannerLib/planning/meetings.py
+  CatheterRLPlannerLib/planning/registry.py
   CatheterRLPlannerLib/planning/rrtstar.py
   CatheterRLPlannerLib/render.py
   CatheterRLPlannerLib/resources.py
   CatheterRLPlannerLib/rl/__init__.py
-  CatheterRLPlannerLib/rl/config.py
-  CatheterRLPlannerLib/rl/env.py
-  CatheterRLPlannerLib/rl/ga3c.py
+  CatheterRLPlannerLib/rl/env_base.py
+  CatheterRLPlannerLib/rl/environments.py
+  CatheterRLPlannerLib/rl/grid_env.py
   CatheterRLPlannerLib/rl/gym_env.py
-  CatheterRLPlannerLib/rl/maps.py
-  CatheterRLPlannerLib/rl/network.py
   CatheterRLPlannerLib/rl/steer_env.py
+  CatheterRLPlannerLib/space/__init__.py
+  CatheterRLPlannerLib/space/gridgraph.py
+  CatheterRLPlannerLib/space/polyline.py
+  CatheterRLPlannerLib/space/validity.py
+  CatheterRLPlannerLib/style.py
+  CatheterRLPlannerLib/training/__init__.py
+  CatheterRLPlannerLib/training/agent.py
+  CatheterRLPlannerLib/training/ga3c.py
+  CatheterRLPlannerLib/training/maps.py
+  CatheterRLPlannerLib/training/predictor.py
+  CatheterRLPlannerLib/training/trainer.py
+  CatheterRLPlannerLib/trajectory.py
   )
 
 set(MODULE_PYTHON_RESOURCES

@@ -19,6 +19,8 @@ import numpy as np
 
 import slicer
 
+from CatheterRLPlannerLib.style import PLANNER_COLORS, STRUCTURE_COLORS
+
 try:  # desktop Slicer
     import qt
     import vtk
@@ -36,8 +38,6 @@ except ImportError:  # slicer-core (no Qt): the Logic stays usable, the module c
         def __init__(self):
             pass
 
-PLANNER_COLORS = {"ga3c": (0.1, 0.8, 0.1), "rrtstar": (1.0, 0.85, 0.0), "astar": (0.9, 0.2, 0.9)}
-STRUCTURE_COLORS = {"vessels": (0.85, 0.1, 0.1), "cst": (0.1, 0.3, 0.9), "target": (1.0, 0.9, 0.0)}
 TABLE_COLUMNS = ("planner", "pair", "success", "reason", "time_s", "length_mm", "max_curvature_per_mm",
                  "min_clearance_mm", "mean_clearance_mm", "smoothness_index", "feasible")
 
@@ -328,8 +328,8 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         False cancels.
         """
         from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
-        from CatheterRLPlannerLib.evaluation.trajectory import evaluate_path
-        from CatheterRLPlannerLib.planning.base import PlanningProblem, make_planner
+        from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+        from CatheterRLPlannerLib.planning.measure import plan_and_measure
 
         for role, node in (("T1", t1Node), ("ToF", tofNode), ("entry points", entryPointsNode),
                            ("target points", targetPointsNode)):
@@ -357,20 +357,19 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         curves, rows = [], []
         for name in planners:
             options = {"model_path": modelFile, "kappa_max_per_mm": kappaMaxPerMm} if name == "ga3c" else {}
-            planner = self._planners.get((name, modelFile)) or make_planner(name, **options)
-            self._planners[(name, modelFile)] = planner
+            # Keyed by every option that changes a plan.
+            key = (name, modelFile, kappaMaxPerMm if name == "ga3c" else None)
+            planner = self._planners.get(key) or make_planner(name, **options)
+            self._planners[key] = planner
             for pairIndex, (entry, targetPoint) in enumerate(pairs):
                 report(f"{name}: pair {pairIndex + 1} of {len(pairs)}")
                 problem = PlanningProblem.from_ras(grid, entry, targetPoint, budget_s=rrtstarBudgetS, seed=seed + pairIndex)
-                result = planner.solve(problem)
-                row = {"planner": name, "pair": pairIndex, "success": result.success, "reason": result.reason,
-                       "time_s": result.time_s}
-                if result.success:
-                    trajectoryRas, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=kappaMaxPerMm)
-                    row.update(metrics.to_dict())
+                measured = plan_and_measure(planner, problem, kappa_max_per_mm=kappaMaxPerMm)
+                row = {"pair": pairIndex, **measured.record()}
+                if measured.result.success:
                     # The curve is the measured trajectory itself (a control point per step), so what
                     # the user sees in the views is what the table's metrics describe.
-                    curves.append(self.curveNode(trajectoryRas, f"{name} pair {pairIndex + 1}",
+                    curves.append(self.curveNode(measured.trajectory_ras, f"{name} pair {pairIndex + 1}",
                                                  PLANNER_COLORS[name]))
                 rows.append(row)
                 done += 1
@@ -446,7 +445,7 @@ def runSampleScenario(scene, folder, patientId=2, planners=("astar", "rrtstar", 
     from CatheterRLPlannerLib.anatomy import cohort
     from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
     from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
-    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
+    from CatheterRLPlannerLib.model.model_io import default_model_path
 
     patient = cohort.get_patient(patientId, "reduced", root=cohortRoot)
     logic = CatheterRLPlannerLogic(scene)

@@ -15,7 +15,7 @@ from typing import Callable, Sequence
 
 from . import __version__
 from .errors import InputReadError, PlannerInputError
-from .evaluation.trajectory import CONVERSIONS as CONVERSION_CHOICES, DEFAULT_CONVERSION
+from .trajectory import CONVERSIONS as CONVERSION_CHOICES, DEFAULT_CONVERSION
 
 EXIT_BAD_INPUT = 2
 
@@ -190,9 +190,12 @@ def _run_plan(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .anatomy.grid import load_grid
-    from .evaluation.trajectory import DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM, evaluate_path
-    from .markups import PLANNER_COLORS, curve_markup, write_markups
-    from .planning.base import PlanningProblem, cells_connected, make_planner
+    from .markups import curve_markup, write_markups
+    from .planning import PlanningProblem, make_planner
+    from .planning.measure import SUMMARY_METRICS, plan_and_measure
+    from .space.gridgraph import cells_connected
+    from .style import planner_color
+    from .trajectory import DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM
 
     if args.out and not args.out.endswith(".mrk.json"):
         raise PlannerInputError(f"--out must end with .mrk.json, got '{args.out}'")
@@ -211,30 +214,28 @@ def _run_plan(args: argparse.Namespace) -> int:
     grid = load_grid(args.grid)
     problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
                                        seed=args.seed)
-    result = planner.solve(problem)
     kappa_max = args.kappa_max if args.kappa_max is not None else DEFAULT_KAPPA_MAX_PER_MM
     step_mm = args.step_mm if args.step_mm is not None else DEFAULT_STEP_MM
+    measured = plan_and_measure(planner, problem, kappa_max, args.conversion, step_mm)
+    result = measured.result
     if not result.success and cells_connected(grid, problem.start_cell, problem.goal_cell) is False:
         raise PlannerInputError("unreachable: no admissible path connects the entry to the target through free "
                                 "space; move the entry or the target, or reduce the catheter diameter")
-    payload = {"planner": result.planner, "success": result.success, "reason": result.reason,
-               "time_s": result.time_s, "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(),
-               "stats": result.stats}
+    record = measured.record()
+    payload = {"planner": result.planner, "success": result.success, "status": result.status.value,
+               "reason": result.reason, "time_s": result.time_s,
+               "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(), "stats": result.stats}
+    payload.update({key: record.get(key) for key in SUMMARY_METRICS})
+    if not result.success:
+        payload.update(feasible=False, collision_free=False)
     if result.success:
-        points, metrics = evaluate_path(result.waypoints_ras, grid, step_mm, kappa_max, args.conversion)
-        payload.update({key: value for key, value in metrics.to_dict().items()
-                        if key in ("length_mm", "max_curvature_per_mm", "min_clearance_mm", "mean_clearance_mm",
-                                   "smoothness_index", "feasible", "collision_free")})
+        points, metrics = measured.trajectory_ras, measured.metrics
         if args.out:
             measurements = {"length": (metrics.length_mm, "mm"),
                             "curvature max": (metrics.max_curvature_per_mm, "mm-1"),
                             "clearance min": (metrics.min_clearance_mm, "mm")}
             write_markups(args.out, [curve_markup(points, f"{result.planner}-trajectory",
-                                                  PLANNER_COLORS.get(result.planner, (0.2, 0.6, 1.0)), measurements)])
-    else:
-        payload.update({"length_mm": None, "max_curvature_per_mm": None, "min_clearance_mm": None,
-                        "mean_clearance_mm": None, "smoothness_index": None, "feasible": False,
-                        "collision_free": False})
+                                                  planner_color(result.planner), measurements)])
     if args.json:
         print(json.dumps(payload, indent=2))
     elif result.success:
@@ -261,8 +262,8 @@ def _add_train_parser(sub) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    from .rl.config import TrainConfig
-    from .rl.ga3c import GA3C
+    from .model.config import TrainConfig
+    from .training.ga3c import GA3C
 
     run_dir = Path(args.out)
     if args.resume:
@@ -300,7 +301,8 @@ def _add_evaluate_parser(sub) -> None:
 
 
 def _evaluation_config(args: argparse.Namespace):
-    from .evaluation.protocol import EvaluationConfig, fold_model_path
+    from .evaluation.protocol import EvaluationConfig
+    from .model.model_io import fold_model_path
 
     folds = tuple(range(1, 8)) if args.folds == "all" else tuple(parse_id_list(args.folds))
     model_paths = {}

@@ -14,9 +14,10 @@ import numpy as np
 
 from .anatomy import cohort
 from .anatomy.grid import GridConfig, TargetSpec, build_grid, save_grid
-from .evaluation.protocol import PLANNER_LABELS, EvaluationConfig, json_summary, run_evaluation, write_outputs
+from .evaluation.protocol import EvaluationConfig, json_summary, run_evaluation, write_outputs
 from .io_utils import write_json_atomic
-from .markups import PLANNER_COLORS, curve_markup, write_markups
+from .markups import curve_markup, write_markups
+from .style import PLANNER_COLORS, PLANNER_LABELS
 
 DEMO_PATIENT = 7
 

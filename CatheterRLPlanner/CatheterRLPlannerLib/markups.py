@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from .io_utils import atomic_path
+from .style import PLANNER_COLORS
 
 MARKUPS_SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/"
                   "Schema/markups-schema-v1.0.3.json#")
-PLANNER_COLORS = {"ga3c": (0.1, 0.8, 0.1), "rrtstar": (1.0, 0.85, 0.0), "astar": (0.9, 0.2, 0.9)}
 
 
-def curve_markup(points_ras: np.ndarray, name: str, color=(0.1, 0.8, 0.1), measurements: dict | None = None,
+def curve_markup(points_ras: np.ndarray, name: str, color=PLANNER_COLORS["ga3c"], measurements: dict | None = None,
                  description: str = "") -> dict:
     """One Curve markup in LPS (Slicer's file convention), control points at the trajectory samples."""
     points_lps = np.asarray(points_ras, dtype=float).reshape(-1, 3) * np.array([-1.0, -1.0, 1.0])

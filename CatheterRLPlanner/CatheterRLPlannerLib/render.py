@@ -16,10 +16,10 @@ os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
 from .anatomy.grid import OccupancyGrid  # noqa: E402
 from .io_utils import atomic_path  # noqa: E402
-from .markups import PLANNER_COLORS  # noqa: E402
+from .style import ENTRY_POINT_COLOR, STRUCTURE_COLORS, TARGET_POINT_COLOR, planner_color  # noqa: E402
 
 VIEWS = ("sagittal", "coronal", "axial", "closeup")
-SURFACES = {"vessels": ((0.85, 0.1, 0.1), 1.0), "cst": ((0.15, 0.35, 0.95), 1.0), "target": ((1.0, 0.9, 0.0), 1.0)}
+SURFACES = {structure: (STRUCTURE_COLORS[structure], 1.0) for structure in ("vessels", "cst", "target")}
 
 
 def _mask_surface(mask: np.ndarray, ijk_to_ras: np.ndarray, smooth: bool = True):
@@ -118,9 +118,9 @@ def render_scene(grid: OccupancyGrid, trajectories: dict[str, list[np.ndarray]],
     for planner, paths in trajectories.items():
         for points in paths:
             if len(points) >= 2:
-                add(_tube(points, 0.8), PLANNER_COLORS.get(planner, (0.2, 0.6, 1.0)), 1.0)
+                add(_tube(points, 0.8), planner_color(planner), 1.0)
                 all_points.append(np.asarray(points))
-    for points, color in ((entries_ras, (0.9, 0.1, 0.1)), ((None if target_ras is None else [target_ras]), (0.1, 0.1, 0.9))):
+    for points, color in ((entries_ras, ENTRY_POINT_COLOR), ((None if target_ras is None else [target_ras]), TARGET_POINT_COLOR)):
         if points is None:
             continue
         for point in np.atleast_2d(points):

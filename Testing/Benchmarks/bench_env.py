@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from CatheterRLPlannerLib.anatomy import cohort
-from CatheterRLPlannerLib.rl.env import BatchedCatheterEnv, EnvConfig
+from CatheterRLPlannerLib.rl import BatchedCatheterEnv, EnvConfig
 
 TARGETS = {("2D", "egocentric"): 1_000_000, ("3D", "egocentric"): 100_000}
 

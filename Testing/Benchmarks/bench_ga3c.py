@@ -19,8 +19,8 @@ import json
 import tempfile
 from pathlib import Path
 
-from CatheterRLPlannerLib.rl.config import TrainConfig
-from CatheterRLPlannerLib.rl.ga3c import GA3C
+from CatheterRLPlannerLib.model.config import TrainConfig
+from CatheterRLPlannerLib.training.ga3c import GA3C
 
 TARGETS = {2: 20_000, 3: 5_000}
 CONFIGS = Path(__file__).resolve().parents[2] / "Resources" / "Models" / "configs"

@@ -34,8 +34,8 @@ from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
 from CatheterRLPlannerLib.evaluation.protocol import draw_pairs
 from CatheterRLPlannerLib.io_utils import write_json_atomic
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
-from CatheterRLPlannerLib.planning.base import padded_free_grid
-from CatheterRLPlannerLib.planning.rrtstar import segment_free
+from CatheterRLPlannerLib.space.gridgraph import padded_free_grid
+from CatheterRLPlannerLib.space.validity import segment_free
 
 
 def build_maps(patient_id: int, wanted: list[str]) -> dict:

@@ -83,8 +83,8 @@ def reduced_patient(cohort_root):
 
 def small_training_config(**overrides):
     """Small synthetic 2D maps; the shipped models' recipe (the TrainConfig defaults)."""
-    from CatheterRLPlannerLib.rl.config import TrainConfig
-    from CatheterRLPlannerLib.rl.env import EnvConfig
+    from CatheterRLPlannerLib.model.config import TrainConfig
+    from CatheterRLPlannerLib.rl import EnvConfig
 
     values = dict(map_source="synthetic", synthetic_shape=(32, 32), synthetic_maps=6,
                   env=EnvConfig(ndim=2, start_region="free", target_region="free", max_steps=100),
@@ -108,9 +108,10 @@ def trained_small_model(tmp_path_factory):
     and 21 % on unseen ones. So a run below the bar is repeated once with the next seed, and both
     runs are reported. A trainer that cannot learn fails both.
     """
-    from CatheterRLPlannerLib.rl.ga3c import GA3C, evaluate_policy, load_model
-    from CatheterRLPlannerLib.rl.ga3c import MODEL_NAME as model_name
-    from CatheterRLPlannerLib.rl.maps import holdout_maps
+    from CatheterRLPlannerLib.model.model_io import load_model
+    from CatheterRLPlannerLib.training.ga3c import GA3C, evaluate_policy
+    from CatheterRLPlannerLib.model.model_io import MODEL_NAME as model_name
+    from CatheterRLPlannerLib.training.maps import holdout_maps
 
     attempts = []
     for seed in (3, 4):
@@ -133,10 +134,10 @@ def _straight_steering_model(tmp_path, ndim):
     import torch
     from safetensors.torch import save_file
 
-    from CatheterRLPlannerLib.rl.config import TrainConfig
-    from CatheterRLPlannerLib.rl.env import EnvConfig
-    from CatheterRLPlannerLib.rl.ga3c import card_path_for
-    from CatheterRLPlannerLib.rl.network import ActorCritic
+    from CatheterRLPlannerLib.model.config import TrainConfig
+    from CatheterRLPlannerLib.rl import EnvConfig
+    from CatheterRLPlannerLib.model.model_io import card_path_for
+    from CatheterRLPlannerLib.model.network import ActorCritic
 
     env_config = EnvConfig(ndim=ndim, action_space="steer", kappa_max_per_mm=0.1, bend_levels=(0.5, 1.0),
                            start_region="free", target_region="free")

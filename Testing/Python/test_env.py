@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from CatheterRLPlannerLib.anatomy.grid import assemble_grid
-from CatheterRLPlannerLib.planning.astar import neighbour_offsets
-from CatheterRLPlannerLib.rl.env import BatchedCatheterEnv, EnvConfig, reward_terms
+from CatheterRLPlannerLib.space.gridgraph import neighbour_offsets
+from CatheterRLPlannerLib.rl import BatchedCatheterEnv, EnvConfig, reward_terms
 
 MOVES2 = [tuple(m) for m in neighbour_offsets(2)]
 MOVES3 = [tuple(m) for m in neighbour_offsets(3)]

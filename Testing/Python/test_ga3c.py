@@ -15,10 +15,12 @@ import torch
 
 from CatheterRLPlannerLib.cli import main
 from CatheterRLPlannerLib.errors import InputReadError, PlannerInputError
-from CatheterRLPlannerLib.rl.config import TrainConfig
-from CatheterRLPlannerLib.rl.env import EnvConfig
-from CatheterRLPlannerLib.rl.ga3c import CARD_NAME, CHECKPOINT_NAME, GA3C, MODEL_NAME, evaluate_policy, load_model, n_step_returns
-from CatheterRLPlannerLib.rl.maps import holdout_maps
+from CatheterRLPlannerLib.model.config import TrainConfig
+from CatheterRLPlannerLib.rl import EnvConfig
+from CatheterRLPlannerLib.model.model_io import CARD_NAME, MODEL_NAME, load_model
+from CatheterRLPlannerLib.training.ga3c import CHECKPOINT_NAME, GA3C, evaluate_policy
+from CatheterRLPlannerLib.training.trainer import n_step_returns
+from CatheterRLPlannerLib.training.maps import holdout_maps
 
 from conftest import SMALL_MODEL_HOLDOUT_SUCCESS, small_training_config
 
@@ -150,7 +152,7 @@ def test_load_model_rejects_missing_card_and_foreign_files(tmp_path):
 
 @pytest.mark.parametrize("ndim", [2, 3])
 def test_sequence_forward_matches_step_by_step(ndim):
-    from CatheterRLPlannerLib.rl.network import ActorCritic
+    from CatheterRLPlannerLib.model.network import ActorCritic
     torch.manual_seed(0)
     env_config = EnvConfig(ndim=ndim).resolved()
     network = ActorCritic(env_config)

@@ -8,8 +8,8 @@ import pytest
 from CatheterRLPlannerLib.errors import InputReadError, PlannerInputError
 from CatheterRLPlannerLib.evaluation.protocol import EvaluationConfig, json_summary, run_evaluation, write_outputs
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
-from CatheterRLPlannerLib.rl.ga3c import MODEL_NAME
-from CatheterRLPlannerLib.rl.maps import synthetic_map
+from CatheterRLPlannerLib.model.model_io import MODEL_NAME
+from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
 
 
 def vessel_grid_2d(vessels: np.ndarray, radius_mm: float):
@@ -148,7 +148,7 @@ SHIPPED_HOLDOUT_SUCCESS = {"grid": 0.8, "steer": 0.5}
 def test_shipped_leave_one_out_models_never_saw_their_patient(dim, action_space):
     """Each fold's model is found by the protocol, and its card says it was trained without that patient."""
     from CatheterRLPlannerLib.evaluation.protocol import fold_model_path
-    from CatheterRLPlannerLib.rl.ga3c import card_path_for
+    from CatheterRLPlannerLib.model.model_io import card_path_for
 
     for fold in range(1, 8):
         path = fold_model_path(dim, fold, action_space=action_space)
@@ -168,7 +168,7 @@ def test_shipped_leave_one_out_models_never_saw_their_patient(dim, action_space)
 # --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("ndim", [2, 3])
 def test_steering_planner_returns_the_arc_path_to_the_target(tmp_path, ndim, straight_steering_model):
-    from CatheterRLPlannerLib.evaluation.trajectory import menger_curvature
+    from CatheterRLPlannerLib.trajectory import menger_curvature
 
     model = straight_steering_model(tmp_path, ndim)
     shape = (40,) * ndim
@@ -239,14 +239,14 @@ def test_steering_planner_failure_and_fallback(tmp_path, straight_steering_model
 
 
 def test_steering_paths_land_on_the_target_without_a_kink():
-    from CatheterRLPlannerLib.evaluation.trajectory import menger_curvature
-    from CatheterRLPlannerLib.planning.ga3c_planner import _land_on_target
+    from CatheterRLPlannerLib.trajectory import menger_curvature
+    from CatheterRLPlannerLib.planning.ga3c_planner import land_on_target
 
     grid = synthetic_map((60, 60), seed=0, obstacle_fraction=0.0)
     # A straight tip path along i at j = 30 that passes the target 0.8 voxel to the side.
     tip = np.stack([np.arange(5.0, 46.0), np.full(41, 30.0)], axis=1)
     goal = np.array([44.5, 30.8])
-    landed = _land_on_target(grid, tip, goal, landing_mm=20.0)
+    landed = land_on_target(grid, tip, goal, landing_mm=20.0)
     assert np.allclose(landed[-1], goal)
     assert np.allclose(landed[:20], tip[:20])                    # untouched before the landing stretch
     assert np.abs(landed[:, 1] - 30.0).max() <= 0.8 + 1e-9       # never further from the tip's path than the miss
@@ -260,19 +260,19 @@ def test_steering_paths_land_on_the_target_without_a_kink():
     wall = np.zeros((60, 60), bool)
     wall[30:44, 31:] = True
     walled = vessel_grid_2d(wall, 0.9)
-    fallback = _land_on_target(walled, tip, np.array([44.5, 30.3]), landing_mm=20.0)
+    fallback = land_on_target(walled, tip, np.array([44.5, 30.3]), landing_mm=20.0)
     assert np.allclose(fallback, np.vstack([tip[:-1], [44.5, 30.3]]))
     # When the straight join loses the clearance too (here the target itself is too close to an
     # obstacle), there is no safe landing.
     beside = np.zeros((60, 60), bool)
     beside[45, 32] = True
     crowded = vessel_grid_2d(beside, 1.5)
-    assert _land_on_target(crowded, tip, goal, landing_mm=20.0) is None
+    assert land_on_target(crowded, tip, goal, landing_mm=20.0) is None
 
 
 def test_landing_is_checked_between_its_points_not_only_at_them():
-    from CatheterRLPlannerLib.evaluation.trajectory import clearance_along
-    from CatheterRLPlannerLib.planning.ga3c_planner import _keeps_clearance
+    from CatheterRLPlannerLib.space.validity import clearance_along
+    from CatheterRLPlannerLib.space.validity import polyline_keeps_clearance
 
     wall = np.zeros((60, 60), bool)
     wall[30, 33] = True                           # one obstacle cell beside the segment's middle
@@ -281,8 +281,8 @@ def test_landing_is_checked_between_its_points_not_only_at_them():
     assert grid.free[20:41, 31].all()                          # the cells it passes through are free
     # Both ends are far from the obstacle; its middle passes 1.7 mm from it, inside the 2 mm radius.
     assert (clearance_along(grid, grid.index_to_ras_points(segment)) >= grid.catheter_radius_mm).all()
-    assert not _keeps_clearance(grid, segment)
-    assert _keeps_clearance(grid, segment + [0.0, -6.0])
+    assert not polyline_keeps_clearance(grid, segment)
+    assert polyline_keeps_clearance(grid, segment + [0.0, -6.0])
 
 
 def test_ranking_never_chooses_a_trajectory_that_loses_clearance():
@@ -295,14 +295,14 @@ def test_ranking_never_chooses_a_trajectory_that_loses_clearance():
     detour = np.vstack([[20.0, 31.3], [25.0, 26.0], [35.0, 26.0], [40.0, 31.3]])
     planner = GA3CPlanner()
     # The straight path is smoother and shorter, but only the detour keeps the catheter clear.
-    assert planner._rank(grid, [straight_but_too_close, detour]) == 1
-    assert planner._rank(grid, [straight_but_too_close]) is None
+    assert planner.rank(grid, [straight_but_too_close, detour]) == 1
+    assert planner.rank(grid, [straight_but_too_close]) is None
 
 
 @pytest.mark.parametrize("dim,action_space", [(2, "grid"), (3, "grid"), (2, "steer"), (3, "steer")])
 def test_shipped_default_models_hold_out_patient_7(dim, action_space):
-    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
-    from CatheterRLPlannerLib.rl.ga3c import load_model
+    from CatheterRLPlannerLib.model.model_io import default_model_path
+    from CatheterRLPlannerLib.model.model_io import load_model
 
     path = default_model_path(dim, action_space)
     network, card = load_model(path)
@@ -317,16 +317,16 @@ def _rollout_actions(model_path, grid, start, goal, batch, steps, drop=None):
     except rollout ``drop[0]`` from step ``drop[1]`` on."""
     import torch
 
-    from CatheterRLPlannerLib.planning.ga3c_planner import _RolloutPolicy
-    from CatheterRLPlannerLib.rl.env import EnvConfig, make_env
-    from CatheterRLPlannerLib.rl.ga3c import load_model
+    from CatheterRLPlannerLib.planning.ga3c_planner import RolloutPolicy
+    from CatheterRLPlannerLib.rl import EnvConfig, make_env
+    from CatheterRLPlannerLib.model.model_io import load_model
 
     network, _ = load_model(model_path)
     config = EnvConfig(**{**network.env_config.__dict__, "start_region": "free", "target_region": "free"})
     env = make_env([grid], batch, config, seed=0, auto_reset=False, regions=False)
     for rollout in range(batch):
         env.set_state(rollout, 0, start, goal)
-    policy = _RolloutPolicy(network, batch, temperature=1.0, dropout=0.2 if batch > 1 else 0.0, seed=11)
+    policy = RolloutPolicy(network, batch, temperature=1.0, dropout=0.2 if batch > 1 else 0.0, seed=11)
     history = []
     with torch.inference_mode():
         for step in range(steps):
@@ -341,7 +341,7 @@ def _rollout_actions(model_path, grid, start, goal, batch, steps, drop=None):
 
 @pytest.mark.parametrize("ndim", [2, 3])
 def test_rollout_zero_of_best_of_k_is_the_greedy_plan(ndim):
-    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
+    from CatheterRLPlannerLib.model.model_io import default_model_path
 
     grid = synthetic_map((40, 40) if ndim == 2 else (24, 24, 24), seed=5, obstacle_fraction=0.05)
     free = np.argwhere(grid.free)
@@ -354,7 +354,7 @@ def test_rollout_zero_of_best_of_k_is_the_greedy_plan(ndim):
 
 
 def test_a_rollouts_choices_do_not_depend_on_which_others_still_run():
-    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
+    from CatheterRLPlannerLib.model.model_io import default_model_path
 
     grid = synthetic_map((40, 40), seed=6, obstacle_fraction=0.05)
     free = np.argwhere(grid.free)
@@ -369,8 +369,8 @@ def test_a_rollouts_choices_do_not_depend_on_which_others_still_run():
 def test_the_split_forward_pass_matches_the_fused_sequence_pass():
     import torch
 
-    from CatheterRLPlannerLib.planning.ga3c_planner import default_model_path
-    from CatheterRLPlannerLib.rl.ga3c import load_model
+    from CatheterRLPlannerLib.model.model_io import default_model_path
+    from CatheterRLPlannerLib.model.model_io import load_model
 
     network, _ = load_model(default_model_path(3, "steer"))
     generator = torch.Generator().manual_seed(0)
@@ -387,18 +387,19 @@ def test_the_split_forward_pass_matches_the_fused_sequence_pass():
 
 
 def test_batched_clearance_checks_match_single_ones():
-    from CatheterRLPlannerLib.planning.ga3c_planner import _keep_clearance, _keeps_clearance, _land_on_targets
+    from CatheterRLPlannerLib.planning.ga3c_planner import land_on_targets
+    from CatheterRLPlannerLib.space.validity import polyline_keeps_clearance, polylines_keep_clearance
 
     vessels = np.zeros((60, 60), bool)
     vessels[30, 20:40] = True
     grid = vessel_grid_2d(vessels, radius_mm=1.5)
     polylines = [np.array([[10.0, 10.0], [50.0, 10.0]]), np.array([[10.0, 30.0], [50.0, 30.0]]),
                  np.array([[25.0, 45.0], [35.0, 50.0], [45.0, 45.0]])]
-    assert list(_keep_clearance(grid, polylines)) == [_keeps_clearance(grid, p) for p in polylines] == [True, False, True]
+    assert list(polylines_keep_clearance(grid, polylines)) == [polyline_keeps_clearance(grid, p) for p in polylines] == [True, False, True]
     tips = [np.array([[10.0, 5.0 + 2 * i] for i in range(12)]), np.array([[20.0 + 2 * i, 27.0] for i in range(6)])]
     goals = [np.array([11.0, 27.5]), np.array([31.0, 28.4])]
-    batched = _land_on_targets(grid, tips, goals, landing_mm=20.0)
-    single = [_land_on_targets(grid, [tip], [goal], 20.0)[0] for tip, goal in zip(tips, goals)]
+    batched = land_on_targets(grid, tips, goals, landing_mm=20.0)
+    single = [land_on_targets(grid, [tip], [goal], 20.0)[0] for tip, goal in zip(tips, goals)]
     for one, other in zip(batched, single):
         assert (one is None and other is None) or np.array_equal(one, other)
     assert batched[0] is not None and batched[1] is None

@@ -176,7 +176,7 @@ def test_load_grid_rejects_non_grid_folder(tmp_path):
 
 
 def test_ras_to_index_follows_a_changed_index_to_ras():
-    from CatheterRLPlannerLib.rl.maps import synthetic_map
+    from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
 
     grid = synthetic_map((16, 16, 16), seed=0)
     point = np.array([[3.0, 4.0, 5.0]])

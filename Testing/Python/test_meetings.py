@@ -8,7 +8,7 @@ import pytest
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
 from CatheterRLPlannerLib.planning import ga3c_planner
 from CatheterRLPlannerLib.planning.meetings import MeetingSearch, join_at_meeting
-from CatheterRLPlannerLib.rl.maps import synthetic_map
+from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
 
 
 def _brute_force_meetings(positions, headings, last, forward_count, spacing, max_gap_mm, max_angle_deg):
@@ -124,7 +124,7 @@ def test_meeting_rollouts_plan_a_path_from_the_entry_to_the_target(tmp_path, str
 def test_rollouts_run_on_until_a_meeting_is_feasible(tmp_path, straight_steering_model, monkeypatch):
     """With no path feasible enough to stop at, the rollouts run to their ends, and the plan is the
     best of the meetings and the finished rollouts: never worse than running them through."""
-    from CatheterRLPlannerLib.evaluation.trajectory import evaluate_path
+    from CatheterRLPlannerLib.trajectory import evaluate_path
 
     model = straight_steering_model(tmp_path, 3)
     grid = synthetic_map((40, 40, 40), seed=0, obstacle_fraction=0.0)
@@ -161,9 +161,9 @@ def test_meeting_joins_that_lose_clearance_are_not_candidates(tmp_path, straight
         trails.record(step, np.array([[4.0 + step, 20, 20], [7.0 - step, 26, 20]]), heading, np.ones(2, bool))
     assert trails.pairs == 1
     vessels = np.zeros((40, 40, 40), bool)
-    free = planner._meeting_paths(_vessel_grid_3d(vessels, 0.5), trails)
+    free = planner.meeting_paths(_vessel_grid_3d(vessels, 0.5), trails)
     assert len(free) == 1 and all(path is not None for path in free.values())       # free: the join is safe
     vessels[:, 23, 20] = True                                             # a vessel between the two trails
-    blocked = planner._meeting_paths(_vessel_grid_3d(vessels, 0.5), trails)
+    blocked = planner.meeting_paths(_vessel_grid_3d(vessels, 0.5), trails)
     assert list(blocked) == list(free) and all(path is None for path in blocked.values())
-    assert planner._meeting_paths(_vessel_grid_3d(vessels, 0.5), trails, tried=blocked) == {}   # never redone
+    assert planner.meeting_paths(_vessel_grid_3d(vessels, 0.5), trails, tried=blocked) == {}   # never redone

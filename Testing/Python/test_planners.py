@@ -8,9 +8,9 @@ from skimage.graph import MCP_Geometric
 from CatheterRLPlannerLib.anatomy.grid import assemble_grid
 from CatheterRLPlannerLib.errors import PlannerInputError
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner, planner_names
-from CatheterRLPlannerLib.planning.astar import neighbour_offsets
-from CatheterRLPlannerLib.planning.base import padded_free_grid
-from CatheterRLPlannerLib.planning.rrtstar import segment_free
+from CatheterRLPlannerLib.space.gridgraph import neighbour_offsets
+from CatheterRLPlannerLib.space.gridgraph import padded_free_grid
+from CatheterRLPlannerLib.space.validity import segment_free
 
 
 def random_grid(seed, shape, density, spacing=None):
@@ -179,8 +179,8 @@ def test_segment_check_matches_dense_sampling(seed, ndim):
 
 @pytest.mark.parametrize("ndim", [2, 3])
 def test_rrtstar_is_collision_free_and_deterministic(ndim):
-    from CatheterRLPlannerLib.evaluation.trajectory import clearance_along
-    from CatheterRLPlannerLib.rl.maps import synthetic_map
+    from CatheterRLPlannerLib.space.validity import clearance_along
+    from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
 
     shape = (60, 50) if ndim == 2 else (30, 28, 26)
     grid = synthetic_map(shape, seed=7, obstacle_fraction=0.2, catheter_radius_mm=1.0)

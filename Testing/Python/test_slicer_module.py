@@ -52,7 +52,7 @@ def test_curves_segments_and_table(scenario):
     curves = outcome["curves"]
     assert len(curves) == len(rows)
     assert scene.GetNodesByClass("vtkMRMLMarkupsCurveNode").GetNumberOfItems() == len(rows)
-    from CatheterRLPlannerLib.evaluation.trajectory import clearance_along
+    from CatheterRLPlannerLib.space.validity import clearance_along
 
     spacing = float(grid.spacing_mm.max())
     measured = [row for row in rows if row["success"]]

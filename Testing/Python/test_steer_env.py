@@ -7,9 +7,9 @@ import pytest
 from scipy import ndimage
 
 from CatheterRLPlannerLib.errors import PlannerInputError
-from CatheterRLPlannerLib.evaluation.trajectory import menger_curvature
-from CatheterRLPlannerLib.rl.env import EnvConfig, make_env
-from CatheterRLPlannerLib.rl.maps import synthetic_map
+from CatheterRLPlannerLib.trajectory import menger_curvature
+from CatheterRLPlannerLib.rl import EnvConfig, make_env
+from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
 from CatheterRLPlannerLib.rl.steer_env import SteeringCatheterEnv, steering_actions
 
 KAPPA = 0.1
@@ -200,8 +200,8 @@ def test_drawn_headings_lie_in_the_cone_and_follow_the_seed(ndim):
 def test_the_shared_bend_scorer_reads_each_bend_by_its_own_features():
     import torch
 
-    from CatheterRLPlannerLib.rl.config import NetworkConfig
-    from CatheterRLPlannerLib.rl.network import ActorCritic
+    from CatheterRLPlannerLib.model.config import NetworkConfig
+    from CatheterRLPlannerLib.model.network import ActorCritic
 
     config = steer_config(3).resolved()
     network = ActorCritic(config, NetworkConfig(action_feature_head=True))
@@ -211,14 +211,14 @@ def test_the_shared_bend_scorer_reads_each_bend_by_its_own_features():
     aim = slice(config.vector_size - actions, config.vector_size)
     vector[:, look][:, 2] = vector[:, look][:, 5]
     vector[:, aim][:, 2] = vector[:, aim][:, 5]
-    scores = network._with_bend_scores(torch.zeros(4, actions), vector)
+    scores = network.with_bend_scores(torch.zeros(4, actions), vector)
     assert torch.allclose(scores[:, 2], scores[:, 5])               # same features, same score, any bend
     swapped = vector.clone()
     swapped[:, look] = vector[:, look].flip(1)
     swapped[:, aim] = vector[:, aim].flip(1)
-    assert torch.allclose(network._with_bend_scores(torch.zeros(4, actions), swapped), scores.flip(1))
+    assert torch.allclose(network.with_bend_scores(torch.zeros(4, actions), swapped), scores.flip(1))
     plain = ActorCritic(config, NetworkConfig())
-    assert plain.action_scorer is None and torch.equal(plain._with_bend_scores(scores, vector), scores)
+    assert plain.action_scorer is None and torch.equal(plain.with_bend_scores(scores, vector), scores)
 
 
 @pytest.mark.parametrize("action_space,ndim", [("steer", 2), ("steer", 3), ("grid", 2), ("grid", 3)])
@@ -249,7 +249,7 @@ def test_equal_patch_keys_mean_equal_patches(action_space, ndim):
 
 
 def test_largest_neighbour_step_is_the_largest_difference_between_touching_cells():
-    from CatheterRLPlannerLib.rl.env import largest_neighbour_step
+    from CatheterRLPlannerLib.space.gridgraph import largest_neighbour_step
 
     rng = np.random.default_rng(3)
     for shape in [(5, 6, 7), (6, 5, 1)]:
@@ -268,7 +268,7 @@ def test_the_sure_free_shortcut_never_changes_a_free_check(clearance_kind):
     """_free_at skips the interpolation where the nearest cell's clearance proves the point free;
     on a distance map (where it fires) and on an arbitrary one (where the bound is loose), its
     answers are those of the full check at every point."""
-    from CatheterRLPlannerLib.rl.steer_env import _clearance_at, _free_at
+    from CatheterRLPlannerLib.space.validity import clearance_at_index, point_free
 
     grid = synthetic_map((24, 24, 24), seed=5, obstacle_fraction=0.08)
     if clearance_kind == "random":
@@ -280,11 +280,11 @@ def test_the_sure_free_shortcut_never_changes_a_free_check(clearance_kind):
     points = np.random.default_rng(1).uniform(-1.0, 24.0, size=(20000, 3))
     shortcut = full = 0
     for x in points:
-        fast = _free_at(maps.occupancy, maps.clearance, 0, ps[0], ps[1], ps[2], maps.pad, 3, x[0], x[1], x[2], clip,
+        fast = point_free(maps.occupancy, maps.clearance, 0, ps[0], ps[1], ps[2], maps.pad, 3, x[0], x[1], x[2], clip,
                         radius, sure_free)
-        slow = _free_at(maps.occupancy, maps.clearance, 0, ps[0], ps[1], ps[2], maps.pad, 3, x[0], x[1], x[2], clip,
+        slow = point_free(maps.occupancy, maps.clearance, 0, ps[0], ps[1], ps[2], maps.pad, 3, x[0], x[1], x[2], clip,
                         radius, np.inf)
-        interpolated = _clearance_at(maps.clearance, 0, ps[0], ps[1], ps[2], maps.pad, 3, x[0], x[1], x[2], clip)
+        interpolated = clearance_at_index(maps.clearance, 0, ps[0], ps[1], ps[2], maps.pad, 3, x[0], x[1], x[2], clip)
         assert fast == slow
         nearest = tuple(np.floor(x + 0.5).astype(int))
         inside = bool(np.all(x >= 0) and np.all(x <= 23))

@@ -7,7 +7,7 @@ import pytest
 
 from CatheterRLPlannerLib.anatomy.grid import assemble_grid
 from CatheterRLPlannerLib.errors import PlannerInputError
-from CatheterRLPlannerLib.evaluation.trajectory import (clearance_along, corridor_trajectory, curvilinear_trajectory,
+from CatheterRLPlannerLib.trajectory import (clearance_along, corridor_trajectory, curvilinear_trajectory,
                                                          evaluate_path, menger_curvature, resample_polyline,
                                                          trajectory_metrics)
 from CatheterRLPlannerLib.markups import curve_markup, read_curve_points_ras, write_markups
@@ -166,13 +166,13 @@ def test_conversion_options_are_checked():
 
 def test_smoothing_fit_solves_each_paths_normal_equations():
     """The stacked banded solve equals a dense solve of each path's own system, ends fixed."""
-    from CatheterRLPlannerLib.evaluation.trajectory import _smoothing_fit
+    from CatheterRLPlannerLib.trajectory import smoothing_fit
 
     rng = np.random.default_rng(5)
     paths = [rng.normal(size=(n, 3)) for n in (3, 4, 12, 30)]
     weights = [rng.uniform(0.5, 3.0, len(p)) for p in paths]
     stiffness = [7.0, 0.3, 40.0, 2.0]
-    for path, weight, s, fitted in zip(paths, weights, stiffness, _smoothing_fit(paths, weights, stiffness)):
+    for path, weight, s, fitted in zip(paths, weights, stiffness, smoothing_fit(paths, weights, stiffness)):
         n = len(path)
         second = np.zeros((n - 2, n))
         for i in range(n - 2):
@@ -186,7 +186,7 @@ def test_smoothing_fit_solves_each_paths_normal_equations():
 
 
 def test_batched_corridor_equals_one_path_at_a_time():
-    from CatheterRLPlannerLib.evaluation.trajectory import corridor_trajectories
+    from CatheterRLPlannerLib.trajectory import corridor_trajectories
 
     shape = (50, 50)
     occupied = np.zeros(shape, bool)
@@ -202,8 +202,9 @@ def test_batched_corridor_equals_one_path_at_a_time():
 
 
 def test_clearance_on_a_map_without_obstacles_is_infinite_and_collision_free():
-    from CatheterRLPlannerLib.evaluation.trajectory import clearance_along, evaluate_path
-    from CatheterRLPlannerLib.rl.maps import synthetic_map
+    from CatheterRLPlannerLib.space.validity import clearance_along
+    from CatheterRLPlannerLib.trajectory import evaluate_path
+    from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
 
     grid = synthetic_map((40, 40), seed=0, obstacle_fraction=0.0)
     points = grid.index_to_ras_points(np.array([[4.0, 20.0], [33.0, 24.0]]))

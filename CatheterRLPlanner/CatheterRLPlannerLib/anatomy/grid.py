@@ -36,8 +36,6 @@ from .segmentation import brain_mask_from_t1, distance_to_mask_mm, resample_mask
 # Label values of labels.nrrd. A voxel belonging to several structures shows the first in this order.
 LABELS = {"free": 0, "vessels": 1, "cst": 2, "outside_brain": 3, "margin": 4, "target": 5, "entry": 6}
 LABEL_PRIORITY = ("vessels", "cst", "outside_brain", "margin", "target", "entry")
-STRUCTURE_COLORS = {"vessels": (0.85, 0.1, 0.1), "cst": (0.1, 0.3, 0.9), "outside_brain": (0.5, 0.5, 0.5),
-                    "margin": (1.0, 0.6, 0.8), "target": (1.0, 0.9, 0.0), "entry": (0.2, 0.8, 0.2)}
 GRID_FORMAT_VERSION = 1
 
 

@@ -24,17 +24,18 @@ from scipy import stats
 
 from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path, write_json_atomic
-from ..planning.base import PlanningProblem, connectivity_labels, make_planner
-from ..planning.ga3c_planner import model_stem
-from .trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_path
+from ..model.model_io import fold_model_path
+from ..planning import PlanningProblem, make_planner
+from ..planning.measure import plan_and_measure
+from ..space.gridgraph import connectivity_labels
+from ..style import ENTRY_POINT_COLOR, PLANNER_LABELS, STRUCTURE_COLORS, TARGET_POINT_COLOR, hex_color, planner_color
+from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM
 
 FEATURES = ("length_mm", "max_curvature_per_mm", "mean_clearance_mm", "min_clearance_mm")
 FEATURE_LABELS = {"length_mm": "path length", "max_curvature_per_mm": "maximum curvature",
                   "mean_clearance_mm": "mean distance from obstacles", "min_clearance_mm": "minimum distance from obstacles"}
-PLANNER_LABELS = {"ga3c": "GA3C", "astar": "A*", "rrtstar": "RRT*"}
 _ACTION_SPACE_LABELS = {"grid": "on the paper's cell moves",
                         "steer": "in the bounded-curvature steering action space"}
-PLANNER_COLORS = {"ga3c": "#1a9e1a", "astar": "#c218c2", "rrtstar": "#e6b800"}
 # Segato et al. 2020, Tables II and III (one test map each).
 PAPER_TABLES = {
     2: {"ga3c": {"time_s": (0.464, 0.699, 1.016), "smoothness": (0.358, 0.358, 0.500)},
@@ -92,15 +93,6 @@ def fold_grid(patient_id: int, config: EvaluationConfig):
     return grid if config.dim == 3 else cohort.map2d_through_target(grid)
 
 
-def fold_model_path(dim: int, fold: int, model_dir=None, action_space: str | None = None) -> Path:
-    """The leave-one-out model of a fold: ``ga3c[_steer]_<dim>d_fold<N>.safetensors`` (shipped in
-    Resources/Models/folds)."""
-    from ..resources import models_dir
-
-    folder = Path(model_dir) if model_dir else models_dir() / "folds"
-    return folder / f"{model_stem(dim, action_space)}_fold{fold}.safetensors"
-
-
 def _planner(name: str, config: EvaluationConfig, fold: int):
     if name == "ga3c":
         model = config.model_paths.get(fold)
@@ -134,21 +126,13 @@ def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None =
             for name, planner in planners.items():
                 problem = PlanningProblem(grid, entry, target, budget_s=config.rrtstar_budget_s if name == "rrtstar"
                                           else None, seed=index)
-                result = planner.solve(problem)
-                record = {"fold": fold, "pair": index, "planner": name, "entry_cell": list(entry),
-                          "target_cell": list(target), "success": result.success, "reason": result.reason,
-                          "time_s": result.time_s, "fallback": result.stats.get("fallback")}
-                if name == "ga3c":
-                    record["action_space"] = result.stats.get("action_space")
-                    record["rollouts"] = result.stats.get("rollouts")
-                    record["reversed_rollouts"] = result.stats.get("reversed_rollouts", 0)
-                    record["meeting"] = "chosen_meeting" in result.stats
-                if result.success:
-                    points, metrics = evaluate_path(result.waypoints_ras, grid, kappa_max_per_mm=config.kappa_max_per_mm,
-                                                    conversion=config.conversion)
-                    record.update(metrics.to_dict())
-                    record["waypoints_ijk"] = np.asarray(result.waypoints_ijk).tolist()
-                    record["trajectory_ras"] = np.round(points, 3).tolist()
+                measured = plan_and_measure(planner, problem, kappa_max_per_mm=config.kappa_max_per_mm,
+                                            conversion=config.conversion)
+                record = {"fold": fold, "pair": index, "entry_cell": list(entry), "target_cell": list(target),
+                          **measured.record()}
+                if measured.result.success:
+                    record["waypoints_ijk"] = np.asarray(measured.result.waypoints_ijk).tolist()
+                    record["trajectory_ras"] = np.round(measured.trajectory_ras, 3).tolist()
                 records.append(record)
                 if progress is not None:
                     progress(record)
@@ -240,7 +224,7 @@ def box_plots(records: list[dict], planners: tuple[str, ...], path: Path, title:
         data = [(values[n] - lo) / scale for n in planners]
         box = axis.boxplot(data, patch_artist=True, widths=0.6)
         for patch, name in zip(box["boxes"], planners):
-            patch.set_facecolor(PLANNER_COLORS.get(name, "#999999"))
+            patch.set_facecolor(hex_color(planner_color(name)))
         axis.set_xticks(range(1, len(planners) + 1), [PLANNER_LABELS.get(n, n) for n in planners])
         axis.set_title(FEATURE_LABELS[feature], fontsize=9)
         axis.set_ylim(-0.05, 1.05)
@@ -264,16 +248,16 @@ def path_picture(grid, records: list[dict], path: Path, title: str) -> None:
     figure, axis = plt.subplots(figsize=(6, 6))
     axis.imshow(~occupancy.T, origin="lower", cmap="gray", interpolation="nearest")
     target = grid.masks["target"] if grid.ndim == 2 else grid.masks["target"][:, index, :]
-    axis.contour(target.T.astype(float), levels=[0.5], colors="#f2d000", linewidths=1.0)
+    axis.contour(target.T.astype(float), levels=[0.5], colors=hex_color(STRUCTURE_COLORS["target"]), linewidths=1.0)
     for record in records:
         if not record["success"]:
             continue
         # The measured trajectory (the curve every metric is computed on), in grid coordinates.
         cells = project(grid.ras_to_index_points(np.asarray(record["trajectory_ras"], float)))
-        axis.plot(cells[:, 0], cells[:, 1], color=PLANNER_COLORS.get(record["planner"], "#3366ff"), linewidth=1.6,
+        axis.plot(cells[:, 0], cells[:, 1], color=hex_color(planner_color(record["planner"])), linewidth=1.6,
                   label=PLANNER_LABELS.get(record["planner"], record["planner"]))
-        axis.plot(*cells[0], "o", color="#d62020", markersize=5)
-        axis.plot(*cells[-1], "s", color="#1060ff", markersize=5)
+        axis.plot(*cells[0], "o", color=hex_color(ENTRY_POINT_COLOR), markersize=5)
+        axis.plot(*cells[-1], "s", color=hex_color(TARGET_POINT_COLOR), markersize=5)
     handles, labels = axis.get_legend_handles_labels()
     unique = dict(zip(labels, handles))
     axis.legend(unique.values(), unique.keys(), loc="upper right", fontsize=8)

@@ -1,5 +1,7 @@
-"""Stage 2 of the pipeline: planners on the shared occupancy grid (A*, RRT*, and GA3C)."""
+"""Planners on the shared occupancy grid (A*, RRT*, GA3C), one contract and one registry."""
 
-from .base import PlanningProblem, PlanResult, make_planner, planner_names
+from .contract import InvalidProblemError, Planner, PlanningProblem, PlanResult, PlanStatus
+from .registry import make_planner, planner_names, planner_options
 
-__all__ = ["PlanResult", "PlanningProblem", "make_planner", "planner_names"]
+__all__ = ["InvalidProblemError", "PlanResult", "PlanStatus", "Planner", "PlanningProblem", "make_planner",
+           "planner_names", "planner_options"]

@@ -1,7 +1,7 @@
 """A* on grid cells: 8-connected in 2D, 26-connected in 3D, costs in mm.
 
 A diagonal move is admissible only when every cell of its box is free (no squeezing between two
-obstacle cells that touch at a corner; :func:`planning.base.move_box_offsets`), the rule the RL
+obstacle cells that touch at a corner): the box rule of :mod:`..space.validity`, which the RL
 environment follows too. ``corner_cutting=True`` drops the rule (the graph of scikit-image's MCP).
 
 The search is compiled with numba (no Python in the inner loop). The heuristic is the exact
@@ -15,21 +15,19 @@ that costs little length. The factor is >= 1, so the heuristic stays admissible.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from itertools import product
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
-from .base import PlanningProblem, PlanResult, Stopwatch, move_box_offsets, padded_free_grid, register_planner
+from ..anatomy.grid import OccupancyGrid
+from ..space.gridgraph import from_padded_flat, move_box_offsets, neighbour_offsets, to_padded_flat
+from ..space.validity import ValidityChecker
+from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 
 HEURISTIC_OCTILE = 0
 HEURISTIC_EUCLIDEAN = 1
-
-
-def neighbour_offsets(ndim: int) -> np.ndarray:
-    """The 8 (2D) or 26 (3D) unit moves, in a fixed order shared by every planner and the RL env."""
-    return np.array([d for d in product((-1, 0, 1), repeat=ndim) if any(d)], dtype=np.int64)
 
 
 @numba.njit(cache=True)
@@ -160,57 +158,79 @@ def _astar_search(free, strides, start, goal, goal_coords, offsets, box_offsets,
     return np.inf, came_from, expansions, pushes, False
 
 
+class _AStarGrid(NamedTuple):
+    """What A* needs of one grid, built once by ``prepare``."""
+
+    checker: ValidityChecker
+    moves: np.ndarray            # (M, ndim) unit moves
+    offsets: np.ndarray          # (M,) flat offsets of the moves
+    box_offsets: np.ndarray      # (M, 2^ndim - 1) the box rule's cells per move
+    step_mm: np.ndarray          # (M,) move lengths
+    spacing: np.ndarray
+    heuristic: int
+    clearance: np.ndarray        # padded flat clearance (mm) for the weighting, or a dummy
+
+
 @dataclass
 class AStarPlanner:
-    """Optimal grid A* (the paper's graph-based baseline)."""
+    """Optimal grid A* (the paper's graph-based baseline).
+
+    Options: ``clearance_weight`` (0: shortest path; > 0 trades length for clearance below
+    ``clearance_reference_mm``), ``max_expansions`` (a budget; TIMEOUT when spent),
+    ``corner_cutting`` (drop the box rule, as scikit-image's MCP graph).
+    """
 
     clearance_weight: float = 0.0
     clearance_reference_mm: float = 5.0
     max_expansions: int | None = None
     corner_cutting: bool = False
     name: str = "astar"
+    _prepared: PreparedGrids = field(default_factory=PreparedGrids, repr=False)
+
+    def prepare(self, grid: OccupancyGrid) -> None:
+        """Pad the grid and tabulate the moves once for every pair planned on it."""
+        self._prepared.get(grid, self._build)
+
+    def _build(self, grid: OccupancyGrid) -> _AStarGrid:
+        checker = ValidityChecker(grid)
+        moves = neighbour_offsets(grid.ndim)
+        offsets = moves @ checker.strides
+        box_offsets = offsets[:, None] if self.corner_cutting else move_box_offsets(moves, checker.strides)
+        spacing = grid.spacing_mm.astype(np.float64)
+        isotropic = np.allclose(spacing, spacing[0])
+        clearance = (np.pad(grid.clearance_mm, 1).astype(np.float64).ravel() if self.clearance_weight > 0
+                     else np.zeros(1))
+        return _AStarGrid(checker, moves, offsets, box_offsets, np.linalg.norm(moves * spacing, axis=1), spacing,
+                          HEURISTIC_OCTILE if isotropic else HEURISTIC_EUCLIDEAN, clearance)
 
     def solve(self, problem: PlanningProblem) -> PlanResult:
+        """The shortest (or clearance-weighted) admissible cell path, or UNREACHABLE / TIMEOUT."""
         problem.validate()
-        clock = Stopwatch()
         grid = problem.grid
-        ndim = grid.ndim
-        free_flat, strides, padded_shape = padded_free_grid(grid)
-        moves = neighbour_offsets(ndim)
-        offsets = moves @ strides
-        box_offsets = offsets[:, None] if self.corner_cutting else move_box_offsets(moves, strides)
-        spacing = grid.spacing_mm.astype(np.float64)
-        step_mm = np.linalg.norm(moves * spacing, axis=1)
-        isotropic = np.allclose(spacing, spacing[0])
-        kind = HEURISTIC_OCTILE if isotropic else HEURISTIC_EUCLIDEAN
-        start_padded = np.asarray(problem.start_cell) + 1
-        goal_padded = np.asarray(problem.goal_cell) + 1
-        start = int(start_padded @ strides)
-        goal = int(goal_padded @ strides)
-        if self.clearance_weight > 0:
-            clearance = np.pad(grid.clearance_mm, 1).astype(np.float64).ravel()
-        else:
-            clearance = np.zeros(1)
+        prepared = self._prepared.get(grid, self._build)
+        clock = Stopwatch()
+        strides = prepared.checker.strides
+        start = int(to_padded_flat(problem.start_cell, strides, 1))
+        goal = int(to_padded_flat(problem.goal_cell, strides, 1))
+        goal_padded = np.asarray(problem.goal_cell, np.int64) + 1
         limit = self.max_expansions if self.max_expansions is not None else np.iinfo(np.int64).max
         cost, came_from, expansions, pushes, found = _astar_search(
-            free_flat, strides, start, goal, goal_padded.astype(np.int64), offsets, box_offsets, step_mm, spacing,
-            kind, clearance, float(self.clearance_weight), float(self.clearance_reference_mm), limit)
-        stats = {"expansions": int(expansions), "heap_pushes": int(pushes), "connectivity": len(moves),
-                 "heuristic": "octile" if kind == HEURISTIC_OCTILE else "euclidean",
+            prepared.checker.free_flat, strides, start, goal, goal_padded, prepared.offsets, prepared.box_offsets,
+            prepared.step_mm, prepared.spacing, prepared.heuristic, prepared.clearance, float(self.clearance_weight),
+            float(self.clearance_reference_mm), limit)
+        stats = {"expansions": int(expansions), "heap_pushes": int(pushes), "connectivity": len(prepared.moves),
+                 "heuristic": "octile" if prepared.heuristic == HEURISTIC_OCTILE else "euclidean",
                  "clearance_weight": self.clearance_weight, "corner_cutting": self.corner_cutting}
         if not found:
-            reason = ("expansion limit reached" if self.max_expansions is not None and expansions > self.max_expansions
-                      else "unreachable: no admissible path connects the entry to the target")
-            return PlanResult.failure(self.name, grid, reason, clock.elapsed_s, stats)
+            if self.max_expansions is not None and expansions > self.max_expansions:
+                return PlanResult.failure(self.name, grid, PlanStatus.TIMEOUT, "expansion limit reached",
+                                          clock.elapsed_s, stats)
+            return PlanResult.failure(self.name, grid, PlanStatus.UNREACHABLE,
+                                      "unreachable: no admissible path connects the entry to the target",
+                                      clock.elapsed_s, stats)
         path = [goal]
         while path[-1] != start:
-            path.append(path[-1] - offsets[came_from[path[-1]]])
-        flat = np.asarray(path[::-1], dtype=np.int64)
-        cells = np.stack(np.unravel_index(flat, padded_shape), axis=1) - 1
+            path.append(path[-1] - prepared.offsets[came_from[path[-1]]])
+        cells = from_padded_flat(np.asarray(path[::-1], dtype=np.int64), prepared.checker.padded_shape, 1)
         stats["cost_mm"] = float(cost)
         return PlanResult.from_waypoints(self.name, grid, cells, clock.elapsed_s, stats)
-
-
-@register_planner("astar")
-def _make_astar(**options) -> AStarPlanner:
-    return AStarPlanner(**options)

@@ -43,6 +43,7 @@ plan is the best of everything measured.
 
 from __future__ import annotations
 
+import enum
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,16 +51,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..anatomy.grid import OccupancyGrid
 from ..errors import InputReadError, PlannerInputError
-from ..resources import models_dir
-from .base import PlanningProblem, PlanResult, Stopwatch, register_planner
+from ..model.model_io import ACTION_SPACES, default_model_path, load_model
+from ..rl.env_base import EnvConfig
+from ..rl.environments import make_env
+from ..space.validity import polylines_keep_clearance
+from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
+from .astar import AStarPlanner
+from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
 from .meetings import MeetingSearch, join_at_meeting
 
 MODES = ("greedy", "best_of_k")
-ACTION_SPACES = ("grid", "steer")
-# The shipped models each dimension uses by default: the action space whose leave-one-out
-# evaluation is best measured (README, "GA3C action spaces"); the other stays one option away.
-DEFAULT_ACTION_SPACES = {2: "steer", 3: "steer"}
 # Rollouts of best_of_k per (action space, dimension). A steering rollout's insertion heading is
 # part of the plan; 64 rollouts with half of them reversed are what make the plans smoother than
 # RRT*'s on held-out patients, in 2D and 3D (README).
@@ -93,20 +96,48 @@ MEETING_CANDIDATES = 16
 MEETING_FEASIBLE_INDEX = 1.0
 
 
-def model_stem(ndim: int, action_space: str | None = None) -> str:
-    """The shipped models' file stem: ``ga3c_2d`` (the paper's cell moves) or ``ga3c_steer_2d``."""
-    action_space = action_space or DEFAULT_ACTION_SPACES[ndim]
-    if action_space not in ACTION_SPACES:
-        raise PlannerInputError(f"the GA3C action space must be one of {ACTION_SPACES}, got {action_space!r}")
-    return f"ga3c_{ndim}d" if action_space == "grid" else f"ga3c_{action_space}_{ndim}d"
+class Rollout(enum.Enum):
+    """How one rollout of a plan stands or ended."""
 
+    RUNNING = enum.auto()
+    SUCCESS = enum.auto()               # reached the target
+    INADMISSIBLE_MOVE = enum.auto()     # cell moves: the policy chose a move the environment refused
+    LOOP = enum.auto()                  # cell moves: a cell visited loop_visits times
+    DEAD_END = enum.auto()              # steering: no admissible bend
+    STEP_LIMIT = enum.auto()
+    DROPPED = enum.auto()               # still running at DROP_AFTER_FIRST_SUCCESS x the first success's steps
+    STOPPED = enum.auto()               # the plan was made of meeting rollouts before this one ended
+    NO_SAFE_LANDING = enum.auto()       # steering: reached, but no landing on the target keeps the clearance
+    UNSAFE = enum.auto()                # reached, but its measured trajectory loses the clearance
 
-def default_model_path(ndim: int, action_space: str | None = None) -> Path:
-    return models_dir() / f"{model_stem(ndim, action_space)}.safetensors"
+    @property
+    def reached(self) -> bool:
+        return self in (Rollout.SUCCESS, Rollout.NO_SAFE_LANDING, Rollout.UNSAFE)
+
+    def reason(self, max_steps: int, loop_visits: int) -> str:
+        """The rollout's end in words (a plan's ``reason`` is its first rollout's)."""
+        return {Rollout.RUNNING: "running", Rollout.SUCCESS: "success",
+                Rollout.INADMISSIBLE_MOVE: "collision: the policy chose an inadmissible move",
+                Rollout.LOOP: f"loop: a cell visited {loop_visits} times",
+                Rollout.DEAD_END: "collision: no admissible bend (a dead end)",
+                Rollout.STEP_LIMIT: f"step limit: {max_steps} steps without reaching the target",
+                Rollout.DROPPED: f"dropped: {DROP_AFTER_FIRST_SUCCESS} times as long as the first successful rollout",
+                Rollout.STOPPED: "stopped: the plan was made of meeting rollouts",
+                Rollout.NO_SAFE_LANDING: "collision: no landing on the target keeps the catheter's clearance",
+                Rollout.UNSAFE: "collision: the reached trajectory loses the catheter's clearance"}[self]
 
 
 @dataclass
 class GA3CPlanner:
+    """GA3C as a planner: rollouts of a trained policy from the entry to the target (module docstring).
+
+    Options: ``model_path`` (default: the shipped model of the grid's dimension and
+    ``action_space``), ``mode`` (``greedy`` or ``best_of_k``), ``k`` rollouts, sampling
+    ``temperature`` and MC ``dropout``, ``max_steps``, ``loop_visits`` (cell moves),
+    ``fallback="astar"``, ``kappa_max_per_mm`` and ``conversion`` for ranking, ``landing_mm``,
+    ``reversed_fraction`` and ``meet`` (steering).
+    """
+
     model_path: str | os.PathLike | None = None
     mode: str = "best_of_k"
     k: int | None = None                       # rollouts of best_of_k; default DEFAULT_K per action space, dim
@@ -141,9 +172,13 @@ class GA3CPlanner:
             raise PlannerInputError(f"the GA3C action space must be one of {ACTION_SPACES}, got {self.action_space!r}")
 
     # --- model and environment (cached per grid) -----------------------------------------------
-    def _network(self, ndim: int):
-        from ..rl.ga3c import load_model
+    def prepare(self, grid: OccupancyGrid) -> None:
+        """Load the model of the grid's dimension and pack the grid into a rollout environment."""
+        network, _ = self._network(grid.ndim)
+        batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space, grid.ndim])
+        self._environment(grid, network.env_config, batch)
 
+    def _network(self, ndim: int):
         path = Path(self.model_path) if self.model_path else default_model_path(ndim, self.action_space)
         key = ("model", str(path))
         if key not in self._cache:
@@ -158,8 +193,6 @@ class GA3CPlanner:
         return self._cache[key]
 
     def _environment(self, grid, env_config, batch: int):
-        from ..rl.env import EnvConfig, make_env
-
         key = ("env", id(grid), batch)
         cached = self._cache.get(key)
         if cached is not None and cached[0] is grid:
@@ -173,13 +206,15 @@ class GA3CPlanner:
 
     # --- planning ---------------------------------------------------------------------------------
     def solve(self, problem: PlanningProblem) -> PlanResult:
+        """The best safe rollout (or meeting) of the plan; the status says why there is none."""
         problem.validate()
+        self.prepare(problem.grid)
         clock = Stopwatch()
         network, _ = self._network(problem.grid.ndim)
         return self._solve(problem, network, clock)
 
-    def _policy(self, network, batch: int, seed: int) -> "_RolloutPolicy":
-        return _RolloutPolicy(network, batch, self.temperature, self.dropout if batch > 1 else 0.0, seed)
+    def _policy(self, network, batch: int, seed: int) -> "RolloutPolicy":
+        return RolloutPolicy(network, batch, self.temperature, self.dropout if batch > 1 else 0.0, seed)
 
     def _solve(self, problem: PlanningProblem, network, clock: Stopwatch) -> PlanResult:
         grid = problem.grid
@@ -194,13 +229,13 @@ class GA3CPlanner:
         trail = [env.position.copy()]
         goal_flat = int(env.target[0])
         visits = [{int(env.position[r]): 1} for r in range(batch)]
-        status = ["running"] * batch
+        status = [Rollout.RUNNING] * batch
         ends = [0] * batch
         max_steps = env.max_steps
         steps = 0
         first_success_step = None
         with torch.inference_mode():
-            while steps < max_steps and "running" in status:
+            while steps < max_steps and Rollout.RUNNING in status:
                 if _past_drop(steps, first_success_step):
                     break
                 actions = policy.act(env, _running(status))
@@ -210,40 +245,41 @@ class GA3CPlanner:
                 after = env.position.copy()
                 trail.append(after)
                 for rollout in range(batch):
-                    if status[rollout] != "running":
+                    if status[rollout] is not Rollout.RUNNING:
                         continue
                     flat = int(after[rollout])
                     ends[rollout] = steps
                     if flat == int(before[rollout]):
-                        status[rollout] = "collision: the policy chose an inadmissible move"
+                        status[rollout] = Rollout.INADMISSIBLE_MOVE
                         ends[rollout] = steps - 1
                     elif flat == goal_flat:
-                        status[rollout] = "success"
+                        status[rollout] = Rollout.SUCCESS
                         if first_success_step is None:
                             first_success_step = steps
                     else:
                         count = visits[rollout].get(flat, 0) + 1
                         visits[rollout][flat] = count
                         if count >= self.loop_visits:
-                            status[rollout] = f"loop: a cell visited {self.loop_visits} times"
-        _close_running(status, max_steps, first_success_step)
+                            status[rollout] = Rollout.LOOP
+        _close_running(status, first_success_step)
         cells = self._unflatten_trails(env, np.stack(trail), ends)
-        return self._finish(problem, [np.asarray(path, float) for path in cells], status, steps, clock, "grid")
+        return self._finish(problem, [np.asarray(path, float) for path in cells], status, steps, clock, "grid",
+                            max_steps=max_steps)
 
-    def _finish(self, problem: PlanningProblem, paths: list[np.ndarray], status: list[str], steps: int,
-                clock: Stopwatch, action_space: str, meetings: list | None = None,
+    def _finish(self, problem: PlanningProblem, paths: list[np.ndarray], status: list[Rollout], steps: int,
+                clock: Stopwatch, action_space: str, max_steps: int, meetings: list | None = None,
                 measured: dict | None = None) -> PlanResult:
         """Rank the successful rollouts (and the paths of meeting rollouts), or report the failure
         (and fall back when asked)."""
         grid = problem.grid
         stats = {"mode": self.mode, "action_space": action_space, "rollouts": len(paths), "steps": steps,
-                 "successful_rollouts": sum(s == "success" for s in status), "fallback": None,
+                 "successful_rollouts": sum(s is Rollout.SUCCESS for s in status), "fallback": None,
                  "model": str(self.model_path or default_model_path(grid.ndim, self.action_space))}
-        successes = [r for r in range(len(paths)) if status[r] == "success"]
+        successes = [r for r in range(len(paths)) if status[r] is Rollout.SUCCESS]
         meetings = meetings or []
         candidates = [paths[r] for r in successes] + [path for _, path in meetings]
         if candidates:
-            best = self._rank(grid, candidates, measured)
+            best = self.rank(grid, candidates, measured)
             if best is not None:
                 if best < len(successes):
                     stats["chosen_rollout"] = successes[best]
@@ -253,12 +289,19 @@ class GA3CPlanner:
                                                "forward_steps": forward_steps, "reversed_steps": backward_steps}
                 return PlanResult.from_waypoints(self.name, grid, candidates[best], clock.elapsed_s, stats)
             for rollout in successes:
-                status[rollout] = "collision: the reached trajectory loses the catheter's clearance"
-        reason = status[0]
-        stats["failure_reasons"] = sorted(set(status))
+                status[rollout] = Rollout.UNSAFE
+        reasons = [state.reason(max_steps, self.loop_visits) for state in status]
+        reason = reasons[0]
+        stats["failure_reasons"] = sorted(set(reasons))
         if self.fallback == "astar":
             return self._fallback(problem, paths, reason, clock, stats)
-        return PlanResult.failure(self.name, grid, reason, clock.elapsed_s, stats)
+        if any(state.reached for state in status):
+            plan_status = PlanStatus.INFEASIBLE
+        elif all(state is Rollout.STEP_LIMIT for state in status):
+            plan_status = PlanStatus.TIMEOUT
+        else:
+            plan_status = PlanStatus.NO_SOLUTION
+        return PlanResult.failure(self.name, grid, plan_status, reason, clock.elapsed_s, stats)
 
     def _solve_steering(self, problem: PlanningProblem, network, env, batch: int, clock: Stopwatch) -> PlanResult:
         """Rollouts in the bounded-curvature steering MDP (rl.steer_env): continuous tips, arcs."""
@@ -281,7 +324,7 @@ class GA3CPlanner:
         trails = MeetingSearch(batch, first_reversed, env.max_steps, grid.spacing_mm, MEETING_GAP_VOXELS * voxel_mm,
                                MEETING_ANGLE_DEG, DEFAULT_MEET[ndim] if self.meet is None else self.meet)
         trails.record(0, env.position[:, :ndim], env.heading[:, :ndim], np.ones(batch, bool))
-        status = ["running"] * batch
+        status = [Rollout.RUNNING] * batch
         ends = [0] * batch
         steps = 0
         first_success_step = None
@@ -306,36 +349,36 @@ class GA3CPlanner:
                 for rollout in running[terminated[running] | truncated[running]].tolist():
                     alive[rollout] = False
                     if terminated[rollout]:
-                        status[rollout] = "success"
+                        status[rollout] = Rollout.SUCCESS
                         if first_success_step is None:
                             first_success_step = steps
                     elif steps >= env.max_steps:
                         # A steering episode ends unreached at the step limit or at a dead end.
-                        status[rollout] = _step_limit_reason(env.max_steps)
+                        status[rollout] = Rollout.STEP_LIMIT
                     else:
-                        status[rollout] = "collision: no admissible bend (a dead end)"
+                        status[rollout] = Rollout.DEAD_END
                         ends[rollout] = steps - 1
                         moved[rollout] = False          # its tip did not move: the trail ends before
                 trails.record(steps, env.position[:, :ndim], env.heading[:, :ndim], moved)
                 if trails.find_meetings and trails.pairs >= next_meeting_try and alive.any():
-                    met.update(self._meeting_paths(grid, trails, met))
+                    met.update(self.meeting_paths(grid, trails, met))
                     if self._feasible_among(grid, [path for path in met.values() if path is not None], measured):
                         stopped = True
                         break
                     next_meeting_try = trails.pairs + meeting_pairs
         if stopped:
             for rollout in np.flatnonzero(alive).tolist():
-                status[rollout] = "stopped: the plan was made of meeting rollouts"
-        _close_running(status, env.max_steps, first_success_step)
-        reached = [r for r in range(batch) if status[r] == "success"]
-        landings = dict(zip(reached, _land_on_targets(
+                status[rollout] = Rollout.STOPPED
+        _close_running(status, first_success_step)
+        reached = [r for r in range(batch) if status[r] is Rollout.SUCCESS]
+        landings = dict(zip(reached, land_on_targets(
             grid, [trails.positions[:ends[r] + 1, r] for r in reached],
             [start if is_reversed[r] else goal for r in reached], self.landing_mm)))
         paths = []
         for rollout in range(batch):
             landed = landings.get(rollout)
             if rollout in landings and landed is None:
-                status[rollout] = "collision: no landing on the target keeps the catheter's clearance"
+                status[rollout] = Rollout.NO_SAFE_LANDING
             if landed is not None:
                 paths.append(landed[::-1].copy() if is_reversed[rollout] else landed)
             elif is_reversed[rollout]:
@@ -344,7 +387,8 @@ class GA3CPlanner:
             else:
                 paths.append(trails.positions[:ends[rollout] + 1, rollout].copy())
         meetings = [(meeting, path) for meeting, path in met.items() if path is not None]
-        result = self._finish(problem, paths, status, steps, clock, "steer", meetings=meetings, measured=measured)
+        result = self._finish(problem, paths, status, steps, clock, "steer", env.max_steps, meetings=meetings,
+                              measured=measured)
         result.stats["reversed_rollouts"] = reversed_count
         result.stats["meeting_pairs"] = trails.pairs if trails.find_meetings else None
         if "chosen_rollout" in result.stats:
@@ -354,19 +398,19 @@ class GA3CPlanner:
     def _feasible_among(self, grid, paths: list[np.ndarray], measured: dict) -> bool:
         """Whether the best of these paths keeps the clearance and is feasible: its smoothness
         index at most MEETING_FEASIBLE_INDEX (measurements kept in ``measured``)."""
-        best = self._rank(grid, paths, measured) if paths else None
+        best = self.rank(grid, paths, measured) if paths else None
         if best is None:
             return False
         return measured[_signature(paths[best])][0] <= MEETING_FEASIBLE_INDEX
 
-    def _meeting_paths(self, grid, trails: MeetingSearch, tried=()) -> dict:
+    def meeting_paths(self, grid, trails: MeetingSearch, tried=()) -> dict:
         """The best ``MEETING_CANDIDATES`` meetings not in ``tried``, joined: meeting -> path, or
         None where the join loses the catheter's clearance (checked as the landing is: every tenth
         of a voxel). A meeting's join never changes, so an earlier try's need not be redone."""
         joined = [(meeting, *join_at_meeting(trails.trail(meeting[0]), trails.trail(meeting[1]), meeting[2],
                                              meeting[3], grid.spacing_mm, self.landing_mm))
                   for meeting in trails.best(MEETING_CANDIDATES) if meeting not in tried]
-        safe = _keep_clearance(grid, [moved for _, _, moved in joined])
+        safe = polylines_keep_clearance(grid, [moved for _, _, moved in joined])
         return {meeting: path if ok else None for (meeting, path, _), ok in zip(joined, safe)}
 
     @staticmethod
@@ -380,12 +424,10 @@ class GA3CPlanner:
         ijk = ijk[..., :ndim] - maps.pad
         return [[tuple(int(v) for v in ijk[t, r]) for t in range(ends[r] + 1)] for r in range(trail.shape[1])]
 
-    def _rank(self, grid, paths: list[np.ndarray], measured: dict | None = None) -> int | None:
+    def rank(self, grid, paths: list[np.ndarray], measured: dict | None = None) -> int | None:
         """The best path's index: smoothest, then shortest, among those whose measured trajectory
         keeps the catheter's clearance (None when none does: a success must be a safe one).
         ``measured`` keeps each path's measurement (None when unsafe) for a later ranking."""
-        from ..evaluation.trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
-
         kappa = self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM
         conversion = self.conversion or DEFAULT_CONVERSION
         measured = {} if measured is None else measured
@@ -402,8 +444,6 @@ class GA3CPlanner:
         return int(min(safe, key=lambda i: measured[signatures[i]]))
 
     def _fallback(self, problem, cells, reason, clock, stats) -> PlanResult:
-        from .astar import AStarPlanner
-
         grid = problem.grid
         spacing = grid.spacing_mm
         goal = np.asarray(problem.goal_cell)
@@ -428,13 +468,14 @@ class GA3CPlanner:
         else:
             replacement = astar.solve(PlanningProblem(grid, problem.start_cell, problem.goal_cell))
             if not replacement.success:
-                return PlanResult.failure(self.name, grid, replacement.reason, clock.elapsed_s, stats)
+                return PlanResult.failure(self.name, grid, replacement.status, replacement.reason, clock.elapsed_s,
+                                          stats)
             path = replacement.waypoints_ijk
             stats["fallback"] = "astar-replaced"
         return PlanResult.from_waypoints(self.name, grid, path, clock.elapsed_s, stats)
 
 
-class _RolloutPolicy:
+class RolloutPolicy:
     """The network acting for a batch of rollouts, one forward pass per step for those still running.
 
     * Only running rollouts are computed; an ended rollout's row is skipped, not recomputed.
@@ -511,28 +552,23 @@ def _past_drop(steps: int, first_success_step: int | None) -> bool:
     return first_success_step is not None and steps >= DROP_AFTER_FIRST_SUCCESS * first_success_step
 
 
-def _running(status: list[str]) -> np.ndarray:
-    return np.asarray([r for r, state in enumerate(status) if state == "running"], np.int64)
+def _running(status: list[Rollout]) -> np.ndarray:
+    return np.asarray([r for r, state in enumerate(status) if state is Rollout.RUNNING], np.int64)
 
 
-def _step_limit_reason(max_steps: int) -> str:
-    return f"step limit: {max_steps} steps without reaching the target"
-
-
-def _close_running(status: list[str], max_steps: int, first_success_step: int | None) -> None:
+def _close_running(status: list[Rollout], first_success_step: int | None) -> None:
     """Rollouts still running when the loop ended: at the step limit, or dropped for length."""
     for rollout, state in enumerate(status):
-        if state == "running":
-            status[rollout] = (_step_limit_reason(max_steps) if first_success_step is None else
-                               f"dropped: {DROP_AFTER_FIRST_SUCCESS} times as long as the first successful rollout")
+        if state is Rollout.RUNNING:
+            status[rollout] = Rollout.STEP_LIMIT if first_success_step is None else Rollout.DROPPED
 
 
-def _land_on_target(grid, tip_path: np.ndarray, goal: np.ndarray, landing_mm: float) -> np.ndarray | None:
-    """:func:`_land_on_targets` of one path."""
-    return _land_on_targets(grid, [tip_path], [goal], landing_mm)[0]
+def land_on_target(grid, tip_path: np.ndarray, goal: np.ndarray, landing_mm: float) -> np.ndarray | None:
+    """:func:`land_on_targets` of one path."""
+    return land_on_targets(grid, [tip_path], [goal], landing_mm)[0]
 
 
-def _land_on_targets(grid, tip_paths: list[np.ndarray], goals: list[np.ndarray],
+def land_on_targets(grid, tip_paths: list[np.ndarray], goals: list[np.ndarray],
                      landing_mm: float) -> list[np.ndarray | None]:
     """Successful steering paths, each ending exactly on its target, or None where no landing is safe.
 
@@ -561,44 +597,13 @@ def _land_on_targets(grid, tip_paths: list[np.ndarray], goals: list[np.ndarray],
         changed.append(landed[-1][max(int(np.argmax(weight > 0)) - 1, 0):])
     results: list[np.ndarray | None] = [None] * len(tip_paths)
     retry = []
-    for index, safe in enumerate(_keep_clearance(grid, changed)):
+    for index, safe in enumerate(polylines_keep_clearance(grid, changed)):
         if safe:
             results[index] = landed[index]
         else:
             retry.append(index)
     joins = [np.vstack([tip_paths[index][-2], goals[index]]) for index in retry]
-    for index, safe in zip(retry, _keep_clearance(grid, joins)):
+    for index, safe in zip(retry, polylines_keep_clearance(grid, joins)):
         if safe:
             results[index] = np.vstack([tip_paths[index][:-1], goals[index]])
     return results
-
-
-def _keeps_clearance(grid, points_ijk: np.ndarray) -> bool:
-    """:func:`_keep_clearance` of one polyline."""
-    return bool(_keep_clearance(grid, [points_ijk])[0])
-
-
-def _keep_clearance(grid, polylines_ijk: list[np.ndarray]) -> np.ndarray:
-    """(N,) bool: whether each polyline through grid-index points stays in the grid, in free cells
-    and at least the catheter radius from every obstacle, sampled every tenth of a voxel."""
-    from ..evaluation.trajectory import clearance_along, resample_polyline
-
-    if not polylines_ijk:
-        return np.zeros(0, bool)
-    step_mm = 0.1 * float(np.min(grid.spacing_mm))
-    samples = [resample_polyline(grid.index_to_ras_points(np.asarray(points, float)), step_mm)
-               for points in polylines_ijk]
-    samples_ras = np.vstack(samples)
-    starts = np.cumsum([0] + [len(s) for s in samples[:-1]])
-    index = grid.ras_to_index_points(samples_ras)
-    cells = np.rint(index).astype(int)
-    inside = grid.contains_index(cells)
-    bad = ~inside
-    bad[inside] = grid.occupancy[tuple(cells[inside].T)]
-    bad |= clearance_along(grid, samples_ras) < grid.catheter_radius_mm
-    return ~np.logical_or.reduceat(bad, starts)
-
-
-@register_planner("ga3c")
-def _make_ga3c(**options) -> GA3CPlanner:
-    return GA3CPlanner(**options)

@@ -6,8 +6,8 @@ propagation after rewiring), with two changes that make it faster on brain grids
 
 * samples are drawn uniformly from free space (a random free cell, then uniformly inside it),
   where OMPL samples the whole bounding box and throws away the ~90 % outside the brain;
-* motions are checked exactly, without a sampling step: a segment is valid when every point of it
-  has a free interpolation stencil (the 2^d cells around it, whose clearances the trajectory
+* motions are checked exactly, without a sampling step (the segment rule of
+  :mod:`..space.validity`): a segment is valid when every point of it has a free interpolation stencil (the 2^d cells around it, whose clearances the trajectory
   metrics interpolate). That is a voxel walk (a 3D DDA that also checks the cells beside edge and
   corner crossings) through the half-voxel-shifted grid of stencils, so a returned path keeps the
   catheter radius under the same measure every planner is judged by.
@@ -20,120 +20,57 @@ budget is checked between chunks of iterations.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
-from .base import PlanningProblem, PlanResult, Stopwatch, padded_free_grid, register_planner
+from ..anatomy.grid import OccupancyGrid
+from ..space.validity import ValidityChecker, motion_valid
+from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 
 _CHUNK_ITERATIONS = 256
+# The search's counts, one record shared with the kernel.
+COUNTER_DTYPE = np.dtype([("nodes", np.int64), ("goal_connections", np.int64), ("iterations", np.int64),
+                          ("motion_checks", np.int64), ("rewires", np.int64), ("first_solution_iteration", np.int64)])
 
 
-@numba.njit(cache=True)
-def _cell_free(free, strides, cell):
-    index = 0
-    for axis in range(cell.shape[0]):
-        index += (cell[axis] + 1) * strides[axis]
-    return free[index] != 0
+class _Space(NamedTuple):
+    free: np.ndarray             # flat stencil-free mask of the padded grid (the segment rule)
+    strides: np.ndarray
+    spacing: np.ndarray          # mm per index
+    free_cells: np.ndarray       # (F, ndim) cells to sample
+    goal_mm: np.ndarray
 
 
-@numba.njit(cache=True)
-def segment_free(free, strides, a, b):
-    """Every voxel touched by the segment a->b (continuous grid indices) is free.
-
-    ``free`` is the flat free mask of the grid padded by one occupied cell on every side, with
-    ``strides`` of that padded array. Voxel v holds the points p with v - 0.5 <= p < v + 0.5.
-    """
-    ndim = a.shape[0]
-    current = np.empty(ndim, np.int64)
-    end = np.empty(ndim, np.int64)
-    step = np.zeros(ndim, np.int64)
-    t_max = np.full(ndim, np.inf)
-    t_delta = np.full(ndim, np.inf)
-    for axis in range(ndim):
-        current[axis] = int(np.floor(a[axis] + 0.5))
-        end[axis] = int(np.floor(b[axis] + 0.5))
-        delta = b[axis] - a[axis]
-        if delta > 0:
-            step[axis] = 1
-            t_delta[axis] = 1.0 / delta
-            t_max[axis] = (current[axis] + 0.5 - a[axis]) / delta
-        elif delta < 0:
-            step[axis] = -1
-            t_delta[axis] = -1.0 / delta
-            t_max[axis] = (current[axis] - 0.5 - a[axis]) / delta
-    if not _cell_free(free, strides, current):
-        return False
-    probe = np.empty(ndim, np.int64)
-    tied = np.empty(ndim, np.int64)
-    for _ in range(1 << 20):
-        same = True
-        for axis in range(ndim):
-            if current[axis] != end[axis]:
-                same = False
-        if same:
-            return True
-        t_next = np.inf
-        for axis in range(ndim):
-            if t_max[axis] < t_next:
-                t_next = t_max[axis]
-        if t_next > 1.0:
-            return True
-        count = 0
-        for axis in range(ndim):
-            if t_max[axis] - t_next <= 1e-9:
-                tied[count] = axis
-                count += 1
-        if count > 1:
-            # The segment crosses an edge or a corner: the voxels beside it touch it too.
-            for subset in range(1, (1 << count) - 1):
-                for axis in range(ndim):
-                    probe[axis] = current[axis]
-                for bit in range(count):
-                    if subset & (1 << bit):
-                        probe[tied[bit]] += step[tied[bit]]
-                if not _cell_free(free, strides, probe):
-                    return False
-        for bit in range(count):
-            axis = tied[bit]
-            current[axis] += step[axis]
-            t_max[axis] += t_delta[axis]
-        if not _cell_free(free, strides, current):
-            return False
-    return True
+class _Settings(NamedTuple):
+    goal_bias: float
+    range_mm: float
+    gamma: float                 # the rewiring radius's constant
 
 
-@numba.njit(cache=True)
-def motion_valid(stencil_free, strides, a, b, shifted_a, shifted_b):
-    """Every point of the open segment a->b (grid indices) has a free interpolation stencil.
-
-    ``stencil_free`` comes from :func:`stencil_free_grid`. The point p lies in stencil cell
-    floor(p), that is in shifted voxel round(p - 0.5). The ends move inwards by a hair so that a
-    segment leaving a cell centre is judged by the stencils it actually enters.
-    """
-    for axis in range(a.shape[0]):
-        hair = 1e-7 * (b[axis] - a[axis])
-        shifted_a[axis] = a[axis] - 0.5 + hair
-        shifted_b[axis] = b[axis] - 0.5 - hair
-    return segment_free(stencil_free, strides, shifted_a, shifted_b)
+class _Tree(NamedTuple):
+    position: np.ndarray         # (capacity, ndim) mm
+    parent: np.ndarray
+    cost: np.ndarray             # path cost from the start, mm
+    first_child: np.ndarray
+    next_sibling: np.ndarray
+    goal_nodes: np.ndarray       # nodes with a valid motion to the goal
 
 
-def stencil_free_grid(padded_free: np.ndarray) -> np.ndarray:
-    """From the padded free mask (any shape), the mask of cells whose 2^d stencil is all free.
+class _Buckets(NamedTuple):
+    head: np.ndarray             # first node of each bucket
+    next: np.ndarray             # next node in the same bucket
+    size: float                  # bucket side, mm
+    dims: np.ndarray
 
-    Padded index q stands for the stencil of cells q .. q + 1 on every axis; the box AND is
-    separable, one pair of neighbours per axis.
-    """
-    stencil = padded_free.astype(bool)
-    for axis in range(stencil.ndim):
-        lead = [slice(None)] * stencil.ndim
-        follow = [slice(None)] * stencil.ndim
-        last = [slice(None)] * stencil.ndim
-        lead[axis], follow[axis], last[axis] = slice(0, -1), slice(1, None), slice(-1, None)
-        stencil[tuple(lead)] &= stencil[tuple(follow)]
-        stencil[tuple(last)] = False
-    return stencil.astype(np.uint8)
+
+class _Scratch(NamedTuple):
+    neighbours: np.ndarray
+    stack: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
 
 
 @numba.njit(cache=True)
@@ -296,10 +233,15 @@ def _remove_child(parent, child, first_child, next_sibling):
 
 
 @numba.njit(cache=True)
-def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cells, goal_mm, goal_bias,
-                    range_mm, gamma, position, parent, cost, first_child, next_sibling, bucket_head, bucket_next,
-                    bucket_size, bucket_dims, goal_nodes, counters, neighbour_buffer, stack, scratch_a, scratch_b):
-    """Run ``iterations`` RRT* iterations; tree state lives in the arrays (counters: see planner)."""
+def _rrt_iterations(iterations, seed_now, seed, space, settings, tree, buckets, counters, scratch):
+    """Run ``iterations`` RRT* iterations; the tree lives in ``tree``'s arrays and the counts in the
+    one record of ``counters`` (``COUNTER_DTYPE``)."""
+    free, strides, spacing, free_cells, goal_mm = space
+    goal_bias, range_mm, gamma = settings
+    position, parent, cost, first_child, next_sibling, goal_nodes = tree
+    bucket_head, bucket_next, bucket_size, bucket_dims = buckets
+    neighbour_buffer, stack, scratch_a, scratch_b = scratch
+    tally = counters[0]
     if seed_now:
         np.random.seed(seed)
     ndim = goal_mm.shape[0]
@@ -309,10 +251,10 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
     shifted_b = np.empty(ndim)
     capacity = position.shape[0]
     for _ in range(iterations):
-        n_nodes = counters[0]
+        n_nodes = tally.nodes
         if n_nodes >= capacity - 1:
             return
-        counters[2] += 1
+        tally.iterations += 1
         if np.random.random() < goal_bias:
             for axis in range(ndim):
                 sample[axis] = goal_mm[axis]
@@ -330,7 +272,7 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
         for axis in range(ndim):
             scratch_a[axis] = position[nearest, axis] / spacing[axis]
             scratch_b[axis] = new[axis] / spacing[axis]
-        counters[3] += 1
+        tally.motion_checks += 1
         if not motion_valid(free, strides, scratch_a, scratch_b, shifted_a, shifted_b):
             continue
         radius = min(range_mm, gamma * (math.log(n_nodes + 1) / (n_nodes + 1)) ** (1.0 / ndim))
@@ -347,7 +289,7 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
             if through < best_cost:
                 for axis in range(ndim):
                     scratch_a[axis] = position[candidate, axis] / spacing[axis]
-                counters[3] += 1
+                tally.motion_checks += 1
                 if motion_valid(free, strides, scratch_a, scratch_b, shifted_a, shifted_b):
                     best_parent = candidate
                     best_cost = through
@@ -361,7 +303,7 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
         bucket = _bucket_of(new, bucket_size, bucket_dims)
         bucket_next[node] = bucket_head[bucket]
         bucket_head[bucket] = node
-        counters[0] = n_nodes + 1
+        tally.nodes = n_nodes + 1
         # Rewire the neighbours through the new node where that is shorter.
         for k in range(count):
             other = neighbour_buffer[k]
@@ -371,14 +313,14 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
             if through < cost[other] - 1e-12:
                 for axis in range(ndim):
                     scratch_a[axis] = position[other, axis] / spacing[axis]
-                counters[3] += 1
+                tally.motion_checks += 1
                 if motion_valid(free, strides, scratch_b, scratch_a, shifted_a, shifted_b):
                     _remove_child(parent[other], other, first_child, next_sibling)
                     parent[other] = node
                     _add_child(node, other, first_child, next_sibling)
                     delta = cost[other] - through
                     cost[other] = through
-                    counters[4] += 1
+                    tally.rewires += 1
                     # Every descendant gets cheaper by the same amount.
                     top = 0
                     child = first_child[other]
@@ -400,12 +342,12 @@ def _rrt_iterations(iterations, seed_now, seed, free, strides, spacing, free_cel
         if to_goal <= range_mm:
             for axis in range(ndim):
                 scratch_a[axis] = goal_mm[axis] / spacing[axis]
-            counters[3] += 1
+            tally.motion_checks += 1
             if motion_valid(free, strides, scratch_b, scratch_a, shifted_a, shifted_b):
-                goal_nodes[counters[1]] = node
-                counters[1] += 1
-                if counters[5] < 0:
-                    counters[5] = counters[2]
+                goal_nodes[tally.goal_connections] = node
+                tally.goal_connections += 1
+                if tally.first_solution_iteration < 0:
+                    tally.first_solution_iteration = tally.iterations
 
 
 @dataclass
@@ -418,17 +360,28 @@ class RRTStarPlanner:
     default_budget_s: float = 1.0
     max_nodes: int = 400_000
     name: str = "rrtstar"
+    _prepared: PreparedGrids = field(default_factory=PreparedGrids, repr=False)
+
+    def prepare(self, grid: OccupancyGrid) -> None:
+        """The segment checker's stencil mask and the free cells to sample, once per grid."""
+        self._prepared.get(grid, self._build)
+
+    @staticmethod
+    def _build(grid: OccupancyGrid) -> tuple[ValidityChecker, np.ndarray]:
+        checker = ValidityChecker(grid)
+        checker.stencil_flat                   # built now, not inside the first plan's budget
+        return checker, np.argwhere(grid.free).astype(np.int64)
 
     def solve(self, problem: PlanningProblem) -> PlanResult:
+        """The cheapest path found within the budget, or TIMEOUT when none connected."""
         problem.validate()
-        clock = Stopwatch()
         grid = problem.grid
+        checker, free_cells = self._prepared.get(grid, self._build)
+        clock = Stopwatch()
         ndim = grid.ndim
         spacing = grid.spacing_mm.astype(np.float64)
         shape = np.asarray(grid.shape)
-        free_flat, strides, padded_shape = padded_free_grid(grid)
-        stencil_flat = stencil_free_grid(free_flat.reshape(padded_shape)).ravel()
-        free_cells = np.argwhere(grid.free).astype(np.int64)
+        stencil_flat, strides = checker.stencil_flat, checker.strides
         extent_mm = shape * spacing
         diagonal = float(np.linalg.norm(extent_mm))
         range_mm = float(self.range_mm) if self.range_mm else 0.2 * diagonal
@@ -452,8 +405,9 @@ class RRTStarPlanner:
         bucket_head = np.full(int(np.prod(bucket_dims)), -1, np.int64)
         bucket_next = np.full(capacity, -1, np.int64)
         goal_nodes = np.full(capacity, -1, np.int64)
-        # counters: nodes, goal nodes, iterations, motion checks, rewires, first-solution iteration
-        counters = np.array([1, 0, 0, 0, 0, -1], np.int64)
+        counters = np.zeros(1, COUNTER_DTYPE)
+        count = counters[0]
+        count["nodes"], count["first_solution_iteration"] = 1, -1
         start_mm = np.asarray(problem.start_cell, float) * spacing
         goal_mm = np.asarray(problem.goal_cell, float) * spacing
         position[0] = start_mm
@@ -462,14 +416,16 @@ class RRTStarPlanner:
         neighbours = np.empty(4096, np.int64)
         stack = np.empty(capacity, np.int64)
         scratch_a, scratch_b = np.empty(ndim), np.empty(ndim)
-        args = (stencil_flat, strides, spacing, free_cells, goal_mm, float(self.goal_bias), range_mm, gamma,
-                position, parent, cost, first_child, next_sibling, bucket_head, bucket_next, bucket_size, bucket_dims,
-                goal_nodes, counters, neighbours, stack, scratch_a, scratch_b)
+        args = (_Space(stencil_flat, strides, spacing, free_cells, goal_mm),
+                _Settings(float(self.goal_bias), float(range_mm), float(gamma)),
+                _Tree(position, parent, cost, first_child, next_sibling, goal_nodes),
+                _Buckets(bucket_head, bucket_next, float(bucket_size), bucket_dims), counters,
+                _Scratch(neighbours, stack, scratch_a, scratch_b))
 
         first = True
         while True:
             if problem.max_iterations is not None:
-                remaining = problem.max_iterations - int(counters[2])
+                remaining = problem.max_iterations - int(count["iterations"])
                 if remaining <= 0:
                     break
                 chunk = min(_CHUNK_ITERATIONS * 16, remaining)
@@ -477,19 +433,22 @@ class RRTStarPlanner:
                 if clock.elapsed_s >= deadline_s:
                     break
                 chunk = _CHUNK_ITERATIONS
-            before = int(counters[2])
+            before = int(count["iterations"])
             _rrt_iterations(chunk, first, int(problem.seed), *args)
             first = False
-            if int(counters[2]) == before or counters[0] >= capacity - 1:
+            if int(count["iterations"]) == before or count["nodes"] >= capacity - 1:
                 break
 
-        stats = {"iterations": int(counters[2]), "nodes": int(counters[0]), "motion_checks": int(counters[3]),
-                 "rewires": int(counters[4]), "goal_connections": int(counters[1]), "range_mm": range_mm,
-                 "first_solution_iteration": int(counters[5]) if counters[5] >= 0 else None,
+        counts = {name: int(count[name]) for name in COUNTER_DTYPE.names}
+        first_solution = counts["first_solution_iteration"]
+        stats = {"iterations": counts["iterations"], "nodes": counts["nodes"], "motion_checks": counts["motion_checks"],
+                 "rewires": counts["rewires"], "goal_connections": counts["goal_connections"], "range_mm": range_mm,
+                 "first_solution_iteration": first_solution if first_solution >= 0 else None,
                  "goal_bias": self.goal_bias, "rewire_factor": self.rewire_factor}
-        if counters[1] == 0:
-            return PlanResult.failure(self.name, grid, "no path found within the budget", clock.elapsed_s, stats)
-        connected = goal_nodes[:counters[1]]
+        if count["goal_connections"] == 0:
+            return PlanResult.failure(self.name, grid, PlanStatus.TIMEOUT, "no path found within the budget",
+                                      clock.elapsed_s, stats)
+        connected = goal_nodes[:count["goal_connections"]]
         totals = cost[connected] + np.linalg.norm(position[connected] - goal_mm, axis=1)
         best = int(connected[int(np.argmin(totals))])
         chain = [best]
@@ -501,8 +460,3 @@ class RRTStarPlanner:
             waypoints_mm = waypoints_mm[:-1]
         stats["cost_mm"] = float(totals.min())
         return PlanResult.from_waypoints(self.name, grid, waypoints_mm / spacing, clock.elapsed_s, stats)
-
-
-@register_planner("rrtstar")
-def _make_rrtstar(**options) -> RRTStarPlanner:
-    return RRTStarPlanner(**options)

@@ -5,7 +5,7 @@
     import CatheterRLPlannerLib.rl                                     # or import once, then use the bare id:
     env = gym.make("CatheterRLPlanner/Catheter3D-v0", grids=[grid])   # your own maps
 
-The wrapper runs one batched environment (:func:`~CatheterRLPlannerLib.rl.env.make_env`: cell moves, or
+The wrapper runs one batched environment (:func:`~CatheterRLPlannerLib.rl.environments.make_env`: cell moves, or
 the steering action space with ``action_space="steer"``) without auto-reset,
 so an environment seeded with s gives exactly the episodes of batch member i seeded with s.
 Observations are a dict: ``patch`` (egocentric patch or paper frame), ``vector`` and
@@ -21,7 +21,8 @@ import numpy as np
 from gymnasium import spaces
 
 from ..anatomy.grid import OccupancyGrid
-from .env import EnvConfig, make_env
+from .env_base import EnvConfig
+from .environments import make_env
 
 ENV_IDS = {2: "CatheterRLPlanner/Catheter2D-v0", 3: "CatheterRLPlanner/Catheter3D-v0"}
 DEFAULT_TRAINING_PATIENTS = (1, 2, 3, 4, 5, 6)

@@ -58,104 +58,16 @@ import numpy as np
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
-from .env import (BatchedEnvironmentBase, EnvConfig, _copy_patch, _next_random, _record_step, _seed_state,
-                  _unflatten, _write_direction)
+from ..space.validity import clearance_at_index, point_free
+from .env_base import (BatchedEnvironmentBase, EnvConfig, copy_patch, next_random, record_step, seed_state,
+                       steering_actions, unflatten_padded, write_direction)
 
 _DEGENERATE_COS = math.cos(math.radians(20.0))
 _ARC_SAMPLES = 4
 
 
-def steering_actions(ndim: int, bend_levels: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-    """(A,) bend fractions of kappa_max and (A, 3) bend axes: 2D a sign in column 0 (+1 = towards
-    +j from +i, counter-clockwise), 3D a unit grid axis. Action 0 goes straight."""
-    fractions, axes = [0.0], [(0.0, 0.0, 0.0)]
-    for level in bend_levels:
-        if ndim == 2:
-            directions = [(1.0, 0.0, 0.0), (-1.0, 0.0, 0.0)]
-        else:
-            directions = [tuple(float(s) if i == axis else 0.0 for i in range(3))
-                          for axis in range(3) for s in (1, -1)]
-        for direction in directions:
-            fractions.append(float(level))
-            axes.append(direction)
-    return np.asarray(fractions, np.float64), np.asarray(axes, np.float64)
-
-
 # --------------------------------------------------------------------------------------------
 # Compiled kernels (physical frame: mm; positions in unpadded continuous grid indices)
-# --------------------------------------------------------------------------------------------
-# The look-ahead evaluates a few hundred arc points per rollout and step. These kernels take and
-# return scalars (a point is x0, x1, x2): array views made in that loop cost a reference count
-# each, and the two threads stepping rollouts in parallel would contend for the shared arrays'.
-@numba.njit(cache=True)
-def _outside(ps0, ps1, ps2, pad, ndim, x0, x1, x2):
-    """Whether a continuous index position is outside the (unpadded) grid."""
-    if x0 < 0.0 or x0 > ps0 - 2 * pad - 1 or x1 < 0.0 or x1 > ps1 - 2 * pad - 1:
-        return True
-    return ndim == 3 and (x2 < 0.0 or x2 > ps2 - 2 * pad - 1)
-
-
-@numba.njit(cache=True)
-def _clearance_at(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm):
-    """Clearance (mm) at a continuous index position, linear interpolation; -1 outside the grid (so
-    that even a zero catheter radius never leaves it)."""
-    if _outside(ps0, ps1, ps2, pad, ndim, x0, x1, x2):
-        return -1.0
-    return _interpolated_clearance(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm)
-
-
-@numba.njit(cache=True)
-def _interpolated_clearance(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm):
-    """:func:`_clearance_at` of a position known to be inside the grid."""
-    x0 += pad
-    base_i = min(int(math.floor(x0)), ps0 - 2)
-    weight_i = x0 - base_i
-    x1 += pad
-    base_j = min(int(math.floor(x1)), ps1 - 2)
-    weight_j = x1 - base_j
-    base_k, weight_k = 0, 0.0
-    if ndim == 3:
-        x2 += pad
-        base_k = min(int(math.floor(x2)), ps2 - 2)
-        weight_k = x2 - base_k
-    stride_i = ps1 * ps2
-    value = 0.0
-    for di in (0, 1):
-        wi = weight_i if di else 1.0 - weight_i
-        for dj in (0, 1):
-            wj = weight_j if dj else 1.0 - weight_j
-            for dk in (0, 1):
-                if ndim == 2 and dk == 1:
-                    continue
-                wk = (weight_k if dk else 1.0 - weight_k) if ndim == 3 else 1.0
-                w = wi * wj * wk
-                if w == 0.0:
-                    continue
-                value += w * clearance[offset + (base_i + di) * stride_i + (base_j + dj) * ps2 + base_k + dk]
-    return value * clip_mm
-
-
-@numba.njit(cache=True)
-def _free_at(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm, radius_mm, sure_free):
-    """Clearance >= the catheter radius and the nearest cell free (which a zero radius needs).
-
-    ``sure_free`` (the map's ``MapSet.clearance_sure_free``): a stored clearance at the nearest cell
-    at least this large proves the interpolated one >= the radius, since the nearest cell is one of
-    the interpolation's corners and no two neighbouring cells differ by more than the map's largest
-    step. The answer is the same; the interpolation is skipped wherever the tip is far from obstacles.
-    """
-    if _outside(ps0, ps1, ps2, pad, ndim, x0, x1, x2):
-        return False
-    flat = offset + ((int(math.floor(x0 + 0.5)) + pad) * ps1 + int(math.floor(x1 + 0.5)) + pad) * ps2
-    if ndim == 3:
-        flat += int(math.floor(x2 + 0.5)) + pad
-    if clearance[flat] >= sure_free:
-        return occupancy[flat] == 0
-    if _interpolated_clearance(clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x2, clip_mm) < radius_mm:
-        return False
-    return occupancy[flat] == 0
-
-
 @numba.njit(cache=True)
 def _bend_direction(ndim, a0, a1, a2, h0, h1, h2):
     """(ok, unit bend direction normal to the heading); not ok when the axis is too close to it."""
@@ -219,7 +131,7 @@ def _arc_admissible(a, fractions, axes, arc_table, first_sample, ndim, x0, x1, x
             y2, g2 = 0.0, 0.0
         norm = math.sqrt(g0 ** 2 + g1 ** 2 + g2 ** 2)
         g0, g1, g2 = g0 / norm, g1 / norm, g2 / norm
-        if not _free_at(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, y0, y1, y2, clip_mm, radius_mm,
+        if not point_free(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, y0, y1, y2, clip_mm, radius_mm,
                         sure_free):
             return False, y0, y1, y2, g0, g1, g2
     return True, y0, y1, y2, g0, g1, g2
@@ -297,7 +209,7 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
     to_target_mm = np.empty(3)
     for axis in range(ndim):
         to_target_mm[axis] = (target[env, axis] - position[env, axis]) * spacing[m, axis]
-    _write_direction(env, ndim, to_target_mm, vector_out)
+    write_direction(env, ndim, to_target_mm, vector_out)
     cell = np.empty(3, np.int64)
     for axis in range(3):
         cell[axis] = int(math.floor(position[env, axis] + 0.5)) if axis < ndim else 0
@@ -317,7 +229,7 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
         goal_offset[axis] = int(math.floor(target[env, axis] + 0.5)) - cell[axis]
     stride_i = ps[1] * ps[2]
     centre = offset + (cell[0] + pad) * stride_i + (cell[1] + pad) * ps[2] + (cell[2] + (pad if ndim == 3 else 0))
-    _copy_patch(env, centre, pad, ndim, stride_i, ps[2], occupancy, clearance, goal_offset, patch_out)
+    copy_patch(env, centre, pad, ndim, stride_i, ps[2], occupancy, clearance, goal_offset, patch_out)
     # The patch is a function of its centre and the target's offset from it: one key for both.
     goal_flat = centre
     for axis in range(ndim):
@@ -356,15 +268,15 @@ def _initial_heading(env, rng_state, position, target, spacing, ndim, cone_rad, 
     else:
         u /= norm
     if ndim == 2:
-        angle = (2.0 * _next_random(rng_state, env) - 1.0) * cone_rad
+        angle = (2.0 * next_random(rng_state, env) - 1.0) * cone_rad
         c, s = math.cos(angle), math.sin(angle)
         out[0] = c * u[0] - s * u[1]
         out[1] = s * u[0] + c * u[1]
         out[2] = 0.0
         return
-    cos_theta = 1.0 - _next_random(rng_state, env) * (1.0 - math.cos(cone_rad))
+    cos_theta = 1.0 - next_random(rng_state, env) * (1.0 - math.cos(cone_rad))
     sin_theta = math.sqrt(max(0.0, 1.0 - cos_theta * cos_theta))
-    phi = 2.0 * math.pi * _next_random(rng_state, env)
+    phi = 2.0 * math.pi * next_random(rng_state, env)
     # An orthonormal pair normal to u.
     helper = np.zeros(3)
     helper[np.argmin(np.abs(u))] = 1.0
@@ -379,20 +291,20 @@ def _initial_heading(env, rng_state, position, target, spacing, ndim, cone_rad, 
 def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cells, target_ranges, offsets,
                padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position, heading, target,
                previous_action, steps, episode_return):
-    m = int(_next_random(rng_state, env) * map_count)
+    m = int(next_random(rng_state, env) * map_count)
     ps = padded_shape[m]
     lead = np.zeros(3, np.int64)
     for axis in range(ndim):
         lead[axis] = pad
     cell = np.empty(3, np.int64)
     begin, end = target_ranges[m, 0], target_ranges[m, 1]
-    _unflatten(target_cells[begin + int(_next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
+    unflatten_padded(target_cells[begin + int(next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
     for axis in range(3):
         target[env, axis] = float(cell[axis] - lead[axis])
     begin, end = start_ranges[m, 0], start_ranges[m, 1]
     # A start already within the goal radius would end the episode before it begins: draw again.
     for _ in range(64):
-        _unflatten(start_cells[begin + int(_next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
+        unflatten_padded(start_cells[begin + int(next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
         distance_sq = 0.0
         for axis in range(3):
             position[env, axis] = float(cell[axis] - lead[axis])
@@ -466,7 +378,7 @@ def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, of
                     alpha = math.acos(min(1.0, max(-1.0, dot_goal / math.sqrt(chord_sq * to_goal_sq))))
                 reward = (k_progress * progress_voxels - k2 * math.exp(alpha / math.pi)
                           - k_bend * fractions[a] * fractions[a])
-                clearance_mm = _clearance_at(clearance, offsets[m], ps0, ps1, ps2, pad, ndim, new_position[0],
+                clearance_mm = clearance_at_index(clearance, offsets[m], ps0, ps1, ps2, pad, ndim, new_position[0],
                                              new_position[1], new_position[2], clip_mm)
                 if clearance_mm - radius_mm[m] <= obstacle_voxels * voxel + 1e-4:
                     reward -= kobst
@@ -482,7 +394,7 @@ def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, of
             # More than the per-step costs a straight way to the target would pay at their worst:
             # ending an episode is never cheaper than going on.
             reward = -kw - (k2 * math.e + k_bend + kobst) * math.sqrt(to_goal_sq) / voxel
-        if _record_step(env, reward, terminated, failed, max_steps, steps, episode_return, reward_out, terminated_out,
+        if record_step(env, reward, terminated, failed, max_steps, steps, episode_return, reward_out, terminated_out,
                         truncated_out, final_return, final_length, final_success):
             if auto_reset:
                 _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
@@ -519,7 +431,7 @@ STATE_SPECS = {"map_id": ((), "int64"), "position": ((3,), "float64"), "heading"
 class SteeringCatheterEnv(BatchedEnvironmentBase):
     """N bounded-curvature steering environments stepping together (see the module docstring).
 
-    The same interface as :class:`~CatheterRLPlannerLib.rl.env.BatchedCatheterEnv`: ``patch``,
+    The same interface as :class:`~CatheterRLPlannerLib.rl.grid_env.BatchedCatheterEnv`: ``patch``,
     ``vector``, ``action_mask``, ``reset``, ``step``, ``state_dict`` / ``load_state_dict``.
     """
 
@@ -600,7 +512,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         start with, for the given environments (each from its own stream, seeded from ``seed``)."""
         envs = np.asarray([int(env) for env in envs], np.int64)
         for env in envs.tolist():
-            self.rng_state[env] = _seed_state(int(seed) * 7919 + env)
+            self.rng_state[env] = seed_state(int(seed) * 7919 + env)
         _initial_headings(envs, self.rng_state, self.position, self.target, self.maps.spacing, self.map_id, self.ndim,
                           self.cone_rad, self.heading)
         self._observe_envs(envs)

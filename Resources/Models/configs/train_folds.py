@@ -21,7 +21,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from CatheterRLPlannerLib.planning.ga3c_planner import model_stem
+from CatheterRLPlannerLib.model.model_io import model_stem
 
 MODELS = Path(__file__).resolve().parents[1]
 PATIENTS = tuple(range(1, 8))

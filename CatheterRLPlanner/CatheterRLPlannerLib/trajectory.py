@@ -39,8 +39,10 @@ from scipy import ndimage
 from scipy.interpolate import CubicSpline
 from scipy.linalg import solveh_banded
 
-from ..anatomy.grid import OccupancyGrid
-from ..errors import PlannerInputError
+from .anatomy.grid import OccupancyGrid
+from .errors import PlannerInputError
+from .space.polyline import arc_samples, deduplicate, resample_polyline
+from .space.validity import clearance_along
 
 DEFAULT_KAPPA_MAX_PER_MM = 0.014
 DEFAULT_STEP_MM = 1.0
@@ -54,17 +56,11 @@ _PIN_ITERATIONS = 40
 _PIN_GROWTH = 4.0
 
 
-def _deduplicate(points: np.ndarray) -> np.ndarray:
-    keep = np.ones(len(points), dtype=bool)
-    keep[1:] = np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9
-    return points[keep]
-
-
 def curvilinear_trajectory(waypoints_ras: np.ndarray, step_mm: float = DEFAULT_STEP_MM) -> np.ndarray:
     """Points (M, 3) every ``step_mm`` along the interpolating spline through the waypoints."""
     if not step_mm > 0:
         raise PlannerInputError(f"the trajectory step must be positive, got {step_mm} mm")
-    points = _deduplicate(np.asarray(waypoints_ras, dtype=float).reshape(-1, 3))
+    points = deduplicate(np.asarray(waypoints_ras, dtype=float).reshape(-1, 3))
     if len(points) < 2:
         return points.copy()
     chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
@@ -72,28 +68,11 @@ def curvilinear_trajectory(waypoints_ras: np.ndarray, step_mm: float = DEFAULT_S
     dense_parameter = np.concatenate([np.linspace(chord[i], chord[i + 1], _DENSE_SAMPLES_PER_SEGMENT, endpoint=False)
                                       for i in range(len(chord) - 1)] + [chord[-1:]])
     dense = spline(dense_parameter)
-    arc, targets = _arc_samples(dense, step_mm)
+    arc, targets = arc_samples(dense, step_mm)
     return spline(np.interp(targets, arc, dense_parameter))
 
 
-def _arc_samples(points: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """Cumulative arc length at each point, and the arc lengths every ``step_mm`` (or a little less,
-    to end exactly at the last point) from the first point to the last."""
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    count = max(1, int(np.ceil(arc[-1] / step_mm - 1e-9)))
-    return arc, np.linspace(0.0, arc[-1], count + 1)
-
-
-def resample_polyline(points: np.ndarray, step_mm: float) -> np.ndarray:
-    """Points every ``step_mm`` (or a little less, to end exactly at the last point) along a polyline."""
-    points = _deduplicate(np.asarray(points, dtype=float).reshape(-1, 3))
-    if len(points) < 2:
-        return points.copy()
-    arc, targets = _arc_samples(points, step_mm)
-    return np.stack([np.interp(targets, arc, points[:, axis]) for axis in range(3)], axis=1)
-
-
-def _smoothing_fit(paths: list[np.ndarray], weights: list[np.ndarray], stiffness: list[float]) -> list[np.ndarray]:
+def smoothing_fit(paths: list[np.ndarray], weights: list[np.ndarray], stiffness: list[float]) -> list[np.ndarray]:
     """Per path, argmin_x sum_i w_i |x_i - p_i|^2 + s * sum_i |x_{i-1} - 2 x_i + x_{i+1}|^2, ends fixed.
 
     The normal equations of a path's interior samples are a symmetric positive-definite
@@ -172,7 +151,7 @@ def corridor_trajectories(waypoints_list: list[np.ndarray], grid: OccupancyGrid,
     path_clearance = {i: all_path_clearance[bounds[k]:bounds[k + 1]] for k, i in enumerate(active)}
     weights = {i: np.ones(len(paths[i])) for i in active}
     for _ in range(_PIN_ITERATIONS):
-        fitted = dict(zip(active, _smoothing_fit([paths[i] for i in active], [weights[i] for i in active],
+        fitted = dict(zip(active, smoothing_fit([paths[i] for i in active], [weights[i] for i in active],
                                                  [stiffness[i] for i in active])))
         bounds = np.cumsum([0] + [len(paths[i]) for i in active])
         all_clearance = clearance_along(grid, np.vstack([fitted[i] for i in active]))
@@ -207,18 +186,6 @@ def menger_curvature(points: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         curvature = np.where(denominator > 0, 2.0 * cross / denominator, 0.0)
     return curvature
-
-
-def clearance_along(grid: OccupancyGrid, points_ras: np.ndarray) -> np.ndarray:
-    """Clearance (mm) at RAS points, linearly interpolated; 0 outside the grid, inf on a map
-    without obstacles."""
-    index = grid.ras_to_index_points(points_ras)
-    values = ndimage.map_coordinates(grid.clearance_mm, index.T, order=1, mode="nearest")
-    # An infinite clearance (no obstacle at all) times a zero interpolation weight is NaN.
-    values[np.isnan(values)] = np.inf
-    outside = ~grid.contains_index(index)
-    values[outside] = 0.0
-    return values
 
 
 @dataclass

@@ -14,7 +14,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .config import NetworkConfig
-from .env import EnvConfig
+from ..rl.env_base import EnvConfig
 
 NEG_INF = -1e9
 
@@ -95,10 +95,10 @@ class ActorCritic(nn.Module):
             hidden = F.dropout(hidden, p=dropout, training=True)
         h, c = self.lstm(hidden, state)
         head = torch.cat([h, hidden], dim=1)
-        logits = self._with_bend_scores(self.actor(head), vector).masked_fill(~mask, NEG_INF)
+        logits = self.with_bend_scores(self.actor(head), vector).masked_fill(~mask, NEG_INF)
         return logits, head, (h, c)
 
-    def _with_bend_scores(self, logits: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
+    def with_bend_scores(self, logits: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
         """(..., A) logits plus the shared per-bend score of (look-ahead, aim), when the head is on."""
         if self.action_scorer is None:
             return logits
@@ -131,7 +131,7 @@ class ActorCritic(nn.Module):
                 keep = (~done[t]).float().unsqueeze(1)
                 h, c = h * keep, c * keep
         head = torch.cat([torch.stack(outputs), hidden], dim=2)
-        logits = self._with_bend_scores(self.actor(head), vector).masked_fill(~mask, NEG_INF)
+        logits = self.with_bend_scores(self.actor(head), vector).masked_fill(~mask, NEG_INF)
         return logits, self.critic(head).squeeze(2)
 
     def denormalise(self, value: torch.Tensor) -> torch.Tensor:

@@ -1,13 +1,15 @@
-"""GA3C (Babaeizadeh et al. 2017), as in NVlabs/GA3C: agents, a batching predictor, a batching trainer.
+"""GA3C (Babaeizadeh et al. 2017), as in NVlabs/GA3C: the server that runs agents, a predictor and a trainer.
 
-* **Agents** are processes. Each steps a batch of environments (:func:`~.env.make_env`: cell moves
+The roles are separate modules, as NVlabs' ProcessAgent, ThreadPredictor and ThreadTrainer:
+
+* **Agents** (:mod:`.agent`) are processes. Each steps a batch of environments (:func:`..rl.environments.make_env`: cell moves
   or bounded-curvature steering), puts a prediction request on the shared queue and waits for the
   actions, and after ``t_max`` steps hands the segment to the trainer. Observations, actions and
   rewards live in shared memory, so queues carry only small messages.
-* The **predictor** thread batches the requests of several agents into one forward pass (MC dropout
+* The **predictor** thread (:mod:`.predictor`) batches the requests of several agents into one forward pass (MC dropout
   at the annealed rate, Boltzmann sampling at the annealed temperature, masked to admissible moves)
   and keeps every environment's LSTM state, reset with ``(1 - done)`` at each step.
-* The **trainer** thread replays each segment through the LSTM from the segment's stored initial
+* The **trainer** thread (:mod:`.trainer`) replays each segment through the LSTM from the segment's stored initial
   state and minimises the A3C losses: n-step returns bootstrapped from V at non-terminal states,
   value loss (eq. 6), policy loss with entropy (eq. 7), gradient-norm clipping.
 
@@ -20,185 +22,47 @@ Robustness: an agent process that dies is restarted with a fresh environment bat
 of the dead one are recognised by a generation number and dropped); every queue wait has a timeout
 and every join a limit, so shutdown never hangs. Checkpoints hold the model, the optimiser, the
 counters, the random generators, and every agent's environments and LSTM states at a segment
-boundary, so ``resume`` continues the same episodes from the same step.
+boundary, so ``resume`` continues the same episodes from the same step. This module is the
+server: it starts and restarts the agents, runs the two threads, logs, checkpoints and exports.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import multiprocessing as mp
 import os
-import queue
 import signal
 import subprocess
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from multiprocessing import shared_memory
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 
 from .. import __version__
 from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path, write_json_atomic
-from .config import TrainConfig, linear_schedule
-from .env import EnvConfig, make_env, state_specs
+from ..model.config import TrainConfig, linear_schedule
+from ..model.model_io import CARD_NAME, MODEL_FORMAT, MODEL_NAME, save_model_weights
+from ..model.network import ActorCritic
+from ..rl.env_base import EnvConfig
+from ..rl.environments import make_env, state_specs
+from .agent import SharedArrays, agent_main, buffer_specs
 from .maps import describe_maps, holdout_maps, training_maps
-from .network import ActorCritic
+from .predictor import Predictor
+from .trainer import Trainer
 
-QUEUE_TIMEOUT_S = 0.2
 JOIN_TIMEOUT_S = 5.0
 CHECKPOINT_NAME = "checkpoint.pt"
-MODEL_NAME = "model.safetensors"
-CARD_NAME = "model_card.json"
-
-
-def card_path_for(model_path: str | os.PathLike) -> Path:
-    """``model.safetensors`` -> ``model_card.json``; ``ga3c_2d.safetensors`` -> ``ga3c_2d_card.json``."""
-    model_path = Path(model_path)
-    stem = model_path.name[:-len(".safetensors")] if model_path.name.endswith(".safetensors") else model_path.stem
-    return model_path.with_name(f"{stem}_card.json")
-
-
-# --------------------------------------------------------------------------------------------
-# Shared memory: one block per array, attached by name in the agent process
-# --------------------------------------------------------------------------------------------
-class SharedArrays:
-    def __init__(self, specs: dict[str, tuple[tuple[int, ...], str]], names: dict[str, str] | None = None):
-        self.specs = specs
-        self.blocks: dict[str, shared_memory.SharedMemory] = {}
-        self.arrays: dict[str, np.ndarray] = {}
-        for key, (shape, dtype) in specs.items():
-            size = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
-            if names is None:
-                block = shared_memory.SharedMemory(create=True, size=size)
-            else:
-                block = shared_memory.SharedMemory(name=names[key])
-            self.blocks[key] = block
-            self.arrays[key] = np.ndarray(shape, dtype=dtype, buffer=block.buf)
-            if names is None:
-                self.arrays[key].fill(0)
-
-    @property
-    def names(self) -> dict[str, str]:
-        return {key: block.name for key, block in self.blocks.items()}
-
-    def __getitem__(self, key: str) -> np.ndarray:
-        return self.arrays[key]
-
-    def close(self, unlink: bool = False) -> None:
-        self.arrays.clear()
-        for block in self.blocks.values():
-            with contextlib.suppress(Exception):
-                block.close()
-            if unlink:
-                with contextlib.suppress(Exception):
-                    block.unlink()
-
-
-def buffer_specs(env_config: EnvConfig, n_envs: int, t_max: int) -> dict:
-    config = env_config.resolved()
-    side = config.frame_size if config.observation == "frame" else 2 * config.patch_radius + 1
-    patch_shape = (3,) + (side,) * config.ndim
-    actions = config.action_count
-    return {
-        "patch": ((t_max + 1, n_envs) + patch_shape, "float32"),
-        "vector": ((t_max + 1, n_envs, config.vector_size), "float32"),
-        "mask": ((t_max + 1, n_envs, actions), "bool"),
-        "action": ((t_max, n_envs), "int64"),
-        "reward": ((t_max, n_envs), "float32"),
-        "done": ((t_max, n_envs), "bool"),
-        "prev_done": ((n_envs,), "bool"),
-        **{f"env_{name}": ((n_envs,) + shape, dtype) for name, (shape, dtype) in state_specs(config).items()},
-    }
-
-
-# --------------------------------------------------------------------------------------------
-# Agent process
-# --------------------------------------------------------------------------------------------
-def _agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_envs: int, t_max: int, seed: int,
-                shm_names: dict, request_queue, reply_queue, segment_queue, stop_event, restore_env: bool) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)        # the main process decides when to stop
-    # One agent's batch steps in microseconds: a thread pool per agent would only steal the cores
-    # the trainer and predictor need.
-    import numba
-    numba.set_num_threads(1)
-    torch.set_num_threads(1)
-    buffers = SharedArrays(buffer_specs(env_config, n_envs, t_max), shm_names)
-    env = make_env(grids, n_envs, env_config, seed=[seed + i for i in range(n_envs)])
-    if restore_env:
-        env.load_state_dict({name: buffers[f"env_{name}"] for name in env.STATE_SPECS})
-
-    def write_observation(slot: int) -> None:
-        buffers["patch"][slot] = env.patch
-        buffers["vector"][slot] = env.vector
-        buffers["mask"][slot] = env.action_mask
-
-    def wait_reply(expected: str) -> bool:
-        while not stop_event.is_set():
-            try:
-                message = reply_queue.get(timeout=QUEUE_TIMEOUT_S)
-            except queue.Empty:
-                continue
-            if message == expected:
-                return True
-        return False
-
-    write_observation(0)
-    try:
-        while not stop_event.is_set():
-            returns, lengths, successes = [], [], []
-            for t in range(t_max):
-                request_queue.put((agent_id, generation, t))
-                if not wait_reply("acted"):
-                    return
-                _, reward, terminated, truncated, info = env.step(buffers["action"][t])
-                done = terminated | truncated
-                buffers["reward"][t] = reward
-                buffers["done"][t] = done
-                write_observation(t + 1)
-                if done.any():
-                    returns.extend(info["episode_return"][done].tolist())
-                    lengths.extend(info["episode_length"][done].tolist())
-                    successes.extend(info["episode_success"][done].tolist())
-            # The environments' state at this segment boundary, for checkpoints.
-            for name, values in env.state_dict().items():
-                buffers[f"env_{name}"][:] = values
-            segment_queue.put((agent_id, generation, {"returns": returns, "lengths": lengths,
-                                                      "successes": successes}))
-            if not wait_reply("released"):
-                return
-            buffers["patch"][0] = buffers["patch"][t_max]
-            buffers["vector"][0] = buffers["vector"][t_max]
-            buffers["mask"][0] = buffers["mask"][t_max]
-            buffers["prev_done"][:] = buffers["done"][t_max - 1]
-    finally:
-        buffers.close()
 
 
 # --------------------------------------------------------------------------------------------
 # Returns and statistics
 # --------------------------------------------------------------------------------------------
-def n_step_returns(reward: torch.Tensor, done: torch.Tensor, bootstrap_value: torch.Tensor, gamma: float
-                   ) -> torch.Tensor:
-    """R_t = r_t + gamma (1 - done_t) R_{t+1}, with R_T = V(s_T): (T, B) rewards and dones, (B,) bootstrap.
-
-    The reward of a terminal transition is kept (NVlabs GA3C issue #31 dropped it), V bootstraps
-    only where the episode goes on, and nothing is clipped.
-    """
-    returns = torch.zeros_like(reward)
-    running = bootstrap_value
-    for t in reversed(range(reward.shape[0])):
-        running = reward[t] + gamma * (~done[t]).float() * running
-        returns[t] = running
-    return returns
-
 @dataclass
 class RunningStats:
     window: int = 1000
@@ -286,7 +150,7 @@ class GA3C:
         return linear_schedule(c.dropout_start, c.dropout_end, self.counters["env_steps"], c.anneal_steps)
 
     # --- agents -----------------------------------------------------------------------------
-    def _env_snapshot(self, buffers) -> dict[str, np.ndarray]:
+    def env_snapshot(self, buffers) -> dict[str, np.ndarray]:
         return {name: buffers[f"env_{name}"].copy() for name in state_specs(self.env_config)}
 
     def _start_agent(self, agent_id: int) -> None:
@@ -296,7 +160,7 @@ class GA3C:
         seed = (self.config.seed * 1_000_003 + agent_id * 10_007 + generation * 101 + self.counters["resumes"] * 7919
                 ) * self.n_envs
         process = context.Process(
-            target=_agent_main, name=f"ga3c-agent-{agent_id}",
+            target=agent_main, name=f"ga3c-agent-{agent_id}",
             args=(agent_id, generation, self.grids, self.env_config, self.n_envs, self.config.t_max, seed,
                   self.buffers[agent_id].names, self.request_queue, self.reply_queues[agent_id], self.segment_queue,
                   self.agent_stop, self.restore_env[agent_id]), daemon=True)
@@ -313,134 +177,6 @@ class GA3C:
                     self.hidden[agent_id] = self.network.initial_state(self.n_envs)
                     self.buffers[agent_id]["prev_done"][:] = True
                 self._start_agent(agent_id)
-
-    # --- predictor --------------------------------------------------------------------------
-    def _predictor_loop(self) -> None:
-        config = self.config
-        while not self.stop_event.is_set():
-            try:
-                first = self.request_queue.get(timeout=QUEUE_TIMEOUT_S)
-            except queue.Empty:
-                continue
-            requests = [first]
-            while len(requests) < config.predictor_max_batch_agents:
-                try:
-                    requests.append(self.request_queue.get_nowait())
-                except queue.Empty:
-                    break
-            requests = [r for r in requests if r[1] == self.generation[r[0]]]
-            if not requests:
-                continue
-            temperature, dropout = self.temperature(), self.dropout()
-            patches, vectors, masks, hs, cs = [], [], [], [], []
-            for agent_id, _, t in requests:
-                buffers = self.buffers[agent_id]
-                done_before = buffers["prev_done"] if t == 0 else buffers["done"][t - 1]
-                keep = torch.from_numpy(~done_before).float().unsqueeze(1)
-                h, c = self.hidden[agent_id]
-                h, c = h * keep, c * keep
-                if t == 0:
-                    self.segment_state[agent_id] = (h.clone(), c.clone())
-                patches.append(torch.from_numpy(buffers["patch"][t]))
-                vectors.append(torch.from_numpy(buffers["vector"][t]))
-                masks.append(torch.from_numpy(buffers["mask"][t]))
-                hs.append(h)
-                cs.append(c)
-            with torch.no_grad(), self.lock:
-                logits, _, (h_new, c_new) = self.network(torch.cat(patches), torch.cat(vectors), torch.cat(masks),
-                                                         (torch.cat(hs), torch.cat(cs)), dropout=dropout)
-                update = self.counters["updates"]
-            probabilities = torch.softmax(logits / temperature, dim=1)
-            actions = torch.multinomial(probabilities, 1, generator=self.sampler).squeeze(1).numpy()
-            for index, (agent_id, generation, t) in enumerate(requests):
-                rows = slice(index * self.n_envs, (index + 1) * self.n_envs)
-                self.buffers[agent_id]["action"][t] = actions[rows]
-                self.hidden[agent_id] = (h_new[rows], c_new[rows])
-                self.pred_update[agent_id, t] = update
-                self.step_temperature[agent_id, t] = temperature
-                self.step_dropout[agent_id, t] = dropout
-                if generation == self.generation[agent_id]:
-                    self.reply_queues[agent_id].put("acted")
-            self.counters["predictions"] += 1
-            self.counters["predicted_states"] += len(requests) * self.n_envs
-
-    # --- trainer ----------------------------------------------------------------------------
-    def _trainer_loop(self) -> None:
-        config = self.config
-        pending = []
-        while not self.stop_event.is_set():
-            try:
-                agent_id, generation, episode_stats = self.segment_queue.get(timeout=QUEUE_TIMEOUT_S)
-            except queue.Empty:
-                continue
-            if generation != self.generation[agent_id]:
-                continue
-            buffers = self.buffers[agent_id]
-            segment = {key: torch.from_numpy(buffers[key].copy()) for key in
-                       ("patch", "vector", "mask", "action", "reward", "done")}
-            segment["state"] = self.segment_state[agent_id]
-            segment["temperature"] = torch.from_numpy(self.step_temperature[agent_id].copy())
-            segment["dropout"] = float(self.step_dropout[agent_id].mean())
-            segment["pred_update"] = self.pred_update[agent_id].copy()
-            # Until released, the agent waits at this segment boundary: its environments, the LSTM state
-            # after the segment and the last done flags belong together. Checkpoints save this snapshot.
-            h, c = self.hidden[agent_id]
-            self.boundary[agent_id] = {"h": h.clone(), "c": c.clone(),
-                                       "prev_done": buffers["done"][config.t_max - 1].copy(),
-                                       "env": self._env_snapshot(buffers)}
-            self.reply_queues[agent_id].put("released")
-            self.stats.add(episode_stats["returns"], episode_stats["lengths"], episode_stats["successes"])
-            pending.append(segment)
-            if len(pending) >= config.segments_per_update:
-                self._update(pending)
-                pending = []
-
-    def _update(self, segments: list[dict]) -> None:
-        """One gradient step on a batch of segments (each a t_max x n_envs rollout)."""
-        config = self.config
-        cat = lambda key: torch.cat([s[key] for s in segments], dim=1)       # env axis is 1
-        patch, vector, mask = cat("patch"), cat("vector"), cat("mask")        # (T+1, B, ...)
-        action, reward, done = cat("action"), cat("reward"), cat("done")      # (T, B)
-        temperature = torch.stack([s["temperature"] for s in segments], dim=1).repeat_interleave(
-            self.n_envs, dim=1)                                               # (T, B)
-        h = torch.cat([s["state"][0] for s in segments])
-        c = torch.cat([s["state"][1] for s in segments])
-        dropout = float(np.mean([s["dropout"] for s in segments]))
-        t_max = action.shape[0]
-        logits_all, values_normalised = self.network.forward_sequence(patch, vector, mask, (h, c), done,
-                                                                      dropout=dropout)
-        logits = logits_all[:t_max]                                           # (T, B, A)
-        values = self.network.denormalise(values_normalised)
-        returns = n_step_returns(reward * config.reward_scale, done, values[t_max].detach(), config.gamma)
-        advantage = returns - values[:t_max]
-        policy_advantage = advantage.detach()
-        if config.normalize_advantage:
-            policy_advantage = (policy_advantage - policy_advantage.mean()) / (policy_advantage.std() + 1e-8)
-        self.network.update_return_statistics(returns)
-        # Value loss (eq. 6) on the normalised scale.
-        value_error = self.network.normalise(returns) - values_normalised[:t_max]
-        log_probabilities = F.log_softmax(logits / temperature.unsqueeze(2), dim=2)
-        chosen = log_probabilities.gather(2, action.unsqueeze(2)).squeeze(2)
-        entropy = -(log_probabilities.exp() * log_probabilities).sum(dim=2)
-        policy_loss = -(chosen * policy_advantage).mean() - config.entropy_beta * entropy.mean()
-        value_loss = 0.5 * value_error.pow(2).mean()
-        loss = policy_loss + config.value_coefficient * value_loss
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.network.parameters(), config.max_grad_norm)
-        with self.lock:
-            self.optimizer.step()
-            self.counters["updates"] += 1
-            updates = self.counters["updates"]
-        lags = np.concatenate([updates - 1 - s["pred_update"] for s in segments])
-        self.lag_sum += float(lags.sum())
-        self.lag_count += len(lags)
-        samples = t_max * patch.shape[1]
-        self.counters["env_steps"] += samples
-        self.counters["trained_samples"] += samples
-        self.counters["trained_segments"] += len(segments)
-        self.loss_stats = {"policy_loss": float(policy_loss.detach()), "value_loss": float(value_loss.detach()),
-                           "entropy": float(entropy.mean().detach()), "grad_norm": float(grad_norm)}
 
     # --- checkpoints -------------------------------------------------------------------------
     def _checkpoint_payload(self) -> dict:
@@ -500,7 +236,7 @@ class GA3C:
             self.hidden[agent_id] = (saved_agent["h"].clone(), saved_agent["c"].clone())
             self.boundary[agent_id] = {"h": saved_agent["h"].clone(), "c": saved_agent["c"].clone(),
                                        "prev_done": saved_agent["prev_done"].numpy().copy(),
-                                       "env": self._env_snapshot(buffers)}
+                                       "env": self.env_snapshot(buffers)}
             self.restore_env[agent_id] = True
         self.resumed_from_step = int(self.counters["env_steps"])
 
@@ -569,8 +305,8 @@ class GA3C:
             for signum in (signal.SIGINT, signal.SIGTERM):
                 previous_handlers[signum] = signal.signal(signum, on_signal)
         started = time.perf_counter()
-        threads = [threading.Thread(target=self._predictor_loop, name="ga3c-predictor", daemon=True),
-                   threading.Thread(target=self._trainer_loop, name="ga3c-trainer", daemon=True)]
+        threads = [threading.Thread(target=Predictor(self).run, name="ga3c-predictor", daemon=True),
+                   threading.Thread(target=Trainer(self).run, name="ga3c-trainer", daemon=True)]
         try:
             for agent_id in range(config.agents):
                 self._start_agent(agent_id)
@@ -641,8 +377,6 @@ class GA3C:
 
     # --- the shipped model ---------------------------------------------------------------------
     def export_model(self, summary: dict) -> Path:
-        from safetensors.torch import save_file
-
         path = self.run_dir / MODEL_NAME
         final_state = {name: tensor.detach().clone() for name, tensor in self.network.state_dict().items()}
         selected = "final weights"
@@ -650,15 +384,13 @@ class GA3C:
             self.network.load_state_dict(self.best["state"])
             selected = (f"best training window: success {self.best['success_rate']:.3f} at step "
                         f"{self.best['env_steps']}")
-        tensors = {name: tensor.detach().contiguous() for name, tensor in self.network.state_dict().items()}
-        with atomic_path(path) as tmp:
-            save_file(tensors, str(tmp), metadata={"format": "CatheterRLPlanner-ActorCritic-1"})
+        save_model_weights(self.network, path)
         evaluation = {}
         holdout = holdout_maps(self.config)
         if holdout and self.config.eval_episodes > 0:
             evaluation = evaluate_policy(self.network, holdout, self.env_config, self.config.eval_episodes,
                                          seed=self.config.seed + 99)
-        card = {"model": MODEL_NAME, "format": "CatheterRLPlanner-ActorCritic-1", "code_version": code_version(),
+        card = {"model": MODEL_NAME, "format": MODEL_FORMAT, "code_version": code_version(),
                 "config": self.config.to_dict(), "training_maps": describe_maps(self.config),
                 "holdout_patient": self.config.holdout_patient if self.config.map_source == "cohort" else None,
                 "env_steps": self.counters["env_steps"], "updates": self.counters["updates"],
@@ -669,34 +401,6 @@ class GA3C:
         write_json_atomic(self.run_dir / CARD_NAME, card)
         self.network.load_state_dict(final_state)   # training state stays the final one (for resume)
         return path
-
-
-# --------------------------------------------------------------------------------------------
-# Loading and evaluating models
-# --------------------------------------------------------------------------------------------
-def load_model(model_path: str | os.PathLike) -> tuple[ActorCritic, dict]:
-    """A model file (``.safetensors``) and the card beside it; never unpickles anything."""
-    from safetensors.torch import load_file
-
-    model_path = Path(model_path)
-    card_path = card_path_for(model_path)
-    if not model_path.exists():
-        raise InputReadError(f"model '{model_path}' does not exist")
-    if not card_path.exists():
-        raise InputReadError(f"model card '{card_path}' is missing; a model needs its card to be used")
-    try:
-        card = json.loads(card_path.read_text())
-        tensors = load_file(str(model_path))
-    except Exception as error:
-        raise InputReadError(f"cannot load model '{model_path}' ({error})") from None
-    config = TrainConfig.from_dict(card["config"])
-    network = ActorCritic(config.env, config.network)
-    try:
-        network.load_state_dict(tensors)
-    except RuntimeError as error:
-        raise InputReadError(f"model '{model_path}' does not match its card ({str(error).splitlines()[0]})") from None
-    network.eval()
-    return network, card
 
 
 def evaluate_policy(network: ActorCritic, grids, env_config: EnvConfig, episodes: int, seed: int = 0,

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from ..errors import InputReadError, PlannerInputError
-from .env import EnvConfig
+from ..rl.env_base import EnvConfig
 
 
 @dataclass

@@ -1,0 +1,90 @@
+"""Model I/O: trained GA3C models on disk, their cards, and where the shipped ones live.
+
+A model is a ``.safetensors`` file of the :class:`.network.ActorCritic` weights (never a pickle)
+and a JSON card beside it that holds the training config (:class:`.config.TrainConfig`) the network
+is rebuilt from. Planners load models through this module and never import the trainer.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+
+from ..errors import InputReadError, PlannerInputError
+from ..io_utils import atomic_path
+from ..resources import models_dir
+from .config import TrainConfig
+from .network import ActorCritic
+
+MODEL_NAME = "model.safetensors"
+CARD_NAME = "model_card.json"
+MODEL_FORMAT = "CatheterRLPlanner-ActorCritic-1"
+ACTION_SPACES = ("grid", "steer")
+# The shipped models each dimension uses by default: the action space whose leave-one-out
+# evaluation is best measured (README, "GA3C action spaces"); the other stays one option away.
+DEFAULT_ACTION_SPACES = {2: "steer", 3: "steer"}
+
+
+def card_path_for(model_path: str | os.PathLike) -> Path:
+    """``model.safetensors`` -> ``model_card.json``; ``ga3c_2d.safetensors`` -> ``ga3c_2d_card.json``."""
+    model_path = Path(model_path)
+    stem = model_path.name[:-len(".safetensors")] if model_path.name.endswith(".safetensors") else model_path.stem
+    return model_path.with_name(f"{stem}_card.json")
+
+
+def save_model_weights(network: ActorCritic, path: str | os.PathLike) -> Path:
+    """Write the network's weights as safetensors, atomically (the card is the caller's)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    tensors = {name: tensor.detach().contiguous() for name, tensor in network.state_dict().items()}
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={"format": MODEL_FORMAT})
+    return path
+
+
+def load_model(model_path: str | os.PathLike) -> tuple[ActorCritic, dict]:
+    """A model file (``.safetensors``) and the card beside it; never unpickles anything."""
+    from safetensors.torch import load_file
+
+    model_path = Path(model_path)
+    card_path = card_path_for(model_path)
+    if not model_path.exists():
+        raise InputReadError(f"model '{model_path}' does not exist")
+    if not card_path.exists():
+        raise InputReadError(f"model card '{card_path}' is missing; a model needs its card to be used")
+    try:
+        card = json.loads(card_path.read_text())
+        tensors = load_file(str(model_path))
+    except Exception as error:
+        raise InputReadError(f"cannot load model '{model_path}' ({error})") from None
+    config = TrainConfig.from_dict(card["config"])
+    network = ActorCritic(config.env, config.network)
+    try:
+        network.load_state_dict(tensors)
+    except RuntimeError as error:
+        raise InputReadError(f"model '{model_path}' does not match its card ({str(error).splitlines()[0]})") from None
+    network.eval()
+    return network, card
+
+
+def model_stem(ndim: int, action_space: str | None = None) -> str:
+    """The shipped models' file stem: ``ga3c_2d`` (the paper's cell moves) or ``ga3c_steer_2d``."""
+    action_space = action_space or DEFAULT_ACTION_SPACES[ndim]
+    if action_space not in ACTION_SPACES:
+        raise PlannerInputError(f"the GA3C action space must be one of {ACTION_SPACES}, got {action_space!r}")
+    return f"ga3c_{ndim}d" if action_space == "grid" else f"ga3c_{action_space}_{ndim}d"
+
+
+def default_model_path(ndim: int, action_space: str | None = None) -> Path:
+    """The shipped default model of a dimension and action space (Resources/Models)."""
+    return models_dir() / f"{model_stem(ndim, action_space)}.safetensors"
+
+
+def fold_model_path(dim: int, fold: int, model_dir=None, action_space: str | None = None) -> Path:
+    """The leave-one-out model of a fold: ``ga3c[_steer]_<dim>d_fold<N>.safetensors`` (shipped in
+    Resources/Models/folds)."""
+    folder = Path(model_dir) if model_dir else models_dir() / "folds"
+    return folder / f"{model_stem(dim, action_space)}_fold{fold}.safetensors"

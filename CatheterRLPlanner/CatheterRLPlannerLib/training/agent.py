@@ -1,0 +1,140 @@
+"""GA3C agents (NVlabs GA3C's ProcessAgent): processes that step environment batches.
+
+Each agent steps a batch of environments (:func:`..rl.environments.make_env`), puts a prediction
+request on the shared queue and waits for the actions, and after ``t_max`` steps hands the segment
+to the trainer. Observations, actions and rewards live in shared memory (:class:`SharedArrays`), so
+the queues carry only small messages.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import signal
+from multiprocessing import shared_memory
+
+import numpy as np
+import torch
+
+from ..rl.env_base import EnvConfig
+from ..rl.environments import make_env, state_specs
+
+QUEUE_TIMEOUT_S = 0.2
+
+
+# --------------------------------------------------------------------------------------------
+# Shared memory: one block per array, attached by name in the agent process
+# --------------------------------------------------------------------------------------------
+class SharedArrays:
+    def __init__(self, specs: dict[str, tuple[tuple[int, ...], str]], names: dict[str, str] | None = None):
+        self.specs = specs
+        self.blocks: dict[str, shared_memory.SharedMemory] = {}
+        self.arrays: dict[str, np.ndarray] = {}
+        for key, (shape, dtype) in specs.items():
+            size = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
+            if names is None:
+                block = shared_memory.SharedMemory(create=True, size=size)
+            else:
+                block = shared_memory.SharedMemory(name=names[key])
+            self.blocks[key] = block
+            self.arrays[key] = np.ndarray(shape, dtype=dtype, buffer=block.buf)
+            if names is None:
+                self.arrays[key].fill(0)
+
+    @property
+    def names(self) -> dict[str, str]:
+        return {key: block.name for key, block in self.blocks.items()}
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.arrays[key]
+
+    def close(self, unlink: bool = False) -> None:
+        self.arrays.clear()
+        for block in self.blocks.values():
+            with contextlib.suppress(Exception):
+                block.close()
+            if unlink:
+                with contextlib.suppress(Exception):
+                    block.unlink()
+
+
+def buffer_specs(env_config: EnvConfig, n_envs: int, t_max: int) -> dict:
+    config = env_config.resolved()
+    side = config.frame_size if config.observation == "frame" else 2 * config.patch_radius + 1
+    patch_shape = (3,) + (side,) * config.ndim
+    actions = config.action_count
+    return {
+        "patch": ((t_max + 1, n_envs) + patch_shape, "float32"),
+        "vector": ((t_max + 1, n_envs, config.vector_size), "float32"),
+        "mask": ((t_max + 1, n_envs, actions), "bool"),
+        "action": ((t_max, n_envs), "int64"),
+        "reward": ((t_max, n_envs), "float32"),
+        "done": ((t_max, n_envs), "bool"),
+        "prev_done": ((n_envs,), "bool"),
+        **{f"env_{name}": ((n_envs,) + shape, dtype) for name, (shape, dtype) in state_specs(config).items()},
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Agent process
+# --------------------------------------------------------------------------------------------
+def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_envs: int, t_max: int, seed: int,
+                shm_names: dict, request_queue, reply_queue, segment_queue, stop_event, restore_env: bool) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)        # the main process decides when to stop
+    # One agent's batch steps in microseconds: a thread pool per agent would only steal the cores
+    # the trainer and predictor need.
+    import numba
+    numba.set_num_threads(1)
+    torch.set_num_threads(1)
+    buffers = SharedArrays(buffer_specs(env_config, n_envs, t_max), shm_names)
+    env = make_env(grids, n_envs, env_config, seed=[seed + i for i in range(n_envs)])
+    if restore_env:
+        env.load_state_dict({name: buffers[f"env_{name}"] for name in env.STATE_SPECS})
+
+    def write_observation(slot: int) -> None:
+        buffers["patch"][slot] = env.patch
+        buffers["vector"][slot] = env.vector
+        buffers["mask"][slot] = env.action_mask
+
+    def wait_reply(expected: str) -> bool:
+        while not stop_event.is_set():
+            try:
+                message = reply_queue.get(timeout=QUEUE_TIMEOUT_S)
+            except queue.Empty:
+                continue
+            if message == expected:
+                return True
+        return False
+
+    write_observation(0)
+    try:
+        while not stop_event.is_set():
+            returns, lengths, successes = [], [], []
+            for t in range(t_max):
+                request_queue.put((agent_id, generation, t))
+                if not wait_reply("acted"):
+                    return
+                _, reward, terminated, truncated, info = env.step(buffers["action"][t])
+                done = terminated | truncated
+                buffers["reward"][t] = reward
+                buffers["done"][t] = done
+                write_observation(t + 1)
+                if done.any():
+                    returns.extend(info["episode_return"][done].tolist())
+                    lengths.extend(info["episode_length"][done].tolist())
+                    successes.extend(info["episode_success"][done].tolist())
+            # The environments' state at this segment boundary, for checkpoints.
+            for name, values in env.state_dict().items():
+                buffers[f"env_{name}"][:] = values
+            segment_queue.put((agent_id, generation, {"returns": returns, "lengths": lengths,
+                                                      "successes": successes}))
+            if not wait_reply("released"):
+                return
+            buffers["patch"][0] = buffers["patch"][t_max]
+            buffers["vector"][0] = buffers["vector"][t_max]
+            buffers["mask"][0] = buffers["mask"][t_max]
+            buffers["prev_done"][:] = buffers["done"][t_max - 1]
+    finally:
+        buffers.close()
+
+
