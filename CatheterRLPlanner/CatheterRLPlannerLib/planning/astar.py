@@ -185,11 +185,11 @@ class AStarPlanner:
     max_expansions: int | None = None
     corner_cutting: bool = False
     name: str = "astar"
-    _prepared: PreparedGrids = field(default_factory=PreparedGrids, repr=False)
+    prepared: PreparedGrids = field(default_factory=PreparedGrids, init=False, repr=False, compare=False)
 
     def prepare(self, grid: OccupancyGrid) -> None:
         """Pad the grid and tabulate the moves once for every pair planned on it."""
-        self._prepared.get(grid, self._build)
+        self.prepared.get(grid, self._build)
 
     def _build(self, grid: OccupancyGrid) -> _AStarGrid:
         checker = ValidityChecker(grid)
@@ -207,7 +207,7 @@ class AStarPlanner:
         """The shortest (or clearance-weighted) admissible cell path, or UNREACHABLE / TIMEOUT."""
         problem.validate()
         grid = problem.grid
-        prepared = self._prepared.get(grid, self._build)
+        prepared = self.prepared.get(grid, self._build)
         clock = Stopwatch()
         strides = prepared.checker.strides
         start = int(to_padded_flat(problem.start_cell, strides, 1))

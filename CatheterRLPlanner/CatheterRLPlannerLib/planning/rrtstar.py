@@ -360,11 +360,11 @@ class RRTStarPlanner:
     default_budget_s: float = 1.0
     max_nodes: int = 400_000
     name: str = "rrtstar"
-    _prepared: PreparedGrids = field(default_factory=PreparedGrids, repr=False)
+    prepared: PreparedGrids = field(default_factory=PreparedGrids, init=False, repr=False, compare=False)
 
     def prepare(self, grid: OccupancyGrid) -> None:
         """The segment checker's stencil mask and the free cells to sample, once per grid."""
-        self._prepared.get(grid, self._build)
+        self.prepared.get(grid, self._build)
 
     @staticmethod
     def _build(grid: OccupancyGrid) -> tuple[ValidityChecker, np.ndarray]:
@@ -376,7 +376,7 @@ class RRTStarPlanner:
         """The cheapest path found within the budget, or TIMEOUT when none connected."""
         problem.validate()
         grid = problem.grid
-        checker, free_cells = self._prepared.get(grid, self._build)
+        checker, free_cells = self.prepared.get(grid, self._build)
         clock = Stopwatch()
         ndim = grid.ndim
         spacing = grid.spacing_mm.astype(np.float64)
