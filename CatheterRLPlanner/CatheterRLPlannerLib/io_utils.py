@@ -40,3 +40,91 @@ def atomic_path(final_path: str | os.PathLike) -> Iterator[Path]:
 def write_json_atomic(path: str | os.PathLike, payload: object) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    result = renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
+    return result == 0
+
+
+def _remove_abandoned(final_dir: Path) -> None:
+    """Remove the partial folders of earlier writers of ``final_dir`` that were killed (their process is gone)."""
+    import shutil
+
+    for candidate in final_dir.parent.glob(f".{final_dir.name}-*-*.partial"):
+        pid_text = candidate.name[len(final_dir.name) + 2:].split("-", 1)[0]
+        if not pid_text.isdigit():
+            continue
+        try:
+            os.kill(int(pid_text), 0)
+        except ProcessLookupError:
+            shutil.rmtree(candidate, ignore_errors=True)
+        except PermissionError:
+            pass                                     # alive, someone else's
+
+
+@contextlib.contextmanager
+def atomic_folder(final_dir: str | os.PathLike) -> Iterator[Path]:
+    """Yield a new temporary folder beside ``final_dir``; on success it replaces ``final_dir`` whole.
+
+    A reader sees the old folder or the new one, never a mix: the new folder is written apart and
+    swapped in with one atomic exchange (where the kernel has none, with two renames, and the gap
+    between them shows no folder at all, never a mixed one). On failure or interruption the
+    temporary folder is removed and ``final_dir`` is untouched.
+    """
+    import shutil
+
+    final_dir = Path(final_dir)
+    if final_dir.exists() and not final_dir.is_dir():
+        raise FileExistsError(f"'{final_dir}' exists and is not a folder")
+    final_dir.parent.mkdir(parents=True, exist_ok=True)
+    _remove_abandoned(final_dir)
+    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{final_dir.name}-{os.getpid()}-", suffix=".partial",
+                                    dir=final_dir.parent))
+    try:
+        yield tmp_dir
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_dir, 0o777 & ~umask)
+        for _ in range(100):           # another writer may swap a folder in between: try again
+            if final_dir.exists() and _exchange(tmp_dir, final_dir):
+                shutil.rmtree(tmp_dir, ignore_errors=True)        # now the old folder
+                return
+            try:
+                if final_dir.exists():
+                    old = Path(tempfile.mkdtemp(prefix=f".{final_dir.name}-", suffix=".old", dir=final_dir.parent))
+                    os.rmdir(old)
+                    os.replace(final_dir, old)
+                    os.replace(tmp_dir, final_dir)
+                    shutil.rmtree(old, ignore_errors=True)
+                else:
+                    os.replace(tmp_dir, final_dir)
+                return
+            except OSError:
+                continue
+        raise OSError(f"could not replace '{final_dir}': other writers kept replacing it")
+    except BaseException:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+        raise
+
+
+def sha256_file(path: str | os.PathLike, dir_fd: int | None = None) -> str:
+    """The SHA-256 of a file's bytes (read relative to ``dir_fd`` when given)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    fd = os.open(path, os.O_RDONLY, dir_fd=dir_fd)
+    with os.fdopen(fd, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

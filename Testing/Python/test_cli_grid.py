@@ -107,10 +107,22 @@ def test_failed_save_leaves_no_partial_files(phantom, tmp_path, monkeypatch):
             raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(nrrd, "write", failing_write)
+    out = tmp_path / "out"
+    out.mkdir()
     with pytest.raises(OSError):
-        save_grid(grid, tmp_path / "g")
-    names = sorted(p.name for p in (tmp_path / "g").iterdir())
-    assert names == ["occupancy.nrrd"], "only whole files may be left, never a temporary or truncated one"
+        save_grid(grid, out / "g")
+    assert sorted(p.name for p in out.iterdir()) == [], "a failed save leaves nothing, not even a temporary"
+    # Over an earlier grid, a failed save leaves the earlier grid whole and loadable.
+    from CatheterRLPlannerLib.anatomy.grid import load_grid
+    monkeypatch.setattr(nrrd, "write", real_write)
+    old = build_grid(phantom["t1"], phantom["tof"], None, None, GridConfig(spacing_mm=6.0, extent_mm=120.0))
+    save_grid(old, out / "g")
+    calls.clear()
+    monkeypatch.setattr(nrrd, "write", failing_write)
+    with pytest.raises(OSError):
+        save_grid(grid, out / "g")
+    assert sorted(p.name for p in out.iterdir()) == ["g"]
+    assert load_grid(out / "g").shape == old.shape
 
 
 def test_console_script_and_patient_shortcut(cohort_root, tmp_path):

@@ -27,7 +27,7 @@ import SimpleITK as sitk
 
 from ..errors import (EmptyMaskError, InObstacleError, InputReadError, NoOverlapError, OutsideGridError,
                       PlannerInputError)
-from ..io_utils import atomic_path, write_json_atomic
+from ..io_utils import atomic_folder, sha256_file, write_json_atomic
 from .geometry import LPS_TO_RAS, ImageGeometry, array_from_sitk
 from .rasterize import rasterize_tubes
 from .readers import CstInput, boxes_overlap, image_bounds_ras, read_image, read_label_image
@@ -36,7 +36,32 @@ from .segmentation import brain_mask_from_t1, distance_to_mask_mm, resample_mask
 # Label values of labels.nrrd. A voxel belonging to several structures shows the first in this order.
 LABELS = {"free": 0, "vessels": 1, "cst": 2, "outside_brain": 3, "margin": 4, "target": 5, "entry": 6}
 LABEL_PRIORITY = ("vessels", "cst", "outside_brain", "margin", "target", "entry")
-GRID_FORMAT_VERSION = 1
+GRID_FORMAT_VERSION = 2     # 2: grid.json holds a manifest of the files
+
+
+# Peak memory of building a grid, per voxel of the cube: measured here with /usr/bin/time (peak RSS
+# 709 MB at 256^3, 1248 MB at 341^3 and 4.1 GB at 450^3 voxels, about 24-40 bytes a voxel above
+# the ~0.3 GB of the imports), doubled for safety.
+BUILD_BYTES_PER_VOXEL = 80
+BUILD_BASE_BYTES = 400 * 2**20
+
+
+def estimated_grid_bytes(extent_mm: float, spacing_mm: float) -> float:
+    """The memory (bytes) building a grid of this extent and spacing is expected to need at its peak."""
+    voxels = float(np.ceil(extent_mm / spacing_mm)) ** 3
+    return BUILD_BASE_BYTES + BUILD_BYTES_PER_VOXEL * voxels
+
+
+def available_memory_bytes() -> float | None:
+    """MemAvailable of /proc/meminfo (bytes), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 @dataclass
@@ -60,12 +85,29 @@ class GridConfig:
         return 0.5 * self.catheter_diameter_mm
 
     def validate(self) -> None:
-        if not self.spacing_mm > 0:
+        """Refuse settings that cannot give a grid, and grids larger than this machine's free memory."""
+        if not (np.isfinite(self.spacing_mm) and self.spacing_mm > 0):
             raise PlannerInputError(f"spacing must be positive, got {self.spacing_mm} mm")
+        if not np.isfinite(self.extent_mm):
+            raise PlannerInputError(f"extent must be a finite length, got {self.extent_mm} mm")
         if not self.extent_mm >= 4 * self.spacing_mm:
             raise PlannerInputError(f"extent {self.extent_mm} mm is too small for spacing {self.spacing_mm} mm")
-        if not self.catheter_diameter_mm >= 0:
+        if not (np.isfinite(self.catheter_diameter_mm) and self.catheter_diameter_mm >= 0):
             raise PlannerInputError(f"catheter diameter must be >= 0, got {self.catheter_diameter_mm} mm")
+        if not self.catheter_diameter_mm < self.extent_mm / 2:
+            raise PlannerInputError(f"a catheter diameter of {self.catheter_diameter_mm} mm leaves no free space in a "
+                                    f"{self.extent_mm} mm grid")
+        if not (np.isfinite(self.cst_tube_radius_mm) and 0 < self.cst_tube_radius_mm <= self.extent_mm / 4):
+            raise PlannerInputError(f"the CST tube radius must be in (0, {self.extent_mm / 4:g}] mm, got "
+                                    f"{self.cst_tube_radius_mm} mm")
+        if not (np.isfinite(self.min_vessel_island_mm3) and self.min_vessel_island_mm3 >= 0):
+            raise PlannerInputError(f"the smallest vessel island must be >= 0 mm^3, got {self.min_vessel_island_mm3}")
+        required = estimated_grid_bytes(self.extent_mm, self.spacing_mm)
+        available = available_memory_bytes()
+        if available is not None and required > available:
+            raise PlannerInputError(f"a {self.extent_mm:g} mm grid at {self.spacing_mm:g} mm needs about "
+                                    f"{required / 2**30:.1f} GiB of memory; this machine has {available / 2**30:.1f} "
+                                    "GiB free. Use a larger spacing or a smaller extent")
         for name in ("t1_threshold", "tof_threshold"):
             value = getattr(self, name)
             if value is not None and not np.isfinite(value):
@@ -106,8 +148,10 @@ def parse_target(text: str, structures_file: str | os.PathLike | None = None) ->
     if re.fullmatch(rf"{_NUMBER}(,{_NUMBER}){{2,3}}", text):
         values = [float(v) for v in text.split(",")]
         radius = values[3] if len(values) == 4 else 5.0
-        if radius <= 0:
-            raise PlannerInputError(f"target radius must be positive, got {radius} mm")
+        if not all(np.isfinite(values)):
+            raise PlannerInputError(f"target '{text}' must be finite numbers")
+        if not 0 < radius <= 500:
+            raise PlannerInputError(f"target radius must be in (0, 500] mm, got {radius} mm")
         return TargetSpec(centre_ras=tuple(values[:3]), radius_mm=radius)
     path_text, _, label_text = text.partition(":") if re.search(r":\d+$", text) else (text, "", "")
     if Path(path_text).exists():
@@ -497,54 +541,152 @@ def _as_3d_array(grid: OccupancyGrid, array: np.ndarray) -> np.ndarray:
     return array if grid.ndim == 3 else np.expand_dims(array, grid.metadata.get("slice_axis", 1))
 
 
+GRID_FILES = ("occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd")
+
+
 def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
-    """Write occupancy.nrrd, clearance_mm.nrrd, labels.nrrd and grid.json; each file atomically."""
+    """Write occupancy.nrrd, clearance_mm.nrrd, labels.nrrd and grid.json, as one folder.
+
+    The folder is written apart and swapped in whole (:func:`..io_utils.atomic_folder`): an
+    interrupted or concurrent save leaves the previous grid or the new one, never a mix. grid.json
+    holds a manifest of every file (SHA-256, shape, bytes) that :func:`load_grid` verifies.
+    """
     import nrrd
 
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise PlannerInputError(f"output '{out_dir}' exists and is not a folder")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    # The folder is replaced whole: never a folder that holds anything but a grid.
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "grid.json").exists():
+        raise PlannerInputError(f"output '{out_dir}' is a folder that is not a grid folder; choose a new or empty "
+                                "folder (a grid folder is replaced whole)")
     header = _nrrd_header(grid)
     volumes = {"occupancy.nrrd": grid.occupancy.astype(np.uint8),
                "clearance_mm.nrrd": grid.clearance_mm.astype(np.float32),
                "labels.nrrd": grid.labels}
-    for name, array in volumes.items():
-        with atomic_path(out_dir / name) as tmp:
-            nrrd.write(str(tmp), _as_3d_array(grid, array), header=dict(header), index_order="F")
     summary = grid.summary()
     summary["files"] = sorted(volumes)
-    write_json_atomic(out_dir / "grid.json", summary)
+    with atomic_folder(out_dir) as tmp_dir:
+        manifest = {}
+        for name, array in volumes.items():
+            saved = _as_3d_array(grid, array)
+            nrrd.write(str(tmp_dir / name), saved, header=dict(header), index_order="F")
+            manifest[name] = {"sha256": sha256_file(tmp_dir / name), "shape": list(saved.shape),
+                              "bytes": (tmp_dir / name).stat().st_size}
+        summary["manifest"] = manifest
+        write_json_atomic(tmp_dir / "grid.json", summary)
     return summary
 
 
+_REQUIRED_KEYS = ("ndim", "shape", "ijk_to_ras", "catheter_radius_mm")
+
+
+def _read_regular(name: str, dir_fd: int, grid_dir: Path) -> bytes:
+    """A file of the folder, read relative to the folder's handle; refuses what is not a regular file
+    (a FIFO would hang)."""
+    import stat
+
+    try:
+        info = os.stat(name, dir_fd=dir_fd, follow_symlinks=True)
+    except FileNotFoundError:
+        raise InputReadError(f"grid folder '{grid_dir}' has no {name}; it is incomplete, build it again "
+                             "with 'catheter-rl-planner grid'") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise InputReadError(f"'{grid_dir / name}' is not a regular file")
+    fd = os.open(name, os.O_RDONLY, dir_fd=dir_fd)
+    with os.fdopen(fd, "rb") as handle:
+        return handle.read()
+
+
+def _check_summary(summary, grid_dir: Path) -> None:
+    if not isinstance(summary, dict):
+        raise InputReadError(f"'{grid_dir / 'grid.json'}' is not a grid description (a JSON object)")
+    missing = [key for key in _REQUIRED_KEYS if key not in summary]
+    if missing:
+        raise InputReadError(f"'{grid_dir / 'grid.json'}' lacks {', '.join(missing)}; build the grid again")
+    if summary["ndim"] not in (2, 3):
+        raise InputReadError(f"'{grid_dir / 'grid.json'}' says ndim {summary['ndim']!r}; a grid is 2D or 3D")
+    try:
+        matrix = np.asarray(summary["ijk_to_ras"], dtype=float)
+        radius = float(summary["catheter_radius_mm"])
+        shape = tuple(int(n) for n in summary["shape"])
+    except (TypeError, ValueError):
+        raise InputReadError(f"'{grid_dir / 'grid.json'}' has a malformed matrix, radius or shape") from None
+    ndim = summary["ndim"]
+    if matrix.shape != (4, ndim + 1) or not np.all(np.isfinite(matrix)):
+        raise InputReadError(f"'{grid_dir / 'grid.json'}' has an ijk_to_ras that is not a finite {4}x{ndim + 1} "
+                             "matrix")
+    axes = matrix[:3, :ndim]
+    if np.linalg.matrix_rank(axes, tol=1e-9) < ndim:
+        raise InputReadError(f"'{grid_dir / 'grid.json'}' has a singular ijk_to_ras (voxel axes {axes.T.tolist()})")
+    if not (np.isfinite(radius) and radius >= 0):
+        raise InputReadError(f"'{grid_dir / 'grid.json'}' has a catheter radius of {radius} mm")
+    if len(shape) != ndim or min(shape) < 1:
+        raise InputReadError(f"'{grid_dir / 'grid.json'}' has shape {shape} for a {ndim}D grid")
+
+
 def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
-    """Load a grid written by :func:`save_grid`."""
+    """Load a grid written by :func:`save_grid`.
+
+    Every file is read through one handle on the folder, so a save that swaps the folder meanwhile
+    cannot mix two grids, and verified against grid.json's manifest (hash and shape); the three
+    volumes must have the grid's shape. A folder that fails any check is refused with one line.
+    """
+    import hashlib
+    import io
+
     import nrrd
 
     grid_dir = Path(grid_dir)
-    summary_path = grid_dir / "grid.json"
-    if not summary_path.exists():
+    if not (grid_dir / "grid.json").exists():
         raise InputReadError(f"'{grid_dir}' is not a grid folder (no grid.json); build one with "
                              "'catheter-rl-planner grid'")
+    dir_fd = os.open(grid_dir, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     try:
-        summary = json.loads(summary_path.read_text())
-        occupancy, _ = nrrd.read(str(grid_dir / "occupancy.nrrd"), index_order="F")
-        clearance, _ = nrrd.read(str(grid_dir / "clearance_mm.nrrd"), index_order="F")
-        labels, _ = nrrd.read(str(grid_dir / "labels.nrrd"), index_order="F")
-    except (OSError, json.JSONDecodeError, nrrd.NRRDError) as error:
-        raise InputReadError(f"cannot read grid folder '{grid_dir}' ({error})") from None
-    ndim = int(summary.get("ndim", 3))
+        try:
+            summary = json.loads(_read_regular("grid.json", dir_fd, grid_dir).decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise InputReadError(f"cannot read '{grid_dir / 'grid.json'}' ({error})") from None
+        _check_summary(summary, grid_dir)
+        manifest = summary.get("manifest")
+        volumes = {}
+        for name in GRID_FILES:
+            data = _read_regular(name, dir_fd, grid_dir)
+            if manifest is not None:
+                entry = manifest.get(name) if isinstance(manifest, dict) else None
+                if not isinstance(entry, dict) or hashlib.sha256(data).hexdigest() != entry.get("sha256"):
+                    raise InputReadError(f"grid folder '{grid_dir}': {name} is not the file its grid.json describes "
+                                         "(a mix of two grids, or a damaged file); build the grid again")
+            try:
+                handle = io.BytesIO(data)
+                header = nrrd.read_header(handle)
+                volumes[name] = nrrd.read_data(header, handle, str(grid_dir / name), index_order="F")
+            except Exception as error:       # pynrrd raises several types on damaged data
+                raise InputReadError(f"cannot read '{grid_dir / name}' ({str(error).splitlines()[0][:200]})") from None
+    finally:
+        os.close(dir_fd)
+    occupancy, clearance, labels = (volumes[name] for name in GRID_FILES)
+    ndim = int(summary["ndim"])
     if ndim == 2:
         axis = summary.get("slice_axis", 1)
-        occupancy, clearance, labels = (np.squeeze(a, axis=axis) for a in (occupancy, clearance, labels))
+        try:
+            occupancy, clearance, labels = (np.squeeze(a, axis=axis) for a in (occupancy, clearance, labels))
+        except ValueError:
+            raise InputReadError(f"grid folder '{grid_dir}': the volumes are not one-voxel-thick slices") from None
+    shape = tuple(int(n) for n in summary["shape"])
+    for name, array in zip(GRID_FILES, (occupancy, clearance, labels)):
+        if array.shape != shape:
+            raise InputReadError(f"grid folder '{grid_dir}': {name} has shape {array.shape}, the grid {shape}; "
+                                 "the folder mixes grids, build it again")
+    if not np.all(np.isfinite(clearance) | np.isposinf(clearance)) or np.any(clearance < 0):
+        raise InputReadError(f"grid folder '{grid_dir}': clearance_mm.nrrd holds NaN or negative values")
     masks = {name: labels == value for name, value in LABELS.items() if name != "free"}
     occupancy = occupancy.astype(bool)
     # The label map shows one structure per voxel; margin and entry are exact, others may be hidden
     # under a higher-priority structure (the counts in grid.json are the exact ones).
     metadata = {k: v for k, v in summary.items()
                 if k not in ("ndim", "shape", "spacing_mm", "ijk_to_ras", "ijk_to_lps", "catheter_radius_mm",
-                             "voxel_counts", "labels", "files")}
+                             "voxel_counts", "labels", "files", "manifest")}
     return OccupancyGrid(occupancy=occupancy, clearance_mm=clearance.astype(np.float32), masks=masks,
                          index_to_ras=np.asarray(summary["ijk_to_ras"], dtype=float),
                          catheter_radius_mm=float(summary["catheter_radius_mm"]), metadata=metadata)

@@ -25,11 +25,146 @@ def _describe(path: Path) -> str:
     return f"'{path}'"
 
 
+_MET_BYTES = {"MET_CHAR": 1, "MET_UCHAR": 1, "MET_SHORT": 2, "MET_USHORT": 2, "MET_INT": 4, "MET_UINT": 4,
+              "MET_LONG": 4, "MET_ULONG": 4, "MET_LONG_LONG": 8, "MET_ULONG_LONG": 8, "MET_FLOAT": 4,
+              "MET_DOUBLE": 8}
+
+
+_NRRD_BYTES = {**dict.fromkeys(("signed char", "int8", "int8_t", "uchar", "unsigned char", "uint8", "uint8_t"), 1),
+               **dict.fromkeys(("short", "short int", "signed short", "signed short int", "int16", "int16_t", "ushort",
+                                "unsigned short", "unsigned short int", "uint16", "uint16_t"), 2),
+               **dict.fromkeys(("int", "signed int", "int32", "int32_t", "uint", "unsigned int", "uint32", "uint32_t",
+                                "float"), 4),
+               **dict.fromkeys(("longlong", "long long", "long long int", "signed long long", "signed long long int",
+                                "int64", "int64_t", "ulonglong", "unsigned long long", "unsigned long long int",
+                                "uint64", "uint64_t", "double"), 8)}
+
+
+def _inflated_size(handle, start: int) -> int:
+    """Bytes of the gzip or zlib stream from ``start``; raises ValueError when it is cut short or damaged."""
+    import zlib
+
+    handle.seek(start)
+    inflater = zlib.decompressobj(47)          # 32 + 15: a gzip or a zlib header
+    total = 0
+    try:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            total += len(inflater.decompress(block))
+            while inflater.eof and inflater.unused_data:       # concatenated gzip members
+                rest = inflater.unused_data
+                inflater = zlib.decompressobj(47)
+                total += len(inflater.decompress(rest))
+        total += len(inflater.flush())
+    except zlib.error as error:
+        raise ValueError(f"its compressed data is damaged ({error})") from None
+    if not inflater.eof:
+        raise ValueError("its compressed data ends early (the file is truncated)")
+    return total
+
+
+def _expected_and_found(path: Path) -> tuple[int, int] | None:
+    """(bytes of voxel data the header declares, bytes the file holds), or None for formats not checked."""
+    name = path.name.lower()
+    if name.endswith((".nii", ".nii.gz")):
+        import nibabel as nib
+
+        try:
+            header = nib.load(str(path)).header
+        except Exception as error:
+            raise ValueError(f"its NIfTI header cannot be read ({str(error).splitlines()[0][:160]})") from None
+        offset = int(header.get("vox_offset", 352)) if hasattr(header, "get") else 352
+        expected = offset + int(np.prod(header.get_data_shape(), dtype=np.int64)) * header.get_data_dtype().itemsize
+        with open(path, "rb") as handle:
+            found = _inflated_size(handle, 0) if name.endswith(".gz") else path.stat().st_size
+        return expected, found
+    if name.endswith((".nrrd", ".nhdr")):
+        import nrrd
+
+        with open(path, "rb") as handle:
+            try:
+                header = nrrd.read_header(handle)
+            except Exception as error:
+                raise ValueError(f"its NRRD header cannot be read ({str(error).splitlines()[0][:160]})") from None
+            data_start = handle.tell()
+            itemsize = _NRRD_BYTES.get(str(header.get("type", "")).strip().lower())
+            if itemsize is None:
+                raise ValueError(f"its NRRD type {header.get('type')!r} is not a known scalar type")
+            expected = int(np.prod(header["sizes"], dtype=np.int64)) * itemsize
+            encoding = header.get("encoding", "raw")
+            detached = header.get("data file") or header.get("datafile")
+            if detached:
+                data_path = (path.parent / str(detached)).resolve()
+                if not data_path.exists():
+                    raise ValueError(f"its data file '{data_path}' does not exist")
+                with open(data_path, "rb") as data:
+                    found = _inflated_size(data, 0) if encoding in ("gzip", "gz") else data_path.stat().st_size
+            elif encoding in ("gzip", "gz"):
+                found = _inflated_size(handle, data_start)
+            elif encoding == "raw":
+                found = path.stat().st_size - data_start
+            else:
+                return None
+        return expected, found
+    if name.endswith((".mha", ".mhd")):
+        fields, data_start = {}, 0
+        with open(path, "rb") as handle:
+            for raw_line in iter(handle.readline, b""):
+                key, _, value = raw_line.decode("latin-1").partition("=")
+                fields[key.strip()] = value.strip()
+                if key.strip() == "ElementDataFile":
+                    data_start = handle.tell()
+                    break
+            try:
+                sizes = [int(v) for v in fields["DimSize"].split()]
+                itemsize = _MET_BYTES[fields["ElementType"]] * int(fields.get("ElementNumberOfChannels", "1"))
+            except (KeyError, ValueError):
+                raise ValueError("its MetaImage header lacks DimSize or a known ElementType") from None
+            expected = int(np.prod(sizes, dtype=np.int64)) * itemsize
+            compressed = fields.get("CompressedData", "False").lower() == "true"
+            where = fields.get("ElementDataFile", "LOCAL")
+            if where.upper() == "LOCAL":
+                found = _inflated_size(handle, data_start) if compressed else path.stat().st_size - data_start
+            else:
+                data_path = path.parent / where
+                if not data_path.exists():
+                    raise ValueError(f"its data file '{data_path}' does not exist")
+                with open(data_path, "rb") as data:
+                    found = _inflated_size(data, 0) if compressed else data_path.stat().st_size
+        return expected, found
+    return None
+
+
+def check_image_complete(path: str | os.PathLike, role: str = "image") -> None:
+    """Refuse an image file whose voxel data is shorter than its header declares.
+
+    SimpleITK fills a truncated compressed image with zeros without a word (vessels then read as
+    free space) and crashes on a truncated uncompressed one, so NIfTI, NRRD and MetaImage files
+    are checked before they are read: the decoded data must hold every voxel the header declares.
+    """
+    path = Path(path)
+    try:
+        sizes = _expected_and_found(path)
+    except ValueError as error:
+        raise InputReadError(f"cannot read {role} {_describe(path)}: {error}; {IMAGE_HINT}") from None
+    if sizes is not None and sizes[1] < sizes[0]:
+        expected, found = sizes
+        raise InputReadError(f"cannot read {role} {_describe(path)}: it is truncated (its header declares {expected:,} bytes of "
+                             f"data, the file holds {found:,}); copy or export it again")
+
+
 def read_image(path: str | os.PathLike, role: str = "image") -> sitk.Image:
-    """Read a 3D scalar image from any format SimpleITK reads, or from a DICOM series folder."""
+    """Read a 3D scalar image from any format SimpleITK reads, or from a DICOM series folder.
+
+    NIfTI, NRRD and MetaImage files are first checked to hold every voxel their header declares
+    (:func:`check_image_complete`).
+    """
     path = Path(path)
     if not path.exists():
         raise InputReadError(f"{role} {_describe(path)} does not exist; {IMAGE_HINT}")
+    if path.is_file():
+        check_image_complete(path, role)
+    elif not path.is_dir():
+        raise InputReadError(f"{role} {_describe(path)} is not a regular file or a folder; {IMAGE_HINT}")
     try:
         if path.is_dir():
             series_ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(path))

@@ -1,0 +1,213 @@
+"""Never plan on wrong data: bad input files, tampered grid folders, interrupted and concurrent writes.
+
+Each case is reproduced for real and must end in one clear line (exit code 2 on the CLI, a typed
+exception in the API) or in the right result, and leave nothing behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from CatheterRLPlannerLib.anatomy.grid import GridConfig, build_grid, load_grid, save_grid
+from CatheterRLPlannerLib.anatomy.readers import check_image_complete, read_image
+from CatheterRLPlannerLib.cli import main
+from CatheterRLPlannerLib.errors import InputReadError
+
+CLI = [sys.executable, "-m", "CatheterRLPlannerLib.cli"]
+
+
+def _truncate(source: Path, target: Path, fraction: float) -> Path:
+    data = source.read_bytes()
+    target.write_bytes(data[:int(len(data) * fraction)])
+    return target
+
+
+def _grid_digest(grid_dir: Path) -> str:
+    grid = load_grid(grid_dir)
+    return hashlib.sha256(grid.occupancy.tobytes() + grid.clearance_mm.tobytes()).hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input files
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name, compress", [("tof.nii.gz", True), ("tof.nii", False), ("tof.nrrd", True),
+                                            ("tof.nrrd", False), ("tof.mha", True), ("tof.mha", False)])
+@pytest.mark.parametrize("fraction", [0.6, 0.95])
+def test_truncated_images_are_refused(phantom, tmp_path, name, compress, fraction):
+    image = sitk.ReadImage(str(phantom["tof"]))
+    whole = tmp_path / f"whole_{name}"
+    sitk.WriteImage(image, str(whole), compress)
+    check_image_complete(whole)                     # the whole file passes
+    cut = _truncate(whole, tmp_path / name, fraction)
+    with pytest.raises(InputReadError, match="cannot read ToF .*(truncated|ends early)"):
+        read_image(cut, "ToF")
+
+
+def test_truncated_tof_on_the_cli_is_one_line_exit_2_and_writes_nothing(phantom, tmp_path, capsys):
+    whole = tmp_path / "tof.nii.gz"
+    sitk.WriteImage(sitk.ReadImage(str(phantom["tof"])), str(whole), True)
+    cut = _truncate(whole, tmp_path / "cut.nii.gz", 0.6)
+    out = tmp_path / "g"
+    code = main(["grid", "--t1", str(phantom["t1"]), "--tof", str(cut), "--spacing", "4", "--extent", "120",
+                 "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "truncated" in err
+    assert not out.exists()
+
+
+def test_a_fifo_is_refused_not_waited_on(tmp_path):
+    fifo = tmp_path / "t1.nii.gz"
+    os.mkfifo(fifo)
+    with pytest.raises(InputReadError, match="not a regular file"):
+        read_image(fifo, "T1")
+
+
+# --------------------------------------------------------------------------------------------
+# Tampered grid folders
+# --------------------------------------------------------------------------------------------
+@pytest.fixture
+def two_grids(phantom, tmp_path):
+    folders = {}
+    for spacing in (4.0, 6.0):
+        grid = build_grid(phantom["t1"], phantom["tof"], phantom["cst"], None,
+                          GridConfig(spacing_mm=spacing, extent_mm=120.0))
+        folders[spacing] = tmp_path / f"grid_{spacing:g}"
+        save_grid(grid, folders[spacing])
+    return folders
+
+
+def test_a_saved_grid_carries_a_manifest_and_loads(two_grids):
+    folder = two_grids[4.0]
+    manifest = json.loads((folder / "grid.json").read_text())["manifest"]
+    assert set(manifest) == {"occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd"}
+    for name, entry in manifest.items():
+        assert entry["sha256"] == hashlib.sha256((folder / name).read_bytes()).hexdigest()
+    assert load_grid(folder).shape == (30, 30, 30)
+
+
+@pytest.mark.parametrize("name", ["occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd"])
+def test_a_file_of_another_grid_is_refused(two_grids, name):
+    """The disk-full case: the new occupancy beside the old three files, or any other mix."""
+    target, other = two_grids[4.0], two_grids[6.0]
+    (target / name).write_bytes((other / name).read_bytes())
+    with pytest.raises(InputReadError, match="not the file its grid.json describes"):
+        load_grid(target)
+
+
+def test_a_clearance_of_another_shape_is_refused_even_without_a_manifest(two_grids):
+    """The shape check does not lean on the manifest: a legacy folder cannot crash a planner either."""
+    target, other = two_grids[4.0], two_grids[6.0]
+    summary = json.loads((target / "grid.json").read_text())
+    del summary["manifest"]
+    (target / "grid.json").write_text(json.dumps(summary))
+    (target / "clearance_mm.nrrd").write_bytes((other / "clearance_mm.nrrd").read_bytes())
+    with pytest.raises(InputReadError, match="clearance_mm.nrrd has shape"):
+        load_grid(target)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda s: s.pop("ijk_to_ras"), "lacks ijk_to_ras"),
+    (lambda s: s.pop("catheter_radius_mm"), "lacks catheter_radius_mm"),
+    (lambda s: s.__setitem__("ijk_to_ras", [[0, 0, 0, 1]] * 4), "singular"),
+    (lambda s: s.__setitem__("ijk_to_ras", [[float("nan")] * 4] * 4), "not a finite"),
+    (lambda s: s.__setitem__("catheter_radius_mm", -1), "catheter radius"),
+    (lambda s: s.__setitem__("shape", [3, 3]), "shape"),
+    (lambda s: s.__setitem__("ndim", 5), "ndim"),
+])
+def test_a_damaged_grid_json_is_one_clear_line(two_grids, capsys, change, message):
+    folder = two_grids[4.0]
+    summary = json.loads((folder / "grid.json").read_text())
+    change(summary)
+    (folder / "grid.json").write_text(json.dumps(summary))
+    with pytest.raises(InputReadError, match=message):
+        load_grid(folder)
+    code = main(["plan", "--grid", str(folder), "--entry", "0,0,30", "--target", "0,0,0", "--planner", "astar"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_grid_json_that_is_not_an_object_or_not_json(two_grids):
+    folder = two_grids[4.0]
+    (folder / "grid.json").write_text("[1, 2]")
+    with pytest.raises(InputReadError, match="not a grid description"):
+        load_grid(folder)
+    (folder / "grid.json").write_bytes(b"\xff\xfe{")
+    with pytest.raises(InputReadError, match="cannot read"):
+        load_grid(folder)
+
+
+def test_a_fifo_in_a_grid_folder_is_refused(two_grids):
+    folder = two_grids[4.0]
+    (folder / "labels.nrrd").unlink()
+    os.mkfifo(folder / "labels.nrrd")
+    with pytest.raises(InputReadError, match="not a regular file"):
+        load_grid(folder)
+
+
+def test_a_missing_file_says_the_folder_is_incomplete(two_grids):
+    folder = two_grids[4.0]
+    (folder / "occupancy.nrrd").unlink()
+    with pytest.raises(InputReadError, match="incomplete"):
+        load_grid(folder)
+
+
+# --------------------------------------------------------------------------------------------
+# Interrupted and concurrent writes (real processes)
+# --------------------------------------------------------------------------------------------
+def _grid_command(phantom, out: Path, spacing: float) -> list[str]:
+    return CLI + ["grid", "--t1", str(phantom["t1"]), "--tof", str(phantom["tof"]), "--cst", str(phantom["cst"]),
+                  "--spacing", str(spacing), "--extent", "120", "--out", str(out)]
+
+
+def test_a_grid_process_killed_mid_save_leaves_the_old_grid_or_the_new_one(phantom, two_grids, tmp_path):
+    """SIGKILL a real `grid` writing over a good grid at many moments: every load afterwards gives the
+    old grid or the new one whole, never a mix, and no partial folder stays visible as the grid."""
+    old_digest = _grid_digest(two_grids[6.0])
+    new_digest = _grid_digest(two_grids[4.0])
+    out = tmp_path / "target"
+    started = time.perf_counter()
+    subprocess.run(_grid_command(phantom, tmp_path / "timing", 4.0), check=True, capture_output=True)
+    duration = time.perf_counter() - started
+    outcomes = []
+    # Kill moments spread over the run's last part, where the folder is written and swapped.
+    for fraction in np.linspace(0.6, 1.1, 12):
+        save_grid(load_grid(two_grids[6.0]), out)
+        process = subprocess.Popen(_grid_command(phantom, out, 4.0), stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.DEVNULL)
+        time.sleep(float(fraction) * duration)
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+        digest = _grid_digest(out)
+        assert digest in (old_digest, new_digest), "a killed save must never leave a mix"
+        outcomes.append("old" if digest == old_digest else "new")
+    # The next save removes what killed writers left behind.
+    save_grid(load_grid(two_grids[4.0]), out)
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".target")]
+    assert "old" in outcomes, outcomes
+
+
+def test_two_grid_processes_on_one_folder_give_one_grid_or_the_other(phantom, two_grids, tmp_path):
+    expected = {_grid_digest(two_grids[4.0]): "4 mm", _grid_digest(two_grids[6.0]): "6 mm"}
+    out = tmp_path / "shared"
+    seen = []
+    for trial in range(6):
+        processes = [subprocess.Popen(_grid_command(phantom, out, spacing), stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.PIPE) for spacing in (4.0, 6.0)]
+        for process in processes:
+            _, err = process.communicate(timeout=300)
+            assert process.returncode == 0, err.decode()
+        seen.append(expected[_grid_digest(out)])
+        leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(".shared")]
+        assert not leftovers, leftovers
+    assert set(seen) <= {"4 mm", "6 mm"}
