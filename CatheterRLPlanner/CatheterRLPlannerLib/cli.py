@@ -92,6 +92,8 @@ def _run_grid(args: argparse.Namespace) -> int:
     if args.map2d:
         summary["map2d"] = save_grid(grid.slice2d("coronal"), Path(args.out) / "map2d")
     summary["build_time_s"] = round(build_s, 3)
+    if summary.get("warning"):
+        print(f"catheter-rl-planner grid: warning: {summary['warning']}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -302,9 +304,14 @@ def _add_evaluate_parser(sub) -> None:
 
 def _evaluation_config(args: argparse.Namespace):
     from .evaluation.protocol import EvaluationConfig
+    from .model.config import COHORT_PATIENT_IDS
     from .model.model_io import fold_model_path
 
     folds = tuple(range(1, 8)) if args.folds == "all" else tuple(parse_id_list(args.folds))
+    unknown = [fold for fold in folds if fold not in COHORT_PATIENT_IDS]
+    if unknown:
+        raise PlannerInputError(f"fold {unknown[0]} is no patient of the cohort; the folds are "
+                                f"{COHORT_PATIENT_IDS[0]}-{COHORT_PATIENT_IDS[-1]}")
     model_paths = {}
     if args.model:
         if len(folds) != 1:
@@ -327,17 +334,22 @@ def _evaluation_config(args: argparse.Namespace):
 
 def _run_evaluate(args: argparse.Namespace) -> int:
     from .evaluation.protocol import json_summary, run_evaluation, write_outputs
+    from .io_utils import check_output_folder, output_folder
 
     config = _evaluation_config(args)
+    out = check_output_folder(args.out)           # before the run, not after it
     total = len(config.folds) * config.pairs * len(config.planners)
     bar = ProgressLine(total, "evaluate")
     result = run_evaluation(config, progress=lambda record: bar.advance(f"{record['planner']} fold {record['fold']}"))
     bar.close()
-    outputs = write_outputs(result, config, args.out)
+    with output_folder(out, {"command": "evaluate", "dim": config.dim, "folds": list(config.folds),
+                             "pairs": config.pairs}) as work:
+        outputs = write_outputs(result, config, work)
+    report = out / Path(outputs["report"]).name
     if args.json:
         print(json.dumps(json_summary(result), indent=2))
     else:
-        print(f"report: {outputs['report']}")
+        print(f"report: {report}")
     return 0
 
 

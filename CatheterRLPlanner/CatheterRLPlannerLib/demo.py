@@ -15,7 +15,7 @@ import numpy as np
 from .anatomy import cohort
 from .anatomy.grid import GridConfig, TargetSpec, build_grid, save_grid
 from .evaluation.protocol import EvaluationConfig, json_summary, run_evaluation, write_outputs
-from .io_utils import write_json_atomic
+from .io_utils import check_output_folder, output_folder, write_json_atomic
 from .markups import curve_markup, write_markups
 from .style import PLANNER_COLORS, PLANNER_LABELS
 
@@ -23,7 +23,22 @@ DEMO_PATIENT = 7
 
 
 def run_demo(out_dir: str | Path, pairs: int = 5, progress=None) -> dict:
-    out_dir = Path(out_dir)
+    """The whole pipeline on the demo patient into ``out_dir``, which is replaced whole at the end
+    (an interrupted demo leaves the earlier one as it was)."""
+    final = check_output_folder(out_dir)
+    with output_folder(final, {"command": "demo", "pairs": pairs}) as work:
+        summary = _run_demo(work, pairs, progress)
+        # Paths name the folder the run ends up in, not the one it was written in.
+        def moved(path):
+            return str(final / Path(path).relative_to(work)) if path and Path(path).is_relative_to(work) else path
+
+        summary["pictures"] = [moved(p) for p in summary["pictures"]]
+        summary["slicer_scene"] = moved(summary["slicer_scene"])
+        write_json_atomic(work / "summary.json", summary)
+    return summary
+
+
+def _run_demo(out_dir: Path, pairs: int, progress) -> dict:
     started = time.perf_counter()
     patient = cohort.get_patient(DEMO_PATIENT, "reduced")
     grid3d = build_grid(patient.t1, patient.tof, str(patient.cst_streamlines), TargetSpec(name=patient.default_target),

@@ -128,3 +128,39 @@ def sha256_file(path: str | os.PathLike, dir_fd: int | None = None) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+RUN_MARKER = "run.json"
+
+
+def check_output_folder(final_dir: str | os.PathLike, marker: str = RUN_MARKER) -> Path:
+    """Refuse an output folder that cannot be replaced whole: a file, or a folder of something else.
+
+    A folder may be replaced when it is new, empty, or holds an earlier run (its ``marker``).
+    Called before any work, so that a run is never refused only after it has finished.
+    """
+    from .errors import PlannerInputError
+
+    final_dir = Path(final_dir)
+    if final_dir.exists() and not final_dir.is_dir():
+        raise PlannerInputError(f"output '{final_dir}' exists and is not a folder")
+    if final_dir.is_dir() and any(final_dir.iterdir()) and not (final_dir / marker).exists():
+        raise PlannerInputError(f"output '{final_dir}' is a folder that holds no earlier run ({marker}); choose a "
+                                "new or empty folder (an output folder is replaced whole)")
+    return final_dir
+
+
+@contextlib.contextmanager
+def output_folder(final_dir: str | os.PathLike, description: dict | None = None,
+                  marker: str = RUN_MARKER) -> Iterator[Path]:
+    """A run's output folder: written apart and swapped in whole, with ``marker`` written last.
+
+    An interrupted run (Ctrl-C, a crash, a full disk) leaves the earlier run as it was; a finished
+    one replaces it entirely, so no stale file of an earlier run survives beside the new ones.
+    """
+    import time
+
+    final_dir = check_output_folder(final_dir, marker)
+    with atomic_folder(final_dir) as work:
+        yield work
+        write_json_atomic(work / marker, {**(description or {}), "completed": time.strftime("%Y-%m-%dT%H:%M:%S")})

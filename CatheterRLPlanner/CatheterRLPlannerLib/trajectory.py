@@ -46,6 +46,10 @@ from .space.validity import clearance_along
 
 DEFAULT_KAPPA_MAX_PER_MM = 0.014
 DEFAULT_STEP_MM = 1.0
+# A step below a hundredth of a millimetre only multiplies the samples (1e-9 mm asked for hundreds
+# of GiB); above 10 mm the curvature of a bend is no longer resolved.
+MIN_STEP_MM = 0.01
+MAX_STEP_MM = 10.0
 _DENSE_SAMPLES_PER_SEGMENT = 32
 CONVERSIONS = ("corridor", "interpolating")
 DEFAULT_CONVERSION = "corridor"
@@ -236,6 +240,8 @@ def convert_paths(waypoints_list: list[np.ndarray], grid: OccupancyGrid, step_mm
                   conversion: str = DEFAULT_CONVERSION) -> list[np.ndarray]:
     """The shared curvilinear conversion of planners' waypoints (see the module docstring); the
     corridor fits several paths in one batch."""
+    if not (np.isfinite(step_mm) and MIN_STEP_MM <= step_mm <= MAX_STEP_MM):
+        raise PlannerInputError(f"the trajectory step must be in [{MIN_STEP_MM}, {MAX_STEP_MM}] mm, got {step_mm} mm")
     if conversion == "corridor":
         return corridor_trajectories(waypoints_list, grid, step_mm)
     if conversion == "interpolating":

@@ -166,7 +166,7 @@ def test_parse_target_forms(tmp_path):
     assert parse_target("thalamus_left", structures).name == "thalamus_left"
     with pytest.raises(PlannerInputError, match="known structures: thalamus_left"):
         parse_target("amygdala", structures)
-    with pytest.raises(PlannerInputError, match="radius must be positive"):
+    with pytest.raises(PlannerInputError, match="radius must be in"):
         parse_target("1,2,3,-1")
 
 

@@ -211,3 +211,226 @@ def test_two_grid_processes_on_one_folder_give_one_grid_or_the_other(phantom, tw
         leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(".shared")]
         assert not leftovers, leftovers
     assert set(seen) <= {"4 mm", "6 mm"}
+
+
+# --------------------------------------------------------------------------------------------
+# Bad arguments on the command line: one line, exit code 2, nothing written
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("extra, message", [
+    (["--extent", "inf"], "finite"),
+    (["--extent", "4000", "--spacing", "1"], "GiB of memory"),
+    (["--cst-radius", "1e9"], "CST tube radius"),
+    (["--cst-radius", "nan"], "CST tube radius"),
+    (["--target", "0,0,0,1e9"], "target radius"),
+    (["--catheter-diameter", "400"], "leaves no free space"),
+    (["--spacing", "nan"], "spacing"),
+])
+def test_grid_arguments_out_of_range(phantom, tmp_path, capsys, extra, message):
+    out = tmp_path / "g"
+    code = main(["grid", "--t1", str(phantom["t1"]), "--tof", str(phantom["tof"]), "--extent", "120", "--spacing", "4",
+                 "--out", str(out)] + extra)
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_a_grid_output_folder_of_something_else_is_not_replaced(phantom, tmp_path, capsys):
+    precious = tmp_path / "mine"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("keep me")
+    code = main(["grid", "--t1", str(phantom["t1"]), "--tof", str(phantom["tof"]), "--extent", "120", "--spacing", "4",
+                 "--out", str(precious)])
+    assert code == 2 and "not a grid folder" in capsys.readouterr().err
+    assert (precious / "notes.txt").read_text() == "keep me"
+
+
+def test_a_target_only_in_obstacles_is_warned_about(phantom, tmp_path, capsys):
+    # The vessel runs along S at R = 15, A = 0: a 1 mm target on its axis lies inside it.
+    code = main(["grid", "--t1", str(phantom["t1"]), "--tof", str(phantom["tof"]), "--extent", "120", "--spacing", "4",
+                 "--target", "15,0,0,1", "--out", str(tmp_path / "g")])
+    assert code == 0 and "warning: the target region lies entirely inside obstacles" in capsys.readouterr().err
+
+
+@pytest.fixture
+def small_grid_dir(two_grids):
+    return two_grids[4.0]
+
+
+def _free_points(grid_dir):
+    grid = load_grid(grid_dir)
+    cells = np.argwhere(grid.masks["entry"])[:1].tolist() + np.argwhere(grid.free)[len(np.argwhere(grid.free)) // 2:][:1].tolist()
+    points = grid.index_to_ras_points(np.asarray(cells, float))
+    return [",".join(f"{v:.3f}" for v in p) for p in points]
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--planner", "rrtstar", "--seed", str(2 ** 63)], "seed"),
+    (["--planner", "astar", "--seed", "-1"], "seed"),
+    (["--planner", "astar", "--step-mm", "1e-9"], "trajectory step"),
+    (["--planner", "astar", "--clearance-weight", "nan"], "clearance weight"),
+    (["--planner", "astar", "--clearance-weight", "-1"], "clearance weight"),
+    (["--planner", "rrtstar", "--budget-s", "nan"], "time budget"),
+])
+def test_plan_arguments_out_of_range(small_grid_dir, tmp_path, capsys, extra, message):
+    entry, target = _free_points(small_grid_dir)
+    out = tmp_path / "path.mrk.json"
+    code = main(["plan", "--grid", str(small_grid_dir), "--entry", entry, "--target", target, "--out", str(out)] + extra)
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_rrtstar_with_the_entry_on_the_target_returns_a_zero_length_path(small_grid_dir):
+    from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+
+    grid = load_grid(small_grid_dir)
+    cell = tuple(int(v) for v in np.argwhere(grid.free)[0])
+    for name in ("astar", "rrtstar"):
+        result = make_planner(name).solve(PlanningProblem(grid, cell, cell, max_iterations=200))
+        assert result.success and len(result.waypoints_ijk) == 1
+
+
+# --------------------------------------------------------------------------------------------
+# Hostile model files and cards
+# --------------------------------------------------------------------------------------------
+@pytest.fixture
+def model_copy(tmp_path):
+    import shutil
+
+    from CatheterRLPlannerLib.model.model_io import card_path_for, default_model_path
+
+    source = default_model_path(2)
+    target = tmp_path / "m.safetensors"
+    shutil.copy(source, target)
+    shutil.copy(card_path_for(source), card_path_for(target))
+    return target
+
+
+def _edit_card(model_path, change):
+    from CatheterRLPlannerLib.model.model_io import card_path_for
+
+    card_path = card_path_for(model_path)
+    card = json.loads(card_path.read_text())
+    card = change(card)
+    card_path.write_text(json.dumps(card))
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda c: {k: v for k, v in c.items() if k != "config"}, "holds no training config"),
+    (lambda c: [c], "holds no training config"),
+    (lambda c: {**c, "config": {**c["config"], "colour": "blue"}}, "unknown training settings: colour"),
+    (lambda c: {**c, "config": {**c["config"], "network": {**c["config"]["network"], "fc_size": 10_000_000}}},
+     "fc_size must be in"),
+    (lambda c: {**c, "config": {**c["config"], "network": {**c["config"]["network"], "fc_size": 64}}},
+     "has shape"),
+    (lambda c: {**c, "config": {**c["config"], "learning_rate": "fast"}}, "learning_rate must be a finite number"),
+])
+def test_a_hostile_model_card_is_one_line(model_copy, change, message):
+    from CatheterRLPlannerLib.model.model_io import load_model
+
+    _edit_card(model_copy, change)
+    with pytest.raises(InputReadError, match=message):
+        load_model(model_copy)
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda t: t.to(torch_module().int64), "is torch.int64"),
+    (lambda t: t.half(), "is torch.float16"),
+    (lambda t: t * float("nan"), "NaN or infinite"),
+])
+def test_hostile_model_weights_are_refused(model_copy, mutate, message):
+    from safetensors.torch import load_file, save_file
+
+    from CatheterRLPlannerLib.model.model_io import load_model
+
+    tensors = load_file(str(model_copy))
+    name = sorted(tensors)[0]
+    tensors[name] = mutate(tensors[name]).contiguous()
+    save_file(tensors, str(model_copy))
+    with pytest.raises(InputReadError, match=message):
+        load_model(model_copy)
+
+
+def torch_module():
+    import torch
+    return torch
+
+
+def test_a_fifo_as_a_model_is_refused(model_copy):
+    from CatheterRLPlannerLib.model.model_io import load_model
+
+    model_copy.unlink()
+    os.mkfifo(model_copy)
+    with pytest.raises(InputReadError, match="not a regular file"):
+        load_model(model_copy)
+
+
+# --------------------------------------------------------------------------------------------
+# Bad training configs and process faults
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("setting, value, message", [
+    ("learning_rate", -1.0, "learning_rate must be positive"),
+    ("learning_rate", float("nan"), "learning_rate must be a finite number"),
+    ("agents", "two", "agents must be a int"),
+    ("train_patients", [], "train_patients is empty"),
+    ("checkpoint_minutes", -1, "checkpoint_minutes must be positive"),
+    ("holdout_patient", 99, "patient 99 is not in the cohort"),
+])
+def test_bad_training_configs_are_refused_before_anything_runs(tmp_path, capsys, setting, value, message):
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({setting: value}))
+    out = tmp_path / "run"
+    code = main(["train", "--config", str(config), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (out / "model.safetensors").exists()
+
+
+def test_an_empty_or_pickled_checkpoint_is_refused_without_unpickling_advice(tmp_path):
+    import torch
+
+    from conftest import small_training_config
+    from CatheterRLPlannerLib.training.ga3c import CHECKPOINT_NAME, GA3C
+
+    config = small_training_config(agents=1, envs_per_agent=4)
+    shm_before = set(os.listdir("/dev/shm"))
+    for payload, message in (({}, "not a checkpoint of this trainer"), (Path, "is not unpickled")):
+        run = tmp_path / f"run_{message[:6].strip()}"
+        run.mkdir()
+        torch.save(payload, run / CHECKPOINT_NAME)
+        with pytest.raises(InputReadError, match=message) as caught:
+            GA3C(config, run, resume=True, progress=False)
+        assert "weights_only=False" not in str(caught.value)
+    assert set(os.listdir("/dev/shm")) - shm_before == set(), "a refused run leaves no shared memory"
+
+
+# --------------------------------------------------------------------------------------------
+# Output folders of runs: replaced whole, never mixed with an earlier run
+# --------------------------------------------------------------------------------------------
+def test_a_second_run_leaves_no_stale_file_and_an_interrupted_one_changes_nothing(tmp_path):
+    from CatheterRLPlannerLib.io_utils import output_folder
+
+    out = tmp_path / "run"
+    with output_folder(out) as work:
+        for pair in range(5):
+            (work / f"pair{pair}.json").write_text("5-pair run")
+    with output_folder(out) as work:
+        for pair in range(2):
+            (work / f"pair{pair}.json").write_text("2-pair run")
+    assert sorted(p.name for p in out.iterdir()) == ["pair0.json", "pair1.json", "run.json"]
+    with pytest.raises(KeyboardInterrupt):
+        with output_folder(out) as work:
+            (work / "pair0.json").write_text("interrupted")
+            raise KeyboardInterrupt
+    assert (out / "pair0.json").read_text() == "2-pair run"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_evaluate_refuses_an_unknown_fold_and_a_file_as_out_before_running(tmp_path, capsys):
+    code = main(["evaluate", "--dim", "2", "--folds", "99", "--pairs", "1", "--out", str(tmp_path / "e")])
+    assert code == 2 and "no patient of the cohort" in capsys.readouterr().err
+    target = tmp_path / "a_file"
+    target.write_text("x")
+    code = main(["evaluate", "--dim", "2", "--folds", "7", "--pairs", "1", "--planners", "astar", "--out", str(target)])
+    assert code == 2 and "not a folder" in capsys.readouterr().err
+    assert target.read_text() == "x" and not (tmp_path / "e").exists()

@@ -39,10 +39,10 @@ LABEL_PRIORITY = ("vessels", "cst", "outside_brain", "margin", "target", "entry"
 GRID_FORMAT_VERSION = 2     # 2: grid.json holds a manifest of the files
 
 
-# Peak memory of building a grid, per voxel of the cube: measured here with /usr/bin/time (peak RSS
-# 709 MB at 256^3, 1248 MB at 341^3 and 4.1 GB at 450^3 voxels, about 24-40 bytes a voxel above
-# the ~0.3 GB of the imports), doubled for safety.
-BUILD_BYTES_PER_VOXEL = 80
+# Peak memory of building a grid, per voxel of the cube: measured here with /usr/bin/time on patient
+# 7's images (peak RSS 0.71 GB at 256^3, 1.25 GB at 341^3, 2.51 GB at 450^3 and 8.66 GB at 700^3
+# voxels: 24 bytes a voxel above the imports), with a margin of 1.6 for other inputs.
+BUILD_BYTES_PER_VOXEL = 40
 BUILD_BASE_BYTES = 400 * 2**20
 
 
@@ -432,6 +432,9 @@ def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_t
     masks = dict(raw)
     masks["margin"] = occupancy & ~obstacle
     free = ~occupancy
+    if not free.any():
+        raise EmptyMaskError(f"a catheter of {2 * catheter_radius_mm:g} mm diameter leaves no free voxel: every voxel "
+                             "is within its radius of an obstacle; use a thinner catheter or a finer grid")
     brain = ~raw["outside_brain"] if "outside_brain" in raw else np.ones(shape, dtype=bool)
     masks["entry"] = _entry_mask(brain, free, spacing, index_to_ras, catheter_radius_mm,
                                  entry_min_height_mm, centroid_ras)

@@ -3,12 +3,47 @@
 from __future__ import annotations
 
 import json
+import math
 import os
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 from ..errors import InputReadError, PlannerInputError
 from ..rl.env_base import EnvConfig
+
+
+# The cohort's patients (anatomy.cohort.DEFAULT_PATIENT_IDS); kept here as numbers so that the model
+# layer need not import the cohort generator.
+COHORT_PATIENT_IDS = (1, 2, 3, 4, 5, 6, 7)
+# A layer wider than this is a typo, not a model: fc_size 1e7 asked for 37 GB.
+MAX_LAYER_SIZE = 4096
+
+
+def _check_field_types(config) -> None:
+    """Every field holds a value of its default's type (ints for ints, finite numbers for floats)."""
+    for spec in fields(config):
+        value = getattr(config, spec.name)
+        if value is None and "None" in str(spec.type):
+            continue
+        default = spec.default if spec.default is not MISSING else None
+        if spec.default_factory is not MISSING:
+            default = spec.default_factory()
+        if isinstance(default, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(default, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        elif isinstance(default, str):
+            ok = isinstance(value, str)
+        elif isinstance(default, tuple):
+            ok = isinstance(value, tuple) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                  for v in value)
+        else:
+            continue
+        if not ok:
+            raise PlannerInputError(f"{spec.name} must be a {'finite number' if isinstance(default, float) else type(default).__name__}"
+                                    f", got {value!r}")
 
 
 @dataclass
@@ -66,6 +101,37 @@ class TrainConfig:
     eval_episodes: int = 200
 
     def validate(self) -> "TrainConfig":
+        """Refuse settings of the wrong type or out of range, with the setting's name."""
+        _check_field_types(self)
+        _check_field_types(self.network)
+        positive = ("learning_rate", "optimizer_eps", "max_grad_norm", "reward_scale", "checkpoint_minutes",
+                    "log_seconds", "grid_spacing_mm")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise PlannerInputError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("entropy_beta", "value_coefficient", "eval_episodes"):
+            if not getattr(self, name) >= 0:
+                raise PlannerInputError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("dropout_start", "dropout_end"):
+            if not 0 <= getattr(self, name) < 1:
+                raise PlannerInputError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        if not 0 < self.rmsprop_alpha < 1:
+            raise PlannerInputError(f"rmsprop_alpha must be in (0, 1), got {self.rmsprop_alpha}")
+        for name in ("predictor_max_batch_agents", "torch_threads", "anneal_steps", "synthetic_maps"):
+            if getattr(self, name) < 1:
+                raise PlannerInputError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.map_source == "cohort" and not self.train_patients:
+            raise PlannerInputError("train_patients is empty: a cohort run needs at least one training patient")
+        for patient in self.train_patients + ((self.holdout_patient,) if self.holdout_patient is not None else ()):
+            if patient not in COHORT_PATIENT_IDS:
+                raise PlannerInputError(f"patient {patient} is not in the cohort (patients "
+                                        f"{COHORT_PATIENT_IDS[0]}-{COHORT_PATIENT_IDS[-1]})")
+        network = self.network
+        if len(network.conv_channels) != 2 or not all(1 <= c <= 512 for c in network.conv_channels):
+            raise PlannerInputError(f"conv_channels must be two sizes in 1..512, got {network.conv_channels}")
+        for name in ("fc_size", "lstm_size"):
+            if not 1 <= getattr(network, name) <= MAX_LAYER_SIZE:
+                raise PlannerInputError(f"{name} must be in 1..{MAX_LAYER_SIZE}, got {getattr(network, name)}")
         if self.map_source not in ("cohort", "synthetic"):
             raise PlannerInputError(f"map_source must be 'cohort' or 'synthetic', got {self.map_source!r}")
         if self.holdout_patient is not None and self.holdout_patient in self.train_patients:
@@ -88,6 +154,17 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, payload: dict) -> "TrainConfig":
+        """A config from its JSON form; unknown keys and wrong types are refused by name."""
+        if not isinstance(payload, dict):
+            raise PlannerInputError(f"a training config is a JSON object, got {type(payload).__name__}")
+        for name in ("env", "network"):
+            if name in payload and not isinstance(payload[name], dict):
+                raise PlannerInputError(f"'{name}' must be a JSON object, got {payload[name]!r}")
+        for name in ("train_patients", "synthetic_shape", "bend_levels", "conv_channels"):
+            container = payload.get("network", {}) if name == "conv_channels" else (
+                payload.get("env", {}) if name == "bend_levels" else payload)
+            if name in container and not isinstance(container[name], (list, tuple)):
+                raise PlannerInputError(f"'{name}' must be a list, got {container[name]!r}")
         known = {f.name for f in fields(cls)}
         unknown = set(payload) - known
         if unknown:
@@ -106,11 +183,16 @@ class TrainConfig:
             network = dict(values["network"])
             if "conv_channels" in network:
                 network["conv_channels"] = tuple(network["conv_channels"])
+            bad = set(network) - {f.name for f in fields(NetworkConfig)}
+            if bad:
+                raise PlannerInputError(f"unknown network settings: {', '.join(sorted(bad))}")
             values["network"] = NetworkConfig(**network)
         for name in ("train_patients", "synthetic_shape"):
             if name in values:
                 values[name] = tuple(values[name])
-        return cls(**values).validate()
+        config = cls(**values)
+        _check_field_types(config.env)
+        return config.validate()
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TrainConfig":

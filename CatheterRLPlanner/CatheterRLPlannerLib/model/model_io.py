@@ -11,6 +11,8 @@ import json
 import os
 from pathlib import Path
 
+import torch
+
 
 from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path
@@ -55,17 +57,37 @@ def load_model(model_path: str | os.PathLike) -> tuple[ActorCritic, dict]:
         raise InputReadError(f"model '{model_path}' does not exist")
     if not card_path.exists():
         raise InputReadError(f"model card '{card_path}' is missing; a model needs its card to be used")
+    for path in (model_path, card_path):
+        if not path.is_file():
+            raise InputReadError(f"'{path}' is not a regular file")
     try:
         card = json.loads(card_path.read_text())
         tensors = load_file(str(model_path))
     except Exception as error:
-        raise InputReadError(f"cannot load model '{model_path}' ({error})") from None
-    config = TrainConfig.from_dict(card["config"])
-    network = ActorCritic(config.env, config.network)
+        raise InputReadError(f"cannot load model '{model_path}' ({str(error).splitlines()[0][:200]})") from None
+    if not isinstance(card, dict) or not isinstance(card.get("config"), dict):
+        raise InputReadError(f"model card '{card_path}' holds no training config (a 'config' object)")
     try:
-        network.load_state_dict(tensors)
-    except RuntimeError as error:
-        raise InputReadError(f"model '{model_path}' does not match its card ({str(error).splitlines()[0]})") from None
+        config = TrainConfig.from_dict(card["config"])
+    except PlannerInputError as error:
+        raise InputReadError(f"model card '{card_path}': {error}") from None
+    network = ActorCritic(config.env, config.network)
+    expected = network.state_dict()
+    for name, tensor in tensors.items():
+        if name not in expected:
+            raise InputReadError(f"model '{model_path}' has a tensor '{name}' its card's network does not have")
+        if tuple(tensor.shape) != tuple(expected[name].shape):
+            raise InputReadError(f"model '{model_path}': tensor '{name}' has shape {tuple(tensor.shape)}, its card's "
+                                 f"network needs {tuple(expected[name].shape)}")
+        if tensor.dtype != expected[name].dtype:
+            raise InputReadError(f"model '{model_path}': tensor '{name}' is {tensor.dtype}, the network needs "
+                                 f"{expected[name].dtype}")
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise InputReadError(f"model '{model_path}': tensor '{name}' holds NaN or infinite weights")
+    missing = sorted(set(expected) - set(tensors))
+    if missing:
+        raise InputReadError(f"model '{model_path}' lacks tensors {', '.join(missing[:5])}")
+    network.load_state_dict(tensors)
     network.eval()
     return network, card
 

@@ -22,6 +22,7 @@ import numba
 import numpy as np
 
 from ..anatomy.grid import OccupancyGrid
+from ..errors import PlannerInputError
 from ..space.gridgraph import from_padded_flat, move_box_offsets, neighbour_offsets, to_padded_flat
 from ..space.validity import ValidityChecker
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
@@ -186,6 +187,14 @@ class AStarPlanner:
     corner_cutting: bool = False
     name: str = "astar"
     prepared: PreparedGrids = field(default_factory=PreparedGrids, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.clearance_weight) and self.clearance_weight >= 0):
+            raise PlannerInputError(f"the clearance weight must be >= 0, got {self.clearance_weight}")
+        if not (np.isfinite(self.clearance_reference_mm) and self.clearance_reference_mm > 0):
+            raise PlannerInputError(f"the clearance reference must be positive, got {self.clearance_reference_mm} mm")
+        if self.max_expansions is not None and not self.max_expansions >= 1:
+            raise PlannerInputError(f"the expansion budget must be >= 1, got {self.max_expansions}")
 
     def prepare(self, grid: OccupancyGrid) -> None:
         """Pad the grid and tabulate the moves once for every pair planned on it."""

@@ -36,7 +36,7 @@ class InvalidProblemError(PlannerInputError):
 
     def __init__(self, message: str, role: str):
         super().__init__(message)
-        self.role = role                # "entry", "target" or "budget"
+        self.role = role                # "entry", "target", "budget" or "seed"
 
 
 @dataclass
@@ -78,6 +78,8 @@ class PlanningProblem:
                 raise InvalidProblemError(f"{role} cell {cell} is occupied ({grid.structure_at(tuple(cell))})", role)
         if self.budget_s is not None and not self.budget_s > 0:
             raise InvalidProblemError(f"the time budget must be positive, got {self.budget_s} s", "budget")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2 ** 32:
+            raise InvalidProblemError(f"the seed must be an integer in [0, 2^32), got {self.seed}", "seed")
         if self.max_iterations is not None and self.max_iterations < 1:
             raise InvalidProblemError(f"the iteration budget must be >= 1, got {self.max_iterations}", "budget")
 

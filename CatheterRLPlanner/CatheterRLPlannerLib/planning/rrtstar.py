@@ -27,6 +27,7 @@ import numba
 import numpy as np
 
 from ..anatomy.grid import OccupancyGrid
+from ..errors import PlannerInputError
 from ..space.validity import ValidityChecker, motion_valid
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 
@@ -362,6 +363,16 @@ class RRTStarPlanner:
     name: str = "rrtstar"
     prepared: PreparedGrids = field(default_factory=PreparedGrids, init=False, repr=False, compare=False)
 
+    def __post_init__(self) -> None:
+        checks = (("goal bias", self.goal_bias, 0 <= self.goal_bias <= 1),
+                  ("range", self.range_mm, self.range_mm is None or self.range_mm > 0),
+                  ("rewire factor", self.rewire_factor, self.rewire_factor > 0),
+                  ("default budget", self.default_budget_s, self.default_budget_s > 0),
+                  ("node capacity", self.max_nodes, self.max_nodes >= 2))
+        for what, value, ok in checks:
+            if not ok or (isinstance(value, float) and not np.isfinite(value)):
+                raise PlannerInputError(f"RRT*'s {what} {value} is out of range")
+
     def prepare(self, grid: OccupancyGrid) -> None:
         """The segment checker's stencil mask and the free cells to sample, once per grid."""
         self.prepared.get(grid, self._build)
@@ -378,6 +389,10 @@ class RRTStarPlanner:
         grid = problem.grid
         checker, free_cells = self.prepared.get(grid, self._build)
         clock = Stopwatch()
+        if tuple(problem.start_cell) == tuple(problem.goal_cell):
+            # The entry is the target: the path has no length (a tree would wander out and back).
+            return PlanResult.from_waypoints(self.name, grid, np.asarray([problem.start_cell], float),
+                                             clock.elapsed_s, {"iterations": 0, "nodes": 1, "cost_mm": 0.0})
         ndim = grid.ndim
         spacing = grid.spacing_mm.astype(np.float64)
         shape = np.asarray(grid.shape)

@@ -134,11 +134,16 @@ class GA3C:
         self.step_dropout = np.zeros((config.agents, config.t_max), np.float32)
         self.buffers = [SharedArrays(buffer_specs(self.env_config, self.n_envs, config.t_max))
                         for _ in range(config.agents)]
-        if resume:
-            self._load_checkpoint()
-        elif (self.run_dir / CHECKPOINT_NAME).exists():
-            raise PlannerInputError(f"'{self.run_dir}' already holds a training run; use --resume to continue it "
-                                    "or choose another --out")
+        try:
+            if resume:
+                self._load_checkpoint()
+            elif (self.run_dir / CHECKPOINT_NAME).exists():
+                raise PlannerInputError(f"'{self.run_dir}' already holds a training run; use --resume to continue "
+                                        "it or choose another --out")
+        except BaseException:
+            for buffers in self.buffers:          # a refused run leaves no shared memory behind
+                buffers.close(unlink=True)
+            raise
 
     # --- schedules --------------------------------------------------------------------------
     def temperature(self) -> float:
@@ -208,10 +213,26 @@ class GA3C:
         path = self.run_dir / CHECKPOINT_NAME
         if not path.exists():
             raise InputReadError(f"nothing to resume: '{path}' does not exist")
+        if not path.is_file():
+            raise InputReadError(f"checkpoint '{path}' is not a regular file")
         try:
             payload = torch.load(path, weights_only=True)
-        except Exception as error:  # a truncated or foreign file
-            raise InputReadError(f"cannot load checkpoint '{path}' ({error})") from None
+        except Exception as error:  # a truncated or foreign file; never retried with unpickling
+            if "weights_only" in str(error) or "Unsupported global" in str(error):
+                reason = "it holds Python objects, not only tensors and numbers, and is not unpickled"
+            else:
+                reason = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+            raise InputReadError(f"cannot load checkpoint '{path}' ({reason})") from None
+        try:
+            self._restore(payload)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError, json.JSONDecodeError) as error:
+            raise InputReadError(f"checkpoint '{path}' is not a checkpoint of this trainer "
+                                 f"({type(error).__name__}: {str(error).splitlines()[0][:160] if str(error) else ''})"
+                                 ) from None
+
+    def _restore(self, payload: dict) -> None:
+        if not isinstance(payload, dict):
+            raise TypeError(f"a checkpoint is a dictionary, got {type(payload).__name__}")
         saved = TrainConfig.from_dict(json.loads(payload["config"]))
         for name in ("agents", "envs_per_agent", "t_max", "env", "network"):
             if getattr(saved, name) != getattr(self.config, name):
