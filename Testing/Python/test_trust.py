@@ -34,8 +34,14 @@ def _truncate(source: Path, target: Path, fraction: float) -> Path:
 
 
 def _grid_digest(grid_dir: Path) -> str:
+    """Everything a loaded grid holds: volumes, masks, geometry, radius and metadata."""
     grid = load_grid(grid_dir)
-    return hashlib.sha256(grid.occupancy.tobytes() + grid.clearance_mm.tobytes()).hexdigest()
+    digest = hashlib.sha256(grid.occupancy.tobytes() + grid.clearance_mm.tobytes())
+    for name in sorted(grid.masks):
+        digest.update(name.encode() + grid.masks[name].tobytes())
+    digest.update(np.asarray(grid.index_to_ras, float).tobytes() + str(grid.catheter_radius_mm).encode())
+    digest.update(json.dumps(grid.metadata, sort_keys=True, default=str).encode())
+    return digest.hexdigest()
 
 
 # --------------------------------------------------------------------------------------------
@@ -109,7 +115,7 @@ def test_a_clearance_of_another_shape_is_refused_even_without_a_manifest(two_gri
     """The shape check does not lean on the manifest: a legacy folder cannot crash a planner either."""
     target, other = two_grids[4.0], two_grids[6.0]
     summary = json.loads((target / "grid.json").read_text())
-    del summary["manifest"]
+    del summary["manifest"], summary["checksum"]          # a folder of the first format
     (target / "grid.json").write_text(json.dumps(summary))
     (target / "clearance_mm.nrrd").write_bytes((other / "clearance_mm.nrrd").read_bytes())
     with pytest.raises(InputReadError, match="clearance_mm.nrrd has shape"):
@@ -135,6 +141,15 @@ def test_a_damaged_grid_json_is_one_clear_line(two_grids, capsys, change, messag
     code = main(["plan", "--grid", str(folder), "--entry", "0,0,30", "--target", "0,0,0", "--planner", "astar"])
     err = capsys.readouterr().err
     assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_an_edited_grid_json_is_refused(two_grids):
+    folder = two_grids[4.0]
+    summary = json.loads((folder / "grid.json").read_text())
+    summary["catheter_radius_mm"] = 0.25            # valid, but not what was saved
+    (folder / "grid.json").write_text(json.dumps(summary))
+    with pytest.raises(InputReadError, match="changed after it was saved"):
+        load_grid(folder)
 
 
 def test_grid_json_that_is_not_an_object_or_not_json(two_grids):
@@ -434,3 +449,156 @@ def test_evaluate_refuses_an_unknown_fold_and_a_file_as_out_before_running(tmp_p
     code = main(["evaluate", "--dim", "2", "--folds", "7", "--pairs", "1", "--planners", "astar", "--out", str(target)])
     assert code == 2 and "not a folder" in capsys.readouterr().err
     assert target.read_text() == "x" and not (tmp_path / "e").exists()
+
+
+def _children(pid: int) -> set[int]:
+    found = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        children = (task / "children").read_text().split() if (task / "children").exists() else []
+        found.update(int(c) for c in children)
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
+def test_a_killed_trainer_leaves_no_agents_and_no_shared_memory(tmp_path):
+    """SIGKILL the training process itself: its agent processes die with it and /dev/shm is cleaned."""
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"map_source": "synthetic", "synthetic_shape": [32, 32], "agents": 2,
+                                  "envs_per_agent": 64, "total_steps": 10 ** 9, "eval_episodes": 0,
+                                  "env": {"ndim": 2, "start_region": "free", "target_region": "free",
+                                          "max_steps": 100}}))
+    shm_before = set(os.listdir("/dev/shm"))
+    process = subprocess.Popen(CLI + ["train", "--config", str(config), "--out", str(tmp_path / "run"), "--quiet"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    agents: set[int] = set()
+    deadline = time.time() + 120
+    while time.time() < deadline and not (tmp_path / "run" / "progress.csv").exists():
+        agents = {pid for pid in _children(process.pid)
+                  if "ga3c" in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+                  or "multiprocessing" in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")}
+        time.sleep(0.5)
+    assert len(agents) >= 2, "the trainer did not start its agents"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    deadline = time.time() + 20
+    while time.time() < deadline and any(_alive(pid) for pid in agents):
+        time.sleep(0.2)
+    assert not any(_alive(pid) for pid in agents), "agents outlived their trainer"
+    deadline = time.time() + 20
+    while time.time() < deadline and set(os.listdir("/dev/shm")) - shm_before:
+        time.sleep(0.2)
+    assert set(os.listdir("/dev/shm")) - shm_before == set()
+
+
+def test_partial_checkpoints_are_removed_and_progress_is_trimmed_on_resume(tmp_path):
+    import csv
+
+    from conftest import small_training_config
+    from CatheterRLPlannerLib.training.ga3c import GA3C
+
+    run = tmp_path / "run"
+    GA3C(small_training_config(total_steps=20_000), run, progress=False).train()
+    (run / ".checkpoint-abc123.pt").write_bytes(b"half a checkpoint")
+    with open(run / "progress.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    fields = list(rows[0])
+    late = dict(rows[-1], env_steps=str(10 ** 9), wall_time_s="99999")
+    with open(run / "progress.csv", "a", newline="") as handle:
+        csv.DictWriter(handle, fieldnames=fields).writerow(late)
+    resumed = GA3C(small_training_config(total_steps=40_000), run, resume=True, progress=False)
+    assert not (run / ".checkpoint-abc123.pt").exists()
+    with open(run / "progress.csv", newline="") as handle:
+        steps = [float(row["env_steps"]) for row in csv.DictReader(handle)]
+    assert steps == sorted(steps) and max(steps) <= resumed.counters["env_steps"]
+
+
+# --------------------------------------------------------------------------------------------
+# Fuzzing the readers and loaders (bounded)
+# --------------------------------------------------------------------------------------------
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def fuzz_sources(tmp_path_factory):
+    from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
+
+    root = tmp_path_factory.mktemp("fuzz")
+    grid = synthetic_map((12, 10, 8), seed=1, catheter_radius_mm=0.5)
+    save_grid(grid, root / "grid")
+    image = sitk.GetImageFromArray(np.random.default_rng(0).normal(100, 10, (8, 9, 10)).astype(np.float32))
+    sitk.WriteImage(image, str(root / "image.nii.gz"), True)
+    return {"grid": root / "grid", "grid_files": {p.name: p.read_bytes() for p in (root / "grid").iterdir()},
+            "image": (root / "image.nii.gz").read_bytes(), "image_array": sitk.GetArrayFromImage(image),
+            "digest": _grid_digest(root / "grid")}
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(name=st.sampled_from(["occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd", "grid.json"]),
+       kind=st.sampled_from(["flip", "truncate"]), where=st.floats(0, 1), bit=st.integers(0, 7))
+def test_fuzzed_grid_folders_load_identically_or_are_refused(fuzz_sources, tmp_path_factory, name, kind, where, bit):
+    folder = tmp_path_factory.mktemp("case")
+    for file_name, data in fuzz_sources["grid_files"].items():
+        if file_name == name:
+            position = min(int(where * len(data)), len(data) - 1)
+            data = (data[:position] + bytes([data[position] ^ (1 << bit)]) + data[position + 1:] if kind == "flip"
+                    else data[:position])
+        (folder / file_name).write_bytes(data)
+    try:
+        digest = _grid_digest(folder)
+    except InputReadError:
+        return
+    assert digest == fuzz_sources["digest"]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(["flip", "truncate"]), where=st.floats(0, 1), bit=st.integers(0, 7))
+def test_fuzzed_compressed_images_read_identically_or_are_refused(fuzz_sources, tmp_path_factory, kind, where, bit):
+    from CatheterRLPlannerLib.errors import InvalidImageError
+
+    data = fuzz_sources["image"]
+    position = min(int(where * len(data)), len(data) - 1)
+    data = (data[:position] + bytes([data[position] ^ (1 << bit)]) + data[position + 1:] if kind == "flip"
+            else data[:position])
+    path = tmp_path_factory.mktemp("image") / "image.nii.gz"
+    path.write_bytes(data)
+    try:
+        image = read_image(path, "T1")
+    except (InputReadError, InvalidImageError):
+        return
+    # The gzip CRC guards the data; a flip in the NIfTI header may change its geometry fields only.
+    assert np.array_equal(sitk.GetArrayFromImage(image), fuzz_sources["image_array"])
+
+
+def test_nan_in_a_nifti_is_refused_although_simpleitk_reads_it_as_zero(tmp_path):
+    import nibabel as nib
+
+    from CatheterRLPlannerLib.errors import InvalidImageError
+
+    values = np.ones((6, 6, 6), np.float32)
+    values[2, 3, 4] = np.nan
+    path = tmp_path / "t1.nii.gz"
+    nib.save(nib.Nifti1Image(values, np.eye(4)), str(path))
+    assert not np.isnan(sitk.GetArrayFromImage(sitk.ReadImage(str(path)))).any()   # the silent reading
+    with pytest.raises(InvalidImageError, match="1 NaN or infinite voxels"):
+        read_image(path, "T1")
+
+
+def test_a_grid_assembled_in_the_api_with_mismatched_arrays_is_refused():
+    from CatheterRLPlannerLib.anatomy.grid import OccupancyGrid
+    from CatheterRLPlannerLib.errors import PlannerInputError
+
+    occupancy = np.zeros((8, 8, 8), bool)
+    matrix = np.eye(4)
+    with pytest.raises(PlannerInputError, match="clearance map has shape"):
+        OccupancyGrid(occupancy, np.zeros((8, 8, 7), np.float32), {}, matrix, 0.5)
+    with pytest.raises(PlannerInputError, match="vessels mask"):
+        OccupancyGrid(occupancy, np.zeros((8, 8, 8), np.float32), {"vessels": np.zeros((2, 2), bool)}, matrix, 0.5)
+    with pytest.raises(PlannerInputError, match="index_to_ras"):
+        OccupancyGrid(occupancy, np.zeros((8, 8, 8), np.float32), {}, np.eye(3), 0.5)

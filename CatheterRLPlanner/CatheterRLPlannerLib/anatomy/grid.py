@@ -240,6 +240,21 @@ class OccupancyGrid:
     catheter_radius_mm: float
     metadata: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        # The compiled kernels index every array with the occupancy's strides: a clearance map or a
+        # mask of another shape would be read out of bounds.
+        shape = np.shape(self.occupancy)
+        if len(shape) not in (2, 3):
+            raise PlannerInputError(f"a grid is 2D or 3D, got an occupancy of shape {shape}")
+        if np.shape(self.clearance_mm) != shape:
+            raise PlannerInputError(f"the clearance map has shape {np.shape(self.clearance_mm)}, the occupancy {shape}")
+        for name, mask in self.masks.items():
+            if np.shape(mask) != shape:
+                raise PlannerInputError(f"the {name} mask has shape {np.shape(mask)}, the occupancy {shape}")
+        if np.shape(self.index_to_ras) != (4, len(shape) + 1):
+            raise PlannerInputError(f"index_to_ras must be 4 x {len(shape) + 1} for a {len(shape)}D grid, got "
+                                    f"{np.shape(self.index_to_ras)}")
+
     # --- geometry -------------------------------------------------------------------------
     @property
     def ndim(self) -> int:
@@ -577,11 +592,20 @@ def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
             manifest[name] = {"sha256": sha256_file(tmp_dir / name), "shape": list(saved.shape),
                               "bytes": (tmp_dir / name).stat().st_size}
         summary["manifest"] = manifest
+        summary["checksum"] = _summary_checksum(summary)
         write_json_atomic(tmp_dir / "grid.json", summary)
     return summary
 
 
 _REQUIRED_KEYS = ("ndim", "shape", "ijk_to_ras", "catheter_radius_mm")
+
+
+def _summary_checksum(summary: dict) -> str:
+    """SHA-256 of grid.json's own content (without this checksum), in a canonical JSON form."""
+    import hashlib
+
+    content = {key: value for key, value in json.loads(json.dumps(summary)).items() if key != "checksum"}
+    return hashlib.sha256(json.dumps(content, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def _read_regular(name: str, dir_fd: int, grid_dir: Path) -> bytes:
@@ -651,6 +675,9 @@ def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
         except (UnicodeDecodeError, json.JSONDecodeError) as error:
             raise InputReadError(f"cannot read '{grid_dir / 'grid.json'}' ({error})") from None
         _check_summary(summary, grid_dir)
+        if "checksum" in summary and summary["checksum"] != _summary_checksum(summary):
+            raise InputReadError(f"'{grid_dir / 'grid.json'}' was changed after it was saved (its checksum does not "
+                                 "match); build the grid again")
         manifest = summary.get("manifest")
         volumes = {}
         for name in GRID_FILES:
@@ -689,7 +716,7 @@ def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
     # under a higher-priority structure (the counts in grid.json are the exact ones).
     metadata = {k: v for k, v in summary.items()
                 if k not in ("ndim", "shape", "spacing_mm", "ijk_to_ras", "ijk_to_lps", "catheter_radius_mm",
-                             "voxel_counts", "labels", "files", "manifest")}
+                             "voxel_counts", "labels", "files", "manifest", "checksum")}
     return OccupancyGrid(occupancy=occupancy, clearance_mm=clearance.astype(np.float32), masks=masks,
                          index_to_ras=np.asarray(summary["ijk_to_ras"], dtype=float),
                          catheter_radius_mm=float(summary["catheter_radius_mm"]), metadata=metadata)

@@ -152,6 +152,24 @@ def check_image_complete(path: str | os.PathLike, role: str = "image") -> None:
                              f"data, the file holds {found:,}); copy or export it again")
 
 
+def _check_nifti_finite(path: Path, role: str) -> None:
+    """SimpleITK reads the NaN voxels of a floating-point NIfTI as 0 (measured here): count them with
+    nibabel first, so that a NaN never becomes a silent value."""
+    name = path.name.lower()
+    if not name.endswith((".nii", ".nii.gz")):
+        return
+    import nibabel as nib
+
+    image = nib.load(str(path))
+    if not np.issubdtype(image.header.get_data_dtype(), np.floating):
+        return
+    values = np.asanyarray(image.dataobj)
+    bad = int(np.count_nonzero(~np.isfinite(values)))
+    if bad:
+        raise InvalidImageError(f"{role} {_describe(path)} contains {bad} NaN or infinite voxels; replace them "
+                                "(for example with 0) before building a grid")
+
+
 def read_image(path: str | os.PathLike, role: str = "image") -> sitk.Image:
     """Read a 3D scalar image from any format SimpleITK reads, or from a DICOM series folder.
 
@@ -163,6 +181,7 @@ def read_image(path: str | os.PathLike, role: str = "image") -> sitk.Image:
         raise InputReadError(f"{role} {_describe(path)} does not exist; {IMAGE_HINT}")
     if path.is_file():
         check_image_complete(path, role)
+        _check_nifti_finite(path, role)
     elif not path.is_dir():
         raise InputReadError(f"{role} {_describe(path)} is not a regular file or a folder; {IMAGE_HINT}")
     try:

@@ -9,6 +9,7 @@ the queues carry only small messages.
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
 import signal
 from multiprocessing import shared_memory
@@ -78,8 +79,26 @@ def buffer_specs(env_config: EnvConfig, n_envs: int, t_max: int) -> dict:
 # --------------------------------------------------------------------------------------------
 # Agent process
 # --------------------------------------------------------------------------------------------
+def die_with_parent(parent_pid: int) -> None:
+    """Have the kernel kill this process when its parent dies (Linux ``PR_SET_PDEATHSIG``), so that a
+    SIGKILLed trainer leaves no orphaned agents; exit at once if the parent is already gone."""
+    import ctypes
+    import ctypes.util
+
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent_pid:
+        os._exit(0)
+
+
 def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_envs: int, t_max: int, seed: int,
-                shm_names: dict, request_queue, reply_queue, segment_queue, stop_event, restore_env: bool) -> None:
+               shm_names: dict, request_queue, reply_queue, segment_queue, stop_event, restore_env: bool,
+               parent_pid: int | None = None) -> None:
+    """One agent process's loop (module docstring); it ends when ``stop_event`` is set or its parent dies."""
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # the main process decides when to stop
     # One agent's batch steps in microseconds: a thread pool per agent would only steal the cores
     # the trainer and predictor need.
@@ -98,6 +117,8 @@ def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_e
 
     def wait_reply(expected: str) -> bool:
         while not stop_event.is_set():
+            if parent_pid is not None and os.getppid() != parent_pid:      # where no death signal exists
+                return False
             try:
                 message = reply_queue.get(timeout=QUEUE_TIMEOUT_S)
             except queue.Empty:

@@ -134,9 +134,13 @@ class GA3C:
         self.step_dropout = np.zeros((config.agents, config.t_max), np.float32)
         self.buffers = [SharedArrays(buffer_specs(self.env_config, self.n_envs, config.t_max))
                         for _ in range(config.agents)]
+        # A checkpoint being written when the last run was killed is a partial file: never a checkpoint.
+        for partial in self.run_dir.glob(".checkpoint-*.pt") if self.run_dir.is_dir() else ():
+            partial.unlink(missing_ok=True)
         try:
             if resume:
                 self._load_checkpoint()
+                self._trim_progress()
             elif (self.run_dir / CHECKPOINT_NAME).exists():
                 raise PlannerInputError(f"'{self.run_dir}' already holds a training run; use --resume to continue "
                                         "it or choose another --out")
@@ -168,7 +172,7 @@ class GA3C:
             target=agent_main, name=f"ga3c-agent-{agent_id}",
             args=(agent_id, generation, self.grids, self.env_config, self.n_envs, self.config.t_max, seed,
                   self.buffers[agent_id].names, self.request_queue, self.reply_queues[agent_id], self.segment_queue,
-                  self.agent_stop, self.restore_env[agent_id]), daemon=True)
+                  self.agent_stop, self.restore_env[agent_id], os.getpid()), daemon=True)
         process.start()
         self.processes[agent_id] = process
         self.restore_env[agent_id] = False
@@ -260,6 +264,25 @@ class GA3C:
                                        "env": self.env_snapshot(buffers)}
             self.restore_env[agent_id] = True
         self.resumed_from_step = int(self.counters["env_steps"])
+
+    def _trim_progress(self) -> None:
+        """Drop the progress rows logged after the checkpoint a resumed run continues from, so that
+        progress.csv never goes backwards in steps or time."""
+        import csv
+
+        path = self.run_dir / "progress.csv"
+        if not path.exists():
+            return
+        with open(path, newline="") as handle:
+            rows = list(csv.DictReader(handle))
+            fields = list(rows[0]) if rows else []
+        kept = [row for row in rows if float(row.get("env_steps", 0) or 0) <= self.counters["env_steps"]]
+        if len(kept) == len(rows):
+            return
+        with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(kept)
 
     # --- logging ------------------------------------------------------------------------------
     def _log(self, writer, csv_path: Path, elapsed_s: float, window_steps: int, window_s: float) -> dict:
