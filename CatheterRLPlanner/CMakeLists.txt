@@ -46,6 +46,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/space/polyline.py
   CatheterRLPlannerLib/space/validity.py
   CatheterRLPlannerLib/style.py
+  CatheterRLPlannerLib/threads.py
   CatheterRLPlannerLib/training/__init__.py
   CatheterRLPlannerLib/training/agent.py
   CatheterRLPlannerLib/training/ga3c.py

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from . import __version__
-from .errors import InputReadError, PlannerInputError
+from .errors import InputReadError, PlannerInputError, TrainingFailedError
 from .trajectory import CONVERSIONS as CONVERSION_CHOICES, DEFAULT_CONVERSION
 
 EXIT_BAD_INPUT = 2
@@ -432,6 +432,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(_attach_negative_points(list(sys.argv[1:] if argv is None else argv)))
     try:
+        if args.command in ("plan", "evaluate", "demo"):
+            from .threads import apply_thread_policy
+            apply_thread_policy()
         return int(args.func(args) or 0)
     except PlannerInputError as error:
         print(f"catheter-rl-planner {args.command}: error: {error}", file=sys.stderr)
@@ -440,6 +443,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"catheter-rl-planner {args.command}: error: {error.strerror or error}: "
               f"{error.filename or ''}".rstrip(": "), file=sys.stderr)
         return EXIT_BAD_INPUT
+    except TrainingFailedError as error:
+        print(f"catheter-rl-planner {args.command}: error: {error}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"catheter-rl-planner {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -39,3 +39,7 @@ class InObstacleError(PlannerInputError):
 
 class UnreachableError(PlannerInputError):
     """No admissible path connects the entry to the target."""
+
+
+class TrainingFailedError(CatheterPlannerError):
+    """A training run failed (its threads or agents kept failing); no model was exported."""

@@ -2,6 +2,13 @@
 
     .venv/bin/python Testing/Benchmarks/bench_ga3c_planning.py [--dim 3] [--patients 7|all|1,2,...]
                                                                [--pairs 20] [--repeats 3] [--out FILE.json]
+                                                               [--competing N | --quiet-and-loaded]
+
+``--competing N`` runs N CPU-bound processes (busy loops) from before the benchmark starts to its end,
+as a user's plan meets a machine that is already busy. ``--quiet-and-loaded`` runs the benchmark
+twice in fresh processes, quiet and with one competing process, and prints both side by side with
+the ratio loaded / quiet of every median and 90th percentile. The thread policy
+(``CatheterRLPlannerLib.threads``) is chosen once per process, when the first plan is prepared.
 
 On the evaluation's grids of held-out patients (``evaluate``'s maps and pairs, each patient's fold
 models trained without it), every configuration plans the same pairs ``--repeats`` times, the
@@ -17,8 +24,11 @@ on a Titan XP GPU).
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
 import sys
+import tempfile
 
 import numpy as np
 
@@ -58,7 +68,51 @@ def main(argv=None) -> int:
     parser.add_argument("--pairs", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", help="write the results as JSON")
+    parser.add_argument("--competing", type=int, default=0, help="CPU-bound processes running meanwhile")
+    parser.add_argument("--quiet-and-loaded", action="store_true",
+                        help="run quiet and with one competing process, in fresh processes, side by side")
     args = parser.parse_args(argv)
+    if args.quiet_and_loaded:
+        return _quiet_and_loaded(args)
+    competitors = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.competing)]
+    try:
+        return _run(args)
+    finally:
+        for process in competitors:
+            process.kill()
+            process.wait()
+
+
+def _quiet_and_loaded(args) -> int:
+    results = {}
+    for competing in (0, 1):
+        with tempfile.NamedTemporaryFile(suffix=".json") as handle:
+            command = [sys.executable, __file__, "--dim", str(args.dim), "--patients", args.patients, "--pairs",
+                       str(args.pairs), "--repeats", str(args.repeats), "--competing", str(competing),
+                       "--out", handle.name]
+            subprocess.run(command, check=True)
+            results[competing] = json.loads(open(handle.name).read())
+    print(f"\n{'planner':48s} {'quiet median':>13s} {'p90':>8s} {'loaded median':>14s} {'p90':>8s} "
+          f"{'median x':>9s} {'p90 x':>7s}")
+    rows = []
+    for quiet, loaded in zip(results[0]["rows"], results[1]["rows"]):
+        row = {"planner": quiet["planner"], "quiet": quiet, "loaded": loaded,
+               "median_ratio": loaded["time_s_median"] / quiet["time_s_median"],
+               "p90_ratio": loaded["time_s_p90"] / quiet["time_s_p90"]}
+        rows.append(row)
+        print(f"{quiet['planner']:48s} {quiet['time_s_median'] * 1e3:11.1f}ms {quiet['time_s_p90'] * 1e3:6.1f}ms "
+              f"{loaded['time_s_median'] * 1e3:12.1f}ms {loaded['time_s_p90'] * 1e3:6.1f}ms "
+              f"{row['median_ratio']:9.2f} {row['p90_ratio']:7.2f}")
+    print(f"threads: quiet {results[0].get('threads')}, loaded {results[1].get('threads')}")
+    if args.out:
+        write_json_atomic(args.out, {"dim": args.dim, "patients": results[0]["patients"], "pairs": args.pairs,
+                                     "repeats": args.repeats, "quiet": results[0], "loaded": results[1],
+                                     "rows": rows})
+    return 0
+
+
+def _run(args) -> int:
+    from CatheterRLPlannerLib.threads import apply_thread_policy
 
     patients = list(range(1, 8)) if args.patients == "all" else [int(p) for p in args.patients.split(",")]
     config = protocol.EvaluationConfig(dim=args.dim)
@@ -93,9 +147,12 @@ def main(argv=None) -> int:
         rows.append(row)
         print(f"{label:48s} {success:8.1%} {median * 1e3:7.1f}ms {p90 * 1e3:7.1f}ms {row['ratio_to_astar']:8.1f} "
               f"{row['ratio_to_target']:8.2f}")
+    threads = apply_thread_policy()
+    print(f"threads per pool: {threads['threads']} ({threads['reason']}); competing processes: {args.competing}")
     if args.out:
         write_json_atomic(args.out, {"dim": args.dim, "patients": patients, "pairs": args.pairs,
-                                     "repeats": args.repeats, "target_s": TARGET_S, "rows": rows})
+                                     "repeats": args.repeats, "target_s": TARGET_S, "rows": rows,
+                                     "competing": args.competing, "threads": threads})
     return 0
 
 

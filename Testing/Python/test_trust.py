@@ -602,3 +602,39 @@ def test_a_grid_assembled_in_the_api_with_mismatched_arrays_is_refused():
         OccupancyGrid(occupancy, np.zeros((8, 8, 8), np.float32), {"vessels": np.zeros((2, 2), bool)}, matrix, 0.5)
     with pytest.raises(PlannerInputError, match="index_to_ras"):
         OccupancyGrid(occupancy, np.zeros((8, 8, 8), np.float32), {}, np.eye(3), 0.5)
+
+
+def test_a_training_whose_agents_cannot_run_is_refused_before_it_starts(tmp_path, capsys):
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"map_source": "synthetic", "synthetic_shape": [32, 32], "agents": 2,
+                                  "envs_per_agent": 16, "eval_episodes": 0,
+                                  "env": {"ndim": 2, "start_region": "entry", "target_region": "free"}}))
+    code = main(["train", "--config", str(config), "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no reachable entry" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
+def test_agents_that_keep_dying_stop_the_run_without_a_model(tmp_path):
+    from conftest import small_training_config
+    from CatheterRLPlannerLib.errors import TrainingFailedError
+    from CatheterRLPlannerLib.training.ga3c import MAX_RESTARTS_WITHOUT_PROGRESS, GA3C
+
+    class DeadProcess:
+        pid = -1
+
+        def is_alive(self):
+            return False
+
+    trainer = GA3C(small_training_config(agents=2, envs_per_agent=8), tmp_path / "run", progress=False)
+    trainer._start_agent = lambda agent_id: None          # the stand-in agents never start
+    trainer.processes = [DeadProcess(), DeadProcess()]
+    trainer._steps_at_restart, trainer._restarts_without_progress = -1, 0
+    try:
+        with pytest.raises(TrainingFailedError, match="keep dying"):
+            for _ in range(MAX_RESTARTS_WITHOUT_PROGRESS * 2 + 2):
+                trainer._restart_dead_agents()
+    finally:
+        for buffers in trainer.buffers:
+            buffers.close(unlink=True)
+    assert not (tmp_path / "run" / "model.safetensors").exists()

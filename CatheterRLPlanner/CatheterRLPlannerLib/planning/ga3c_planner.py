@@ -57,6 +57,7 @@ from ..model.model_io import ACTION_SPACES, default_model_path, load_model
 from ..rl.env_base import EnvConfig
 from ..rl.environments import make_env
 from ..space.validity import polylines_keep_clearance
+from ..threads import apply_thread_policy
 from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
 from .astar import AStarPlanner
 from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
@@ -173,7 +174,9 @@ class GA3CPlanner:
 
     # --- model and environment (cached per grid) -----------------------------------------------
     def prepare(self, grid: OccupancyGrid) -> None:
-        """Load the model of the grid's dimension and pack the grid into a rollout environment."""
+        """Load the model of the grid's dimension and pack the grid into a rollout environment
+        (and choose this process's threads, once: :mod:`..threads`)."""
+        apply_thread_policy()
         network, _ = self._network(grid.ndim)
         batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space, grid.ndim])
         self._environment(grid, network.env_config, batch)
@@ -416,12 +419,7 @@ class GA3CPlanner:
     @staticmethod
     def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:
         """(steps + 1, K) flat padded indices -> per rollout the list of grid cells it visited."""
-        maps = env.maps
-        padded_shape = maps.padded_shape[0]
-        local = trail - maps.offsets[0]
-        ijk = np.stack(np.unravel_index(local, tuple(padded_shape)), axis=-1)       # (S, K, 3)
-        ndim = env.config.ndim
-        ijk = ijk[..., :ndim] - maps.pad
+        ijk = env.maps.cells_of(0, trail)                                        # (S, K, ndim)
         return [[tuple(int(v) for v in ijk[t, r]) for t in range(ends[r] + 1)] for r in range(trail.shape[1])]
 
     def rank(self, grid, paths: list[np.ndarray], measured: dict | None = None) -> int | None:

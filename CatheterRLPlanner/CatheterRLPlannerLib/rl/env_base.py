@@ -23,7 +23,8 @@ import numpy as np
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
-from ..space.gridgraph import connectivity_labels, largest_neighbour_step
+from ..space.gridgraph import (connectivity_labels, from_padded_flat, largest_neighbour_step, padded_strides,
+                              to_padded_flat)
 
 OBSERVATIONS = ("egocentric", "frame")
 REGIONS = ("entry", "target", "free")
@@ -142,6 +143,21 @@ class MapSet:
     pad: int
     grids: list = field(default_factory=list, repr=False)
 
+    def flat_index(self, map_index: int, cells) -> np.ndarray:
+        """Flat indices into the packed arrays of map ``map_index``'s cells (..., ndim)."""
+        ndim = self.grids[0].ndim
+        cells = np.asarray(cells, np.int64)
+        full = np.zeros(cells.shape[:-1] + (3,), np.int64)
+        full[..., :ndim] = cells
+        strides, lead = _layout(self.padded_shape[map_index], self.pad, ndim)
+        return to_padded_flat(full, strides, lead, int(self.offsets[map_index]))
+
+    def cells_of(self, map_index: int, flat) -> np.ndarray:
+        """The inverse of :meth:`flat_index`: (..., ndim) cells of flat indices into map ``map_index``."""
+        ndim = self.grids[0].ndim
+        _, lead = _layout(self.padded_shape[map_index], self.pad, ndim)
+        return from_padded_flat(flat, self.padded_shape[map_index], lead, int(self.offsets[map_index]))[..., :ndim]
+
     @classmethod
     def from_grids(cls, grids: Sequence[OccupancyGrid], config: EnvConfig, regions: bool = True) -> "MapSet":
         """``regions=False`` skips the start/target regions (and their connectivity analysis): for
@@ -169,12 +185,10 @@ class MapSet:
             stored = to3(np.minimum(grid.clearance_mm, config.clearance_clip_mm) / config.clearance_clip_mm)
             clr = np.pad(stored, pad_width, constant_values=0.0).astype(np.float32)
             padded_shape = np.asarray(occ.shape)
-            strides = np.array([padded_shape[1] * padded_shape[2], padded_shape[2], 1])
-            lead = np.array([pad] * grid.ndim + ([0] if grid.ndim == 2 else []))
+            strides, lead = _layout(padded_shape, pad, grid.ndim)
 
             def flat(mask):
-                cells = np.argwhere(to3(mask)) + lead
-                return (cells @ strides + total).astype(np.int64)
+                return to_padded_flat(np.argwhere(to3(mask)), strides, lead, total)
 
             start_ranges.append((sum(len(s) for s in starts), sum(len(s) for s in starts) + int(start_region.sum())))
             starts.append(flat(start_region))
@@ -200,6 +214,11 @@ class MapSet:
                    target_ranges=np.asarray(target_ranges, np.int64), frames=np.stack(frames).astype(np.float32),
                    catheter_radius_mm=np.asarray(radii, np.float64),
                    clearance_sure_free=np.asarray(sure_free, np.float64), pad=pad, grids=list(grids))
+
+
+def _layout(padded_shape, pad: int, ndim: int) -> tuple[np.ndarray, np.ndarray]:
+    """(strides, lead padding) of a map's 3D padded layout (a 2D map is one cell thick, unpadded in k)."""
+    return padded_strides(padded_shape), np.array([pad] * ndim + [0] * (3 - ndim), np.int64)
 
 
 def _regions(grid: OccupancyGrid, free: np.ndarray, config: EnvConfig, index: int) -> tuple[np.ndarray, np.ndarray]:

@@ -400,29 +400,19 @@ class BatchedCatheterEnv(BatchedEnvironmentBase):
 
     def cells(self) -> tuple[np.ndarray, np.ndarray]:
         """Agent and target cells (unpadded grid indices, ndim columns) of every environment."""
-        ndim, pad = self.config.ndim, self.maps.pad
         out = []
         for flat in (self.position, self.target):
-            local = flat - self.maps.offsets[self.map_id]
-            ps = self.maps.padded_shape[self.map_id]
-            i = local // (ps[:, 1] * ps[:, 2])
-            j = (local - i * ps[:, 1] * ps[:, 2]) // ps[:, 2]
-            k = local - i * ps[:, 1] * ps[:, 2] - j * ps[:, 2]
-            cells = np.stack([i - pad, j - pad, k - (pad if ndim == 3 else 0)], axis=1)[:, :ndim]
+            cells = np.zeros((self.n_envs, self.config.ndim), np.int64)
+            for map_index in np.unique(self.map_id).tolist():
+                rows = self.map_id == map_index
+                cells[rows] = self.maps.cells_of(map_index, flat[rows])
             out.append(cells)
         return out[0], out[1]
 
     def set_state(self, env: int, map_index: int, agent_cell, target_cell, previous_action: int = -1) -> None:
         """Place an environment's agent and target by hand (for planning rollouts and tests)."""
-        maps = self.maps
-        ps = maps.padded_shape[map_index]
-        strides = np.array([ps[1] * ps[2], ps[2], 1])
-        lead = np.array([maps.pad] * self.config.ndim + ([0] if self.config.ndim == 2 else []))
-
         def flat(cell):
-            full = np.zeros(3, np.int64)
-            full[:self.config.ndim] = cell
-            return int(maps.offsets[map_index] + (full + lead) @ strides)
+            return int(self.maps.flat_index(map_index, np.asarray(cell)[:self.config.ndim]))
 
         self.map_id[env] = map_index
         self.position[env] = flat(agent_cell)

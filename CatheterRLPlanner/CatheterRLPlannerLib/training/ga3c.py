@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..errors import InputReadError, PlannerInputError
+from ..errors import InputReadError, PlannerInputError, TrainingFailedError
 from ..io_utils import atomic_path, write_json_atomic
 from ..model.config import TrainConfig, linear_schedule
 from ..model.model_io import CARD_NAME, MODEL_FORMAT, MODEL_NAME, save_model_weights
@@ -58,6 +58,9 @@ from .trainer import Trainer
 
 JOIN_TIMEOUT_S = 5.0
 CHECKPOINT_NAME = "checkpoint.pt"
+# Agents that die this many times in a row without a single environment step in between are not
+# unlucky but broken (bad maps, an import error): the run stops instead of restarting them forever.
+MAX_RESTARTS_WITHOUT_PROGRESS = 3
 
 
 # --------------------------------------------------------------------------------------------
@@ -105,6 +108,9 @@ class GA3C:
         self.progress = progress
         self.env_config = config.env.resolved()
         self.grids = list(grids) if grids is not None else training_maps(config)
+        # The agents build their environments from these maps: find a map they cannot use here,
+        # as one clear error, not as agent processes dying one after another.
+        make_env(self.grids, 1, self.env_config, seed=0)
         torch.set_num_threads(max(1, config.torch_threads))
         torch.manual_seed(config.seed)
         self.network = ActorCritic(self.env_config, config.network)
@@ -180,6 +186,15 @@ class GA3C:
     def _restart_dead_agents(self) -> None:
         for agent_id, process in enumerate(self.processes):
             if process is not None and not process.is_alive() and not self.stop_event.is_set():
+                if self.counters["env_steps"] == self._steps_at_restart:
+                    self._restarts_without_progress += 1
+                else:
+                    self._restarts_without_progress = 1
+                self._steps_at_restart = self.counters["env_steps"]
+                if self._restarts_without_progress > MAX_RESTARTS_WITHOUT_PROGRESS * self.config.agents:
+                    raise TrainingFailedError(f"the agent processes keep dying without taking a step "
+                                              f"({self._restarts_without_progress} restarts in a row); no model was "
+                                              "exported")
                 self.generation[agent_id] += 1
                 self.counters["agent_restarts"] += 1
                 with self.lock:
@@ -349,6 +364,7 @@ class GA3C:
             for signum in (signal.SIGINT, signal.SIGTERM):
                 previous_handlers[signum] = signal.signal(signum, on_signal)
         started = time.perf_counter()
+        self._steps_at_restart, self._restarts_without_progress = -1, 0
         threads = [threading.Thread(target=Predictor(self).run, name="ga3c-predictor", daemon=True),
                    threading.Thread(target=Trainer(self).run, name="ga3c-trainer", daemon=True)]
         try:
@@ -388,8 +404,16 @@ class GA3C:
             self._stamp_time(started)
             for signum, handler in previous_handlers.items():
                 signal.signal(signum, handler)
+            if sys.exc_info()[0] is not None:          # a failed run leaves no shared memory either
+                for buffers in self.buffers:
+                    buffers.close(unlink=True)
         if self.progress and sys.stderr.isatty():
             print(file=sys.stderr)
+        if stop_reason == "a training thread failed" or self.counters["env_steps"] == 0:
+            for buffers in self.buffers:
+                buffers.close(unlink=True)
+            why = stop_reason if self.counters["env_steps"] else "no step was trained"
+            raise TrainingFailedError(f"training failed ({why}); no model was exported")
         row = self._log(writer, self.run_dir / "progress.csv", 0.0, 0, 1.0)
         self.save_checkpoint()
         summary = {"stop_reason": stop_reason, **self.counters, **{k: row[k] for k in
