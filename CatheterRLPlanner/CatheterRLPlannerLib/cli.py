@@ -172,8 +172,10 @@ def _add_plan_parser(sub) -> None:
                        description="Plan one entry-to-target trajectory and measure it.")
     p.add_argument("--grid", required=True, help="grid folder written by 'catheter-rl-planner grid'")
     p.add_argument("--planner", default="astar", help="astar, rrtstar or ga3c (default astar)")
-    p.add_argument("--entry", required=True, help="entry point R,A,S in mm")
-    p.add_argument("--target", required=True, help="target point R,A,S in mm")
+    p.add_argument("--entry", help="entry point R,A,S in mm")
+    p.add_argument("--target", help="target point R,A,S in mm")
+    p.add_argument("--pairs", help="batch: a JSON list of {\"entry_ras\": [R, A, S], \"target_ras\": [R, A, S]}; "
+                                   "prints a JSON list of results and the one preparation's prepare_s")
     p.add_argument("--budget-s", type=float, help="time budget in s (sampling planners; default 1)")
     p.add_argument("--iterations", type=int, help="iteration budget (sampling planners; deterministic with --seed)")
     p.add_argument("--seed", type=int, default=0)
@@ -193,26 +195,21 @@ def _run_plan(args: argparse.Namespace) -> int:
 
     from .anatomy.grid import load_grid
     from .markups import curve_markup, write_markups
-    from .planning import PlanningProblem, make_planner
+    from .planning import PlanningProblem
     from .planning.measure import SUMMARY_METRICS, plan_and_measure
     from .space.gridgraph import cells_connected
     from .style import planner_color
     from .trajectory import DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM
 
+    if args.pairs is not None:
+        return _run_plan_batch(args)
+    if args.entry is None or args.target is None:
+        raise PlannerInputError("give --entry and --target, or --pairs FILE for a batch")
     if args.out and not args.out.endswith(".mrk.json"):
         raise PlannerInputError(f"--out must end with .mrk.json, got '{args.out}'")
     entry = _float_list(args.entry, 3, "--entry")
     target = _float_list(args.target, 3, "--target")
-    options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
-    if args.planner == "ga3c":
-        options = {"action_space": args.ga3c_action_space, "k": args.ga3c_k, "reversed_fraction": args.ga3c_reversed,
-                   "meet": _on_off(args.ga3c_meet), "model_path": args.model, "conversion": args.conversion}
-    else:
-        for flag, value in (("--model", args.model), ("--ga3c-k", args.ga3c_k), ("--ga3c-reversed", args.ga3c_reversed),
-                            ("--ga3c-meet", args.ga3c_meet), ("--ga3c-action-space", args.ga3c_action_space)):
-            if value is not None:
-                raise PlannerInputError(f"{flag} is for the ga3c planner, not {args.planner}")
-    planner = make_planner(args.planner, **options)
+    planner = _planner_from_args(args)
     grid = load_grid(args.grid)
     problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
                                        seed=args.seed)
@@ -247,6 +244,88 @@ def _run_plan(args: argparse.Namespace) -> int:
     else:
         print(f"{result.planner}: no path ({result.reason})")
     return 0 if result.success else 1
+
+
+def _planner_from_args(args: argparse.Namespace):
+    """The planner of ``plan``'s options (GA3C's options refused for the other planners)."""
+    from .planning import make_planner
+
+    options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
+    if args.planner == "ga3c":
+        options = {"action_space": args.ga3c_action_space, "k": args.ga3c_k, "reversed_fraction": args.ga3c_reversed,
+                   "meet": _on_off(args.ga3c_meet), "model_path": args.model, "conversion": args.conversion}
+    else:
+        for flag, value in (("--model", args.model), ("--ga3c-k", args.ga3c_k), ("--ga3c-reversed", args.ga3c_reversed),
+                            ("--ga3c-meet", args.ga3c_meet), ("--ga3c-action-space", args.ga3c_action_space)):
+            if value is not None:
+                raise PlannerInputError(f"{flag} is for the ga3c planner, not {args.planner}")
+    return make_planner(args.planner, **options)
+
+
+def _read_pairs(path_text: str) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+    """The batch file: a JSON list of {"entry_ras": [R, A, S], "target_ras": [R, A, S]}."""
+    import math
+
+    path = Path(path_text)
+    if not path.is_file():
+        raise InputReadError(f"--pairs '{path}' is not a file")
+    try:
+        payload = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise InputReadError(f"--pairs '{path}' is not valid JSON ({error})") from None
+    if not isinstance(payload, list) or not payload:
+        raise PlannerInputError(f"--pairs '{path}' must hold a non-empty JSON list of pairs")
+    pairs = []
+    for index, item in enumerate(payload):
+        points = []
+        for key in ("entry_ras", "target_ras"):
+            value = item.get(key) if isinstance(item, dict) else None
+            if (not isinstance(value, list) or len(value) != 3
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                               for v in value)):
+                raise PlannerInputError(f"--pairs '{path}': pair {index} needs {key} as three finite numbers")
+            points.append(tuple(float(v) for v in value))
+        pairs.append((points[0], points[1]))
+    return pairs
+
+
+def _run_plan_batch(args: argparse.Namespace) -> int:
+    """Every pair of the batch on one grid with one planner, prepared once."""
+    import numpy as np
+
+    from .anatomy.grid import load_grid
+    from .planning import PlanningProblem
+    from .planning.contract import Stopwatch
+    from .planning.measure import SUMMARY_METRICS, plan_and_measure
+    from .trajectory import DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM
+
+    if args.entry is not None or args.target is not None or args.out:
+        raise PlannerInputError("--pairs plans a batch: it takes no --entry, --target or --out")
+    pairs = _read_pairs(args.pairs)
+    planner = _planner_from_args(args)
+    grid = load_grid(args.grid)
+    # Every point is checked before anything is planned: a bad pair refuses the whole batch.
+    problems = [PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
+                                         seed=args.seed + index) for index, (entry, target) in enumerate(pairs)]
+    for problem in problems:
+        problem.validate()
+    clock = Stopwatch()
+    planner.prepare(grid)
+    prepare_s = clock.elapsed_s
+    kappa_max = args.kappa_max if args.kappa_max is not None else DEFAULT_KAPPA_MAX_PER_MM
+    step_mm = args.step_mm if args.step_mm is not None else DEFAULT_STEP_MM
+    results = []
+    for index, problem in enumerate(problems):
+        measured = plan_and_measure(planner, problem, kappa_max, args.conversion, step_mm)
+        record = measured.record()
+        result = measured.result
+        results.append({"pair": index, "planner": result.planner, "success": result.success,
+                        "status": result.status.value, "reason": result.reason, "time_s": result.time_s,
+                        "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(),
+                        **{key: record.get(key) for key in SUMMARY_METRICS}})
+    print(json.dumps({"planner": planner.name, "grid": str(args.grid), "prepare_s": prepare_s, "results": results},
+                     indent=2))
+    return 0 if all(r["success"] for r in results) else 1
 
 
 # --------------------------------------------------------------------------------------------

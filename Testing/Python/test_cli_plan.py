@@ -109,3 +109,57 @@ def test_plan_with_a_ga3c_model_file(grid_dir, tmp_path, capsys, straight_steeri
     assert "reversed rollouts must be in [0, 1]" in error and "Traceback" not in error
     assert main(arguments + ["--planner", "rrtstar", "--ga3c-k", "4"]) == 2
     assert "--ga3c-k is for the ga3c planner" in capsys.readouterr().err
+
+
+def _pairs_file(tmp_path, grid, cell_pairs):
+    path = tmp_path / "pairs.json"
+    path.write_text(json.dumps([{"entry_ras": grid.index_to_ras_points(np.array(e, float)).tolist(),
+                                 "target_ras": grid.index_to_ras_points(np.array(t, float)).tolist()}
+                                for e, t in cell_pairs]))
+    return path
+
+
+@pytest.mark.parametrize("planner", ["astar", "rrtstar"])
+def test_plan_batch_prepares_once_and_matches_single_plans(grid_dir, tmp_path, capsys, planner):
+    folder, grid = grid_dir
+    cell_pairs = [((10, 18, 15), (30, 18, 15)), ((12, 10, 12), (28, 25, 18)), ((15, 30, 25), (25, 6, 5))]
+    pairs = _pairs_file(tmp_path, grid, cell_pairs)
+    code = main(["plan", "--grid", str(folder), "--planner", planner, "--pairs", str(pairs), "--iterations", "2000",
+                 "--seed", "3"])
+    batch = json.loads(capsys.readouterr().out)
+    assert code == 0 and batch["prepare_s"] >= 0 and [r["pair"] for r in batch["results"]] == [0, 1, 2]
+    for index, (entry, target) in enumerate(cell_pairs):
+        assert main(["plan", "--grid", str(folder), "--planner", planner, "--entry", ras(grid, entry), "--target",
+                     ras(grid, target), "--iterations", "2000", "--seed", str(3 + index), "--json"]) == 0
+        single = json.loads(capsys.readouterr().out)
+        assert batch["results"][index]["waypoints_ras"] == single["waypoints_ras"]
+        assert batch["results"][index]["length_mm"] == pytest.approx(single["length_mm"])
+
+
+@pytest.mark.parametrize("content, message", [
+    ("not json", "not valid JSON"),
+    ("[]", "non-empty JSON list"),
+    ('{"entry_ras": [0, 0, 0]}', "non-empty JSON list"),
+    ('[{"entry_ras": [0, 0, 0]}]', "pair 0 needs target_ras"),
+    ('[{"entry_ras": [0, 0], "target_ras": [0, 0, 0]}]', "pair 0 needs entry_ras"),
+    ('[{"entry_ras": [0, 0, "x"], "target_ras": [0, 0, 0]}]', "pair 0 needs entry_ras"),
+    ('[{"entry_ras": [0, 0, 0], "target_ras": [0, 0, 1e400]}]', "pair 0 needs target_ras"),
+    ('[{"entry_ras": [500, 0, 0], "target_ras": [0, 0, 0]}]', "outside"),
+])
+def test_a_bad_pairs_file_is_one_line_exit_2_and_prints_nothing(grid_dir, tmp_path, capsys, content, message):
+    folder, _ = grid_dir
+    pairs = tmp_path / "pairs.json"
+    pairs.write_text(content)
+    code = main(["plan", "--grid", str(folder), "--pairs", str(pairs)])
+    captured = capsys.readouterr()
+    assert code == 2 and message in captured.err and len(captured.err.strip().splitlines()) == 1, captured.err
+    assert captured.out == ""
+
+
+def test_a_batch_takes_no_single_pair_options(grid_dir, tmp_path, capsys):
+    folder, grid = grid_dir
+    pairs = _pairs_file(tmp_path, grid, [((10, 18, 15), (30, 18, 15))])
+    code = main(["plan", "--grid", str(folder), "--pairs", str(pairs), "--entry", ras(grid, (10, 18, 15))])
+    assert code == 2 and "takes no --entry" in capsys.readouterr().err
+    code = main(["plan", "--grid", str(folder)])
+    assert code == 2 and "--pairs FILE" in capsys.readouterr().err

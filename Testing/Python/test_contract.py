@@ -142,3 +142,21 @@ def test_one_colour_table():
     assert set(PLANNER_COLORS) == set(planner_names())
     assert STRUCTURE_COLORS["cst"] == (0.1, 0.3, 0.9)
     assert hex_color((1.0, 0.0, 0.5)) == "#ff0080"
+
+
+def test_ga3c_prepares_its_environment_once_per_grid(monkeypatch):
+    from CatheterRLPlannerLib.planning import ga3c_planner
+
+    calls = []
+    real = ga3c_planner.make_env
+    monkeypatch.setattr(ga3c_planner, "make_env", lambda *a, **k: calls.append(1) or real(*a, **k))
+    grid = synthetic_map((32, 32), seed=2, obstacle_fraction=0.05)
+    planner = make_planner("ga3c", k=4)
+    planner.prepare(grid)
+    free = np.argwhere(grid.free)
+    for seed in range(3):
+        planner.solve(PlanningProblem(grid, tuple(free[0]), tuple(free[-1]), seed=seed))
+    assert len(calls) == 1
+    planner.solve(PlanningProblem(synthetic_map((32, 32), seed=3, obstacle_fraction=0.05), tuple(free[0]),
+                                  tuple(free[-1])))
+    assert len(calls) == 2
