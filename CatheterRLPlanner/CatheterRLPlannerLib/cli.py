@@ -321,7 +321,7 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
         result = measured.result
         results.append({"pair": index, "planner": result.planner, "success": result.success,
                         "status": result.status.value, "reason": result.reason, "time_s": result.time_s,
-                        "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(),
+                        "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(), "stats": result.stats,
                         **{key: record.get(key) for key in SUMMARY_METRICS}})
     print(json.dumps({"planner": planner.name, "grid": str(args.grid), "prepare_s": prepare_s, "results": results},
                      indent=2))

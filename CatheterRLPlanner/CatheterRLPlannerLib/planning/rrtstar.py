@@ -20,6 +20,7 @@ budget is checked between chunks of iterations.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -32,6 +33,7 @@ from ..space.validity import ValidityChecker, motion_valid
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 
 _CHUNK_ITERATIONS = 256
+_WARM: set = set()                    # dimensions whose compiled search this process has loaded
 # The search's counts, one record shared with the kernel.
 COUNTER_DTYPE = np.dtype([("nodes", np.int64), ("goal_connections", np.int64), ("iterations", np.int64),
                           ("motion_checks", np.int64), ("rewires", np.int64), ("first_solution_iteration", np.int64)])
@@ -374,8 +376,13 @@ class RRTStarPlanner:
                 raise PlannerInputError(f"RRT*'s {what} {value} is out of range")
 
     def prepare(self, grid: OccupancyGrid) -> None:
-        """The segment checker's stencil mask and the free cells to sample, once per grid."""
-        self.prepared.get(grid, self._build)
+        """The segment checker's stencil mask and the free cells to sample, once per grid; and the
+        compiled search loaded, so that the first plan's budget is not spent loading it (0.2 s here)."""
+        _, free_cells = self.prepared.get(grid, self._build)
+        if len(free_cells) >= 2 and (grid.ndim, "warm") not in _WARM:
+            _WARM.add((grid.ndim, "warm"))
+            first, last = (tuple(int(v) for v in free_cells[i]) for i in (0, -1))
+            self.solve(PlanningProblem(grid, first, last, max_iterations=1))
 
     @staticmethod
     def _build(grid: OccupancyGrid) -> tuple[ValidityChecker, np.ndarray]:
@@ -387,6 +394,8 @@ class RRTStarPlanner:
         """The cheapest path found within the budget, or TIMEOUT when none connected."""
         problem.validate()
         grid = problem.grid
+        if (grid.ndim, "warm") not in _WARM:
+            self.prepare(grid)
         checker, free_cells = self.prepared.get(grid, self._build)
         clock = Stopwatch()
         if tuple(problem.start_cell) == tuple(problem.goal_cell):
@@ -438,6 +447,7 @@ class RRTStarPlanner:
                 _Scratch(neighbours, stack, scratch_a, scratch_b))
 
         first = True
+        search_s = 0.0                      # time inside the search kernel (the rest is setup and bookkeeping)
         while True:
             if problem.max_iterations is not None:
                 remaining = problem.max_iterations - int(count["iterations"])
@@ -449,7 +459,9 @@ class RRTStarPlanner:
                     break
                 chunk = _CHUNK_ITERATIONS
             before = int(count["iterations"])
+            searching = time.perf_counter()
             _rrt_iterations(chunk, first, int(problem.seed), *args)
+            search_s += time.perf_counter() - searching
             first = False
             if int(count["iterations"]) == before or count["nodes"] >= capacity - 1:
                 break
@@ -459,7 +471,7 @@ class RRTStarPlanner:
         stats = {"iterations": counts["iterations"], "nodes": counts["nodes"], "motion_checks": counts["motion_checks"],
                  "rewires": counts["rewires"], "goal_connections": counts["goal_connections"], "range_mm": range_mm,
                  "first_solution_iteration": first_solution if first_solution >= 0 else None,
-                 "goal_bias": self.goal_bias, "rewire_factor": self.rewire_factor}
+                 "goal_bias": self.goal_bias, "rewire_factor": self.rewire_factor, "search_s": search_s}
         if count["goal_connections"] == 0:
             return PlanResult.failure(self.name, grid, PlanStatus.TIMEOUT, "no path found within the budget",
                                       clock.elapsed_s, stats)
