@@ -190,7 +190,8 @@ def test_rrtstar_is_collision_free_and_deterministic(ndim):
     second = make_planner("rrtstar").solve(problem)
     assert first.success
     np.testing.assert_array_equal(first.waypoints_ijk, second.waypoints_ijk)
-    assert first.stats == second.stats
+    untimed = lambda stats: {k: v for k, v in stats.items() if k != "search_s"}      # a time is no outcome
+    assert untimed(first.stats) == untimed(second.stats)
     other_seed = make_planner("rrtstar").solve(PlanningProblem(grid, start, goal, max_iterations=4000, seed=12))
     assert not np.array_equal(first.waypoints_ijk, other_seed.waypoints_ijk)
     np.testing.assert_allclose(first.waypoints_ijk[0], start)
