@@ -3,6 +3,10 @@
     .venv/bin/python Testing/Benchmarks/bench_ga3c_planning.py [--dim 3] [--patients 7|all|1,2,...]
                                                                [--pairs 20] [--repeats 3] [--out FILE.json]
                                                                [--competing N | --quiet-and-loaded]
+                                                               [--spacing 2|1]
+
+``--spacing 1`` plans on the patients' 1 mm grids (``grid``'s default) the pairs drawn on their 2 mm
+grids (mapped through RAS to the 1 mm cells), so that both spacings plan the same anatomy and pairs.
 
 ``--competing N`` runs N CPU-bound processes (busy loops) from before the benchmark starts to its end,
 as a user's plan meets a machine that is already busy. ``--quiet-and-loaded`` runs the benchmark
@@ -69,6 +73,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", help="write the results as JSON")
     parser.add_argument("--competing", type=int, default=0, help="CPU-bound processes running meanwhile")
+    parser.add_argument("--spacing", type=float, default=2.0, help="grid spacing in mm (default 2, the cohort's)")
     parser.add_argument("--quiet-and-loaded", action="store_true",
                         help="run quiet and with one competing process, in fresh processes, side by side")
     args = parser.parse_args(argv)
@@ -89,7 +94,7 @@ def _quiet_and_loaded(args) -> int:
         with tempfile.NamedTemporaryFile(suffix=".json") as handle:
             command = [sys.executable, __file__, "--dim", str(args.dim), "--patients", args.patients, "--pairs",
                        str(args.pairs), "--repeats", str(args.repeats), "--competing", str(competing),
-                       "--out", handle.name]
+                       "--spacing", str(args.spacing), "--out", handle.name]
             subprocess.run(command, check=True)
             results[competing] = json.loads(open(handle.name).read())
     print(f"\n{'planner':48s} {'quiet median':>13s} {'p90':>8s} {'loaded median':>14s} {'p90':>8s} "
@@ -111,6 +116,23 @@ def _quiet_and_loaded(args) -> int:
     return 0
 
 
+def _same_pairs_on(patient: int, grid, pairs, spacing_mm: float, dim: int):
+    """The patient's grid at ``spacing_mm`` and the pairs mapped onto it through RAS (pairs whose
+    ends fall in an obstacle of the finer grid are left out)."""
+    from CatheterRLPlannerLib.anatomy import cohort
+
+    fine = cohort.get_grid(patient, "reduced", spacing_mm=spacing_mm)
+    if dim == 2:
+        fine = cohort.map2d_through_target(fine)
+    mapped = []
+    for entry, target in pairs:
+        cells = [tuple(int(v) for v in np.rint(fine.ras_to_index_points(grid.index_to_ras_points(
+            np.asarray([cell], float)))[0])) for cell in (entry, target)]
+        if all(fine.contains_index(np.asarray([c]))[0] and not fine.occupancy[c] for c in cells):
+            mapped.append((cells[0], cells[1]))
+    return fine, mapped
+
+
 def _run(args) -> int:
     from CatheterRLPlannerLib.threads import apply_thread_policy
 
@@ -122,6 +144,8 @@ def _run(args) -> int:
     for patient in patients:
         grid = protocol.fold_grid(patient, config)
         pairs = protocol.draw_pairs(grid, args.pairs, config.seed + patient)
+        if args.spacing != config.grid_spacing_mm:
+            grid, pairs = _same_pairs_on(patient, grid, pairs, args.spacing, args.dim)
         planners = {"A*": make_planner("astar")}
         for label, options in configurations(args.dim).items():
             model = protocol.fold_model_path(args.dim, patient, action_space=options["action_space"])
@@ -136,7 +160,8 @@ def _run(args) -> int:
                     successes[label] += bool(result.success)
     reference = statistics.median(times["A*"])
     rows = []
-    print(f"{args.dim}D, patients {','.join(map(str, patients))}, {args.pairs} pairs each x {args.repeats} repeats")
+    print(f"{args.dim}D, {args.spacing:g} mm grids, patients {','.join(map(str, patients))}, {args.pairs} pairs each "
+          f"x {args.repeats} repeats ({len(times['A*'])} plans per planner)")
     print(f"{'planner':48s} {'success':>8s} {'median':>9s} {'p90':>9s} {'/ A*':>8s} {'/ 50 ms':>8s}")
     for label in labels:
         median = statistics.median(times[label])
@@ -152,7 +177,7 @@ def _run(args) -> int:
     if args.out:
         write_json_atomic(args.out, {"dim": args.dim, "patients": patients, "pairs": args.pairs,
                                      "repeats": args.repeats, "target_s": TARGET_S, "rows": rows,
-                                     "competing": args.competing, "threads": threads})
+                                     "competing": args.competing, "threads": threads, "spacing_mm": args.spacing})
     return 0
 
 

@@ -403,3 +403,34 @@ def test_batched_clearance_checks_match_single_ones():
     for one, other in zip(batched, single):
         assert (one is None and other is None) or np.array_equal(one, other)
     assert batched[0] is not None and batched[1] is None
+
+
+def test_plans_on_a_1mm_grid_agree_with_the_2mm_grid(cohort_root):
+    """The 2 mm models plan the default 1 mm grids on their 2 mm view: the same pairs succeed alike
+    (within 2 of 8), and every 1 mm path keeps the clearance on the 1 mm grid itself."""
+    from CatheterRLPlannerLib.anatomy import cohort
+    from CatheterRLPlannerLib.evaluation.protocol import draw_pairs
+    from CatheterRLPlannerLib.space.validity import polylines_keep_clearance
+
+    coarse = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root)
+    fine = cohort.get_grid(2, "reduced", spacing_mm=1.0, root=cohort_root)
+    pairs = []
+    for entry, target in draw_pairs(coarse, 30, seed=5):
+        cells = [tuple(int(v) for v in np.rint(fine.ras_to_index_points(coarse.index_to_ras_points(
+            np.asarray([c], float)))[0])) for c in (entry, target)]
+        if not any(fine.occupancy[c] for c in cells):
+            pairs.append(((entry, target), tuple(cells)))
+    pairs = pairs[:8]
+    assert len(pairs) == 8
+    planner = make_planner("ga3c")
+    coarse_success = fine_success = 0
+    for index, (coarse_pair, fine_pair) in enumerate(pairs):
+        coarse_success += planner.solve(PlanningProblem(coarse, *coarse_pair, seed=index)).success
+        result = planner.solve(PlanningProblem(fine, *fine_pair, seed=index))
+        assert result.stats["planning_view"]["factor"] == 2
+        if result.success:
+            fine_success += 1
+            assert polylines_keep_clearance(fine, [result.waypoints_ijk])[0]
+            np.testing.assert_allclose(result.waypoints_ijk[[0, -1]], np.asarray(fine_pair, float))
+    assert abs(coarse_success - fine_success) <= 2, (coarse_success, fine_success)
+    assert fine_success >= 5

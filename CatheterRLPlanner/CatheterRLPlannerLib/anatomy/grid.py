@@ -375,6 +375,40 @@ class OccupancyGrid:
         }
 
     # --- 2D maps ---------------------------------------------------------------------------
+    def coarsened(self, factor: int) -> "OccupancyGrid":
+        """A view of this grid with ``factor``-times larger voxels, conservative: a view voxel is
+        occupied (or in a structure) when any of its voxels is, and its clearance is their smallest.
+
+        View voxel v covers voxels ``factor * v`` .. ``factor * v + factor - 1`` on each axis (the
+        grid is padded with occupied voxels to a multiple of ``factor``); its centre is voxel
+        ``factor * v + (factor - 1) / 2``.
+        """
+        factor = int(factor)
+        if factor < 1:
+            raise PlannerInputError(f"a coarsening factor must be >= 1, got {factor}")
+        if factor == 1:
+            return self
+        shape = np.asarray(self.shape)
+        padded = -(-shape // factor) * factor
+        widths = [(0, int(p - n)) for p, n in zip(padded, shape)]
+        blocks = tuple(int(v) for pair in zip(padded // factor, [factor] * self.ndim) for v in pair)
+        axes = tuple(range(1, 2 * self.ndim, 2))
+
+        def reduce(array, fill, how):
+            return how(np.pad(array, widths, constant_values=fill).reshape(blocks), axis=axes)
+
+        occupancy = reduce(self.occupancy, True, np.any)
+        clearance = reduce(self.clearance_mm.astype(np.float32), 0.0, np.min)
+        masks = {name: reduce(mask, False, np.any) for name, mask in self.masks.items()}
+        matrix = np.array(self.index_to_ras, dtype=float)
+        axes_matrix = matrix[:3, :self.ndim]
+        matrix[:3, self.ndim] = matrix[:3, self.ndim] + axes_matrix @ np.full(self.ndim, (factor - 1) / 2.0)
+        matrix[:3, :self.ndim] = axes_matrix * factor
+        metadata = {**self.metadata, "coarsened_from_spacing_mm": [float(v) for v in self.spacing_mm],
+                    "coarsening_factor": factor}
+        return OccupancyGrid(occupancy=occupancy, clearance_mm=clearance, masks=masks, index_to_ras=matrix,
+                             catheter_radius_mm=self.catheter_radius_mm, metadata=metadata)
+
     def slice2d(self, axis: str | int = "coronal", index: int | None = None) -> "OccupancyGrid":
         """A 2D map: one slice of this 3D grid, with its in-plane geometry kept.
 

@@ -64,6 +64,9 @@ from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
 from .meetings import MeetingSearch, join_at_meeting
 
 MODES = ("greedy", "best_of_k")
+# A grid whose voxels are at least this many times finer than the model's training maps is planned
+# on its coarsened view (the 1 mm default grids for the 2 mm cohort models).
+VIEW_MIN_FACTOR = 2
 # Rollouts of best_of_k per (action space, dimension). A steering rollout's insertion heading is
 # part of the plan; 64 rollouts with half of them reversed are what make the plans smoother than
 # RRT*'s on held-out patients, in 2D and 3D (README).
@@ -174,12 +177,31 @@ class GA3CPlanner:
 
     # --- model and environment (cached per grid) -----------------------------------------------
     def prepare(self, grid: OccupancyGrid) -> None:
-        """Load the model of the grid's dimension and pack the grid into a rollout environment
-        (and choose this process's threads, once: :mod:`..threads`)."""
+        """Load the model of the grid's dimension and pack the grid (or its model-resolution view) into
+        a rollout environment (and choose this process's threads, once: :mod:`..threads`)."""
         apply_thread_policy()
         network, _ = self._network(grid.ndim)
         batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space, grid.ndim])
-        self._environment(grid, network.env_config, batch)
+        view, _ = self._view(grid)
+        self._environment(view, network.env_config, batch)
+
+    def _view(self, grid: OccupancyGrid) -> tuple[OccupancyGrid, int]:
+        """The grid as the model saw its training maps: a finer grid is coarsened by the whole factor
+        that brings its voxels nearest the model's training spacing (``VIEW_MIN_FACTOR`` at least),
+        conservatively (:meth:`OccupancyGrid.coarsened`); (the grid itself, 1) otherwise."""
+        _, card = self._network(grid.ndim)
+        config = card.get("config", {})
+        if config.get("map_source") != "cohort":
+            return grid, 1
+        factor = int(round(float(config.get("grid_spacing_mm", 0)) / float(np.mean(grid.spacing_mm))))
+        if factor < VIEW_MIN_FACTOR:
+            return grid, 1
+        key = ("view", id(grid), factor)
+        cached = self._cache.get(key)
+        if cached is None or cached[0] is not grid:
+            self._cache = {k: v for k, v in self._cache.items() if k[0] != "view"}
+            cached = self._cache[key] = (grid, grid.coarsened(factor))
+        return cached[1], factor
 
     def _network(self, ndim: int):
         path = Path(self.model_path) if self.model_path else default_model_path(ndim, self.action_space)
@@ -209,12 +231,40 @@ class GA3CPlanner:
 
     # --- planning ---------------------------------------------------------------------------------
     def solve(self, problem: PlanningProblem) -> PlanResult:
-        """The best safe rollout (or meeting) of the plan; the status says why there is none."""
+        """The best safe rollout (or meeting) of the plan; the status says why there is none.
+
+        On a grid finer than the model's training maps the rollouts run on its model-resolution
+        view (:meth:`_view`), and the path is mapped back, its ends moved onto the exact entry and
+        target, and checked against the full-resolution grid itself.
+        """
         problem.validate()
         self.prepare(problem.grid)
         clock = Stopwatch()
         network, _ = self._network(problem.grid.ndim)
-        return self._solve(problem, network, clock)
+        view, factor = self._view(problem.grid)
+        if factor == 1:
+            return self._solve(problem, network, clock)
+        start = _nearest_free_view_cell(view, factor, problem.start_cell)
+        goal = _nearest_free_view_cell(view, factor, problem.goal_cell)
+        if start is None or goal is None or start == goal:
+            # The conservative view closes this end: plan at full resolution instead.
+            result = self._solve(problem, network, clock)
+            result.stats["planning_view"] = {"factor": 1, "reason": "an end is closed in the coarser view"}
+            return result
+        coarse = self._solve(PlanningProblem(view, start, goal, seed=problem.seed), network, clock)
+        view_stats = {"factor": factor, "spacing_mm": [float(v) for v in view.spacing_mm]}
+        if not coarse.success:
+            return PlanResult.failure(self.name, problem.grid, coarse.status, coarse.reason, clock.elapsed_s,
+                                      {**coarse.stats, "planning_view": view_stats})
+        fine = coarse.waypoints_ijk * factor + (factor - 1) / 2.0
+        fine = _moved_ends(fine, np.asarray(problem.start_cell, float), np.asarray(problem.goal_cell, float),
+                           problem.grid.spacing_mm, self.landing_mm)
+        stats = {**coarse.stats, "planning_view": view_stats}
+        if not polylines_keep_clearance(problem.grid, [fine])[0]:
+            return PlanResult.failure(self.name, problem.grid, PlanStatus.INFEASIBLE,
+                                      "the path planned on the model-resolution view loses the catheter's clearance "
+                                      "on the full-resolution grid", clock.elapsed_s, stats)
+        return PlanResult.from_waypoints(self.name, problem.grid, fine, clock.elapsed_s, stats)
 
     def _policy(self, network, batch: int, seed: int) -> "RolloutPolicy":
         return RolloutPolicy(network, batch, self.temperature, self.dropout if batch > 1 else 0.0, seed)
@@ -559,6 +609,43 @@ def _close_running(status: list[Rollout], first_success_step: int | None) -> Non
     for rollout, state in enumerate(status):
         if state is Rollout.RUNNING:
             status[rollout] = Rollout.STEP_LIMIT if first_success_step is None else Rollout.DROPPED
+
+
+def _nearest_free_view_cell(view: OccupancyGrid, factor: int, cell) -> tuple[int, ...] | None:
+    """The free view cell holding a full-resolution cell, or else the free one among its neighbours
+    whose centre is nearest it (the conservative view can close a cell next to an obstacle)."""
+    from itertools import product
+
+    cell = np.asarray(cell, float)
+    home = (cell // factor).astype(int)
+    best, best_distance = None, np.inf
+    for offset in product((0, -1, 1), repeat=view.ndim):
+        candidate = home + np.asarray(offset)
+        if np.any(candidate < 0) or np.any(candidate >= view.shape) or view.occupancy[tuple(candidate)]:
+            continue
+        distance = float(np.linalg.norm(candidate * factor + (factor - 1) / 2.0 - cell))
+        if not any(offset):
+            return tuple(int(v) for v in candidate)
+        if distance < best_distance:
+            best, best_distance = tuple(int(v) for v in candidate), distance
+    return best
+
+
+def _moved_ends(path: np.ndarray, start: np.ndarray, goal: np.ndarray, spacing_mm: np.ndarray,
+                landing_mm: float) -> np.ndarray:
+    """The path with its ends moved exactly onto ``start`` and ``goal`` (grid indices), each miss
+    spread over the first and last ``landing_mm`` with a smoothstep weight (as a landing is)."""
+    path = np.asarray(path, float).copy()
+    if len(path) < 2:
+        return np.vstack([start, goal])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0) * spacing_mm, axis=1))])
+    span = max(min(landing_mm, arc[-1] / 2), 1e-9)
+    for miss, fraction in ((start - path[0], np.clip(1.0 - arc / span, 0.0, 1.0)),
+                           (goal - path[-1], np.clip((arc - (arc[-1] - span)) / span, 0.0, 1.0))):
+        weight = fraction * fraction * (3.0 - 2.0 * fraction)
+        path += weight[:, None] * miss
+    path[0], path[-1] = start, goal
+    return path
 
 
 def land_on_target(grid, tip_path: np.ndarray, goal: np.ndarray, landing_mm: float) -> np.ndarray | None:
