@@ -638,3 +638,14 @@ def test_agents_that_keep_dying_stop_the_run_without_a_model(tmp_path):
         for buffers in trainer.buffers:
             buffers.close(unlink=True)
     assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
+def test_a_catheter_that_leaves_no_free_voxel_is_an_error():
+    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+    from CatheterRLPlannerLib.errors import EmptyMaskError
+
+    vessels = np.zeros((12, 12, 12), bool)
+    vessels[::4, ::4, ::4] = True
+    empty = np.zeros_like(vessels)
+    with pytest.raises(EmptyMaskError, match="leaves no free voxel"):
+        assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, np.eye(4), 6.0, {})
