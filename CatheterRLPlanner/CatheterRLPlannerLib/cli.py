@@ -191,12 +191,10 @@ def _add_plan_parser(sub) -> None:
 
 
 def _run_plan(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from .anatomy.grid import load_grid
     from .markups import curve_markup, write_markups
     from .planning import PlanningProblem
-    from .planning.measure import SUMMARY_METRICS, plan_and_measure
+    from .planning.measure import plan_and_measure
     from .space.gridgraph import cells_connected
     from .style import planner_color
     from .trajectory import DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM
@@ -220,13 +218,7 @@ def _run_plan(args: argparse.Namespace) -> int:
     if not result.success and cells_connected(grid, problem.start_cell, problem.goal_cell) is False:
         raise PlannerInputError("unreachable: no admissible path connects the entry to the target through free "
                                 "space; move the entry or the target, or reduce the catheter diameter")
-    record = measured.record()
-    payload = {"planner": result.planner, "success": result.success, "status": result.status.value,
-               "reason": result.reason, "time_s": result.time_s,
-               "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(), "stats": result.stats}
-    payload.update({key: record.get(key) for key in SUMMARY_METRICS})
-    if not result.success:
-        payload.update(feasible=False, collision_free=False)
+    payload = _plan_payload(measured)
     if result.success:
         points, metrics = measured.trajectory_ras, measured.metrics
         if args.out:
@@ -244,6 +236,23 @@ def _run_plan(args: argparse.Namespace) -> int:
     else:
         print(f"{result.planner}: no path ({result.reason})")
     return 0 if result.success else 1
+
+
+def _plan_payload(measured) -> dict:
+    """``plan``'s JSON of one measured plan: status, reason, time, waypoints, stats and the summary
+    metrics (None where the plan failed, with feasible and collision_free False)."""
+    import numpy as np
+
+    from .planning.measure import SUMMARY_METRICS
+
+    result, record = measured.result, measured.record()
+    payload = {"planner": result.planner, "success": result.success, "status": result.status.value,
+               "reason": result.reason, "time_s": result.time_s,
+               "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(), "stats": result.stats,
+               **{key: record.get(key) for key in SUMMARY_METRICS}}
+    if not result.success:
+        payload.update(feasible=False, collision_free=False)
+    return payload
 
 
 def _planner_from_args(args: argparse.Namespace):
@@ -291,12 +300,10 @@ def _read_pairs(path_text: str) -> list[tuple[tuple[float, ...], tuple[float, ..
 
 def _run_plan_batch(args: argparse.Namespace) -> int:
     """Every pair of the batch on one grid with one planner, prepared once."""
-    import numpy as np
-
     from .anatomy.grid import load_grid
     from .planning import PlanningProblem
     from .planning.contract import Stopwatch
-    from .planning.measure import SUMMARY_METRICS, plan_and_measure
+    from .planning.measure import plan_and_measure
     from .trajectory import DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM
 
     if args.entry is not None or args.target is not None or args.out:
@@ -317,12 +324,7 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
     results = []
     for index, problem in enumerate(problems):
         measured = plan_and_measure(planner, problem, kappa_max, args.conversion, step_mm)
-        record = measured.record()
-        result = measured.result
-        results.append({"pair": index, "planner": result.planner, "success": result.success,
-                        "status": result.status.value, "reason": result.reason, "time_s": result.time_s,
-                        "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(), "stats": result.stats,
-                        **{key: record.get(key) for key in SUMMARY_METRICS}})
+        results.append({"pair": index, **_plan_payload(measured)})
     print(json.dumps({"planner": planner.name, "grid": str(args.grid), "prepare_s": prepare_s, "results": results},
                      indent=2))
     return 0 if all(r["success"] for r in results) else 1

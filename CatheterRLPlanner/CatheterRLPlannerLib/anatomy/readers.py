@@ -65,18 +65,6 @@ def _inflated_size(handle, start: int) -> int:
 def _expected_and_found(path: Path) -> tuple[int, int] | None:
     """(bytes of voxel data the header declares, bytes the file holds), or None for formats not checked."""
     name = path.name.lower()
-    if name.endswith((".nii", ".nii.gz")):
-        import nibabel as nib
-
-        try:
-            header = nib.load(str(path)).header
-        except Exception as error:
-            raise ValueError(f"its NIfTI header cannot be read ({str(error).splitlines()[0][:160]})") from None
-        offset = int(header.get("vox_offset", 352)) if hasattr(header, "get") else 352
-        expected = offset + int(np.prod(header.get_data_shape(), dtype=np.int64)) * header.get_data_dtype().itemsize
-        with open(path, "rb") as handle:
-            found = _inflated_size(handle, 0) if name.endswith(".gz") else path.stat().st_size
-        return expected, found
     if name.endswith((".nrrd", ".nhdr")):
         import nrrd
 
@@ -142,6 +130,9 @@ def check_image_complete(path: str | os.PathLike, role: str = "image") -> None:
     are checked before they are read: the decoded data must hold every voxel the header declares.
     """
     path = Path(path)
+    if path.name.lower().endswith((".nii", ".nii.gz")):
+        _check_nifti(path, role)
+        return
     try:
         sizes = _expected_and_found(path)
     except ValueError as error:
@@ -152,18 +143,21 @@ def check_image_complete(path: str | os.PathLike, role: str = "image") -> None:
                              f"data, the file holds {found:,}); copy or export it again")
 
 
-def _check_nifti_finite(path: Path, role: str) -> None:
-    """SimpleITK reads the NaN voxels of a floating-point NIfTI as 0 (measured here): count them with
-    nibabel first, so that a NaN never becomes a silent value."""
-    name = path.name.lower()
-    if not name.endswith((".nii", ".nii.gz")):
-        return
+def _check_nifti(path: Path, role: str) -> None:
+    """A NIfTI file decoded once with nibabel: every voxel its header declares must be there, and a
+    floating-point one must hold no NaN (SimpleITK reads NaN as 0 and zero-fills a truncated file,
+    measured here)."""
     import nibabel as nib
 
-    image = nib.load(str(path))
-    if not np.issubdtype(image.header.get_data_dtype(), np.floating):
+    try:
+        image = nib.load(str(path))
+        values = np.asanyarray(image.dataobj)
+    except Exception as error:           # EOFError, OSError, zlib and header errors: all damage
+        reason = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+        raise InputReadError(f"cannot read {role} {_describe(path)}: it is truncated or damaged ({reason}); "
+                             f"{IMAGE_HINT}") from None
+    if not np.issubdtype(values.dtype, np.floating):
         return
-    values = np.asanyarray(image.dataobj)
     bad = int(np.count_nonzero(~np.isfinite(values)))
     if bad:
         raise InvalidImageError(f"{role} {_describe(path)} contains {bad} NaN or infinite voxels; replace them "
@@ -181,7 +175,6 @@ def read_image(path: str | os.PathLike, role: str = "image") -> sitk.Image:
         raise InputReadError(f"{role} {_describe(path)} does not exist; {IMAGE_HINT}")
     if path.is_file():
         check_image_complete(path, role)
-        _check_nifti_finite(path, role)
     elif not path.is_dir():
         raise InputReadError(f"{role} {_describe(path)} is not a regular file or a folder; {IMAGE_HINT}")
     try:

@@ -179,11 +179,16 @@ class GA3CPlanner:
     def prepare(self, grid: OccupancyGrid) -> None:
         """Load the model of the grid's dimension and pack the grid (or its model-resolution view) into
         a rollout environment (and choose this process's threads, once: :mod:`..threads`)."""
+        self._prepare(grid)
+
+    def _prepare(self, grid: OccupancyGrid):
+        """:meth:`prepare`, returning (network, the grid planned on, its coarsening factor)."""
         apply_thread_policy()
         network, _ = self._network(grid.ndim)
         batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space, grid.ndim])
-        view, _ = self._view(grid)
+        view, factor = self._view(grid)
         self._environment(view, network.env_config, batch)
+        return network, view, factor
 
     def _view(self, grid: OccupancyGrid) -> tuple[OccupancyGrid, int]:
         """The grid as the model saw its training maps: a finer grid is coarsened by the whole factor
@@ -238,10 +243,8 @@ class GA3CPlanner:
         target, and checked against the full-resolution grid itself.
         """
         problem.validate()
-        self.prepare(problem.grid)
+        network, view, factor = self._prepare(problem.grid)
         clock = Stopwatch()
-        network, _ = self._network(problem.grid.ndim)
-        view, factor = self._view(problem.grid)
         if factor == 1:
             return self._solve(problem, network, clock)
         start = _nearest_free_view_cell(view, factor, problem.start_cell)

@@ -33,7 +33,7 @@ from ..space.validity import ValidityChecker, motion_valid
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 
 _CHUNK_ITERATIONS = 256
-_WARM: set = set()                    # dimensions whose compiled search this process has loaded
+_WARM: set[int] = set()               # dimensions whose compiled search this process has loaded
 # The search's counts, one record shared with the kernel.
 COUNTER_DTYPE = np.dtype([("nodes", np.int64), ("goal_connections", np.int64), ("iterations", np.int64),
                           ("motion_checks", np.int64), ("rewires", np.int64), ("first_solution_iteration", np.int64)])
@@ -379,8 +379,8 @@ class RRTStarPlanner:
         """The segment checker's stencil mask and the free cells to sample, once per grid; and the
         compiled search loaded, so that the first plan's budget is not spent loading it (0.2 s here)."""
         _, free_cells = self.prepared.get(grid, self._build)
-        if len(free_cells) >= 2 and (grid.ndim, "warm") not in _WARM:
-            _WARM.add((grid.ndim, "warm"))
+        if len(free_cells) >= 2 and grid.ndim not in _WARM:
+            _WARM.add(grid.ndim)
             first, last = (tuple(int(v) for v in free_cells[i]) for i in (0, -1))
             self.solve(PlanningProblem(grid, first, last, max_iterations=1))
 
@@ -394,7 +394,7 @@ class RRTStarPlanner:
         """The cheapest path found within the budget, or TIMEOUT when none connected."""
         problem.validate()
         grid = problem.grid
-        if (grid.ndim, "warm") not in _WARM:
+        if grid.ndim not in _WARM:
             self.prepare(grid)
         checker, free_cells = self.prepared.get(grid, self._build)
         clock = Stopwatch()
