@@ -184,17 +184,16 @@ class GA3CPlanner:
     def _prepare(self, grid: OccupancyGrid):
         """:meth:`prepare`, returning (network, the grid planned on, its coarsening factor)."""
         apply_thread_policy()
-        network, _ = self._network(grid.ndim)
+        network, card = self._network(grid.ndim)
         batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space, grid.ndim])
-        view, factor = self._view(grid)
+        view, factor = self._view(grid, card)
         self._environment(view, network.env_config, batch)
         return network, view, factor
 
-    def _view(self, grid: OccupancyGrid) -> tuple[OccupancyGrid, int]:
+    def _view(self, grid: OccupancyGrid, card: dict) -> tuple[OccupancyGrid, int]:
         """The grid as the model saw its training maps: a finer grid is coarsened by the whole factor
         that brings its voxels nearest the model's training spacing (``VIEW_MIN_FACTOR`` at least),
         conservatively (:meth:`OccupancyGrid.coarsened`); (the grid itself, 1) otherwise."""
-        _, card = self._network(grid.ndim)
         config = card.get("config", {})
         if config.get("map_source") != "cohort":
             return grid, 1

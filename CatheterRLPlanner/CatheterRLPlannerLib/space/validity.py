@@ -250,15 +250,19 @@ def polylines_keep_clearance(grid, polylines_ijk: list[np.ndarray]) -> np.ndarra
     step_mm = 0.1 * float(np.min(grid.spacing_mm))
     samples = [resample_polyline(grid.index_to_ras_points(np.asarray(points, float)), step_mm)
                for points in polylines_ijk]
-    samples_ras = np.vstack(samples)
     starts = np.cumsum([0] + [len(s) for s in samples[:-1]])
-    index = grid.ras_to_index_points(samples_ras)
-    cells = np.rint(index).astype(int)
+    return ~np.logical_or.reduceat(~points_valid_ras(grid, np.vstack(samples)), starts)
+
+
+def points_valid_ras(grid: OccupancyGrid, points_ras: np.ndarray) -> np.ndarray:
+    """(N,) bool, the point rule at RAS points: inside the grid, the nearest cell free, and the
+    interpolated clearance at least the catheter radius."""
+    cells = np.rint(grid.ras_to_index_points(points_ras)).astype(int)
     inside = grid.contains_index(cells)
-    bad = ~inside
-    bad[inside] = grid.occupancy[tuple(cells[inside].T)]
-    bad |= clearance_along(grid, samples_ras) < grid.catheter_radius_mm
-    return ~np.logical_or.reduceat(bad, starts)
+    valid = inside.copy()
+    valid[inside] = ~grid.occupancy[tuple(cells[inside].T)]
+    valid &= clearance_along(grid, points_ras) >= grid.catheter_radius_mm
+    return valid
 
 
 class ValidityChecker:
@@ -302,18 +306,10 @@ class ValidityChecker:
         b = np.asarray(b_ijk, np.float64)
         return bool(motion_valid(self.stencil_flat, self.strides, a, b, np.empty_like(a), np.empty_like(a)))
 
-    def clearance_ras(self, points_ras: np.ndarray) -> np.ndarray:
-        """Interpolated clearance (mm) at RAS points (:func:`clearance_along`)."""
-        return clearance_along(self.grid, points_ras)
-
     def points_valid(self, points_ijk: np.ndarray) -> np.ndarray:
         """(N,) bool, the point rule at each continuous grid index."""
         points_ijk = np.asarray(points_ijk, float).reshape(-1, self.grid.ndim)
-        cells = np.rint(points_ijk).astype(int)
-        valid = self.grid.contains_index(cells)
-        valid[valid] = ~self.grid.occupancy[tuple(cells[valid].T)]
-        valid &= clearance_along(self.grid, self.grid.index_to_ras_points(points_ijk)) >= self.grid.catheter_radius_mm
-        return valid
+        return points_valid_ras(self.grid, self.grid.index_to_ras_points(points_ijk))
 
     def polylines_valid(self, polylines_ijk: list[np.ndarray]) -> np.ndarray:
         """(N,) bool, the point rule along each polyline every tenth of a voxel."""
