@@ -16,6 +16,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/anatomy/synthetic.py
   CatheterRLPlannerLib/cli.py
   CatheterRLPlannerLib/demo.py
+  CatheterRLPlannerLib/device.py
   CatheterRLPlannerLib/errors.py
   CatheterRLPlannerLib/evaluation/__init__.py
   CatheterRLPlannerLib/evaluation/protocol.py
@@ -26,9 +27,12 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/model/model_io.py
   CatheterRLPlannerLib/model/network.py
   CatheterRLPlannerLib/planning/__init__.py
+  CatheterRLPlannerLib/planning/arcs.py
   CatheterRLPlannerLib/planning/astar.py
   CatheterRLPlannerLib/planning/contract.py
   CatheterRLPlannerLib/planning/ga3c_planner.py
+  CatheterRLPlannerLib/planning/heap.py
+  CatheterRLPlannerLib/planning/lattice.py
   CatheterRLPlannerLib/planning/measure.py
   CatheterRLPlannerLib/planning/meetings.py
   CatheterRLPlannerLib/planning/registry.py
@@ -42,6 +46,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/rl/gym_env.py
   CatheterRLPlannerLib/rl/steer_env.py
   CatheterRLPlannerLib/space/__init__.py
+  CatheterRLPlannerLib/space/curves.py
   CatheterRLPlannerLib/space/gridgraph.py
   CatheterRLPlannerLib/space/polyline.py
   CatheterRLPlannerLib/space/validity.py
@@ -75,6 +80,7 @@ slicerMacroBuildScriptedModule(
 set(CatheterRLPlanner_SHARED_RESOURCES
   ${CMAKE_CURRENT_SOURCE_DIR}/../Resources/SampleData
   ${CMAKE_CURRENT_SOURCE_DIR}/../Resources/Models
+  ${CMAKE_CURRENT_SOURCE_DIR}/../Resources/Devices
   )
 file(COPY ${CatheterRLPlanner_SHARED_RESOURCES}
   DESTINATION ${CMAKE_BINARY_DIR}/${Slicer_QTSCRIPTEDMODULES_LIB_DIR}/Resources)

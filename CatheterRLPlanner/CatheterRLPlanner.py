@@ -19,7 +19,7 @@ import numpy as np
 
 import slicer
 
-from CatheterRLPlannerLib.style import PLANNER_COLORS, STRUCTURE_COLORS
+from CatheterRLPlannerLib.style import STRUCTURE_COLORS, planner_color
 
 try:  # desktop Slicer
     import qt
@@ -320,14 +320,17 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
     def plan(self, t1Node, tofNode, cstNode, entryPointsNode, targetPointsNode, planners=("ga3c", "astar", "rrtstar"),
              targetRadiusMm=5.0, catheterDiameterMm=2.5, kappaMaxPerMm=0.014, t1Threshold=None, tofThreshold=None,
              gridSpacingMm=2.0, gridExtentMm=256.0, cstTubeRadiusMm=2.0, modelFile=None, rrtstarBudgetS=1.0,
-             seed=0, progress=None):
+             seed=0, progress=None, device=None):
         """Plan every entry/target pair with every planner.
 
-        Returns a dict: ``grid`` (the core OccupancyGrid), ``segmentation``, ``curves`` (list of curve
-        nodes), ``table`` and ``rows`` (the metrics). ``progress(done, total, message)`` returning
-        False cancels.
+        The catheter is ``device`` (a preset name, a device .json file or a ``Device``) when given,
+        otherwise the default preset with ``catheterDiameterMm`` and ``kappaMaxPerMm``. Returns a
+        dict: ``grid`` (the core OccupancyGrid), ``segmentation``, ``curves`` (a curve node per
+        reached path; an infeasible one is named so), ``table`` and ``rows`` (the metrics, with
+        ``success`` meaning feasible). ``progress(done, total, message)`` returning False cancels.
         """
         from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
+        from CatheterRLPlannerLib.device import Device, default_device, load_device
         from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
         from CatheterRLPlannerLib.planning.measure import plan_and_measure
 
@@ -344,8 +347,12 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
             if progress is not None and progress(done, total, message) is False:
                 raise PlanningCancelled("planning was cancelled")
 
+        if device is None:
+            device = default_device().with_overrides(kappa_max_per_mm=kappaMaxPerMm, diameter_mm=catheterDiameterMm)
+        elif not isinstance(device, Device):
+            device = load_device(device)
         report("building the occupancy grid")
-        config = GridConfig(spacing_mm=gridSpacingMm, extent_mm=gridExtentMm, catheter_diameter_mm=catheterDiameterMm,
+        config = GridConfig(spacing_mm=gridSpacingMm, extent_mm=gridExtentMm, catheter_diameter_mm=device.diameter_mm,
                             t1_threshold=t1Threshold, tof_threshold=tofThreshold, cst_tube_radius_mm=cstTubeRadiusMm,
                             centre_ras=None)
         target = TargetSpec(centre_ras=tuple(targets.mean(axis=0)), radius_mm=max(targetRadiusMm, float(
@@ -356,21 +363,22 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         segmentation = self.obstacleSegmentation(grid)
         curves, rows = [], []
         for name in planners:
-            options = {"model_path": modelFile, "kappa_max_per_mm": kappaMaxPerMm} if name == "ga3c" else {}
+            options = {"model_path": modelFile, "kappa_max_per_mm": device.kappa_max_per_mm} if name == "ga3c" else {}
             # Keyed by every option that changes a plan.
-            key = (name, modelFile, kappaMaxPerMm if name == "ga3c" else None)
+            key = (name, modelFile, device.kappa_max_per_mm if name == "ga3c" else None)
             planner = self._planners.get(key) or make_planner(name, **options)
             self._planners[key] = planner
             for pairIndex, (entry, targetPoint) in enumerate(pairs):
                 report(f"{name}: pair {pairIndex + 1} of {len(pairs)}")
-                problem = PlanningProblem.from_ras(grid, entry, targetPoint, budget_s=rrtstarBudgetS, seed=seed + pairIndex)
-                measured = plan_and_measure(planner, problem, kappa_max_per_mm=kappaMaxPerMm)
+                problem = PlanningProblem.from_ras(grid, entry, targetPoint, budget_s=rrtstarBudgetS, seed=seed + pairIndex,
+                                                   device=device)
+                measured = plan_and_measure(planner, problem)
                 row = {"pair": pairIndex, **measured.record()}
-                if measured.result.success:
+                if measured.reached:
                     # The curve is the measured trajectory itself (a control point per step), so what
                     # the user sees in the views is what the table's metrics describe.
-                    curves.append(self.curveNode(measured.trajectory_ras, f"{name} pair {pairIndex + 1}",
-                                                 PLANNER_COLORS[name]))
+                    label = f"{name} pair {pairIndex + 1}" + ("" if measured.result.success else " (infeasible)")
+                    curves.append(self.curveNode(measured.trajectory_ras, label, planner_color(name)))
                 rows.append(row)
                 done += 1
         report("done")
@@ -430,7 +438,7 @@ def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None):
     logic.addVolumeFromArray(array_from_sitk(image), ImageGeometry.from_sitk(image).ijk_to_ras, "T1")
     logic.obstacleSegmentation(grid)
     for name, planner, points in trajectories:
-        logic.curveNode(points, name, PLANNER_COLORS[planner])
+        logic.curveNode(points, name, planner_color(planner))
     logic.resultsTable(rows)
     return logic.saveScene(mrmlPath)
 

@@ -163,6 +163,27 @@ def _add_ga3c_arguments(p) -> None:
                         "(default: on in 3D, off in 2D)")
 
 
+def _add_device_arguments(p, diameter_help: str) -> None:
+    p.add_argument("--device", help="the catheter: a preset (eden2020, the default; unc100; rigid) or a device "
+                                    ".json file (see Resources/Devices)")
+    p.add_argument("--kappa-max", type=float, help="override the device's curvature limit, 1/mm (eden2020: 0.014)")
+    p.add_argument("--catheter-diameter", type=float, help=diameter_help)
+
+
+def device_from_args(args: argparse.Namespace, grid_diameter_mm: float | None = None):
+    """The device of ``--device``, ``--kappa-max`` and ``--catheter-diameter``. Without ``--device``
+    it is the default preset with the grid's catheter diameter (the grid was built for a catheter)."""
+    from .device import default_device, load_device
+
+    device = load_device(args.device) if args.device else default_device(diameter_mm=grid_diameter_mm)
+    return device.with_overrides(kappa_max_per_mm=args.kappa_max, diameter_mm=args.catheter_diameter)
+
+
+def grid_for_device(grid, device):
+    """The grid re-margined for the device's diameter when it differs from the grid's catheter."""
+    return grid.with_catheter_radius(device.radius_mm)
+
+
 def _on_off(value: str | None) -> bool | None:
     return None if value is None else value == "on"
 
@@ -171,7 +192,9 @@ def _add_plan_parser(sub) -> None:
     p = sub.add_parser("plan", help="plan one trajectory on a grid built by 'grid'",
                        description="Plan one entry-to-target trajectory and measure it.")
     p.add_argument("--grid", required=True, help="grid folder written by 'catheter-rl-planner grid'")
-    p.add_argument("--planner", default="astar", help="astar, rrtstar or ga3c (default astar)")
+    p.add_argument("--planner", default="lattice",
+                   help="lattice (the default: curvature-constrained, complete at its resolution), arcs, ga3c, astar "
+                        "or rrtstar")
     p.add_argument("--entry", help="entry point R,A,S in mm")
     p.add_argument("--target", help="target point R,A,S in mm")
     p.add_argument("--pairs", help="batch: a JSON list of {\"entry_ras\": [R, A, S], \"target_ras\": [R, A, S]}; "
@@ -180,7 +203,8 @@ def _add_plan_parser(sub) -> None:
     p.add_argument("--iterations", type=int, help="iteration budget (sampling planners; deterministic with --seed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clearance-weight", type=float, default=0.0, help="A*: weight of the clearance cost (default 0)")
-    p.add_argument("--kappa-max", type=float, default=None, help="catheter curvature limit, 1/mm (default 0.014)")
+    _add_device_arguments(p, "override the catheter's outer diameter, mm (default: the grid's; the grid's margin "
+                             "is redone for another)")
     p.add_argument("--step-mm", type=float, default=None, help="trajectory sampling step, mm (default 1)")
     _add_conversion_argument(p)
     _add_ga3c_arguments(p)
@@ -197,7 +221,7 @@ def _run_plan(args: argparse.Namespace) -> int:
     from .planning.measure import plan_and_measure
     from .space.gridgraph import cells_connected
     from .style import planner_color
-    from .trajectory import DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM
+    from .trajectory import DEFAULT_STEP_MM
 
     if args.pairs is not None:
         return _run_plan_batch(args)
@@ -209,16 +233,17 @@ def _run_plan(args: argparse.Namespace) -> int:
     target = _float_list(args.target, 3, "--target")
     planner = _planner_from_args(args)
     grid = load_grid(args.grid)
+    device = device_from_args(args, 2 * grid.catheter_radius_mm)
+    grid = grid_for_device(grid, device)
     problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
-                                       seed=args.seed)
-    kappa_max = args.kappa_max if args.kappa_max is not None else DEFAULT_KAPPA_MAX_PER_MM
+                                       seed=args.seed, device=device)
     step_mm = args.step_mm if args.step_mm is not None else DEFAULT_STEP_MM
-    measured = plan_and_measure(planner, problem, kappa_max, args.conversion, step_mm)
+    measured = plan_and_measure(planner, problem, args.conversion, step_mm)
     result = measured.result
-    if not result.success and cells_connected(grid, problem.start_cell, problem.goal_cell) is False:
+    if not measured.reached and cells_connected(grid, problem.start_cell, problem.goal_cell) is False:
         raise PlannerInputError("unreachable: no admissible path connects the entry to the target through free "
                                 "space; move the entry or the target, or reduce the catheter diameter")
-    payload = _plan_payload(measured)
+    payload = _plan_payload(measured, device)
     if result.success:
         points, metrics = measured.trajectory_ras, measured.metrics
         if args.out:
@@ -230,15 +255,16 @@ def _run_plan(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(payload, indent=2))
     elif result.success:
-        print(f"{result.planner}: {payload['length_mm']:.1f} mm in {result.time_s * 1000:.1f} ms, max curvature "
-              f"{payload['max_curvature_per_mm']:.4f}/mm (smoothness {payload['smoothness_index']:.2f}), min clearance "
-              f"{payload['min_clearance_mm']:.2f} mm, feasible={payload['feasible']}")
+        print(f"{result.planner}: a feasible path for {device.name}, {payload['length_mm']:.1f} mm in "
+              f"{result.time_s * 1000:.1f} ms, max curvature {payload['max_curvature_per_mm']:.4f}/mm (limit "
+              f"{device.kappa_max_per_mm:g}), min clearance {payload['min_clearance_mm']:.2f} mm (radius "
+              f"{device.radius_mm:g})")
     else:
-        print(f"{result.planner}: no path ({result.reason})")
+        print(f"{result.planner}: no feasible path ({result.reason})")
     return 0 if result.success else 1
 
 
-def _plan_payload(measured) -> dict:
+def _plan_payload(measured, device) -> dict:
     """``plan``'s JSON of one measured plan: status, reason, time, waypoints, stats and the summary
     metrics (None where the plan failed, with feasible and collision_free False)."""
     import numpy as np
@@ -246,11 +272,15 @@ def _plan_payload(measured) -> dict:
     from .planning.measure import SUMMARY_METRICS
 
     result, record = measured.result, measured.record()
-    payload = {"planner": result.planner, "success": result.success, "status": result.status.value,
-               "reason": result.reason, "time_s": result.time_s,
-               "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(), "stats": result.stats,
-               **{key: record.get(key) for key in SUMMARY_METRICS}}
-    if not result.success:
+    trajectory = None if measured.trajectory_ras is None else np.round(measured.trajectory_ras, 4).tolist()
+    payload = {"planner": result.planner, "success": result.success, "reached": measured.reached,
+               "status": result.status.value, "reason": result.reason, "time_s": result.time_s,
+               "device": device.to_dict(), "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(),
+               # The measured curve of a success; a reached but infeasible path only for display.
+               "trajectory_ras": trajectory if result.success else None,
+               "best_infeasible": trajectory if measured.reached and not result.success else None,
+               "stats": result.stats, **{key: record.get(key) for key in SUMMARY_METRICS}}
+    if not measured.reached:
         payload.update(feasible=False, collision_free=False)
     return payload
 
@@ -304,27 +334,29 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
     from .planning import PlanningProblem
     from .planning.contract import Stopwatch
     from .planning.measure import plan_and_measure
-    from .trajectory import DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM
+    from .trajectory import DEFAULT_STEP_MM
 
     if args.entry is not None or args.target is not None or args.out:
         raise PlannerInputError("--pairs plans a batch: it takes no --entry, --target or --out")
     pairs = _read_pairs(args.pairs)
     planner = _planner_from_args(args)
     grid = load_grid(args.grid)
+    device = device_from_args(args, 2 * grid.catheter_radius_mm)
+    grid = grid_for_device(grid, device)
     # Every point is checked before anything is planned: a bad pair refuses the whole batch.
     problems = [PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
-                                         seed=args.seed + index) for index, (entry, target) in enumerate(pairs)]
+                                         seed=args.seed + index, device=device)
+                for index, (entry, target) in enumerate(pairs)]
     for problem in problems:
         problem.validate()
     clock = Stopwatch()
     planner.prepare(grid)
     prepare_s = clock.elapsed_s
-    kappa_max = args.kappa_max if args.kappa_max is not None else DEFAULT_KAPPA_MAX_PER_MM
     step_mm = args.step_mm if args.step_mm is not None else DEFAULT_STEP_MM
     results = []
     for index, problem in enumerate(problems):
-        measured = plan_and_measure(planner, problem, kappa_max, args.conversion, step_mm)
-        results.append({"pair": index, **_plan_payload(measured)})
+        measured = plan_and_measure(planner, problem, args.conversion, step_mm)
+        results.append({"pair": index, **_plan_payload(measured, device)})
     print(json.dumps({"planner": planner.name, "grid": str(args.grid), "prepare_s": prepare_s, "results": results},
                      indent=2))
     return 0 if all(r["success"] for r in results) else 1
@@ -373,7 +405,11 @@ def _add_evaluate_parser(sub) -> None:
                                        "(default: the shipped leave-one-out models, Resources/Models/folds)")
     p.add_argument("--pairs", type=int, default=20)
     p.add_argument("--folds", default="7", help="'all' (leave-one-out over the 7 patients) or patient ids, e.g. 7")
-    p.add_argument("--planners", default="ga3c,astar,rrtstar")
+    p.add_argument("--planners", default="ga3c,astar,rrtstar,arcs,lattice",
+                   help="planners to compare (default ga3c,astar,rrtstar,arcs,lattice); the lattice oracle always runs")
+    _add_device_arguments(p, "override the device's outer diameter, mm (the cohort grids' margins are redone)")
+    p.add_argument("--oracle-budget-s", type=float, default=10.0,
+                   help="time budget of the lattice oracle per pair (default 10 s)")
     p.add_argument("--rrtstar-budget-s", type=float, default=1.0)
     p.add_argument("--fallback", choices=("astar",), help="complete or replace failed GA3C plans with A*")
     _add_conversion_argument(p)
@@ -406,7 +442,14 @@ def _evaluation_config(args: argparse.Namespace):
             if candidate.exists():
                 model_paths[fold] = str(candidate)
     planners = tuple(p.strip() for p in args.planners.split(",") if p.strip())
-    return EvaluationConfig(dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
+    from .planning.registry import planner_names
+    unknown_planners = [name for name in planners if name not in planner_names()]
+    if unknown_planners or not planners:
+        raise PlannerInputError(f"unknown planner '{(unknown_planners or [''])[0]}' in --planners; choose from "
+                                f"{', '.join(planner_names())}")
+    if not (args.oracle_budget_s is not None and args.oracle_budget_s > 0 and args.oracle_budget_s < 3600):
+        raise PlannerInputError(f"--oracle-budget-s must be in (0, 3600) s, got {args.oracle_budget_s}")
+    return EvaluationConfig(device=device_from_args(args), oracle_budget_s=args.oracle_budget_s, dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
                             rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.fallback,
                             conversion=args.conversion, ga3c_action_space=args.ga3c_action_space,
                             ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed,
@@ -438,14 +481,18 @@ def _add_demo_parser(sub) -> None:
     p = sub.add_parser("demo", help="the whole pipeline on the shipped patient with the shipped models")
     p.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
     p.add_argument("--pairs", type=int, default=5, help="entry/target pairs per map (default 5)")
+    _add_device_arguments(p, "override the device's outer diameter, mm (the demo's grids are built for it)")
     p.set_defaults(func=_run_demo)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo, summary_table
 
-    bar = ProgressLine(2 * args.pairs * 3, "demo")
-    summary = run_demo(args.out, args.pairs, progress=lambda record: bar.advance(
+    from .demo import DEMO_PLANNERS
+
+    device = device_from_args(args)
+    bar = ProgressLine(2 * args.pairs * len(DEMO_PLANNERS), "demo")
+    summary = run_demo(args.out, args.pairs, device=device, progress=lambda record: bar.advance(
         f"{record['planner']} pair {record['pair']}"))
     bar.close()
     print(summary_table(summary))

@@ -1,8 +1,10 @@
 """The main job: the whole pipeline on the shipped patient with the shipped models.
 
 ``catheter-rl-planner demo [--out DIR]`` builds patient 7's grids from its images (the patient the
-shipped models never saw), plans entry/target pairs with GA3C, A* and RRT* in 2D and 3D, and writes
-grids, Markups curves, pictures and a report, ready to load in Slicer.
+shipped models never saw) for the device, plans entry/target pairs with GA3C, A*, RRT* and the
+curvature-constrained arcs and lattice planners in 2D and 3D, and writes grids, Markups curves,
+pictures and a report, ready to load in Slicer. Every reached path is drawn (feasible or not); the
+report says which are feasible.
 """
 
 from __future__ import annotations
@@ -14,20 +16,25 @@ import numpy as np
 
 from .anatomy import cohort
 from .anatomy.grid import GridConfig, TargetSpec, build_grid, save_grid
+from .device import Device, default_device
 from .evaluation.protocol import EvaluationConfig, json_summary, run_evaluation, write_outputs
 from .io_utils import check_output_folder, output_folder, write_json_atomic
 from .markups import curve_markup, write_markups
-from .style import PLANNER_COLORS, PLANNER_LABELS
+from .style import PLANNER_LABELS, planner_color
 
 DEMO_PATIENT = 7
+DEMO_PLANNERS = ("ga3c", "astar", "rrtstar", "arcs", "lattice")
+# The demo's oracle budget per pair: the evaluation's 10 s would make a first demo wait for minutes.
+DEMO_ORACLE_BUDGET_S = 2.0
 
 
-def run_demo(out_dir: str | Path, pairs: int = 5, progress=None) -> dict:
-    """The whole pipeline on the demo patient into ``out_dir``, which is replaced whole at the end
-    (an interrupted demo leaves the earlier one as it was)."""
+def run_demo(out_dir: str | Path, pairs: int = 5, progress=None, device: Device | None = None) -> dict:
+    """The whole pipeline on the demo patient for ``device`` (default: the default preset) into
+    ``out_dir``, which is replaced whole at the end (an interrupted demo leaves the earlier one as it was)."""
     final = check_output_folder(out_dir)
-    with output_folder(final, {"command": "demo", "pairs": pairs}) as work:
-        summary = _run_demo(work, pairs, progress)
+    device = device if device is not None else default_device()
+    with output_folder(final, {"command": "demo", "pairs": pairs, "device": device.name}) as work:
+        summary = _run_demo(work, pairs, progress, device)
         # Paths name the folder the run ends up in, not the one it was written in.
         def moved(path):
             return str(final / Path(path).relative_to(work)) if path and Path(path).is_relative_to(work) else path
@@ -38,26 +45,30 @@ def run_demo(out_dir: str | Path, pairs: int = 5, progress=None) -> dict:
     return summary
 
 
-def _run_demo(out_dir: Path, pairs: int, progress) -> dict:
+def _run_demo(out_dir: Path, pairs: int, progress, device: Device) -> dict:
     started = time.perf_counter()
     patient = cohort.get_patient(DEMO_PATIENT, "reduced")
     grid3d = build_grid(patient.t1, patient.tof, str(patient.cst_streamlines), TargetSpec(name=patient.default_target),
-                        GridConfig(spacing_mm=2.0), structures_file=patient.structures)
+                        GridConfig(spacing_mm=2.0, catheter_diameter_mm=device.diameter_mm),
+                        structures_file=patient.structures)
     grid2d = cohort.map2d_through_target(grid3d)
     save_grid(grid3d, out_dir / "grid_3d")
     save_grid(grid2d, out_dir / "grid_2d")
     results = {}
     for dim, grid in ((2, grid2d), (3, grid3d)):
-        config = EvaluationConfig(dim=dim, pairs=pairs, folds=(DEMO_PATIENT,),
-                                  rrtstar_budget_s=0.5 if dim == 2 else 1.0)
+        config = EvaluationConfig(dim=dim, pairs=pairs, folds=(DEMO_PATIENT,), planners=DEMO_PLANNERS,
+                                  rrtstar_budget_s=0.5 if dim == 2 else 1.0, device=device,
+                                  oracle_budget_s=DEMO_ORACLE_BUDGET_S)
         result = run_evaluation(config, progress=progress, grids={DEMO_PATIENT: grid})
         write_outputs(result, config, out_dir)
         markups_dir = out_dir / "trajectories"
         for record in result["records"]:
-            if record["success"]:
+            if record["reached"]:
                 name = f"{dim}d_pair{record['pair']}_{record['planner']}"
+                if not record["success"]:
+                    name += "_infeasible"
                 write_markups(markups_dir / f"{name}.mrk.json",
-                              [curve_markup(record["trajectory_ras"], name, PLANNER_COLORS[record["planner"]],
+                              [curve_markup(record["trajectory_ras"], name, planner_color(record["planner"]),
                                             {"length": (record["length_mm"], "mm"),
                                              "curvature max": (record["max_curvature_per_mm"], "mm-1"),
                                              "clearance min": (record["min_clearance_mm"], "mm")})])
@@ -67,6 +78,7 @@ def _run_demo(out_dir: Path, pairs: int, progress) -> dict:
     summary["slicer_scene"] = write_slicer_scene(patient, grid3d, results[3], out_dir / "slicer_scene")
     summary["wall_time_s"] = round(time.perf_counter() - started, 1)
     summary["patient"] = DEMO_PATIENT
+    summary["device"] = device.to_dict()
     write_json_atomic(out_dir / "summary.json", summary)
     return summary
 
@@ -74,7 +86,7 @@ def _run_demo(out_dir: Path, pairs: int, progress) -> dict:
 def _trajectories(result: dict, pair: int | None = None) -> dict:
     paths: dict = {}
     for record in result["records"]:
-        if record["success"] and (pair is None or record["pair"] == pair):
+        if record["reached"] and (pair is None or record["pair"] == pair):
             paths.setdefault(record["planner"], []).append(np.asarray(record["trajectory_ras"]))
     return paths
 
@@ -116,17 +128,23 @@ def write_slicer_scene(patient, grid, result: dict, folder: Path) -> str | None:
         return None
     # The curves are the measured trajectories, as the module's plan() draws them.
     trajectories = [(f"{r['planner']} pair {r['pair'] + 1}", r["planner"], np.asarray(r["trajectory_ras"], float))
-                    for r in result["records"] if r["success"]]
+                    for r in result["records"] if r["reached"]]
     return module.writeResultScene(str(folder / "CatheterRLPlanner_demo.mrml"), patient.t1, grid, trajectories,
                                    result["records"])
 
 
 def summary_table(summary: dict) -> str:
-    lines = [f"{'map':<4} {'planner':<7} {'success':>8} {'feasible':>9} {'time median':>12} {'smoothness':>11}"]
+    lines = [f"{'map':<4} {'planner':<7} {'reached':>8} {'feasible':>9} {'time median':>12} {'smoothness':>11}"]
     for dim in ("2d", "3d"):
         for name, entry in summary[dim].items():
+            if name == "oracle":
+                continue
             time_text = f"{entry['time_s_median'] * 1000:.1f} ms" if entry["time_s_median"] is not None else "-"
             smooth = f"{entry['smoothness_median']:.2f}" if entry["smoothness_median"] is not None else "-"
-            lines.append(f"{dim.upper():<4} {PLANNER_LABELS.get(name, name):<7} {entry['success_rate']:>8.0%} "
+            lines.append(f"{dim.upper():<4} {PLANNER_LABELS.get(name, name):<7} {entry['reached_rate']:>8.0%} "
                          f"{entry['feasible_rate']:>9.0%} {time_text:>12} {smooth:>11}")
+        oracle = summary[dim].get("oracle")
+        if oracle:
+            lines.append(f"{dim.upper():<4} oracle: {oracle['solvable']} of {oracle['pairs']} pairs have a feasible path, "
+                         f"{oracle['unsolvable_proven']} proven to have none, {oracle['unknown']} unknown")
     return "\n".join(lines)

@@ -7,8 +7,9 @@ colours from here, so a planner or a structure looks the same in every picture. 
 
 from __future__ import annotations
 
-PLANNER_LABELS = {"ga3c": "GA3C", "astar": "A*", "rrtstar": "RRT*"}
-PLANNER_COLORS = {"ga3c": (0.1, 0.8, 0.1), "rrtstar": (1.0, 0.85, 0.0), "astar": (0.9, 0.2, 0.9)}
+PLANNER_LABELS = {"ga3c": "GA3C", "astar": "A*", "rrtstar": "RRT*", "arcs": "arcs", "lattice": "lattice"}
+PLANNER_COLORS = {"ga3c": (0.1, 0.8, 0.1), "rrtstar": (1.0, 0.85, 0.0), "astar": (0.9, 0.2, 0.9),
+                  "arcs": (1.0, 0.5, 0.0), "lattice": (0.0, 0.8, 0.8)}
 OTHER_PLANNER_COLOR = (0.2, 0.6, 1.0)          # a planner not in the table
 # The paper's Fig. 1 colours: vessels red, CST blue, target yellow.
 STRUCTURE_COLORS = {"vessels": (0.85, 0.1, 0.1), "cst": (0.1, 0.3, 0.9), "outside_brain": (0.5, 0.5, 0.5),

@@ -22,8 +22,10 @@ Metrics (:func:`trajectory_metrics`) on the resampled points:
 * ``max_curvature_per_mm``: the largest discrete (Menger) curvature, the inverse radius of the
   circle through each three consecutive points: exact for points on a circle or a line;
 * ``min_clearance_mm`` / ``mean_clearance_mm``: the grid's clearance map, interpolated linearly;
-* ``smoothness_index`` = max curvature / kappa_max: <= 1 means kinematically feasible;
-* ``collision_free`` (clearance >= catheter radius everywhere) and ``feasible`` (that and index <= 1).
+* ``smoothness_index`` = max curvature / kappa_max: <= 1 means kinematically feasible (for a rigid
+  needle, kappa_max = 0, it is 0 for a straight path and infinite otherwise);
+* ``collision_free`` (clearance >= catheter radius everywhere) and ``feasible`` (that and the
+  curvature within kappa_max, up to the rounding of exact arcs: :func:`curvature_within_limit`).
 
 kappa_max defaults to 0.014 1/mm (a 71 mm minimum bend radius), the curvature limit of the
 programmable bevel-tip steerable needle of the EDEN2020 project for which Segato et al.'s group
@@ -40,6 +42,7 @@ from scipy.interpolate import CubicSpline
 from scipy.linalg import solveh_banded
 
 from .anatomy.grid import OccupancyGrid
+from .device import CURVATURE_ABSOLUTE_TOLERANCE_PER_MM, CURVATURE_RELATIVE_TOLERANCE
 from .errors import PlannerInputError
 from .space.polyline import arc_samples, deduplicate, resample_polyline
 from .space.validity import clearance_along
@@ -206,7 +209,26 @@ class TrajectoryMetrics:
     point_count: int
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The metrics as JSON-safe values (an infinite smoothness index, a rigid needle's bend, is None)."""
+        values = asdict(self)
+        return {key: (None if isinstance(value, float) and not np.isfinite(value) and key == "smoothness_index"
+                      else value) for key, value in values.items()}
+
+    def constraint_failure(self, catheter_radius_mm: float) -> str:
+        """Which feasibility constraint the trajectory breaks, in words; empty when feasible."""
+        problems = []
+        if not self.collision_free:
+            problems.append(f"clearance {self.min_clearance_mm:.2f} mm < catheter radius {catheter_radius_mm:.2f} mm")
+        if not curvature_within_limit(self.max_curvature_per_mm, self.kappa_max_per_mm):
+            problems.append(f"curvature {self.max_curvature_per_mm:.4f} 1/mm > kappa_max "
+                            f"{self.kappa_max_per_mm:g} 1/mm")
+        return "; ".join(problems)
+
+
+def curvature_within_limit(curvature_per_mm: float, kappa_max_per_mm: float) -> bool:
+    """Whether a measured curvature keeps the limit, up to the rounding of exact arcs' samples."""
+    return bool(curvature_per_mm <= kappa_max_per_mm * (1 + CURVATURE_RELATIVE_TOLERANCE)
+                + CURVATURE_ABSOLUTE_TOLERANCE_PER_MM)
 
 
 def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None,
@@ -214,8 +236,8 @@ def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None
                        step_mm: float = float("nan"), clearance_mm: np.ndarray | None = None) -> TrajectoryMetrics:
     """Metrics of already-resampled trajectory points (clearance needs the grid; ``clearance_mm``
     is :func:`clearance_along` at the points, when the caller has it already)."""
-    if not kappa_max_per_mm > 0:
-        raise PlannerInputError(f"kappa_max must be positive, got {kappa_max_per_mm} 1/mm")
+    if not kappa_max_per_mm >= 0:
+        raise PlannerInputError(f"kappa_max must be >= 0, got {kappa_max_per_mm} 1/mm")
     points = np.asarray(points_ras, dtype=float).reshape(-1, 3)
     length = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum()) if len(points) > 1 else 0.0
     curvature = menger_curvature(points)
@@ -228,10 +250,14 @@ def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None
     else:
         min_clearance = mean_clearance = float("nan")
         collision_free = False
-    smoothness = max_curvature / kappa_max_per_mm
+    within = curvature_within_limit(max_curvature, kappa_max_per_mm)
+    if kappa_max_per_mm > 0:
+        smoothness = max_curvature / kappa_max_per_mm
+    else:                # a rigid needle: any measurable bend is infinitely over its limit
+        smoothness = 0.0 if within else float("inf")
     return TrajectoryMetrics(length_mm=length, max_curvature_per_mm=max_curvature, min_clearance_mm=min_clearance,
                              mean_clearance_mm=mean_clearance, smoothness_index=float(smoothness),
-                             collision_free=collision_free, feasible=bool(collision_free and smoothness <= 1.0),
+                             collision_free=collision_free, feasible=bool(collision_free and within),
                              kappa_max_per_mm=float(kappa_max_per_mm), step_mm=float(step_mm),
                              point_count=len(points))
 

@@ -53,7 +53,7 @@ def test_invalid_problems_raise_a_typed_error_naming_the_role(cell, role):
 
 
 def test_options_are_checked_by_name_and_listed():
-    assert planner_names() == ["astar", "ga3c", "rrtstar"]
+    assert planner_names() == ["arcs", "astar", "ga3c", "lattice", "rrtstar"]
     assert "clearance_weight" in planner_options("astar") and "prepared" not in planner_options("astar")
     with pytest.raises(PlannerInputError, match="has no option 'k'.*clearance_weight"):
         make_planner("astar", k=3)

@@ -18,7 +18,7 @@ PACKAGE = "CatheterRLPlannerLib"
 # Lowest first; a module may import its own layer and the layers below it. The README's Layout
 # section shows the same order.
 LAYERS = (
-    ("foundation", ("", "errors", "io_utils", "resources", "style", "threads", "markups")),
+    ("foundation", ("", "errors", "io_utils", "resources", "style", "threads", "markups", "device")),
     ("anatomy", ("anatomy",)),
     ("space", ("space",)),
     ("trajectories", ("trajectory", "render")),

@@ -409,6 +409,42 @@ class OccupancyGrid:
         return OccupancyGrid(occupancy=occupancy, clearance_mm=clearance, masks=masks, index_to_ras=matrix,
                              catheter_radius_mm=self.catheter_radius_mm, metadata=metadata)
 
+    def with_catheter_radius(self, radius_mm: float) -> "OccupancyGrid":
+        """This grid's configuration space for another catheter radius (the same anatomy).
+
+        The clearance map does not depend on the catheter, so only the margin, the free space and
+        the entry shell are redone. The target region keeps its free cells; cells that were margin
+        for a thicker catheter do not rejoin it (the grid holds the target only as free cells).
+        Raises :class:`EmptyMaskError` when the radius leaves no free voxel.
+        """
+        radius_mm = float(radius_mm)
+        if not (np.isfinite(radius_mm) and radius_mm >= 0):
+            raise PlannerInputError(f"a catheter radius must be >= 0, got {radius_mm} mm")
+        if abs(radius_mm - self.catheter_radius_mm) <= 1e-9:
+            return self
+        if self.metadata.get("coarsening_factor"):
+            raise PlannerInputError("a coarsened view has no exact clearance map to re-margin; re-margin the full grid")
+        obstacle = np.zeros(self.shape, dtype=bool)
+        for name in ("vessels", "cst", "outside_brain"):
+            if name in self.masks:
+                obstacle |= self.masks[name]
+        occupancy = obstacle | (self.clearance_mm < radius_mm)
+        free = ~occupancy
+        if not free.any():
+            raise EmptyMaskError(f"a catheter of {2 * radius_mm:g} mm diameter leaves no free voxel: every voxel is "
+                                 "within its radius of an obstacle; use a thinner catheter or a finer grid")
+        masks = dict(self.masks)
+        masks["margin"] = occupancy & ~obstacle
+        brain = ~self.masks["outside_brain"] if "outside_brain" in self.masks else np.ones(self.shape, dtype=bool)
+        centre = self.metadata.get("brain_centroid_ras")
+        masks["entry"] = _entry_mask(brain, free, self.spacing_mm, self.index_to_ras, radius_mm,
+                                     self.metadata.get("entry_min_height_mm", 0.0),
+                                     np.asarray(centre) if centre is not None else None)
+        masks["target"] = self.masks["target"] & free if "target" in self.masks else np.zeros(self.shape, bool)
+        metadata = {**self.metadata, "remargined_from_radius_mm": float(self.catheter_radius_mm)}
+        return OccupancyGrid(occupancy=occupancy, clearance_mm=self.clearance_mm, masks=masks,
+                             index_to_ras=self.index_to_ras, catheter_radius_mm=radius_mm, metadata=metadata)
+
     def slice2d(self, axis: str | int = "coronal", index: int | None = None) -> "OccupancyGrid":
         """A 2D map: one slice of this 3D grid, with its in-plane geometry kept.
 

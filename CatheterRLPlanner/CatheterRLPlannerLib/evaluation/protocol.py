@@ -2,12 +2,21 @@
 
 For each test patient (fold), the GA3C model trained without that patient plans 20 entry/target
 pairs (entries on the skull side, targets in the target region, joined through free space), and so
-do A* and RRT*. Every path goes through the same curvilinear conversion and metrics. Outputs:
+do A*, RRT* and the curvature-constrained references (``arcs``, ``lattice``). Every path is
+measured the same way against one device (the catheter: its kappa_max and diameter). A success is
+a **feasible** path; a planner that reached the target by an infeasible one is ``reached`` but not
+a success, and its path is still measured for the paper's comparison.
 
-* per planner: success rate, feasible rate, quantiles (25th, median, 75th) of computation time and
-  smoothness index (Tables II and III), median length and clearances;
-* Mann-Whitney U tests, GA3C against each baseline, on length, maximum curvature, mean and minimum
-  clearance (the paper's Figs. 4 and 5), two-sided, with U and p;
+**The oracle**: the ``lattice`` search, with ``oracle_budget_s`` per pair, says whether a pair has a
+feasible path at all (solvable), has none at its resolution (proven), or is unknown (its budget ran
+out). Feasible rates are given among the oracle-solvable pairs, so an impossible pair is never
+counted as a planner's failure. Outputs:
+
+* per planner: reached rate, feasible rate (all pairs and oracle-solvable pairs), time to a
+  feasible path, length relative to the oracle's shortest, quantiles (25th, median, 75th) of
+  computation time and smoothness index (Tables II and III), median length and clearances;
+* Mann-Whitney U tests, GA3C against each baseline, on the reached paths' length, maximum
+  curvature, mean and minimum clearance (the paper's Figs. 4 and 5), two-sided, with U and p;
 * box plots of the min-max normalised features (Figs. 4-5), a map slice with each planner's path
   (Fig. 6), and a Markdown report with the paper's published numbers beside ours.
 """
@@ -22,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from ..device import Device, default_device
 from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path, write_json_atomic
 from ..model.model_io import fold_model_path
@@ -29,7 +39,7 @@ from ..planning import PlanningProblem, make_planner
 from ..planning.measure import plan_and_measure
 from ..space.gridgraph import connectivity_labels
 from ..style import ENTRY_POINT_COLOR, PLANNER_LABELS, STRUCTURE_COLORS, TARGET_POINT_COLOR, hex_color, planner_color
-from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM
+from ..trajectory import DEFAULT_CONVERSION
 
 FEATURES = ("length_mm", "max_curvature_per_mm", "mean_clearance_mm", "min_clearance_mm")
 FEATURE_LABELS = {"length_mm": "path length", "max_curvature_per_mm": "maximum curvature",
@@ -61,9 +71,18 @@ class EvaluationConfig:
     fallback: str | None = None
     cohort_resolution: str = "reduced"
     grid_spacing_mm: float = 2.0
-    kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM
+    device: Device | None = None                      # default: the default preset (the cohort grids' 2.5 mm)
+    oracle_budget_s: float = 10.0                     # the lattice oracle's time budget per pair
     conversion: str = DEFAULT_CONVERSION
     seed: int = 2020
+
+    @property
+    def resolved_device(self) -> Device:
+        return self.device if self.device is not None else default_device()
+
+    @property
+    def kappa_max_per_mm(self) -> float:
+        return self.resolved_device.kappa_max_per_mm
 
 
 def draw_pairs(grid, count: int, seed: int) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
@@ -90,6 +109,7 @@ def fold_grid(patient_id: int, config: EvaluationConfig):
     from ..anatomy import cohort
 
     grid = cohort.get_grid(patient_id, config.cohort_resolution, spacing_mm=config.grid_spacing_mm)
+    grid = grid.with_catheter_radius(config.resolved_device.radius_mm)
     return grid if config.dim == 3 else cohort.map2d_through_target(grid)
 
 
@@ -110,35 +130,62 @@ def _planner(name: str, config: EvaluationConfig, fold: int):
     return make_planner(name)
 
 
-def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None = None) -> dict:
-    """Plan every pair with every planner; returns per-path records and the summary.
+def _budget_s(name: str, config: EvaluationConfig) -> float | None:
+    return {"rrtstar": config.rrtstar_budget_s, "lattice": config.oracle_budget_s}.get(name)
 
-    ``grids`` maps a fold to its map; by default the cohort's cached grid of that patient.
+
+def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None = None) -> dict:
+    """Plan every pair with every planner and the oracle; returns per-path records, the oracle's
+    verdict per pair and the summary.
+
+    ``grids`` maps a fold to its map; by default the cohort's cached grid of that patient (re-margined
+    for the device). The ``lattice`` planner's run is the oracle's when it is one of the planners.
     """
-    records = []
+    records, oracle = [], []
     grids = dict(grids or {})
+    device = config.resolved_device
     for fold in config.folds:
         planners = {name: _planner(name, config, fold) for name in config.planners}   # fail fast on a missing model
+        oracle_planner = planners.get("lattice") or make_planner("lattice")
         grid = grids[fold] if fold in grids else fold_grid(fold, config)
         grids[fold] = grid
         pairs = draw_pairs(grid, config.pairs, config.seed + fold)
         for index, (entry, target) in enumerate(pairs):
+            verdict = None
             for name, planner in planners.items():
-                problem = PlanningProblem(grid, entry, target, budget_s=config.rrtstar_budget_s if name == "rrtstar"
-                                          else None, seed=index)
-                measured = plan_and_measure(planner, problem, kappa_max_per_mm=config.kappa_max_per_mm,
-                                            conversion=config.conversion)
+                problem = PlanningProblem(grid, entry, target, budget_s=_budget_s(name, config), seed=index,
+                                          device=device)
+                measured = plan_and_measure(planner, problem, conversion=config.conversion)
                 record = {"fold": fold, "pair": index, "entry_cell": list(entry), "target_cell": list(target),
                           **measured.record()}
-                if measured.result.success:
+                if measured.reached:
                     record["waypoints_ijk"] = np.asarray(measured.result.waypoints_ijk).tolist()
                     record["trajectory_ras"] = np.round(measured.trajectory_ras, 3).tolist()
+                if name == "lattice":
+                    verdict = _verdict(measured)
                 records.append(record)
                 if progress is not None:
                     progress(record)
-    return {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in config.__dict__.items()
-                       if k != "model_paths"}, "records": records, "summary": summarise(records, config),
-            "grids": grids}
+            if verdict is None:
+                problem = PlanningProblem(grid, entry, target, budget_s=config.oracle_budget_s, seed=index,
+                                          device=device)
+                verdict = _verdict(plan_and_measure(oracle_planner, problem, conversion=config.conversion))
+            oracle.append({"fold": fold, "pair": index, **verdict})
+    return {"config": {k: (list(v) if isinstance(v, tuple) else (v.to_dict() if isinstance(v, Device) else v))
+                       for k, v in config.__dict__.items() if k != "model_paths"},
+            "device": device.to_dict(), "records": records, "oracle": oracle,
+            "summary": summarise(records, config, oracle), "grids": grids}
+
+
+def _verdict(measured) -> dict:
+    """The oracle's answer for a pair: solvable (with its shortest length), proven unsolvable, or unknown."""
+    result = measured.result
+    if result.success:
+        return {"verdict": "solvable", "length_mm": measured.metrics.length_mm, "time_s": result.time_s,
+                "proven_shortest": bool(result.stats.get("proven_shortest"))}
+    if result.stats.get("proven"):
+        return {"verdict": "unsolvable", "length_mm": None, "time_s": result.time_s, "proven_shortest": False}
+    return {"verdict": "unknown", "length_mm": None, "time_s": result.time_s, "proven_shortest": False}
 
 
 def _quantiles(values) -> tuple[float, float, float] | None:
@@ -148,35 +195,56 @@ def _quantiles(values) -> tuple[float, float, float] | None:
     return tuple(float(q) for q in np.percentile(values, [25, 50, 75]))
 
 
-def summarise(records: list[dict], config: EvaluationConfig) -> dict:
-    summary: dict = {"planners": {}, "tests": {}}
+def summarise(records: list[dict], config: EvaluationConfig, oracle: list[dict] | None = None) -> dict:
+    """Per planner the rates, times and medians; the oracle's counts; GA3C's Mann-Whitney tests on
+    the reached paths (see the module docstring)."""
+    oracle = oracle or []
+    verdicts = {(o["fold"], o["pair"]): o for o in oracle}
+    solvable = {key for key, o in verdicts.items() if o["verdict"] == "solvable"}
+    summary: dict = {"planners": {}, "tests": {},
+                     "oracle": {"pairs": len(verdicts), "solvable": len(solvable),
+                                "unsolvable_proven": sum(o["verdict"] == "unsolvable" for o in oracle),
+                                "unknown": sum(o["verdict"] == "unknown" for o in oracle),
+                                "time_s_median": (float(np.median([o["time_s"] for o in oracle])) if oracle
+                                                  else None)}}
     by_planner = {name: [r for r in records if r["planner"] == name] for name in config.planners}
     for name, rows in by_planner.items():
-        solved = [r for r in rows if r["success"]]
+        reached = [r for r in rows if r["reached"]]
+        feasible = [r for r in rows if r["success"]]
+        on_solvable = [r for r in rows if (r["fold"], r["pair"]) in solvable]
         time_q = _quantiles([r["time_s"] for r in rows])
-        smooth_q = _quantiles([r["smoothness_index"] for r in solved])
-        entry = {"paths": len(rows), "success_rate": len(solved) / max(len(rows), 1),
-                 "feasible_rate": sum(1 for r in solved if r["feasible"]) / max(len(rows), 1),
-                 "collision_free_rate_of_successes": (sum(1 for r in solved if r["collision_free"]) / len(solved)
-                                                      if solved else None),
+        smooth_q = _quantiles([r["smoothness_index"] for r in reached])
+        ratios = [r["length_mm"] / verdicts[(r["fold"], r["pair"])]["length_mm"] for r in feasible
+                  if (r["fold"], r["pair"]) in solvable]
+        entry = {"paths": len(rows), "reached_rate": len(reached) / max(len(rows), 1),
+                 "success_rate": len(feasible) / max(len(rows), 1),
+                 "feasible_rate": len(feasible) / max(len(rows), 1),
+                 "feasible_of_solvable": (sum(r["success"] for r in on_solvable) / len(on_solvable)
+                                          if on_solvable else None),
+                 "feasible_on_solvable": sum(r["success"] for r in on_solvable), "solvable_pairs": len(on_solvable),
+                 "collision_free_rate_of_reached": (sum(1 for r in reached if r["collision_free"]) / len(reached)
+                                                    if reached else None),
                  "fallback_used": sum(1 for r in rows if r.get("fallback")),
                  "time_s_q25": time_q[0] if time_q else None, "time_s_median": time_q[1] if time_q else None,
                  "time_s_q75": time_q[2] if time_q else None,
+                 "time_to_feasible_s_median": (float(np.median([r["time_s"] for r in feasible])) if feasible else None),
+                 "length_ratio_to_oracle_median": float(np.median(ratios)) if ratios else None,
+                 "length_ratio_to_oracle_max": float(np.max(ratios)) if ratios else None,
                  "smoothness_q25": smooth_q[0] if smooth_q else None,
                  "smoothness_median": smooth_q[1] if smooth_q else None,
                  "smoothness_q75": smooth_q[2] if smooth_q else None}
         for feature in FEATURES:
-            q = _quantiles([r[feature] for r in solved])
+            q = _quantiles([r[feature] for r in reached])
             entry[f"{feature}_median"] = q[1] if q else None
         summary["planners"][name] = entry
     if "ga3c" in by_planner:
-        ga3c = [r for r in by_planner["ga3c"] if r["success"]]
+        ga3c = [r for r in by_planner["ga3c"] if r["reached"]]
         for baseline in (n for n in config.planners if n != "ga3c"):
-            other = [r for r in by_planner[baseline] if r["success"]]
+            other = [r for r in by_planner[baseline] if r["reached"]]
             tests = {}
             for feature in FEATURES + ("smoothness_index",):
-                a = [r[feature] for r in ga3c]
-                b = [r[feature] for r in other]
+                a = [r[feature] for r in ga3c if r[feature] is not None]
+                b = [r[feature] for r in other if r[feature] is not None]
                 if len(a) >= 2 and len(b) >= 2:
                     u, p = stats.mannwhitneyu(a, b, alternative="two-sided")
                     tests[feature] = {"U": float(u), "p": float(p), "n_ga3c": len(a), f"n_{baseline}": len(b),
@@ -191,11 +259,14 @@ def json_summary(result: dict) -> dict:
     """The CLI's --json: per planner, the headline numbers and the per-feature p values."""
     out = {}
     for name, entry in result["summary"]["planners"].items():
-        out[name] = {key: entry[key] for key in ("success_rate", "time_s_q25", "time_s_median", "time_s_q75",
+        out[name] = {key: entry[key] for key in ("success_rate", "reached_rate", "feasible_of_solvable",
+                                                 "time_s_q25", "time_s_median", "time_s_q75",
+                                                 "time_to_feasible_s_median", "length_ratio_to_oracle_median",
                                                  "smoothness_median", "feasible_rate")}
         if name != "ga3c":
             tests = result["summary"]["tests"].get(f"ga3c_vs_{name}", {})
             out[name]["p_values_vs_ga3c"] = {f: (t["p"] if t else None) for f, t in tests.items()}
+    out["oracle"] = result["summary"]["oracle"]
     if "ga3c" in out:
         out["ga3c"]["p_values"] = {baseline.split("_vs_")[1]: {f: (t["p"] if t else None) for f, t in tests.items()}
                                    for baseline, tests in result["summary"]["tests"].items()}
@@ -217,7 +288,8 @@ def box_plots(records: list[dict], planners: tuple[str, ...], path: Path, title:
     plt = _pyplot()
     figure, axes = plt.subplots(1, len(FEATURES), figsize=(3.2 * len(FEATURES), 3.6))
     for axis, feature in zip(axes, FEATURES):
-        values = {n: np.array([r[feature] for r in records if r["planner"] == n and r["success"]]) for n in planners}
+        values = {n: np.array([r[feature] for r in records if r["planner"] == n and r["reached"]])
+                  for n in planners}
         pooled = np.concatenate([v for v in values.values() if len(v)]) if any(len(v) for v in values.values()) else np.zeros(1)
         lo, hi = float(pooled.min()), float(pooled.max())
         scale = (hi - lo) or 1.0
@@ -250,7 +322,7 @@ def path_picture(grid, records: list[dict], path: Path, title: str) -> None:
     target = grid.masks["target"] if grid.ndim == 2 else grid.masks["target"][:, index, :]
     axis.contour(target.T.astype(float), levels=[0.5], colors=hex_color(STRUCTURE_COLORS["target"]), linewidths=1.0)
     for record in records:
-        if not record["success"]:
+        if not record["reached"]:
             continue
         # The measured trajectory (the curve every metric is computed on), in grid coordinates.
         cells = project(grid.ras_to_index_points(np.asarray(record["trajectory_ras"], float)))
@@ -297,31 +369,37 @@ def _fmt(value, spec=".3f") -> str:
 
 
 def _per_patient_table(records: list[dict], config: EvaluationConfig) -> list[str]:
-    """Success, collision-free rate and median length and smoothness of each planner, per test patient."""
+    """Reached, feasible and median length and smoothness (of reached paths) of each planner, per test patient."""
     if len(config.folds) < 2:
         return []
     names = [PLANNER_LABELS.get(n, n) for n in config.planners]
     lines = ["## Per test patient", "",
-             "Success / collision-free successes / median length (mm) / median smoothness index.", "",
+             "Reached / feasible / median length (mm) / median smoothness index of the reached paths.", "",
              "| patient | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
     for fold in config.folds:
         cells = []
         for name in config.planners:
             rows = [r for r in records if r["fold"] == fold and r["planner"] == name]
-            solved = [r for r in rows if r["success"]]
-            if not solved:
+            reached = [r for r in rows if r["reached"]]
+            if not reached:
                 cells.append(f"0/{len(rows)}")
                 continue
-            cells.append(f"{len(solved)}/{len(rows)} / {sum(r['collision_free'] for r in solved)} / "
-                         f"{np.median([r['length_mm'] for r in solved]):.1f} / "
-                         f"{np.median([r['smoothness_index'] for r in solved]):.2f}")
+            cells.append(f"{len(reached)}/{len(rows)} / {sum(r['success'] for r in rows)} / "
+                         f"{np.median([r['length_mm'] for r in reached]):.1f} / "
+                         f"{np.median([r['smoothness_index'] for r in reached if r['smoothness_index'] is not None] or [np.nan]):.2f}")
         lines.append(f"| {fold} | " + " | ".join(cells) + " |")
     return lines + [""]
+
+
+def _rate(value) -> str:
+    return "-" if value is None else f"{value:.0%}"
 
 
 def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, str]) -> str:
     summary = result["summary"]
     dim = config.dim
+    device = config.resolved_device
+    oracle = summary["oracle"]
     folds = (f"leave-one-out over patients {', '.join(str(f) for f in config.folds)}" if len(config.folds) > 1
              else f"patient {config.folds[0]} held out")
     lines = [f"# GA3C evaluation, {dim}D ({folds})", "",
@@ -329,13 +407,35 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
              f"is planned by the GA3C model trained without it; RRT* budget "
              f"{config.rrtstar_budget_s:g} s; GA3C {_action_space_label(result['records'])}, mode "
              f"{config.ga3c_mode} (K={_k_label(result['records'])}), fallback "
-             f"{config.fallback or 'none'}; trajectory conversion '{config.conversion}'; smoothness index = "
-             f"max curvature / {config.kappa_max_per_mm} mm^-1.", "",
-             "## Computation time and smoothness (Tables II and III)", "",
-             "| planner | success | feasible | time 25th | median | 75th | smoothness 25th | median | 75th | length median (mm) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"{config.fallback or 'none'}; trajectory conversion '{config.conversion}' (arcs and lattice are "
+             f"measured on their exact curves). Device '{device.name}': kappa_max {device.kappa_max_per_mm:g} "
+             f"mm^-1, diameter {device.diameter_mm:g} mm; smoothness index = max curvature / kappa_max. A path is "
+             "**feasible** when its clearance is at least the catheter radius everywhere and its curvature at most "
+             "kappa_max; a planner succeeds only with a feasible path.", "",
+             "## The oracle: which pairs have a feasible path at all", "",
+             f"The lattice search (budget {config.oracle_budget_s:g} s per pair) found a feasible path on "
+             f"**{oracle['solvable']} of {oracle['pairs']}** pairs, proved that **{oracle['unsolvable_proven']}** have "
+             f"none at its resolution (arcs of bounded curvature, paths up to {make_planner('lattice').max_length_ratio:g} "
+             f"times the straight distance), and ran "
+             f"out of budget on **{oracle['unknown']}** (unknown). Feasible rates below are also given among the "
+             f"{oracle['solvable']} solvable pairs, so that an impossible pair is not read as a planner's failure.", "",
+             "## Reached and feasible paths", "",
+             "| planner | reached | feasible | feasible of oracle-solvable | time to a feasible path (median) | "
+             "length / oracle's (median) |", "| --- | --- | --- | --- | --- | --- |"]
     for name, entry in summary["planners"].items():
-        lines.append(f"| {PLANNER_LABELS.get(name, name)} (ours) | {entry['success_rate']:.0%} | {entry['feasible_rate']:.0%} | "
+        solvable_text = (f"{entry['feasible_on_solvable']}/{entry['solvable_pairs']} "
+                         f"({_rate(entry['feasible_of_solvable'])})")
+        lines.append(f"| {PLANNER_LABELS.get(name, name)} | {_rate(entry['reached_rate'])} | "
+                     f"{_rate(entry['feasible_rate'])} | {solvable_text} | {_fmt(entry['time_to_feasible_s_median'])} s | "
+                     f"{_fmt(entry['length_ratio_to_oracle_median'])} |")
+    lines += ["", "A* and RRT* are not curvature-constrained: they reach the target, but their paths rarely keep "
+              "kappa_max. Their reached paths are measured and compared below as in the paper.", "",
+              "## Computation time and smoothness (Tables II and III), every reached path", "",
+              "| planner | reached | feasible | time 25th | median | 75th | smoothness 25th | median | 75th | length median (mm) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, entry in summary["planners"].items():
+        lines.append(f"| {PLANNER_LABELS.get(name, name)} (ours) | {_rate(entry['reached_rate'])} | "
+                     f"{_rate(entry['feasible_rate'])} | "
                      f"{_fmt(entry['time_s_q25'])} s | {_fmt(entry['time_s_median'])} s | {_fmt(entry['time_s_q75'])} s | "
                      f"{_fmt(entry['smoothness_q25'], '.2f')} | {_fmt(entry['smoothness_median'], '.2f')} | "
                      f"{_fmt(entry['smoothness_q75'], '.2f')} | {_fmt(entry['length_mm_median'], '.1f')} |")
@@ -345,7 +445,7 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
     lines += ["", "The paper normalises curvature in its own (unpublished) way, so its smoothness indices are not "
               "on our scale; compare the ordering of the planners, not the values.", ""]
     lines += _per_patient_table(result["records"], config)
-    lines += ["## Mann-Whitney U tests (two-sided), GA3C against each baseline", ""]
+    lines += ["## Mann-Whitney U tests (two-sided), GA3C against each baseline, reached paths", ""]
     for comparison, tests in summary["tests"].items():
         baseline = comparison.split("_vs_")[1]
         lines += [f"### GA3C vs {PLANNER_LABELS.get(baseline, baseline)}", "",
@@ -369,7 +469,7 @@ def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.Path
     figures = {}
     box_name = f"boxplots_{config.dim}d.png"
     box_plots(result["records"], config.planners, out_dir / box_name,
-              f"{config.dim}D: normalised features of successful paths")
+              f"{config.dim}D: normalised features of every reached path (feasible or not)")
     figures[f"Normalised features ({'Fig. 4' if config.dim == 2 else 'Fig. 5'})"] = box_name
     first_fold = config.folds[0]
     pair_records = [r for r in result["records"] if r["fold"] == first_fold and r["pair"] == 0]
@@ -381,7 +481,7 @@ def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.Path
         from ..render import render_scene
         paths: dict = {}
         for record in pair_records:
-            if record["success"]:
+            if record["reached"]:
                 paths.setdefault(record["planner"], []).append(np.asarray(record["trajectory_ras"]))
         if paths:
             first = next(iter(paths.values()))[0]
@@ -392,7 +492,8 @@ def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.Path
                 figures[f"3D rendering, {view} view (Fig. 7)"] = name
     records = [{k: v for k, v in r.items() if k != "trajectory_ras"} for r in result["records"]]
     write_json_atomic(out_dir / f"evaluation_{config.dim}d.json",
-                      {"config": result["config"], "summary": result["summary"], "records": records})
+                      {"config": result["config"], "device": result["device"], "summary": result["summary"],
+                       "oracle": result["oracle"], "records": records})
     with atomic_path(out_dir / f"report_{config.dim}d.md") as tmp:
         tmp.write_text(markdown_report(result, config, figures))
     return {"report": str(out_dir / f"report_{config.dim}d.md"), "figures": figures}

@@ -26,60 +26,10 @@ from ..errors import PlannerInputError
 from ..space.gridgraph import from_padded_flat, move_box_offsets, neighbour_offsets, to_padded_flat
 from ..space.validity import ValidityChecker
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
+from .heap import heap_pop, heap_push
 
 HEURISTIC_OCTILE = 0
 HEURISTIC_EUCLIDEAN = 1
-
-
-@numba.njit(cache=True)
-def _heap_push(keys, secondary, items, size, key, key2, item):
-    if size == keys.shape[0]:
-        new_capacity = keys.shape[0] * 2
-        grown_keys = np.empty(new_capacity, np.float64)
-        grown_secondary = np.empty(new_capacity, np.float64)
-        grown_items = np.empty(new_capacity, np.int64)
-        grown_keys[:size] = keys[:size]
-        grown_secondary[:size] = secondary[:size]
-        grown_items[:size] = items[:size]
-        keys, secondary, items = grown_keys, grown_secondary, grown_items
-    position = size
-    while position > 0:
-        parent = (position - 1) >> 1
-        if keys[parent] < key or (keys[parent] == key and secondary[parent] <= key2):
-            break
-        keys[position] = keys[parent]
-        secondary[position] = secondary[parent]
-        items[position] = items[parent]
-        position = parent
-    keys[position] = key
-    secondary[position] = key2
-    items[position] = item
-    return keys, secondary, items, size + 1
-
-
-@numba.njit(cache=True)
-def _heap_pop(keys, secondary, items, size):
-    top = items[0]
-    size -= 1
-    last_key, last_secondary, last_item = keys[size], secondary[size], items[size]
-    position = 0
-    while True:
-        child = 2 * position + 1
-        if child >= size:
-            break
-        if child + 1 < size and (keys[child + 1] < keys[child] or
-                                 (keys[child + 1] == keys[child] and secondary[child + 1] < secondary[child])):
-            child += 1
-        if last_key < keys[child] or (last_key == keys[child] and last_secondary <= secondary[child]):
-            break
-        keys[position] = keys[child]
-        secondary[position] = secondary[child]
-        items[position] = items[child]
-        position = child
-    keys[position] = last_key
-    secondary[position] = last_secondary
-    items[position] = last_item
-    return top, size
 
 
 @numba.njit(cache=True)
@@ -117,12 +67,12 @@ def _astar_search(free, strides, start, goal, goal_coords, offsets, box_offsets,
     heap_size = 0
     g[start] = 0.0
     h_start = _heuristic(start, goal_coords, strides, spacing, kind, ndim, buffer)
-    keys, secondary, items, heap_size = _heap_push(keys, secondary, items, heap_size, h_start, h_start, start)
+    keys, secondary, items, heap_size = heap_push(keys, secondary, items, heap_size, h_start, h_start, start)
     expansions = 0
     pushes = 1
     weighted = clearance_weight > 0.0
     while heap_size > 0:
-        current, heap_size = _heap_pop(keys, secondary, items, heap_size)
+        current, heap_size = heap_pop(keys, secondary, items, heap_size)
         if closed[current]:
             continue
         closed[current] = 1
@@ -153,7 +103,7 @@ def _astar_search(free, strides, start, goal, goal_coords, offsets, box_offsets,
                 g[neighbour] = tentative
                 came_from[neighbour] = move
                 h = _heuristic(neighbour, goal_coords, strides, spacing, kind, ndim, buffer)
-                keys, secondary, items, heap_size = _heap_push(keys, secondary, items, heap_size,
+                keys, secondary, items, heap_size = heap_push(keys, secondary, items, heap_size,
                                                                tentative + h, h, neighbour)
                 pushes += 1
     return np.inf, came_from, expansions, pushes, False

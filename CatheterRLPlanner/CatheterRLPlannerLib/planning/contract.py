@@ -1,11 +1,16 @@
 """The planner contract every planner follows (after OMPL's problem / planner / status split).
 
-* A :class:`PlanningProblem` is a grid, a start cell, a goal cell, a budget and a seed.
+* A :class:`PlanningProblem` is a grid, a start cell, a goal cell, the device (catheter), a budget
+  and a seed.
 * A :class:`Planner` is made by name from the registry (:mod:`.registry`) with options checked by
   name; ``prepare(grid)`` builds what it needs for one grid once, and ``solve(problem)`` plans one
   pair on it (calling ``prepare`` itself when the grid is new).
 * ``solve`` returns a :class:`PlanResult`: a :class:`PlanStatus`, the human-readable reason beside
-  it, waypoints in grid index space and RAS, the wall time and planner statistics.
+  it, waypoints in grid index space and RAS, the planner's exact curve when it has one
+  (``trajectory_ras``: curvature-constrained planners), the wall time and planner statistics.
+  ``EXACT_SOLUTION`` from ``solve`` means the planner reached the target by its own rule;
+  :func:`.measure.plan_and_measure` then measures the curve and keeps it a success only when it is
+  **feasible** for the problem's device (clearance >= radius everywhere, curvature <= kappa_max).
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from typing import Protocol
 import numpy as np
 
 from ..anatomy.grid import OccupancyGrid
+from ..device import Device, default_device
 from ..errors import PlannerInputError
 
 
@@ -36,7 +42,7 @@ class InvalidProblemError(PlannerInputError):
 
     def __init__(self, message: str, role: str):
         super().__init__(message)
-        self.role = role                # "entry", "target", "budget" or "seed"
+        self.role = role                # "entry", "target", "budget", "seed" or "device"
 
 
 @dataclass
@@ -45,7 +51,9 @@ class PlanningProblem:
 
     ``budget_s`` is a wall-time budget (None: the planner's default); ``max_iterations`` an
     iteration budget for sampling planners, which wins over time when set (and makes them
-    deterministic for a seed).
+    deterministic for a seed). ``device`` is the catheter (None: the default preset with the grid's
+    catheter diameter); its diameter must be the one the grid's margin was built for
+    (``OccupancyGrid.with_catheter_radius`` re-margins a grid).
     """
 
     grid: OccupancyGrid
@@ -54,15 +62,23 @@ class PlanningProblem:
     budget_s: float | None = None          # wall-time budget; None: the planner's default
     max_iterations: int | None = None      # iteration budget (sampling planners); wins over time when set
     seed: int = 0
+    device: Device | None = None
 
     @classmethod
     def from_ras(cls, grid: OccupancyGrid, entry_ras, target_ras, budget_s: float | None = None,
-                 max_iterations: int | None = None, seed: int = 0) -> "PlanningProblem":
+                 max_iterations: int | None = None, seed: int = 0, device: Device | None = None) -> "PlanningProblem":
         """Checks both points: inside the grid (on the plane for a 2D map) and in free space."""
         start = grid.ras_to_cell(entry_ras, "entry")
         goal = grid.ras_to_cell(target_ras, "target")
         return cls(grid=grid, start_cell=start, goal_cell=goal, budget_s=budget_s, max_iterations=max_iterations,
-                   seed=seed)
+                   seed=seed, device=device)
+
+    @property
+    def resolved_device(self) -> Device:
+        """The problem's device, or the default preset with the grid's catheter diameter."""
+        if self.device is not None:
+            return self.device
+        return default_device(diameter_mm=2.0 * self.grid.catheter_radius_mm)
 
     def validate(self) -> None:
         """Raises :class:`InvalidProblemError` for an entry or target outside the grid or in an
@@ -82,6 +98,10 @@ class PlanningProblem:
             raise InvalidProblemError(f"the seed must be an integer in [0, 2^32), got {self.seed}", "seed")
         if self.max_iterations is not None and self.max_iterations < 1:
             raise InvalidProblemError(f"the iteration budget must be >= 1, got {self.max_iterations}", "budget")
+        if self.device is not None and abs(self.device.radius_mm - grid.catheter_radius_mm) > 1e-6:
+            raise InvalidProblemError(f"the device '{self.device.name}' is {self.device.diameter_mm:g} mm thick but the "
+                                      f"grid's margin is for {2 * grid.catheter_radius_mm:g} mm; re-margin the grid "
+                                      "(OccupancyGrid.with_catheter_radius) or use the grid's diameter", "device")
 
 
 @dataclass
@@ -95,10 +115,14 @@ class PlanResult:
     time_s: float                          # the plan alone: preparation for the grid is not counted
     reason: str = ""                       # why it failed, in words; empty on success
     stats: dict = field(default_factory=dict)
+    # The planner's exact curve (M, 3) RAS, sampled densely, when it plans curves (arcs, lattice):
+    # measured as it is, never smoothed. None: the shared conversion makes the curve from the waypoints.
+    trajectory_ras: np.ndarray | None = None
 
     @property
     def success(self) -> bool:
-        """Whether the planner returned a path (``status`` is EXACT_SOLUTION)."""
+        """Whether the plan holds a path (``status`` is EXACT_SOLUTION); after
+        :func:`.measure.plan_and_measure`, a feasible one."""
         return self.status is PlanStatus.EXACT_SOLUTION
 
     @classmethod
@@ -112,11 +136,12 @@ class PlanResult:
 
     @classmethod
     def from_waypoints(cls, planner: str, grid: OccupancyGrid, waypoints_ijk: np.ndarray, time_s: float,
-                       stats: dict | None = None) -> "PlanResult":
-        """A successful result through these grid-index waypoints."""
+                       stats: dict | None = None, trajectory_ras: np.ndarray | None = None) -> "PlanResult":
+        """A successful result through these grid-index waypoints (and the exact curve, if any)."""
         waypoints_ijk = np.asarray(waypoints_ijk, dtype=float)
         return cls(planner=planner, status=PlanStatus.EXACT_SOLUTION, waypoints_ijk=waypoints_ijk,
-                   waypoints_ras=grid.index_to_ras_points(waypoints_ijk), time_s=time_s, stats=stats or {})
+                   waypoints_ras=grid.index_to_ras_points(waypoints_ijk), time_s=time_s, stats=stats or {},
+                   trajectory_ras=None if trajectory_ras is None else np.asarray(trajectory_ras, float))
 
 
 class Planner(Protocol):

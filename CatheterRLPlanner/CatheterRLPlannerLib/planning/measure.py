@@ -1,38 +1,53 @@
 """Plan one pair and measure it: the one sequence the CLI, the Slicer Logic, the protocol and the demo share.
 
-:func:`plan_and_measure` solves a problem with a planner, converts a returned path with the shared
-trajectory conversion and measures it (:mod:`..trajectory`), and :meth:`MeasuredPlan.record` makes
-the flat record every front end prints, tabulates or saves.
+:func:`plan_and_measure` solves a problem with a planner, takes the planner's exact curve when it
+has one (curvature-constrained planners) or converts its waypoints with the shared trajectory
+conversion, and measures the curve (:mod:`..trajectory`) against the problem's device. **A plan is
+a success only when its curve is feasible**: clearance >= the catheter radius everywhere and
+curvature <= the device's kappa_max. A planner that reached the target by an infeasible curve gets
+the status ``INFEASIBLE``, with the broken constraint as its reason; the curve and its metrics stay
+(``reached``), for display and for the paper's comparison of every planner's paths.
+:meth:`MeasuredPlan.record` makes the flat record every front end prints, tabulates or saves.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, DEFAULT_STEP_MM, TrajectoryMetrics, evaluate_path
-from .contract import Planner, PlanningProblem, PlanResult
+from ..trajectory import (DEFAULT_CONVERSION, DEFAULT_STEP_MM, MIN_STEP_MM, TrajectoryMetrics, evaluate_path,
+                          trajectory_metrics)
+from .contract import Planner, PlanningProblem, PlanResult, PlanStatus
 
-# Metric keys a failed plan reports as None (the CLI's JSON keeps its shape either way).
+# Metric keys a plan that reached nothing reports as None (the CLI's JSON keeps its shape either way).
 SUMMARY_METRICS = ("length_mm", "max_curvature_per_mm", "min_clearance_mm", "mean_clearance_mm", "smoothness_index",
                    "feasible", "collision_free")
 
 
 @dataclass
 class MeasuredPlan:
-    """A plan, and on success its measured trajectory (``trajectory_ras``, every ``step_mm``) and metrics."""
+    """A plan and, when the planner reached the target, its measured curve and metrics.
+
+    ``reached`` says the planner returned a path; ``result.success`` that the path is feasible.
+    ``trajectory_ras`` is the measured curve (the planner's exact one, or the conversion's, every
+    ``step_mm``) whether or not it is feasible.
+    """
 
     result: PlanResult
     trajectory_ras: np.ndarray | None
     metrics: TrajectoryMetrics | None
+    reached: bool = False
 
     def record(self) -> dict:
-        """The plan's flat record: planner, status, reason, time, fallback, GA3C's rollout facts
-        and, on success, every metric (``TrajectoryMetrics.to_dict``)."""
+        """The plan's flat record: planner, success (feasible), reached, status, reason, time,
+        fallback, GA3C's rollout facts and, for a reached path, every metric
+        (``TrajectoryMetrics.to_dict``)."""
         result = self.result
-        record = {"planner": result.planner, "success": result.success, "status": result.status.value,
-                  "reason": result.reason, "time_s": result.time_s, "fallback": result.stats.get("fallback")}
+        record = {"planner": result.planner, "success": result.success, "reached": self.reached,
+                  "status": result.status.value, "reason": result.reason, "time_s": result.time_s,
+                  "fallback": result.stats.get("fallback"), "exact_curve": result.trajectory_ras is not None}
         if result.planner == "ga3c":
             record["action_space"] = result.stats.get("action_space")
             record["rollouts"] = result.stats.get("rollouts")
@@ -43,12 +58,36 @@ class MeasuredPlan:
         return record
 
 
-def plan_and_measure(planner: Planner, problem: PlanningProblem,
-                     kappa_max_per_mm: float = DEFAULT_KAPPA_MAX_PER_MM, conversion: str = DEFAULT_CONVERSION,
-                     step_mm: float = DEFAULT_STEP_MM) -> MeasuredPlan:
-    """Solve ``problem`` with ``planner``; a returned path is converted and measured on the problem's grid."""
-    result = planner.solve(problem)
+def measure_result(result: PlanResult, problem: PlanningProblem, conversion: str = DEFAULT_CONVERSION,
+                   step_mm: float = DEFAULT_STEP_MM) -> MeasuredPlan:
+    """Measure a planner's result on its problem and judge its feasibility (see the module docstring)."""
     if not result.success:
-        return MeasuredPlan(result, None, None)
-    points, metrics = evaluate_path(result.waypoints_ras, problem.grid, step_mm, kappa_max_per_mm, conversion)
-    return MeasuredPlan(result, points, metrics)
+        return MeasuredPlan(result, None, None, reached=False)
+    grid = problem.grid
+    kappa = problem.resolved_device.kappa_max_per_mm
+    if result.trajectory_ras is not None:
+        points = np.asarray(result.trajectory_ras, float)
+        spacing = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        metrics = trajectory_metrics(points, grid, kappa, step_mm=float(spacing.max()) if len(spacing) else 0.0)
+    else:
+        points, metrics = evaluate_path(result.waypoints_ras, grid, step_mm, kappa, conversion)
+        # The corridor fit moves samples by up to a few percent of a step; the curve is promised
+        # sampled at most step_mm apart, so such a fit is redone with a proportionally finer step.
+        fit_step = step_mm
+        for _ in range(4):
+            gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+            if not len(gaps) or gaps.max() <= step_mm * (1 + 1e-9):
+                break
+            fit_step = max(MIN_STEP_MM, fit_step * step_mm / float(gaps.max()) * 0.995)
+            points, metrics = evaluate_path(result.waypoints_ras, grid, fit_step, kappa, conversion)
+    failure = metrics.constraint_failure(grid.catheter_radius_mm)
+    if failure:
+        result = dataclasses.replace(result, status=PlanStatus.INFEASIBLE,
+                                     reason=f"reached the target only by an infeasible path: {failure}")
+    return MeasuredPlan(result, points, metrics, reached=True)
+
+
+def plan_and_measure(planner: Planner, problem: PlanningProblem, conversion: str = DEFAULT_CONVERSION,
+                     step_mm: float = DEFAULT_STEP_MM) -> MeasuredPlan:
+    """Solve ``problem`` with ``planner``, then :func:`measure_result`: a success is a feasible path."""
+    return measure_result(planner.solve(problem), problem, conversion, step_mm)

@@ -10,15 +10,19 @@ from __future__ import annotations
 import dataclasses
 
 from ..errors import PlannerInputError
+from .arcs import ArcsPlanner
 from .astar import AStarPlanner
 from .contract import Planner
 from .ga3c_planner import GA3CPlanner
+from .lattice import LatticePlanner
 from .rrtstar import RRTStarPlanner
 
 PLANNERS: dict[str, type] = {
     "astar": AStarPlanner,
     "rrtstar": RRTStarPlanner,
     "ga3c": GA3CPlanner,
+    "arcs": ArcsPlanner,
+    "lattice": LatticePlanner,
 }
 
 
@@ -34,7 +38,7 @@ def planner_options(name: str) -> list[str]:
 
 
 def make_planner(name: str, **options) -> Planner:
-    """A planner by name (``astar``, ``rrtstar``, ``ga3c``) with its options, checked by name."""
+    """A planner by name (``astar``, ``rrtstar``, ``ga3c``, ``arcs``, ``lattice``) with its options, checked by name."""
     allowed = planner_options(name)
     unknown = sorted(set(options) - set(allowed))
     if unknown:

@@ -1,0 +1,260 @@
+"""``arcs``: closed-form curves of bounded curvature from the entry to the target, searched in one batch.
+
+The candidates, all with curvature <= the device's kappa_max and a continuous heading:
+
+* the straight line;
+* **single arcs**: the arc leaving the entry at angle theta to the chord, in a bending plane psi
+  around the chord, reaches the target with curvature 2 sin(theta) / |chord|; theta runs in
+  ``heading_levels`` steps up to the limit's angle and psi over ``bend_planes`` planes (2D: both
+  sides);
+* **two-arc curves**: a first piece (an arc of kappa_max or kappa_max / 2 bending in one of
+  ``first_bends`` directions, or a straight run) of a fraction of the chord's length from a start
+  heading within ``two_arc_max_angle_deg`` of the chord, optionally a straight run, then the one arc
+  that reaches the target from there (a C shape when it bends the same way, an S when it bends
+  back), kept when that arc's curvature is within the limit.
+
+Every candidate's length is known in closed form, so they are sorted shortest first and checked in
+that order with the compiled point rule (:mod:`..space.curves`) until one keeps the clearance: the
+result is the shortest valid candidate. The entry heading may be limited to the device's cone
+around the brain surface's inward normal, and the length to its insertion limit. The returned
+curve is the exact chain of pieces, sampled every ``step_mm`` (``PlanResult.trajectory_ras``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..anatomy.grid import OccupancyGrid
+from ..errors import PlannerInputError
+from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, advance, arc_to_point, normal_frame,
+                            pack_pieces, unit)
+from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
+
+SHAPES = ("straight", "arc", "two_arcs", "arc_straight_arc")
+
+
+@dataclass
+class CurveCandidates:
+    """Candidate chains (N, 3 pieces max, PIECE_WIDTH), their piece counts, lengths and shape codes."""
+
+    pieces: np.ndarray
+    counts: np.ndarray
+    lengths: np.ndarray
+    shapes: np.ndarray
+
+    @classmethod
+    def concatenate(cls, parts: list["CurveCandidates"]) -> "CurveCandidates":
+        width = max(p.pieces.shape[1] for p in parts)
+        padded = [np.concatenate([p.pieces, np.zeros((len(p.pieces), width - p.pieces.shape[1], PIECE_WIDTH))], axis=1)
+                  for p in parts]
+        return cls(np.concatenate(padded), np.concatenate([p.counts for p in parts]),
+                   np.concatenate([p.lengths for p in parts]), np.concatenate([p.shapes for p in parts]))
+
+    def keep(self, mask: np.ndarray) -> "CurveCandidates":
+        return CurveCandidates(self.pieces[mask], self.counts[mask], self.lengths[mask], self.shapes[mask])
+
+
+def _around(axis: np.ndarray, angles: np.ndarray, planes: np.ndarray, planar: bool) -> np.ndarray:
+    """Unit directions at ``angles`` from ``axis`` in ``planes`` around it (all combinations, flattened).
+    In 2D the planes are the two sides of the axis in the map's plane."""
+    axis = unit(np.asarray(axis, float))
+    if planar:
+        u = np.array([-axis[1], axis[0], 0.0])
+        sides = np.array([1.0, -1.0])
+        directions = (np.cos(angles)[:, None, None] * axis
+                      + np.sin(angles)[:, None, None] * sides[None, :, None] * u)
+    else:
+        u, v = normal_frame(axis[None, :])
+        u, v = u[0], v[0]
+        normal = np.cos(planes)[:, None] * u + np.sin(planes)[:, None] * v
+        directions = np.cos(angles)[:, None, None] * axis + np.sin(angles)[:, None, None] * normal[None, :, :]
+    return directions.reshape(-1, 3)
+
+
+def _bends_normal_to(headings: np.ndarray, count: int, planar: bool) -> np.ndarray:
+    """(H, B, 3) unit bending directions normal to each heading: ``count`` around it (2D: both sides)."""
+    if planar:
+        u = np.stack([-headings[:, 1], headings[:, 0], np.zeros(len(headings))], axis=1)
+        return np.stack([u, -u], axis=1)
+    u, v = normal_frame(headings)
+    angles = 2 * np.pi * np.arange(count) / count
+    return np.cos(angles)[None, :, None] * u[:, None, :] + np.sin(angles)[None, :, None] * v[:, None, :]
+
+
+def single_arc_candidates(entry_mm, target_mm, kappa_max: float, heading_levels: int, bend_planes: int,
+                          planar: bool) -> CurveCandidates:
+    """The straight line and the single arcs entry -> target with curvature <= ``kappa_max``."""
+    chord = target_mm - entry_mm
+    distance = float(np.linalg.norm(chord))
+    theta_max = float(np.arcsin(min(1.0, kappa_max * distance / 2.0)))
+    headings = [unit(chord)[None, :]]
+    if theta_max > 0 and heading_levels > 0:
+        angles = theta_max * np.arange(1, heading_levels + 1) / heading_levels
+        planes = 2 * np.pi * np.arange(bend_planes) / bend_planes
+        headings.append(_around(chord, angles, planes, planar))
+    headings = np.concatenate(headings)
+    arc = arc_to_point(np.broadcast_to(entry_mm, headings.shape), headings, target_mm)
+    ok = arc["ok"] & (arc["kappa"] <= kappa_max * (1 + 1e-9))
+    pieces = pack_pieces(entry_mm, headings, arc["bend"], arc["kappa"], arc["length"])[:, None, :]
+    shapes = np.where(arc["kappa"] > 0, SHAPES.index("arc"), SHAPES.index("straight"))
+    return CurveCandidates(pieces, np.ones(len(pieces), np.int64), arc["length"], shapes).keep(ok)
+
+
+def two_arc_candidates(entry_mm, target_mm, kappa_max: float, start_levels: int, start_planes: int,
+                       max_angle_rad: float, first_bends: int, fractions, straight_fractions,
+                       planar: bool) -> CurveCandidates:
+    """First piece (arc or straight), optional straight run, closing arc; all with curvature <= ``kappa_max``."""
+    chord = target_mm - entry_mm
+    distance = float(np.linalg.norm(chord))
+    angles = max_angle_rad * np.arange(1, start_levels + 1) / start_levels
+    planes = 2 * np.pi * np.arange(start_planes) / start_planes
+    headings = np.concatenate([unit(chord)[None, :], _around(chord, angles, planes, planar)])   # (H, 3)
+    bends = _bends_normal_to(headings, first_bends, planar)                                    # (H, B, 3)
+    kappas = np.array([kappa_max, 0.5 * kappa_max, 0.0])
+    lengths = np.asarray(fractions, float) * distance
+    runs = np.asarray(straight_fractions, float) * distance
+    # Broadcast over (H, B, K, L): heading, bend, first curvature, first length.
+    h = headings[:, None, None, None, :]
+    b = bends[:, :, None, None, :]
+    k = kappas[None, None, :, None]
+    s = lengths[None, None, None, :]
+    shape = (len(headings), bends.shape[1], len(kappas), len(lengths))
+    h, b = np.broadcast_to(h, shape + (3,)), np.broadcast_to(b, shape + (3,))
+    k, s = np.broadcast_to(k, shape), np.broadcast_to(s, shape)
+    # A straight first piece does not depend on the bend: keep one bend for it.
+    distinct = (k > 0) | (np.arange(shape[1])[None, :, None, None] == 0)
+    h, b, k, s = h[distinct], b[distinct], k[distinct], s[distinct]
+    start = np.broadcast_to(entry_mm, h.shape)
+    mid, mid_heading = advance(start, h, b, k, s)
+    first = pack_pieces(start, h, b, k, s)
+    parts = []
+    for run in runs:
+        if run > 0:
+            run_end = mid + mid_heading * run
+            straight = pack_pieces(mid, mid_heading, np.zeros_like(mid), np.zeros(len(mid)), np.full(len(mid), run))
+        else:
+            run_end = mid
+        closing = arc_to_point(run_end, mid_heading, target_mm)
+        last = pack_pieces(run_end, mid_heading, closing["bend"], closing["kappa"], closing["length"])
+        ok = closing["ok"] & (closing["kappa"] <= kappa_max * (1 + 1e-9))
+        if run > 0:
+            pieces = np.stack([first, straight, last], axis=1)
+            counts = np.full(len(first), 3, np.int64)
+            total = s + run + closing["length"]
+            code = SHAPES.index("arc_straight_arc")
+        else:
+            pieces = np.stack([first, last], axis=1)
+            counts = np.full(len(first), 2, np.int64)
+            total = s + closing["length"]
+            code = SHAPES.index("two_arcs")
+        parts.append(CurveCandidates(pieces, counts, total, np.full(len(first), code)).keep(ok))
+    return CurveCandidates.concatenate(parts)
+
+
+@dataclass
+class ArcsPlanner:
+    """Closed-form bounded-curvature curves, shortest first (see the module docstring).
+
+    Options: ``heading_levels`` and ``bend_planes`` (the single arcs), ``two_arcs`` (also the two-arc
+    and arc-straight-arc curves), their ``two_arc_levels``, ``two_arc_planes``,
+    ``two_arc_max_angle_deg``, ``first_bends``, ``first_fractions`` and ``straight_fractions`` (of the
+    chord's length), and ``step_mm`` (the check and output sampling).
+    """
+
+    heading_levels: int = 48
+    bend_planes: int = 72
+    two_arcs: bool = True
+    two_arc_levels: int = 4
+    two_arc_planes: int = 12
+    two_arc_max_angle_deg: float = 40.0
+    first_bends: int = 8
+    first_fractions: tuple = (0.15, 0.3, 0.45, 0.6)
+    straight_fractions: tuple = (0.0, 0.25)
+    step_mm: float = DEFAULT_CHECK_STEP_MM
+    name: str = "arcs"
+    prepared: PreparedGrids = field(default_factory=PreparedGrids, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for option in ("heading_levels", "bend_planes", "two_arc_levels", "two_arc_planes", "first_bends"):
+            value = getattr(self, option)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= 4096:
+                raise PlannerInputError(f"arcs: {option} must be an integer in [1, 4096], got {value!r}")
+        if not (np.isfinite(self.step_mm) and 0.01 <= self.step_mm <= 1.0):
+            raise PlannerInputError(f"arcs: step_mm must be in [0.01, 1] mm, got {self.step_mm}")
+        if not 0 < self.two_arc_max_angle_deg < 90:
+            raise PlannerInputError(f"arcs: two_arc_max_angle_deg must be in (0, 90), got {self.two_arc_max_angle_deg}")
+        for option in ("first_fractions", "straight_fractions"):
+            values = np.asarray(getattr(self, option), float)
+            if values.ndim != 1 or not len(values) or not np.all((values >= 0) & (values < 1)):
+                raise PlannerInputError(f"arcs: {option} must be fractions in [0, 1), got {getattr(self, option)!r}")
+
+    def prepare(self, grid: OccupancyGrid) -> None:
+        """The grid's arrays for the compiled checks, once per grid."""
+        self.prepared.get(grid, self._build)
+
+    def _build(self, grid: OccupancyGrid) -> CurveChecker:
+        return CurveChecker(grid, self.step_mm)
+
+    def candidates(self, problem: PlanningProblem, checker: CurveChecker) -> CurveCandidates:
+        """Every candidate curve of the problem within the device's limits, shortest first."""
+        device = problem.resolved_device
+        entry = checker.cell_to_mm(problem.start_cell)
+        target = checker.cell_to_mm(problem.goal_cell)
+        planar = checker.ndim == 2
+        kappa = device.kappa_max_per_mm
+        parts = [single_arc_candidates(entry, target, kappa, self.heading_levels, self.bend_planes, planar)]
+        if self.two_arcs and kappa > 0:
+            parts.append(two_arc_candidates(entry, target, kappa, self.two_arc_levels, self.two_arc_planes,
+                                            np.radians(self.two_arc_max_angle_deg), self.first_bends,
+                                            self.first_fractions, self.straight_fractions, planar))
+        found = CurveCandidates.concatenate(parts)
+        keep = np.ones(len(found.lengths), bool)
+        if device.max_length_mm is not None:
+            keep &= found.lengths <= device.max_length_mm
+        if device.max_entry_angle_deg is not None:
+            normal = checker.inward_normal_mm(problem.start_cell)
+            if normal is not None:
+                keep &= found.pieces[:, 0, 3:6] @ normal >= np.cos(np.radians(device.max_entry_angle_deg)) - 1e-12
+        found = found.keep(keep)
+        order = np.argsort(found.lengths, kind="stable")
+        return CurveCandidates(found.pieces[order], found.counts[order], found.lengths[order], found.shapes[order])
+
+    def shortest(self, problem: PlanningProblem, checker: CurveChecker) -> tuple[np.ndarray | None, dict]:
+        """The shortest valid candidate's pieces (None when no candidate is valid) and facts about the search."""
+        found = self.candidates(problem, checker)
+        facts = {"candidates": int(len(found.lengths))}
+        index = checker.first_valid(found.pieces, found.counts, np.arange(len(found.lengths))) if len(found.lengths) else -1
+        if index < 0:
+            return None, facts
+        facts.update(shape=SHAPES[int(found.shapes[index])], rank=int(index))
+        return found.pieces[index, :found.counts[index]], facts
+
+    def solve(self, problem: PlanningProblem) -> PlanResult:
+        """The shortest candidate curve that keeps the clearance, or NO_SOLUTION when none does."""
+        problem.validate()
+        grid = problem.grid
+        checker = self.prepared.get(grid, self._build)
+        clock = Stopwatch()
+        pieces, facts = self.shortest(problem, checker)
+        stats = {"kappa_max_per_mm": problem.resolved_device.kappa_max_per_mm, **facts}
+        if pieces is None:
+            return PlanResult.failure(self.name, grid, PlanStatus.NO_SOLUTION,
+                                      "no straight, single-arc or two-arc curve within the device's curvature limit "
+                                      "keeps the clearance", clock.elapsed_s, stats)
+        return curve_result(self.name, checker, pieces, clock, stats)
+
+
+def curve_result(name: str, checker: CurveChecker, pieces: np.ndarray, clock: Stopwatch, stats: dict,
+                 extra: dict | None = None) -> PlanResult:
+    """A success holding the exact chain: its junctions as waypoints, its samples as the trajectory."""
+    samples = checker.samples_mm(pieces)
+    junctions = np.vstack([pieces[:, :3], samples[-1:]])
+    grid = checker.grid
+    ndim = checker.ndim
+    stats = {**stats, **(extra or {}), "length_mm": float(pieces[:, 10].sum()),
+             "piece_kappa_per_mm": [float(k) for k in pieces[:, 9]],
+             "piece_length_mm": [float(v) for v in pieces[:, 10]]}
+    return PlanResult.from_waypoints(name, grid, junctions[:, :ndim] / checker.spacing[:ndim], clock.elapsed_s, stats,
+                                     trajectory_ras=checker.mm_to_ras(samples))

@@ -1,0 +1,433 @@
+"""``lattice``: a resolution-complete search over tip positions and headings with arcs of bounded curvature.
+
+In the spirit of Fu, Salzman and Alterovitz's RCS / RCS* steerable-needle planners (RSS 2021,
+ICRA 2022), written here from their papers' idea:
+
+* a search node is a continuous tip state (position and heading in the grid's mm frame) with its
+  path length; a child follows one **primitive**: a piece of ``primitive_mm`` of arc length that
+  goes straight or bends at each curvature level of ``kappa_levels`` x kappa_max towards one of
+  ``bends`` directions around the heading (2D: left or right). Positions and headings are never
+  snapped, so every path is an exact chain of arcs: curvature <= kappa_max by construction;
+* the **resolution** is a duplicate rule: a child whose (voxel, heading bin) was already reached by
+  a path at most as long is dropped. Heading bins are ``heading_bins`` per quarter turn (3D: per
+  cube face axis, 6 faces);
+* every expanded node tries the **goal connection**: the one arc from its state to the target,
+  kept when within kappa_max and free. Nodes are expanded by length plus the straight distance to
+  the target (an admissible bound), and the search stops when no open node can beat the best path
+  found: the result is the shortest path of the lattice and its goal connections;
+* the search starts from every heading bin's centre at the entry (within the device's entry cone,
+  when it has one) and from the ``arcs`` planner's shortest curve, when it finds one: the lattice
+  then returns that curve or a shorter one, never a longer one;
+* it is the **oracle**: when the open list empties without a path, no path of this resolution
+  exists (``UNREACHABLE``, ``stats["proven"]``); when the expansion, node or time budget runs out
+  first, the answer is unknown (``TIMEOUT`` without a path).
+
+Primitive validity is the point rule of :mod:`..space.curves` at samples every ``step_mm``, the
+samples returned as ``trajectory_ras`` and measured by the metrics.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from numba import types
+from numba.typed import Dict
+
+from ..anatomy.grid import OccupancyGrid
+from ..errors import PlannerInputError
+from ..space.curves import DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, curve_valid
+from .arcs import ArcsPlanner, curve_result
+from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
+from .heap import heap_pop, heap_push
+
+# Search outcomes of the kernel.
+FOUND_OPTIMAL, EXHAUSTED, OUT_OF_BUDGET = 0, 1, 2
+_TIME_CHECK_EVERY = 256
+
+
+@numba.njit(cache=True)
+def bend_direction(heading, index, count, planar, out):
+    """The ``index``-th of ``count`` unit directions normal to ``heading`` (2D: 0 left, 1 right), into ``out``."""
+    if planar:
+        sign = 1.0 if index == 0 else -1.0
+        out[0], out[1], out[2] = -heading[1] * sign, heading[0] * sign, 0.0
+        return
+    # The frame of space.curves.normal_frame: u = unit(t x e_a), a the axis least aligned with t.
+    a = 0
+    if abs(heading[1]) < abs(heading[a]):
+        a = 1
+    if abs(heading[2]) < abs(heading[a]):
+        a = 2
+    e = np.zeros(3)
+    e[a] = 1.0
+    u0 = heading[1] * e[2] - heading[2] * e[1]
+    u1 = heading[2] * e[0] - heading[0] * e[2]
+    u2 = heading[0] * e[1] - heading[1] * e[0]
+    norm = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0, u1, u2 = u0 / norm, u1 / norm, u2 / norm
+    v0 = heading[1] * u2 - heading[2] * u1
+    v1 = heading[2] * u0 - heading[0] * u2
+    v2 = heading[0] * u1 - heading[1] * u0
+    angle = 2.0 * math.pi * index / count
+    c, s = math.cos(angle), math.sin(angle)
+    out[0], out[1], out[2] = c * u0 + s * v0, c * u1 + s * v1, c * u2 + s * v2
+
+
+@numba.njit(cache=True)
+def heading_bin(heading, bins, planar):
+    """The heading's bin: 2D, ``4 * bins`` sectors of the turn; 3D, cube-map faces of ``bins`` x ``bins``
+    cells equal in angle (atan of the face coordinates)."""
+    if planar:
+        angle = math.atan2(heading[1], heading[0])
+        return int(math.floor((angle + math.pi) / (2.0 * math.pi) * 4 * bins)) % (4 * bins)
+    a = 0
+    if abs(heading[1]) > abs(heading[a]):
+        a = 1
+    if abs(heading[2]) > abs(heading[a]):
+        a = 2
+    face = 2 * a + (1 if heading[a] < 0 else 0)
+    b, c = (a + 1) % 3, (a + 2) % 3
+    scale = abs(heading[a])
+    x = (math.atan(heading[b] / scale) + 0.25 * math.pi) / (0.5 * math.pi)
+    y = (math.atan(heading[c] / scale) + 0.25 * math.pi) / (0.5 * math.pi)
+    ix = min(bins - 1, max(0, int(math.floor(x * bins))))
+    iy = min(bins - 1, max(0, int(math.floor(y * bins))))
+    return (face * bins + ix) * bins + iy
+
+
+@numba.njit(cache=True)
+def _connection(position, heading, goal, kappa_max, piece):
+    """The goal-connection arc from a state into ``piece``; False when it needs more than kappa_max
+    or more than a half circle."""
+    d0, d1, d2 = goal[0] - position[0], goal[1] - position[1], goal[2] - position[2]
+    distance = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if distance <= 0.0:
+        return False
+    cos_theta = (heading[0] * d0 + heading[1] * d1 + heading[2] * d2) / distance
+    cos_theta = min(1.0, max(-1.0, cos_theta))
+    if cos_theta <= 0.0:
+        return False
+    theta = math.acos(cos_theta)
+    for a in range(3):
+        piece[a] = position[a]
+        piece[3 + a] = heading[a]
+        piece[6 + a] = 0.0
+    if theta < 1e-9:
+        piece[9] = 0.0
+        piece[10] = distance
+        return True
+    kappa = 2.0 * math.sin(theta) / distance
+    if kappa > kappa_max * (1.0 + 1e-9):
+        return False
+    a0 = d0 - cos_theta * distance * heading[0]
+    a1 = d1 - cos_theta * distance * heading[1]
+    a2 = d2 - cos_theta * distance * heading[2]
+    norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    piece[6], piece[7], piece[8] = a0 / norm, a1 / norm, a2 / norm
+    piece[9] = kappa
+    piece[10] = theta * distance / math.sin(theta)
+    return True
+
+
+@numba.njit(cache=True)
+def _grown(array, capacity):
+    grown = np.empty((capacity,) + array.shape[1:], array.dtype)
+    grown[:array.shape[0]] = array
+    return grown
+
+
+@numba.njit(cache=True)
+def lattice_search(free, clearance, spacing, radius, step, goal, start_positions, start_headings, start_costs,
+                   kappa_max, kappas, bends, primitive, planar, bins, max_length, max_expansions, max_nodes,
+                   time_budget_s, incumbent_cost):
+    """The search of the module docstring. Start node i is (start_positions[i], start_headings[i]) at
+    length start_costs[i] (already checked); primitives bend at each of ``kappas`` or go straight;
+    goal connections bend up to ``kappa_max``. Returns (outcome, best cost, best node, its connection
+    piece, parents, bend index, curvature index (len(kappas): straight), positions, headings,
+    expansions, nodes)."""
+    n0, n1, n2 = free.shape
+    capacity = min(max_nodes, max(1024, 2 * start_positions.shape[0]))
+    position = np.zeros((capacity, 3))
+    heading = np.zeros((capacity, 3))
+    cost = np.zeros(capacity)
+    parent = np.full(capacity, -1, np.int64)
+    bend_of = np.full(capacity, -1, np.int32)
+    kappa_of = np.full(capacity, -1, np.int32)
+    best_at = Dict.empty(key_type=types.int64, value_type=types.float64)
+    keys = np.empty(1024, np.float64)
+    secondary = np.empty(1024, np.float64)
+    items = np.empty(1024, np.int64)
+    size = 0
+    nodes = 0
+    started = 0.0
+    with numba.objmode(started="f8"):
+        started = time.perf_counter()
+    for i in range(start_positions.shape[0]):
+        if nodes >= max_nodes:
+            break
+        position[nodes] = start_positions[i]
+        heading[nodes] = start_headings[i]
+        cost[nodes] = start_costs[i]
+        dx = goal - start_positions[i]
+        keys, secondary, items, size = heap_push(keys, secondary, items, size,
+                                                 start_costs[i] + math.sqrt(np.sum(dx * dx)), 0.0, nodes)
+        nodes += 1
+    best_cost = incumbent_cost
+    best_node = -1
+    best_piece = np.zeros(PIECE_WIDTH)
+    candidate = np.zeros((1, PIECE_WIDTH))
+    child = np.zeros((1, PIECE_WIDTH))
+    bend = np.zeros(3)
+    expansions = 0
+    outcome = EXHAUSTED
+    truncated = nodes < start_positions.shape[0]
+    while size > 0:
+        node, size = heap_pop(keys, secondary, items, size)
+        g = cost[node]
+        d = goal - position[node]
+        if g + math.sqrt(np.sum(d * d)) >= best_cost - 1e-9:
+            outcome = FOUND_OPTIMAL if best_node >= 0 or incumbent_cost < np.inf else EXHAUSTED
+            size = 0
+            break
+        if expansions >= max_expansions:
+            outcome = OUT_OF_BUDGET
+            break
+        if expansions % _TIME_CHECK_EVERY == 0 and expansions > 0:
+            now = 0.0
+            with numba.objmode(now="f8"):
+                now = time.perf_counter()
+            if now - started > time_budget_s:
+                outcome = OUT_OF_BUDGET
+                break
+        expansions += 1
+        # The goal connection: the one arc from this state to the target.
+        if _connection(position[node], heading[node], goal, kappa_max, candidate[0]):
+            total = g + candidate[0, 10]
+            if total < best_cost - 1e-9 and total <= max_length and curve_valid(free, clearance, spacing, radius,
+                                                                                 candidate, 1, step):
+                best_cost = total
+                best_node = node
+                best_piece[:] = candidate[0]
+        if g + primitive > max_length:
+            continue
+        for level in range(kappas.shape[0] + 1):
+            kappa = 0.0 if level == kappas.shape[0] else kappas[level]
+            count = 1 if kappa == 0.0 else bends
+            for b in range(count):
+                if nodes >= max_nodes:
+                    truncated = True      # a child was dropped: an empty open list proves nothing
+                    break
+                if nodes >= capacity:
+                    capacity = min(max_nodes, 2 * capacity)
+                    position = _grown(position, capacity)
+                    heading = _grown(heading, capacity)
+                    cost = _grown(cost, capacity)
+                    parent = _grown(parent, capacity)
+                    bend_of = _grown(bend_of, capacity)
+                    kappa_of = _grown(kappa_of, capacity)
+                if kappa == 0.0:
+                    bend[:] = 0.0
+                else:
+                    bend_direction(heading[node], b, bends, planar, bend)
+                for a in range(3):
+                    child[0, a] = position[node, a]
+                    child[0, 3 + a] = heading[node, a]
+                    child[0, 6 + a] = bend[a]
+                child[0, 9] = kappa
+                child[0, 10] = primitive
+                # The child's state: the end of the piece (the same formula as space.curves.piece_point).
+                if kappa == 0.0:
+                    for a in range(3):
+                        position[nodes, a] = position[node, a] + heading[node, a] * primitive
+                        heading[nodes, a] = heading[node, a]
+                else:
+                    along = math.sin(kappa * primitive) / kappa
+                    across = (1.0 - math.cos(kappa * primitive)) / kappa
+                    c, s = math.cos(kappa * primitive), math.sin(kappa * primitive)
+                    for a in range(3):
+                        position[nodes, a] = position[node, a] + heading[node, a] * along + bend[a] * across
+                        heading[nodes, a] = heading[node, a] * c + bend[a] * s
+                norm = math.sqrt(heading[nodes, 0] ** 2 + heading[nodes, 1] ** 2 + heading[nodes, 2] ** 2)
+                for a in range(3):
+                    heading[nodes, a] /= norm
+                g_child = g + primitive
+                d = goal - position[nodes]
+                if g_child + math.sqrt(np.sum(d * d)) >= best_cost - 1e-9:
+                    continue
+                i = int(math.floor(position[nodes, 0] / spacing[0] + 0.5))
+                j = int(math.floor(position[nodes, 1] / spacing[1] + 0.5))
+                k = int(math.floor(position[nodes, 2] / spacing[2] + 0.5))
+                if i < 0 or i >= n0 or j < 0 or j >= n1 or k < 0 or k >= n2 or free[i, j, k] == 0:
+                    continue
+                key = ((i * n1 + j) * n2 + k) * (6 * bins * bins) + heading_bin(heading[nodes], bins, planar)
+                known = best_at.get(key, np.inf)
+                if g_child >= known - 1e-9:
+                    continue
+                if not curve_valid(free, clearance, spacing, radius, child, 1, step):
+                    continue
+                best_at[key] = g_child
+                cost[nodes] = g_child
+                parent[nodes] = node
+                bend_of[nodes] = b if kappa > 0.0 else -1
+                kappa_of[nodes] = level
+                keys, secondary, items, size = heap_push(keys, secondary, items, size,
+                                                         g_child + math.sqrt(np.sum(d * d)), -g_child, nodes)
+                nodes += 1
+    if outcome == EXHAUSTED and (best_node >= 0 or incumbent_cost < np.inf):
+        outcome = FOUND_OPTIMAL
+    if truncated and outcome != FOUND_OPTIMAL:
+        outcome = OUT_OF_BUDGET
+    return (outcome, best_cost, best_node, best_piece, parent[:nodes].copy(), bend_of[:nodes].copy(),
+            kappa_of[:nodes].copy(), position[:nodes].copy(), heading[:nodes].copy(), expansions, nodes)
+
+
+def start_headings(ndim: int, bins: int) -> np.ndarray:
+    """Unit headings at the centres of every heading bin (2D: in the map's plane)."""
+    if ndim == 2:
+        angles = -np.pi + (np.arange(4 * bins) + 0.5) * 2 * np.pi / (4 * bins)
+        return np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
+    centres = np.tan(-0.25 * np.pi + (np.arange(bins) + 0.5) * 0.5 * np.pi / bins)
+    x, y = np.meshgrid(centres, centres, indexing="ij")
+    headings = []
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            h = np.zeros((bins * bins, 3))
+            h[:, axis] = sign
+            h[:, (axis + 1) % 3] = x.ravel()
+            h[:, (axis + 2) % 3] = y.ravel()
+            headings.append(h / np.linalg.norm(h, axis=1, keepdims=True))
+    return np.concatenate(headings)
+
+
+@dataclass
+class LatticePlanner:
+    """The resolution-complete lattice search and feasibility oracle (see the module docstring).
+
+    Options: ``primitive_mm`` (arc length of a primitive), ``kappa_levels`` (fractions of kappa_max),
+    ``bends`` (3D bending directions), ``heading_bins`` (per quarter turn), ``max_expansions``,
+    ``max_nodes``, ``budget_s`` (default time budget when the problem has none), ``seed_with_arcs``
+    (start from the ``arcs`` planner's curve), ``step_mm``.
+    """
+
+    primitive_mm: float = 6.0
+    kappa_levels: tuple = (1.0, 0.5)
+    bends: int = 8
+    heading_bins: int = 8
+    max_length_ratio: float | None = 1.5
+    max_expansions: int = 400_000
+    max_nodes: int = 4_000_000
+    budget_s: float = 2.0
+    seed_with_arcs: bool = True
+    step_mm: float = DEFAULT_CHECK_STEP_MM
+    name: str = "lattice"
+    prepared: PreparedGrids = field(default_factory=PreparedGrids, init=False, repr=False, compare=False)
+    _arcs: ArcsPlanner = field(default=None, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.primitive_mm) and 0.5 <= self.primitive_mm <= 50):
+            raise PlannerInputError(f"lattice: primitive_mm must be in [0.5, 50] mm, got {self.primitive_mm}")
+        levels = np.asarray(self.kappa_levels, float)
+        if levels.ndim != 1 or not len(levels) or not np.all((levels > 0) & (levels <= 1)):
+            raise PlannerInputError(f"lattice: kappa_levels must be fractions in (0, 1], got {self.kappa_levels!r}")
+        for option, low, high in (("bends", 1, 64), ("heading_bins", 1, 64), ("max_expansions", 1, 10 ** 9),
+                                  ("max_nodes", 1, 10 ** 8)):
+            value = getattr(self, option)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+                raise PlannerInputError(f"lattice: {option} must be an integer in [{low}, {high}], got {value!r}")
+        if self.max_length_ratio is not None and not (np.isfinite(self.max_length_ratio)
+                                                      and self.max_length_ratio >= 1):
+            raise PlannerInputError(f"lattice: max_length_ratio must be >= 1 (or None), got {self.max_length_ratio}")
+        if not (np.isfinite(self.budget_s) and self.budget_s > 0):
+            raise PlannerInputError(f"lattice: budget_s must be positive, got {self.budget_s}")
+        self._arcs = ArcsPlanner(step_mm=self.step_mm)
+
+    def prepare(self, grid: OccupancyGrid) -> None:
+        """The grid's arrays for the compiled checks, once per grid."""
+        self.prepared.get(grid, self._build)
+
+    def _build(self, grid: OccupancyGrid) -> CurveChecker:
+        return CurveChecker(grid, self.step_mm)
+
+    def solve(self, problem: PlanningProblem) -> PlanResult:
+        """The lattice's shortest feasible path; UNREACHABLE when the search proves there is none at
+        its resolution; TIMEOUT when the budget ran out first."""
+        problem.validate()
+        grid = problem.grid
+        checker = self.prepared.get(grid, self._build)
+        clock = Stopwatch()
+        device = problem.resolved_device
+        kappa_max = device.kappa_max_per_mm
+        planar = grid.ndim == 2
+        entry = checker.cell_to_mm(problem.start_cell)
+        goal = checker.cell_to_mm(problem.goal_cell)
+        budget_s = problem.budget_s if problem.budget_s is not None else self.budget_s
+        max_length = device.max_length_mm if device.max_length_mm is not None else np.inf
+        if self.max_length_ratio is not None:
+            max_length = min(max_length, self.max_length_ratio * float(np.linalg.norm(goal - entry)))
+        stats: dict = {"kappa_max_per_mm": kappa_max, "primitive_mm": self.primitive_mm,
+                       "heading_bins": self.heading_bins, "bends": 2 if planar else self.bends}
+        # The arcs planner's curve is an upper bound the search must beat (and the path if it cannot).
+        seed = None
+        if self.seed_with_arcs:
+            seed, facts = self._arcs.shortest(problem, checker)
+            stats["arcs"] = facts
+        incumbent = float(seed[:, 10].sum()) if seed is not None else np.inf
+        stats["seed_length_mm"] = incumbent if seed is not None else None
+        headings = start_headings(grid.ndim, self.heading_bins)
+        if device.max_entry_angle_deg is not None:
+            normal = checker.inward_normal_mm(problem.start_cell)
+            if normal is not None:
+                headings = headings[headings @ normal >= np.cos(np.radians(device.max_entry_angle_deg)) - 1e-12]
+        kappas = np.asarray(self.kappa_levels, float) * kappa_max if kappa_max > 0 else np.zeros(0)
+        remaining = max(1e-3, budget_s - clock.elapsed_s)
+        outcome, best_cost, best_node, best_piece, parents, bend_of, kappa_of, positions, node_headings, expansions, \
+            nodes = lattice_search(checker.free, checker.clearance, checker.spacing, checker.radius_mm, checker.step_mm,
+                                   goal, entry[None, :].repeat(len(headings), 0), headings, np.zeros(len(headings)),
+                                   float(kappa_max), kappas, int(2 if planar else self.bends), float(self.primitive_mm),
+                                   planar, int(self.heading_bins), float(max_length), int(self.max_expansions),
+                                   int(self.max_nodes), float(remaining), incumbent)
+        stats.update(expansions=int(expansions), nodes=int(nodes), search_s=clock.elapsed_s,
+                     proven_shortest=bool(outcome == FOUND_OPTIMAL))
+        if best_node >= 0:
+            pieces = self._chain(best_node, best_piece, parents, bend_of, kappa_of, positions, node_headings, kappas,
+                                 planar)
+            return curve_result(self.name, checker, pieces, clock, stats, {"improved_on_arcs": seed is not None})
+        if seed is not None:
+            return curve_result(self.name, checker, seed, clock, stats, {"improved_on_arcs": False})
+        if outcome == OUT_OF_BUDGET:
+            return PlanResult.failure(self.name, grid, PlanStatus.TIMEOUT,
+                                      f"the lattice search ran out of its budget ({expansions} expansions, "
+                                      f"{clock.elapsed_s:.2f} s) before finding a path or proving there is none",
+                                      clock.elapsed_s, stats)
+        stats["proven"] = True
+        return PlanResult.failure(self.name, grid, PlanStatus.UNREACHABLE,
+                                  "no curve within the device's curvature limit keeps the clearance from the entry to "
+                                  f"the target (proven at the lattice's resolution: {self.primitive_mm:g} mm arcs, "
+                                  f"{self.heading_bins} heading bins per quarter turn)", clock.elapsed_s, stats)
+
+    def _chain(self, node, last_piece, parents, bend_of, kappa_of, positions, headings, kappas, planar) -> np.ndarray:
+        """The pieces from the entry to ``node``, then its goal connection."""
+        lineage = []
+        while node >= 0:
+            lineage.append(node)
+            node = int(parents[node])
+        lineage.reverse()
+        pieces = []
+        bend = np.zeros(3)
+        levels_count = len(kappas)
+        for child in lineage[1:]:
+            origin = int(parents[child])
+            level = int(kappa_of[child])
+            kappa = 0.0 if level == levels_count else float(kappas[level])
+            if kappa > 0:
+                bend_direction(headings[origin], int(bend_of[child]), 2 if planar else self.bends, planar, bend)
+            else:
+                bend[:] = 0.0
+            pieces.append(np.concatenate([positions[origin], headings[origin], bend, [kappa, self.primitive_mm]]))
+        pieces.append(np.asarray(last_piece, float))
+        return np.asarray(pieces)
+

@@ -1,0 +1,284 @@
+"""Curves of bounded curvature: circular arcs and straight runs joined with a continuous heading.
+
+A curve is a chain of **pieces**, each a row of :data:`PIECE_WIDTH` floats in the grid's mm frame
+(the grid's voxel axes scaled by its spacing, so lengths and angles are physical):
+
+``start (3), heading t (3, unit), bending direction b (3, unit, normal to t), curvature (1/mm), length (mm)``
+
+A piece's point at arc length s is ``start + t sin(k s)/k + b (1 - cos(k s))/k`` (``start + t s``
+when k = 0), its heading ``t cos(k s) + b sin(k s)``. Chains built with :func:`chain_piece` start
+each piece where the last ended, at its heading, so every chain is G1 and its curvature is that of
+its pieces. 2D maps use the same frame with the third component 0.
+
+Validity is the point rule of :mod:`.validity` (inside the grid, nearest cell free, linearly
+interpolated clearance at least the catheter radius), checked in float64 on the grid's own
+clearance map, at every sample of the curve: samples at most ``step_mm`` apart, the same samples a
+planner returns and the metrics measure. :class:`CurveChecker` holds one grid's arrays.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from ..anatomy.grid import OccupancyGrid
+from ..errors import PlannerInputError
+
+PIECE_WIDTH = 11
+# Samples of a checked curve are this far apart at most: the spacing of the issue's brute-force
+# reference, and a quarter of a 2 mm voxel.
+DEFAULT_CHECK_STEP_MM = 0.5
+_STRAIGHT_KAPPA = 1e-12
+
+
+@numba.njit(cache=True)
+def piece_point(piece, s, out):
+    """The point of ``piece`` at arc length ``s`` (mm frame) into ``out`` (3,)."""
+    k = piece[9]
+    if k < _STRAIGHT_KAPPA:
+        for a in range(3):
+            out[a] = piece[a] + piece[3 + a] * s
+    else:
+        along = math.sin(k * s) / k
+        across = (1.0 - math.cos(k * s)) / k
+        for a in range(3):
+            out[a] = piece[a] + piece[3 + a] * along + piece[6 + a] * across
+
+
+@numba.njit(cache=True)
+def piece_heading(piece, s, out):
+    """The unit heading of ``piece`` at arc length ``s`` into ``out`` (3,)."""
+    k = piece[9]
+    c, n = math.cos(k * s), math.sin(k * s)
+    for a in range(3):
+        out[a] = piece[3 + a] * c + piece[6 + a] * n
+
+
+@numba.njit(cache=True)
+def _samples_of(length, step):
+    return max(1, int(math.ceil(length / step - 1e-9)))
+
+
+@numba.njit(cache=True)
+def curve_sample_count(pieces, count, step):
+    """How many samples :func:`curve_samples` gives a chain (its start and every piece's samples)."""
+    total = 1
+    for p in range(count):
+        total += _samples_of(pieces[p, 10], step)
+    return total
+
+
+@numba.njit(cache=True)
+def curve_samples(pieces, count, step):
+    """(M, 3) mm-frame samples of a chain: its start, then each piece at ``ceil(L / step)`` equal
+    arc-length steps (so no two samples are further apart than ``step`` along the curve)."""
+    out = np.empty((curve_sample_count(pieces, count, step), 3))
+    point = np.empty(3)
+    for a in range(3):
+        out[0, a] = pieces[0, a]
+    row = 1
+    for p in range(count):
+        n = _samples_of(pieces[p, 10], step)
+        for i in range(1, n + 1):
+            piece_point(pieces[p], pieces[p, 10] * i / n, point)
+            for a in range(3):
+                out[row, a] = point[a]
+            row += 1
+    return out
+
+
+@numba.njit(cache=True)
+def point_valid_mm(free, clearance, spacing, radius, x, y, z):
+    """The point rule at a mm-frame point of a grid (``free``/``clearance`` of shape (n0, n1, n2);
+    a 2D map has n2 = 1)."""
+    n0, n1, n2 = free.shape
+    i, j, k = x / spacing[0], y / spacing[1], z / spacing[2]
+    if i < 0.0 or i > n0 - 1 or j < 0.0 or j > n1 - 1 or k < 0.0 or k > n2 - 1:
+        return False
+    if free[int(math.floor(i + 0.5)), int(math.floor(j + 0.5)), int(math.floor(k + 0.5))] == 0:
+        return False
+    bi = min(int(math.floor(i)), n0 - 2) if n0 > 1 else 0
+    bj = min(int(math.floor(j)), n1 - 2) if n1 > 1 else 0
+    bk = min(int(math.floor(k)), n2 - 2) if n2 > 1 else 0
+    wi, wj, wk = i - bi, j - bj, k - bk
+    value = 0.0
+    for di in range(2 if n0 > 1 else 1):
+        fi = wi if di else 1.0 - wi
+        for dj in range(2 if n1 > 1 else 1):
+            fj = wj if dj else 1.0 - wj
+            for dk in range(2 if n2 > 1 else 1):
+                fk = wk if dk else 1.0 - wk
+                w = fi * fj * fk
+                if w != 0.0:
+                    value += w * clearance[bi + di, bj + dj, bk + dk]
+    return value >= radius
+
+
+@numba.njit(cache=True)
+def curve_valid(free, clearance, spacing, radius, pieces, count, step):
+    """Whether every sample of a chain (:func:`curve_samples`) keeps the point rule.
+
+    Samples are visited coarse to fine (every 16th, then every 4th, then the rest), so a blocked
+    curve is usually rejected after a few lookups wherever along it the obstacle lies.
+    """
+    point = np.empty(3)
+    if not point_valid_mm(free, clearance, spacing, radius, pieces[0, 0], pieces[0, 1], pieces[0, 2]):
+        return False
+    for stride in (16, 4, 1):
+        for p in range(count):
+            n = _samples_of(pieces[p, 10], step)
+            for i in range(1, n + 1):
+                if i % stride != 0 or (stride < 16 and i % (stride * 4) == 0):
+                    continue
+                piece_point(pieces[p], pieces[p, 10] * i / n, point)
+                if not point_valid_mm(free, clearance, spacing, radius, point[0], point[1], point[2]):
+                    return False
+    return True
+
+
+@numba.njit(cache=True)
+def first_valid_curve(free, clearance, spacing, radius, pieces, counts, order, step):
+    """The first index of ``order`` whose chain ``pieces[index, :counts[index]]`` is valid; -1 if none."""
+    for position in range(order.shape[0]):
+        index = order[position]
+        if curve_valid(free, clearance, spacing, radius, pieces[index], counts[index], step):
+            return index
+    return -1
+
+
+# --------------------------------------------------------------------------------------------
+# Closed-form pieces (numpy, vectorised over candidates)
+# --------------------------------------------------------------------------------------------
+def unit(vectors: np.ndarray) -> np.ndarray:
+    norms = np.linalg.norm(vectors, axis=-1, keepdims=True)
+    return vectors / np.where(norms > 0, norms, 1.0)
+
+
+def normal_frame(headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors u, v normal to each heading (..., 3), with (t, u, v) right-handed."""
+    headings = np.asarray(headings, float)
+    # The axis least aligned with the heading keeps the cross product well conditioned.
+    helper = np.eye(3)[np.argmin(np.abs(headings), axis=-1)]
+    u = unit(np.cross(headings, helper))
+    v = np.cross(headings, u)
+    return u, v
+
+
+def arc_to_point(starts: np.ndarray, headings: np.ndarray, goal: np.ndarray) -> dict:
+    """The one circular arc (or straight run) leaving each start at its heading and ending on ``goal``.
+
+    It lies in the plane of the heading and the chord, with curvature 2 sin(theta) / |chord| and a
+    turn of 2 theta, theta the angle between heading and chord. Returns arrays: ``bend`` (unit,
+    normal to the heading; zero for a straight run), ``kappa``, ``length``, ``end_heading``, and
+    ``ok`` (False where the goal lies behind the heading, theta >= 90 degrees, which would need more
+    than a half circle).
+    """
+    chord = np.asarray(goal, float) - starts
+    distance = np.linalg.norm(chord, axis=-1)
+    safe = np.where(distance > 0, distance, 1.0)
+    cos_theta = np.clip(np.einsum("...a,...a->...", headings, chord) / safe, -1.0, 1.0)
+    theta = np.arccos(cos_theta)
+    across = chord - cos_theta[..., None] * safe[..., None] * headings
+    bend = unit(across)
+    straight = theta < 1e-9
+    sin_theta = np.sin(theta)
+    kappa = np.where(straight, 0.0, 2.0 * sin_theta / safe)
+    length = np.where(straight, distance, theta * safe / np.where(straight, 1.0, sin_theta))
+    turn = 2.0 * theta
+    end_heading = np.cos(turn)[..., None] * headings + np.sin(turn)[..., None] * bend
+    bend = np.where(straight[..., None], 0.0, bend)
+    return {"bend": bend, "kappa": kappa, "length": length, "end_heading": end_heading,
+            "ok": (theta < 0.5 * np.pi) & (distance > 0)}
+
+
+def advance(starts: np.ndarray, headings: np.ndarray, bends: np.ndarray, kappa: np.ndarray,
+            length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """End points and headings of pieces (vectorised :func:`piece_point` / :func:`piece_heading`)."""
+    kappa = np.asarray(kappa, float)
+    length = np.asarray(length, float)
+    curved = kappa > _STRAIGHT_KAPPA
+    safe = np.where(curved, kappa, 1.0)
+    along = np.where(curved, np.sin(kappa * length) / safe, length)
+    across = np.where(curved, (1.0 - np.cos(kappa * length)) / safe, 0.0)
+    ends = starts + headings * along[..., None] + bends * across[..., None]
+    end_headings = headings * np.cos(kappa * length)[..., None] + bends * np.sin(kappa * length)[..., None]
+    return ends, end_headings
+
+
+def pack_pieces(starts, headings, bends, kappa, length) -> np.ndarray:
+    """(..., PIECE_WIDTH) rows of pieces from their fields."""
+    shape = np.shape(kappa)
+    return np.concatenate([np.broadcast_to(starts, shape + (3,)), np.broadcast_to(headings, shape + (3,)),
+                           np.broadcast_to(bends, shape + (3,)), np.asarray(kappa, float)[..., None],
+                           np.asarray(length, float)[..., None]], axis=-1)
+
+
+class CurveChecker:
+    """One grid's arrays for compiled curve checks, and the grid's mm frame.
+
+    The mm frame is the grid's voxel axes times its spacing; it is metric when those axes are
+    orthogonal, as on every grid ``build_grid``, ``slice2d`` and ``coarsened`` make (checked here).
+    """
+
+    def __init__(self, grid: OccupancyGrid, step_mm: float = DEFAULT_CHECK_STEP_MM):
+        axes = np.asarray(grid.index_to_ras, float)[:3, :grid.ndim] / grid.spacing_mm
+        if np.abs(axes.T @ axes - np.eye(grid.ndim)).max() > 1e-6:
+            raise PlannerInputError("curvature-constrained planning needs a grid with orthogonal voxel axes; "
+                                    "resample the grid (catheter-rl-planner grid builds RAS-aligned ones)")
+        self.grid = grid
+        self.ndim = grid.ndim
+        self.step_mm = float(step_mm)
+        to3 = (lambda a: a[..., None]) if grid.ndim == 2 else (lambda a: a)
+        self.free = np.ascontiguousarray(to3(grid.free).astype(np.uint8))
+        self.clearance = np.ascontiguousarray(to3(np.asarray(grid.clearance_mm, np.float64)))
+        spacing = np.ones(3)
+        spacing[:grid.ndim] = grid.spacing_mm
+        self.spacing = spacing
+        self.radius_mm = float(grid.catheter_radius_mm)
+
+    def cell_to_mm(self, cell) -> np.ndarray:
+        point = np.zeros(3)
+        point[:self.ndim] = np.asarray(cell, float) * self.spacing[:self.ndim]
+        return point
+
+    def mm_to_ras(self, points_mm: np.ndarray) -> np.ndarray:
+        index = np.asarray(points_mm, float)[:, :self.ndim] / self.spacing[:self.ndim]
+        return self.grid.index_to_ras_points(index)
+
+    def valid(self, pieces: np.ndarray) -> bool:
+        pieces = np.ascontiguousarray(pieces, float).reshape(-1, PIECE_WIDTH)
+        return bool(curve_valid(self.free, self.clearance, self.spacing, self.radius_mm, pieces, len(pieces),
+                                self.step_mm))
+
+    def first_valid(self, pieces: np.ndarray, counts: np.ndarray, order: np.ndarray) -> int:
+        """The first candidate of ``order`` whose chain is valid; -1 when none is."""
+        return int(first_valid_curve(self.free, self.clearance, self.spacing, self.radius_mm,
+                                     np.ascontiguousarray(pieces, float), np.ascontiguousarray(counts, np.int64),
+                                     np.ascontiguousarray(order, np.int64), self.step_mm))
+
+    def samples_mm(self, pieces: np.ndarray) -> np.ndarray:
+        pieces = np.ascontiguousarray(pieces, float).reshape(-1, PIECE_WIDTH)
+        return curve_samples(pieces, len(pieces), self.step_mm)
+
+    def inward_normal_mm(self, cell, window: int = 4) -> np.ndarray | None:
+        """The unit inward normal of the brain surface near ``cell`` (mm frame): the gradient of the
+        brain mask smoothed over a few voxels. None on a grid without a brain mask or deep inside it."""
+        mask = self.grid.masks.get("outside_brain")
+        if mask is None:
+            return None
+        from scipy import ndimage
+
+        cell = np.asarray(cell, int)
+        lo = np.maximum(cell - window, 0)
+        hi = np.minimum(cell + window + 1, self.grid.shape)
+        brain = (~mask[tuple(slice(a, b) for a, b in zip(lo, hi))]).astype(float)
+        smooth = ndimage.gaussian_filter(brain, sigma=1.5, mode="nearest")
+        centre = tuple(cell - lo)
+        gradient = np.array([np.gradient(smooth, axis=a)[centre] for a in range(self.ndim)]) / self.spacing[:self.ndim]
+        if not np.linalg.norm(gradient) > 1e-9:
+            return None
+        normal = np.zeros(3)
+        normal[:self.ndim] = gradient / np.linalg.norm(gradient)
+        return normal

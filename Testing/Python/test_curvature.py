@@ -1,0 +1,418 @@
+"""The device, the curvature-constrained planners (arcs, lattice) and feasibility as success.
+
+Arc geometry is checked against closed forms; the planners against hand-built maps whose answer is
+known (a blocked chord, an S-shaped maze, a sealed target, a hairpin no bounded-curvature curve can
+turn), and every success of every planner against the metrics.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
+from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
+from CatheterRLPlannerLib.cli import main
+from CatheterRLPlannerLib.device import Device, device_from_dict, device_names, load_device
+from CatheterRLPlannerLib.errors import EmptyMaskError, InputReadError, PlannerInputError
+from CatheterRLPlannerLib.planning import PlanningProblem, PlanStatus, make_planner
+from CatheterRLPlannerLib.planning.measure import plan_and_measure
+from CatheterRLPlannerLib.space.curves import CurveChecker, advance, arc_to_point, curve_samples, pack_pieces
+from CatheterRLPlannerLib.space.validity import points_valid_ras
+from CatheterRLPlannerLib.trajectory import menger_curvature, trajectory_metrics
+
+
+def _map(vessels: np.ndarray, radius_mm: float, spacing_mm: float = 1.0, target=None):
+    ndim = vessels.ndim
+    matrix = np.zeros((4, ndim + 1))
+    matrix[:ndim, :ndim] = np.eye(ndim) * spacing_mm
+    matrix[3, ndim] = 1.0
+    empty = np.zeros_like(vessels)
+    return assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, target, matrix, radius_mm, {},
+                         entry_min_height_mm=None)
+
+
+def _device(kappa: float, grid) -> Device:
+    return Device(name="test", kappa_max_per_mm=kappa, diameter_mm=2 * grid.catheter_radius_mm)
+
+
+def _assert_feasible(measured, grid, kappa):
+    """An independent check of a success: the points' Menger curvature and the point rule."""
+    points = measured.trajectory_ras
+    assert measured.result.success and measured.metrics.feasible
+    assert np.max(np.linalg.norm(np.diff(points, axis=0), axis=1)) <= 1.0 + 1e-9
+    assert menger_curvature(points).max(initial=0.0) <= kappa * (1 + 1e-6) + 1e-7
+    assert points_valid_ras(grid, points).all() or measured.result.trajectory_ras is None
+
+
+# --------------------------------------------------------------------------------------------
+# Arc geometry
+# --------------------------------------------------------------------------------------------
+def test_the_closing_arc_ends_on_the_goal_with_its_closed_form_curvature():
+    rng = np.random.default_rng(0)
+    starts = rng.uniform(-50, 50, (200, 3))
+    goals = starts + rng.uniform(-80, 80, (200, 3))
+    headings = rng.normal(size=(200, 3))
+    headings /= np.linalg.norm(headings, axis=1, keepdims=True)
+    for start, goal, heading in zip(starts, goals, headings):
+        arc = arc_to_point(start[None], heading[None], goal)
+        if not arc["ok"][0]:
+            continue
+        chord = goal - start
+        theta = math.acos(np.clip(heading @ chord / np.linalg.norm(chord), -1, 1))
+        assert arc["kappa"][0] == pytest.approx(2 * math.sin(theta) / np.linalg.norm(chord), rel=1e-9, abs=1e-12)
+        end, end_heading = advance(start[None], heading[None], arc["bend"], arc["kappa"], arc["length"])
+        np.testing.assert_allclose(end[0], goal, atol=1e-8)
+        assert np.linalg.norm(end_heading[0]) == pytest.approx(1.0)
+        # Samples of the exact arc have exactly its curvature.
+        piece = pack_pieces(start, heading, arc["bend"][0], arc["kappa"][0], arc["length"][0])[None]
+        points = curve_samples(piece, 1, 0.5)
+        np.testing.assert_allclose(points[-1], goal, atol=1e-8)
+        curvature = menger_curvature(points)
+        np.testing.assert_allclose(curvature, arc["kappa"][0], rtol=1e-6, atol=1e-9)
+
+
+def test_chained_pieces_keep_the_heading_and_the_largest_curvature():
+    start, heading = np.zeros(3), np.array([1.0, 0, 0])
+    up, down = np.array([0, 1.0, 0]), np.array([0, -1.0, 0])
+    mid, mid_heading = advance(start[None], heading[None], up[None], np.array([0.02]), np.array([30.0]))
+    bend = np.cross(np.cross(mid_heading[0], down), mid_heading[0])
+    bend /= np.linalg.norm(bend)
+    pieces = np.stack([pack_pieces(start, heading, up, 0.02, 30.0),
+                       pack_pieces(mid[0], mid_heading[0], bend, 0.01, 40.0)])
+    points = curve_samples(pieces, 2, 0.5)
+    assert len(points) == 1 + 60 + 80
+    # An S-bend: the junction joins the arcs with a common tangent, so no sample bends harder than 0.02.
+    assert menger_curvature(points).max() <= 0.02 * (1 + 1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# The arcs planner
+# --------------------------------------------------------------------------------------------
+def test_a_free_chord_is_planned_straight_and_a_blocked_one_bends():
+    free = np.zeros((120, 60, 60), bool)
+    grid = _map(free, 1.0)
+    arcs = make_planner("arcs")
+    problem = PlanningProblem(grid, (10, 30, 30), (110, 30, 30), device=_device(0.014, grid))
+    measured = plan_and_measure(arcs, problem)
+    assert measured.result.success and measured.result.stats["shape"] == "straight"
+    assert measured.metrics.length_mm == pytest.approx(100.0)
+    blocked = free.copy()
+    blocked[55:65, 25:35, 25:35] = True                 # a vessel across the chord
+    grid = _map(blocked, 1.0)
+    problem = PlanningProblem(grid, (10, 30, 30), (110, 30, 30), device=_device(0.014, grid))
+    measured = plan_and_measure(make_planner("arcs"), problem)
+    assert measured.result.success and measured.result.stats["shape"] != "straight"
+    assert measured.metrics.max_curvature_per_mm > 0 and measured.metrics.length_mm > 100.0
+    _assert_feasible(measured, grid, 0.014)
+    # A rigid needle cannot go round it.
+    rigid = plan_and_measure(make_planner("arcs"), PlanningProblem(grid, (10, 30, 30), (110, 30, 30),
+                                                                   device=_device(0.0, grid)))
+    assert rigid.result.status is PlanStatus.NO_SOLUTION and not rigid.reached
+
+
+def test_arcs_respect_the_insertion_length_and_the_entry_cone():
+    grid = _map(np.zeros((120, 60, 60), bool), 1.0)
+    long_way = Device("short", 0.014, 2.0, max_length_mm=80.0)
+    result = make_planner("arcs").solve(PlanningProblem(grid, (10, 30, 30), (110, 30, 30), device=long_way))
+    assert result.status is PlanStatus.NO_SOLUTION
+    # A brain mask whose inward normal at the entry is +i: a straight entry to a target straight
+    # ahead is inside a 10-degree cone, one to a target 60 degrees off is not reachable straight.
+    outside = np.zeros((120, 60, 60), bool)
+    outside[:5] = True
+    empty = np.zeros_like(outside)
+    matrix = np.eye(4)
+    grid = assemble_grid({"outside_brain": outside, "vessels": empty, "cst": empty}, None, matrix, 1.0, {},
+                         entry_min_height_mm=None)
+    cone = Device("cone", 0.0, 2.0, max_entry_angle_deg=10.0)
+    ahead = make_planner("arcs").solve(PlanningProblem(grid, (8, 30, 30), (60, 30, 30), device=cone))
+    assert ahead.success
+    aside = make_planner("arcs").solve(PlanningProblem(grid, (8, 30, 30), (30, 30 + 38, 30), device=cone)) \
+        if False else make_planner("arcs").solve(PlanningProblem(grid, (8, 10, 30), (30, 48, 30), device=cone))
+    assert aside.status is PlanStatus.NO_SOLUTION
+
+
+# --------------------------------------------------------------------------------------------
+# The lattice planner (the oracle)
+# --------------------------------------------------------------------------------------------
+def _s_maze():
+    """Two walls with gaps on opposite sides: only an S-shaped curve passes both."""
+    vessels = np.zeros((160, 80), bool)
+    vessels[48:52, :] = True
+    vessels[48:52, 8:25] = False
+    vessels[108:112, :] = True
+    vessels[108:112, 56:73] = False
+    return _map(vessels, 1.0)
+
+
+def test_the_lattice_solves_a_maze_no_single_arc_can():
+    grid = _s_maze()
+    device = _device(0.05, grid)
+    problem = PlanningProblem(grid, (5, 40), (155, 40), device=device, budget_s=30.0)
+    single = make_planner("arcs", two_arcs=False).solve(problem)
+    assert single.status is PlanStatus.NO_SOLUTION
+    lattice = make_planner("lattice", seed_with_arcs=False)
+    measured = plan_and_measure(lattice, problem)
+    assert measured.result.success, measured.result.reason
+    _assert_feasible(measured, grid, 0.05)
+    points = grid.ras_to_index_points(measured.trajectory_ras)
+    crossing_first = points[np.argmin(np.abs(points[:, 0] - 50))]
+    crossing_second = points[np.argmin(np.abs(points[:, 0] - 110))]
+    assert 8 <= crossing_first[1] <= 24 and 56 <= crossing_second[1] <= 72
+
+
+def test_the_lattice_proves_a_sealed_target_and_a_hairpin_infeasible():
+    vessels = np.zeros((100, 100), bool)
+    ii, jj = np.indices(vessels.shape)
+    ring = np.hypot(ii - 70, jj - 50)
+    vessels |= (ring >= 8) & (ring <= 11)
+    grid = _map(vessels, 1.0)
+    problem = PlanningProblem(grid, (10, 50), (70, 50), device=_device(0.02, grid), budget_s=60.0)
+    result = make_planner("lattice", max_length_ratio=None).solve(problem)
+    assert result.status is PlanStatus.UNREACHABLE and result.stats["proven"]
+    # A hairpin: the target sits at the end of a 10 mm wide pocket that opens away from the entry.
+    # A grid path turns into it; a catheter bending at most 1/50 mm^-1 cannot.
+    vessels = np.zeros((100, 100), bool)
+    vessels[40:44, 20:90] = True              # the pocket's near wall, between entry and target
+    vessels[40:80, 86:90] = True              # its closed end
+    vessels[56:60, 20:90] = True              # its far wall
+    grid = _map(vessels, 1.0)
+    problem = PlanningProblem(grid, (20, 50), (50, 80), device=_device(0.02, grid), budget_s=60.0)
+    assert make_planner("astar").solve(problem).success
+    result = make_planner("lattice", max_length_ratio=None).solve(problem)
+    assert result.status is PlanStatus.UNREACHABLE and result.stats["proven"], result.reason
+    # With a tight enough bend it turns in.
+    tight = PlanningProblem(grid, (20, 50), (50, 80), device=_device(0.25, grid), budget_s=60.0)
+    measured = plan_and_measure(make_planner("lattice", max_length_ratio=None, primitive_mm=2.0), tight)
+    assert measured.result.success, measured.result.reason
+    _assert_feasible(measured, grid, 0.25)
+
+
+@pytest.mark.parametrize("ndim, seed", [(2, 1), (2, 2), (3, 3), (3, 4)])
+def test_the_lattice_is_never_longer_than_arcs(ndim, seed):
+    grid = synthetic_map((64,) * ndim if ndim == 2 else (40,) * 3, seed, obstacle_fraction=0.12,
+                         catheter_radius_mm=0.5)
+    device = _device(0.05, grid)
+    rng = np.random.default_rng(seed)
+    free = np.argwhere(grid.free)
+    both = 0
+    for _ in range(12):
+        entry, target = (tuple(int(v) for v in free[rng.integers(len(free))]) for _ in range(2))
+        if np.linalg.norm(np.subtract(entry, target)) < 10:
+            continue
+        problem = PlanningProblem(grid, entry, target, device=device, budget_s=5.0)
+        arcs = plan_and_measure(make_planner("arcs"), problem)
+        lattice = plan_and_measure(make_planner("lattice"), problem)
+        if arcs.result.success:
+            assert lattice.result.success
+            assert lattice.metrics.length_mm <= arcs.metrics.length_mm + 1e-6
+            both += 1
+        for measured in (arcs, lattice):
+            if measured.result.success:
+                _assert_feasible(measured, grid, 0.05)
+    assert both >= 2
+
+
+def test_every_success_of_every_planner_is_feasible_under_the_metrics():
+    grid = synthetic_map((48, 48, 48), 7, obstacle_fraction=0.1, catheter_radius_mm=0.5)
+    device = _device(0.05, grid)
+    rng = np.random.default_rng(7)
+    free = np.argwhere(grid.free)
+    seen = {name: {"success": 0, "reached": 0} for name in ("arcs", "lattice", "astar", "rrtstar", "ga3c")}
+    planners = {name: make_planner(name) for name in seen}
+    for index in range(6):
+        entry, target = (tuple(int(v) for v in free[rng.integers(len(free))]) for _ in range(2))
+        for name, planner in planners.items():
+            problem = PlanningProblem(grid, entry, target, device=device, max_iterations=2000 if name == "rrtstar"
+                                      else None, seed=index, budget_s=2.0 if name == "lattice" else None)
+            measured = plan_and_measure(planner, problem)
+            seen[name]["reached"] += measured.reached
+            if measured.result.success:
+                seen[name]["success"] += 1
+                independent = trajectory_metrics(measured.trajectory_ras, grid, device.kappa_max_per_mm)
+                assert independent.feasible
+                assert independent.max_curvature_per_mm <= device.kappa_max_per_mm * (1 + 1e-6) + 1e-7
+                assert independent.min_clearance_mm >= grid.catheter_radius_mm - 1e-6
+            elif measured.reached:
+                assert measured.result.status is PlanStatus.INFEASIBLE
+                assert not measured.metrics.feasible and "infeasible" in measured.result.reason
+    assert seen["lattice"]["success"] >= 3
+
+
+def test_an_infeasible_grid_path_is_reached_but_no_success():
+    vessels = np.zeros((60, 60), bool)
+    vessels[28:32, 0:45] = True              # a wall the path must turn sharply round
+    grid = _map(vessels, 0.5)
+    problem = PlanningProblem(grid, (10, 10), (50, 10), device=_device(0.014, grid))
+    measured = plan_and_measure(make_planner("astar"), problem)
+    assert measured.reached and not measured.result.success
+    assert measured.result.status is PlanStatus.INFEASIBLE and "curvature" in measured.result.reason
+    record = measured.record()
+    assert record["reached"] and not record["success"] and record["feasible"] is False
+
+
+# --------------------------------------------------------------------------------------------
+# Devices
+# --------------------------------------------------------------------------------------------
+def test_the_presets_load():
+    assert {"eden2020", "unc100", "rigid"} <= set(device_names())
+    eden = load_device("eden2020")
+    assert (eden.kappa_max_per_mm, eden.diameter_mm) == (0.014, 2.5)
+    unc = load_device("unc100")
+    assert unc.min_bend_radius_mm == pytest.approx(100.0) and unc.diameter_mm == 2.0
+    assert unc.max_length_mm == 150.0 and unc.max_entry_angle_deg == 90.0
+    rigid = load_device("rigid")
+    assert rigid.kappa_max_per_mm == 0 and not rigid.steerable and rigid.min_bend_radius_mm == math.inf
+    assert load_device().name == "eden2020"
+    assert eden.with_overrides(kappa_max_per_mm=0.02).kappa_max_per_mm == 0.02
+
+
+@pytest.mark.parametrize("payload, message", [
+    ({"name": "x", "kappa_max_per_mm": -0.1, "diameter_mm": 2}, "kappa_max"),
+    ({"name": "x", "kappa_max_per_mm": float("nan"), "diameter_mm": 2}, "finite"),
+    ({"name": "x", "kappa_max_per_mm": 0.01}, "lacks diameter_mm"),
+    ({"name": "x", "kappa_max": 0.01, "kappa_max_per_mm": 0.01, "diameter_mm": 2}, "unknown keys kappa_max"),
+    ({"name": "x", "kappa_max_per_mm": "0.01", "diameter_mm": 2}, "finite number"),
+    ({"name": "x", "kappa_max_per_mm": 0.01, "diameter_mm": 2, "max_entry_angle_deg": 0}, "entry angle"),
+    ([1, 2], "JSON object"),
+])
+def test_bad_devices_fail_clearly(payload, message):
+    with pytest.raises(PlannerInputError, match=message):
+        device_from_dict(payload)
+
+
+def test_bad_device_files_and_names_fail_clearly(tmp_path):
+    with pytest.raises(PlannerInputError, match="unknown device 'nope'; the presets are"):
+        load_device("nope")
+    broken = tmp_path / "broken.json"
+    broken.write_text("{not json")
+    with pytest.raises(InputReadError, match="not valid JSON"):
+        load_device(broken)
+    with pytest.raises(InputReadError, match="does not exist"):
+        load_device(tmp_path / "missing.json")
+    nan = tmp_path / "nan.json"
+    nan.write_text('{"name": "n", "kappa_max_per_mm": NaN, "diameter_mm": 2}')
+    with pytest.raises(PlannerInputError, match="finite"):
+        load_device(nan)
+
+
+def test_a_grid_is_remargined_for_another_diameter_as_if_built_for_it():
+    grid_thin = synthetic_map((50, 50, 50), 11, catheter_radius_mm=0.5)
+    thick = synthetic_map((50, 50, 50), 11, catheter_radius_mm=1.5)
+    remargined = grid_thin.with_catheter_radius(1.5)
+    np.testing.assert_array_equal(remargined.occupancy, thick.occupancy)
+    np.testing.assert_array_equal(remargined.masks["margin"], thick.masks["margin"])
+    np.testing.assert_array_equal(remargined.masks["entry"], thick.masks["entry"])
+    np.testing.assert_array_equal(remargined.masks["target"], thick.masks["target"])
+    assert grid_thin.with_catheter_radius(0.5) is grid_thin
+    with pytest.raises(EmptyMaskError, match="leaves no free voxel"):
+        grid_thin.with_catheter_radius(40.0)
+
+
+def test_a_problem_refuses_a_device_the_grid_was_not_margined_for():
+    grid = synthetic_map((30, 30), 1, catheter_radius_mm=0.5)
+    free = [tuple(int(v) for v in c) for c in np.argwhere(grid.free)[[0, -1]]]
+    with pytest.raises(PlannerInputError, match="re-margin"):
+        PlanningProblem(grid, free[0], free[1], device=load_device("eden2020")).validate()
+
+
+# --------------------------------------------------------------------------------------------
+# The CLI
+# --------------------------------------------------------------------------------------------
+@pytest.fixture
+def open_grid_dir(tmp_path):
+    vessels = np.zeros((60, 40, 40), bool)
+    vessels[28:32, 18:22, 18:22] = True        # a bend of the catheter (sagitta 4.5 mm over 50 mm) passes it
+    matrix = np.eye(4)
+    matrix[:3, 3] = (-30.0, -20.0, -20.0)
+    empty = np.zeros_like(vessels)
+    grid = assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, matrix, 1.25, {},
+                         entry_min_height_mm=None)
+    save_grid(grid, tmp_path / "grid")
+    return tmp_path / "grid", grid
+
+
+def _ras(grid, cell):
+    return ",".join(f"{v:.3f}" for v in grid.index_to_ras_points(np.array(cell, float)))
+
+
+@pytest.mark.parametrize("planner", ["lattice", "arcs", "astar", "rrtstar"])
+def test_plan_json_prints_the_measured_curve_for_every_planner(open_grid_dir, capsys, planner):
+    folder, grid = open_grid_dir
+    code = main(["plan", "--grid", str(folder), "--planner", planner, "--entry", _ras(grid, (5, 20, 20)),
+                 "--target", _ras(grid, (55, 20, 20)), "--json"] + (["--iterations", "2000"] if planner == "rrtstar"
+                                                                    else []))
+    result = json.loads(capsys.readouterr().out)
+    assert code == (0 if result["success"] else 1)
+    assert result["device"]["name"] == "eden2020" and result["device"]["diameter_mm"] == 2.5
+    curve = result["trajectory_ras"] if result["success"] else result["best_infeasible"]
+    assert curve is not None and result["reached"]
+    steps = np.linalg.norm(np.diff(np.asarray(curve), axis=0), axis=1)
+    assert steps.max() <= 1.0 + 1e-3
+    np.testing.assert_allclose(curve[0], result["waypoints_ras"][0], atol=1e-3)
+    if planner in ("lattice", "arcs"):
+        assert result["success"] and result["feasible"]
+        assert result["max_curvature_per_mm"] <= 0.014 * (1 + 1e-6)
+    elif not result["success"]:
+        assert result["status"] == "infeasible" and result["trajectory_ras"] is None
+
+
+def test_plan_device_flags(open_grid_dir, capsys, tmp_path):
+    folder, grid = open_grid_dir
+    args = ["plan", "--grid", str(folder), "--planner", "arcs", "--entry", _ras(grid, (5, 20, 20)),
+            "--target", _ras(grid, (55, 20, 20)), "--json"]
+    assert main(args + ["--device", "unc100"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["device"]["name"] == "unc100" and result["device"]["diameter_mm"] == 2.0
+    assert main(args + ["--device", "rigid"]) == 1
+    result = json.loads(capsys.readouterr().out)
+    assert result["status"] == "no_solution" and not result["reached"]
+    custom = tmp_path / "mine.json"
+    custom.write_text(json.dumps({"name": "mine", "kappa_max_per_mm": 0.03, "diameter_mm": 1.0}))
+    assert main(args + ["--device", str(custom), "--kappa-max", "0.02"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["device"]["kappa_max_per_mm"] == 0.02 and result["device"]["diameter_mm"] == 1.0
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--kappa-max", "-0.01"], "kappa_max must be in"),
+    (["--kappa-max", "nan"], "finite"),
+    (["--catheter-diameter", "25"], "diameter must be in [0, 20] mm"),
+    (["--device", "nope"], "unknown device 'nope'"),
+])
+def test_bad_device_input_is_one_line_exit_2_and_writes_nothing(open_grid_dir, tmp_path, capsys, flags, message):
+    folder, grid = open_grid_dir
+    out = tmp_path / "curve.mrk.json"
+    code = main(["plan", "--grid", str(folder), "--entry", _ras(grid, (5, 20, 20)), "--target",
+                 _ras(grid, (55, 20, 20)), "--out", str(out)] + flags)
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == ""
+    assert len(captured.err.strip().splitlines()) == 1 and message in captured.err
+    assert not out.exists()
+
+
+def test_a_diameter_that_leaves_no_free_space_is_one_line_exit_2(tmp_path, capsys):
+    outside = np.ones((16, 16, 16), bool)
+    outside[2:14, 2:14, 2:14] = False
+    empty = np.zeros_like(outside)
+    grid = assemble_grid({"outside_brain": outside, "vessels": empty, "cst": empty}, None, np.eye(4), 0.5, {},
+                         entry_min_height_mm=None)
+    save_grid(grid, tmp_path / "grid")
+    out = tmp_path / "curve.mrk.json"
+    code = main(["plan", "--grid", str(tmp_path / "grid"), "--entry", _ras(grid, (5, 8, 8)), "--target",
+                 _ras(grid, (10, 8, 8)), "--catheter-diameter", "16", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == "" and "leaves no free voxel" in captured.err
+    assert len(captured.err.strip().splitlines()) == 1 and not out.exists()
+
+
+@pytest.mark.parametrize("command", [["evaluate", "--dim", "2"], ["demo"]])
+def test_evaluate_and_demo_refuse_a_bad_device_before_writing(tmp_path, capsys, command):
+    out = tmp_path / "out"
+    code = main(command + ["--out", str(out), "--kappa-max", "-1"])
+    captured = capsys.readouterr()
+    assert code == 2 and "kappa_max" in captured.err and len(captured.err.strip().splitlines()) == 1
+    assert not out.exists()
