@@ -9,7 +9,7 @@ From the Slicer Python console, one call, nodes in and nodes out::
 
     logic = slicer.util.getModuleLogic("CatheterRLPlanner")      # or CatheterRLPlannerLogic()
     out = logic.plan(t1Node, tofNode, cstNode, entryPointsNode, targetPointsNode,
-                     planners=("ga3c", "astar", "rrtstar"))
+                     planners=("lattice", "ga3c", "astar", "rrtstar"), device="eden2020")
     out["curves"], out["segmentation"], out["table"]
 """
 
@@ -57,8 +57,10 @@ if IN_DESKTOP_SLICER:
             self.parent.helpText = (
                 "Plans curvilinear steerable-catheter trajectories for keyhole neurosurgery from entry points on "
                 "the skull to deep targets, avoiding vessels (thresholded ToF), the corticospinal tracts and the "
-                "brain's outside, with clearance for the catheter and within its curvature limit. Planners: GA3C "
-                "reinforcement learning, A* and RRT*.")
+                "brain's outside, with clearance for the catheter and within its curvature limit. Planners: the "
+                "curvature-constrained lattice search and arcs, GA3C reinforcement learning, A* and RRT*. A "
+                "success is a path the catheter can follow; paths that reach the target but break the clearance "
+                "or the curvature limit are drawn and marked infeasible.")
             self.parent.acknowledgementText = (
                 "Reproduces and extends A. Segato, L. Sestini, A. Castellano, E. De Momi, \"GA3C Reinforcement "
                 "Learning for Surgical Steerable Catheter Path Planning\", IEEE ICRA 2020, "
@@ -80,6 +82,8 @@ if IN_DESKTOP_SLICER:
         runGA3C: bool = True
         runAStar: bool = True
         runRRTStar: bool = True
+        runLattice: bool = True
+        runArcs: bool = False
         modelFile: str = ""
 
     class CatheterRLPlannerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
@@ -131,8 +135,8 @@ if IN_DESKTOP_SLICER:
             if not self.logic.ensureDependencies(askUser=True):
                 return
             p = self._parameterNode
-            planners = [name for name, wanted in (("ga3c", p.runGA3C), ("astar", p.runAStar),
-                                                 ("rrtstar", p.runRRTStar)) if wanted]
+            planners = [name for name, wanted in (("lattice", p.runLattice), ("arcs", p.runArcs), ("ga3c", p.runGA3C),
+                                                 ("astar", p.runAStar), ("rrtstar", p.runRRTStar)) if wanted]
             self._cancelled = False
             self.ui.progressBar.setValue(0)
 

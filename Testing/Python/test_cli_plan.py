@@ -38,7 +38,10 @@ def test_plan_json_and_markups(grid_dir, tmp_path, capsys, planner):
     folder, grid = grid_dir
     out = tmp_path / f"{planner}.mrk.json"
     code = main(["plan", "--grid", str(folder), "--planner", planner, "--entry", ras(grid, (10, 18, 15)),
-                 "--target", ras(grid, (30, 18, 15)), "--iterations", "3000", "--seed", "3", "--out", str(out), "--json"])
+                 "--target", ras(grid, (30, 18, 15)), "--iterations", "3000", "--seed", "3", "--out", str(out), "--json",
+                 # A loose curvature limit: this test is about the JSON and the curve file, and a grid
+                 # planner's detour round the slab bends more than the default catheter can.
+                 "--kappa-max", "0.5"])
     stdout = capsys.readouterr().out
     assert code == 0
     result = json.loads(stdout)
@@ -57,7 +60,7 @@ def test_negative_coordinates_are_accepted(grid_dir, capsys):
     assert grid.index_to_ras_points(np.array([10, 18, 15.0]))[0] < 0
     code = main(["plan", "--grid", str(folder), "--entry", ras(grid, (10, 18, 15)), "--target", ras(grid, (12, 18, 15))])
     assert code == 0
-    assert "astar:" in capsys.readouterr().out
+    assert "lattice: a feasible path" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("entry, target, message", [
@@ -125,12 +128,13 @@ def test_plan_batch_prepares_once_and_matches_single_plans(grid_dir, tmp_path, c
     cell_pairs = [((10, 18, 15), (30, 18, 15)), ((12, 10, 12), (28, 25, 18)), ((15, 30, 25), (25, 6, 5))]
     pairs = _pairs_file(tmp_path, grid, cell_pairs)
     code = main(["plan", "--grid", str(folder), "--planner", planner, "--pairs", str(pairs), "--iterations", "2000",
-                 "--seed", "3"])
+                 "--seed", "3", "--kappa-max", "0.5"])
     batch = json.loads(capsys.readouterr().out)
     assert code == 0 and batch["prepare_s"] >= 0 and [r["pair"] for r in batch["results"]] == [0, 1, 2]
     for index, (entry, target) in enumerate(cell_pairs):
         assert main(["plan", "--grid", str(folder), "--planner", planner, "--entry", ras(grid, entry), "--target",
-                     ras(grid, target), "--iterations", "2000", "--seed", str(3 + index), "--json"]) == 0
+                     ras(grid, target), "--iterations", "2000", "--seed", str(3 + index), "--json",
+                     "--kappa-max", "0.5"]) == 0
         single = json.loads(capsys.readouterr().out)
         assert batch["results"][index]["waypoints_ras"] == single["waypoints_ras"]
         assert batch["results"][index]["length_mm"] == pytest.approx(single["length_mm"])

@@ -73,14 +73,19 @@ def test_preparation_is_built_once_per_grid(name):
     assert planner.prepared.builds == 2
 
 
-def test_plan_and_measure_records_the_metrics_of_a_success_only():
+def test_plan_and_measure_records_the_metrics_of_a_reached_path_only():
     grid = _walled_grid(False)
     measured = plan_and_measure(make_planner("astar"), PlanningProblem(grid, (2, 2), (17, 2)))
     record = measured.record()
-    assert record["success"] and record["status"] == "exact_solution" and record["length_mm"] > 15
+    # The detour through the one-cell gap bends far beyond any catheter: reached, measured, no success.
+    assert record["reached"] and record["length_mm"] > 15 and record["success"] == record["feasible"] is False
+    assert record["status"] == "infeasible" and "curvature" in record["reason"]
     assert np.allclose(measured.trajectory_ras[0], grid.index_to_ras_points(np.array([[2.0, 2.0]]))[0])
+    straight = plan_and_measure(make_planner("astar"), PlanningProblem(grid, (2, 2), (2, 17))).record()
+    assert straight["success"] and straight["status"] == "exact_solution" and straight["feasible"]
     failed = plan_and_measure(make_planner("astar"), PlanningProblem(_walled_grid(True), (2, 2), (17, 2))).record()
-    assert not failed["success"] and failed["status"] == "unreachable" and "length_mm" not in failed
+    assert not failed["success"] and not failed["reached"] and failed["status"] == "unreachable"
+    assert "length_mm" not in failed
 
 
 def test_padded_flat_conversion_round_trips():

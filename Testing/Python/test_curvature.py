@@ -21,7 +21,7 @@ from CatheterRLPlannerLib.errors import EmptyMaskError, InputReadError, PlannerI
 from CatheterRLPlannerLib.planning import PlanningProblem, PlanStatus, make_planner
 from CatheterRLPlannerLib.planning.measure import plan_and_measure
 from CatheterRLPlannerLib.space.curves import CurveChecker, advance, arc_to_point, curve_samples, pack_pieces
-from CatheterRLPlannerLib.space.validity import points_valid_ras
+from CatheterRLPlannerLib.space.validity import clearance_along
 from CatheterRLPlannerLib.trajectory import menger_curvature, trajectory_metrics
 
 
@@ -45,7 +45,7 @@ def _assert_feasible(measured, grid, kappa):
     assert measured.result.success and measured.metrics.feasible
     assert np.max(np.linalg.norm(np.diff(points, axis=0), axis=1)) <= 1.0 + 1e-9
     assert menger_curvature(points).max(initial=0.0) <= kappa * (1 + 1e-6) + 1e-7
-    assert points_valid_ras(grid, points).all() or measured.result.trajectory_ras is None
+    assert clearance_along(grid, points).min() >= grid.catheter_radius_mm - 1e-6
 
 
 # --------------------------------------------------------------------------------------------
@@ -416,3 +416,45 @@ def test_evaluate_and_demo_refuse_a_bad_device_before_writing(tmp_path, capsys, 
     captured = capsys.readouterr()
     assert code == 2 and "kappa_max" in captured.err and len(captured.err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def _brute_force_single_arc(grid, entry, target, kappa, levels=400):
+    """Any straight line or single arc entry -> target within kappa keeping the clearance (2D, numpy only)."""
+    a = grid.index_to_ras_points(np.asarray(entry, float)[None])[0]
+    b = grid.index_to_ras_points(np.asarray(target, float)[None])[0]
+    chord = b - a
+    distance = np.linalg.norm(chord)
+    c = chord / distance
+    normal_2d = np.array([-c[1], c[0], 0.0])
+    radius = grid.catheter_radius_mm
+    line = a + np.linspace(0, 1, int(distance / 0.5) + 2)[:, None] * chord
+    if clearance_along(grid, line).min() >= radius:
+        return True
+    theta_max = math.asin(min(1.0, kappa * distance / 2))
+    for theta in theta_max * np.arange(1, levels + 1) / levels:
+        r = distance / (2 * math.sin(theta))
+        s = np.linspace(0, 2 * theta * r, int(2 * theta * r / 0.5) + 2)
+        for n in (normal_2d, -normal_2d):
+            t = math.cos(theta) * c - math.sin(theta) * n
+            bend = math.sin(theta) * c + math.cos(theta) * n
+            points = a + np.outer(r * np.sin(s / r), t) + np.outer(r * (1 - np.cos(s / r)), bend)
+            if clearance_along(grid, points).min() >= radius:
+                return True
+    return False
+
+
+def test_arcs_solve_every_pair_a_brute_force_single_arc_solves():
+    grid = synthetic_map((90, 90), 5, obstacle_fraction=0.15, catheter_radius_mm=0.5)
+    device = _device(0.03, grid)
+    rng = np.random.default_rng(5)
+    free = np.argwhere(grid.free)
+    arcs = make_planner("arcs")
+    brute_solved = 0
+    for _ in range(40):
+        entry, target = (tuple(int(v) for v in free[rng.integers(len(free))]) for _ in range(2))
+        if np.linalg.norm(np.subtract(entry, target)) < 5:
+            continue
+        if _brute_force_single_arc(grid, entry, target, 0.03):
+            brute_solved += 1
+            assert arcs.solve(PlanningProblem(grid, entry, target, device=device)).success, (entry, target)
+    assert brute_solved >= 8

@@ -48,14 +48,17 @@ def test_curves_segments_and_table(scenario):
     planners, grid = outcome["planners"], outcome["grid"]
     rows = outcome["rows"]
     assert len(rows) == 2 * len(planners)
-    assert all(row["success"] for row in rows), [row["reason"] for row in rows]
+    assert all(row["reached"] for row in rows), [row["reason"] for row in rows]
+    # Success means a feasible path: a reached path that bends beyond kappa_max is drawn, named so.
+    assert all(row["success"] == row["feasible"] for row in rows)
     curves = outcome["curves"]
+    assert all(curve.GetName().endswith("(infeasible)") != row["success"] for curve, row in zip(curves, rows))
     assert len(curves) == len(rows)
     assert scene.GetNodesByClass("vtkMRMLMarkupsCurveNode").GetNumberOfItems() == len(rows)
     from CatheterRLPlannerLib.space.validity import clearance_along
 
     spacing = float(grid.spacing_mm.max())
-    measured = [row for row in rows if row["success"]]
+    measured = [row for row in rows if row["reached"]]
     for curve, row in zip(curves, measured):
         count = curve.GetNumberOfControlPoints()
         points = np.array([curve.GetNthControlPointPositionWorld(i) for i in range(count)])

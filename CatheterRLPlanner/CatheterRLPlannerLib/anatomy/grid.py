@@ -431,8 +431,7 @@ class OccupancyGrid:
         occupancy = obstacle | (self.clearance_mm < radius_mm)
         free = ~occupancy
         if not free.any():
-            raise EmptyMaskError(f"a catheter of {2 * radius_mm:g} mm diameter leaves no free voxel: every voxel is "
-                                 "within its radius of an obstacle; use a thinner catheter or a finer grid")
+            raise _no_free_voxel(radius_mm)
         masks = dict(self.masks)
         masks["margin"] = occupancy & ~obstacle
         brain = ~self.masks["outside_brain"] if "outside_brain" in self.masks else np.ones(self.shape, dtype=bool)
@@ -500,6 +499,11 @@ def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_
     return shell
 
 
+def _no_free_voxel(catheter_radius_mm: float) -> EmptyMaskError:
+    return EmptyMaskError(f"a catheter of {2 * catheter_radius_mm:g} mm diameter leaves no free voxel: every voxel is "
+                          "within its radius of an obstacle; use a thinner catheter or a finer grid")
+
+
 def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_to_ras: np.ndarray,
                   catheter_radius_mm: float, metadata: dict, entry_min_height_mm: float | None = 0.0,
                   centroid_ras: np.ndarray | None = None) -> OccupancyGrid:
@@ -518,8 +522,7 @@ def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_t
     masks["margin"] = occupancy & ~obstacle
     free = ~occupancy
     if not free.any():
-        raise EmptyMaskError(f"a catheter of {2 * catheter_radius_mm:g} mm diameter leaves no free voxel: every voxel "
-                             "is within its radius of an obstacle; use a thinner catheter or a finer grid")
+        raise _no_free_voxel(catheter_radius_mm)
     brain = ~raw["outside_brain"] if "outside_brain" in raw else np.ones(shape, dtype=bool)
     masks["entry"] = _entry_mask(brain, free, spacing, index_to_ras, catheter_radius_mm,
                                  entry_min_height_mm, centroid_ras)

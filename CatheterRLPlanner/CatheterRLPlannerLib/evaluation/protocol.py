@@ -148,6 +148,10 @@ def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None =
         planners = {name: _planner(name, config, fold) for name in config.planners}   # fail fast on a missing model
         oracle_planner = planners.get("lattice") or make_planner("lattice")
         grid = grids[fold] if fold in grids else fold_grid(fold, config)
+        if config.device is None:
+            device = default_device(diameter_mm=2 * grid.catheter_radius_mm)   # a given grid's own catheter
+        else:
+            grid = grid.with_catheter_radius(device.radius_mm)
         grids[fold] = grid
         pairs = draw_pairs(grid, config.pairs, config.seed + fold)
         for index, (entry, target) in enumerate(pairs):
@@ -398,7 +402,7 @@ def _rate(value) -> str:
 def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, str]) -> str:
     summary = result["summary"]
     dim = config.dim
-    device = config.resolved_device
+    device = Device(**result["device"])          # the device the run planned for
     oracle = summary["oracle"]
     folds = (f"leave-one-out over patients {', '.join(str(f) for f in config.folds)}" if len(config.folds) > 1
              else f"patient {config.folds[0]} held out")

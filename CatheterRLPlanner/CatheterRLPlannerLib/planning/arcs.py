@@ -14,7 +14,7 @@ The candidates, all with curvature <= the device's kappa_max and a continuous he
   back), kept when that arc's curvature is within the limit.
 
 Every candidate's length is known in closed form, so they are sorted shortest first and checked in
-that order with the compiled point rule (:mod:`..space.curves`) until one keeps the clearance: the
+that order with the compiled feasibility rule (:mod:`..space.curves`) until one keeps the clearance: the
 result is the shortest valid candidate. The entry heading may be limited to the device's cone
 around the brain surface's inward normal, and the length to its insertion limit. The returned
 curve is the exact chain of pieces, sampled every ``step_mm`` (``PlanResult.trajectory_ras``).

@@ -253,7 +253,8 @@ class GA3CPlanner:
             result = self._solve(problem, network, clock)
             result.stats["planning_view"] = {"factor": 1, "reason": "an end is closed in the coarser view"}
             return result
-        coarse = self._solve(PlanningProblem(view, start, goal, seed=problem.seed), network, clock)
+        coarse = self._solve(PlanningProblem(view, start, goal, seed=problem.seed, device=problem.device), network,
+                             clock)
         view_stats = {"factor": factor, "spacing_mm": [float(v) for v in view.spacing_mm]}
         if not coarse.success:
             return PlanResult.failure(self.name, problem.grid, coarse.status, coarse.reason, clock.elapsed_s,
@@ -334,7 +335,7 @@ class GA3CPlanner:
         meetings = meetings or []
         candidates = [paths[r] for r in successes] + [path for _, path in meetings]
         if candidates:
-            best = self.rank(grid, candidates, measured)
+            best = self.rank(grid, candidates, measured, self._kappa(problem))
             if best is not None:
                 if best < len(successes):
                     stats["chosen_rollout"] = successes[best]
@@ -417,7 +418,8 @@ class GA3CPlanner:
                 trails.record(steps, env.position[:, :ndim], env.heading[:, :ndim], moved)
                 if trails.find_meetings and trails.pairs >= next_meeting_try and alive.any():
                     met.update(self.meeting_paths(grid, trails, met))
-                    if self._feasible_among(grid, [path for path in met.values() if path is not None], measured):
+                    if self._feasible_among(grid, [path for path in met.values() if path is not None], measured,
+                                            self._kappa(problem)):
                         stopped = True
                         break
                     next_meeting_try = trails.pairs + meeting_pairs
@@ -450,10 +452,16 @@ class GA3CPlanner:
             result.stats["chosen_reversed"] = bool(is_reversed[result.stats["chosen_rollout"]])
         return result
 
-    def _feasible_among(self, grid, paths: list[np.ndarray], measured: dict) -> bool:
+    def _kappa(self, problem: PlanningProblem) -> float:
+        """The curvature limit rollouts are ranked by: the option, else the problem's device."""
+        if self.kappa_max_per_mm is not None:
+            return float(self.kappa_max_per_mm)
+        return problem.resolved_device.kappa_max_per_mm
+
+    def _feasible_among(self, grid, paths: list[np.ndarray], measured: dict, kappa: float) -> bool:
         """Whether the best of these paths keeps the clearance and is feasible: its smoothness
         index at most MEETING_FEASIBLE_INDEX (measurements kept in ``measured``)."""
-        best = self.rank(grid, paths, measured) if paths else None
+        best = self.rank(grid, paths, measured, kappa) if paths else None
         if best is None:
             return False
         return measured[_signature(paths[best])][0] <= MEETING_FEASIBLE_INDEX
@@ -474,11 +482,12 @@ class GA3CPlanner:
         ijk = env.maps.cells_of(0, trail)                                        # (S, K, ndim)
         return [[tuple(int(v) for v in ijk[t, r]) for t in range(ends[r] + 1)] for r in range(trail.shape[1])]
 
-    def rank(self, grid, paths: list[np.ndarray], measured: dict | None = None) -> int | None:
+    def rank(self, grid, paths: list[np.ndarray], measured: dict | None = None,
+             kappa_max_per_mm: float | None = None) -> int | None:
         """The best path's index: smoothest, then shortest, among those whose measured trajectory
         keeps the catheter's clearance (None when none does: a success must be a safe one).
         ``measured`` keeps each path's measurement (None when unsafe) for a later ranking."""
-        kappa = self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM
+        kappa = kappa_max_per_mm if kappa_max_per_mm is not None else (self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM)
         conversion = self.conversion or DEFAULT_CONVERSION
         measured = {} if measured is None else measured
         # A confident policy repeats itself: measure each distinct path once, all in one batch.

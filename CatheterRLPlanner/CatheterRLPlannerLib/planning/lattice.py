@@ -10,7 +10,7 @@ ICRA 2022), written here from their papers' idea:
   snapped, so every path is an exact chain of arcs: curvature <= kappa_max by construction;
 * the **resolution** is a duplicate rule: a child whose (voxel, heading bin) was already reached by
   a path at most as long is dropped. Heading bins are ``heading_bins`` per quarter turn (3D: per
-  cube face axis, 6 faces);
+  cube face axis, 6 faces; default 32 in 2D, 8 in 3D, measured: :data:`DEFAULT_HEADING_BINS`);
 * every expanded node tries the **goal connection**: the one arc from its state to the target,
   kept when within kappa_max and free. Nodes are expanded by length plus the straight distance to
   the target (an admissible bound), and the search stops when no open node can beat the best path
@@ -22,7 +22,7 @@ ICRA 2022), written here from their papers' idea:
   exists (``UNREACHABLE``, ``stats["proven"]``); when the expansion, node or time budget runs out
   first, the answer is unknown (``TIMEOUT`` without a path).
 
-Primitive validity is the point rule of :mod:`..space.curves` at samples every ``step_mm``, the
+Primitive validity is the feasibility rule of :mod:`..space.curves` at samples every ``step_mm``, the
 samples returned as ``trajectory_ras`` and measured by the metrics.
 """
 
@@ -43,6 +43,12 @@ from ..space.curves import DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, cur
 from .arcs import ArcsPlanner, curve_result
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 from .heap import heap_pop, heap_push
+
+# Heading bins per quarter turn. Measured on the 140 leave-one-out pairs (10 s budget): in 2D, 8
+# bins proved a pair unsolvable that GA3C solved through a narrow corridor, 32 and 64 both solved 68
+# and proved 72; in 3D, 8 bins solved 119 and proved 9 infeasible, 12 and 16 solved the same 119 but
+# proved only 1 (the larger state space spends the expansion budget first).
+DEFAULT_HEADING_BINS = {2: 32, 3: 8}
 
 # Search outcomes of the kernel.
 FOUND_OPTIMAL, EXHAUSTED, OUT_OF_BUDGET = 0, 1, 2
@@ -316,7 +322,7 @@ class LatticePlanner:
     primitive_mm: float = 6.0
     kappa_levels: tuple = (1.0, 0.5)
     bends: int = 8
-    heading_bins: int = 8
+    heading_bins: int | None = None          # per quarter turn; None: DEFAULT_HEADING_BINS of the dimension
     max_length_ratio: float | None = 1.5
     max_expansions: int = 400_000
     max_nodes: int = 4_000_000
@@ -336,6 +342,8 @@ class LatticePlanner:
         for option, low, high in (("bends", 1, 64), ("heading_bins", 1, 64), ("max_expansions", 1, 10 ** 9),
                                   ("max_nodes", 1, 10 ** 8)):
             value = getattr(self, option)
+            if option == "heading_bins" and value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
                 raise PlannerInputError(f"lattice: {option} must be an integer in [{low}, {high}], got {value!r}")
         if self.max_length_ratio is not None and not (np.isfinite(self.max_length_ratio)
@@ -362,6 +370,7 @@ class LatticePlanner:
         device = problem.resolved_device
         kappa_max = device.kappa_max_per_mm
         planar = grid.ndim == 2
+        bins = int(self.heading_bins if self.heading_bins is not None else DEFAULT_HEADING_BINS[grid.ndim])
         entry = checker.cell_to_mm(problem.start_cell)
         goal = checker.cell_to_mm(problem.goal_cell)
         budget_s = problem.budget_s if problem.budget_s is not None else self.budget_s
@@ -369,7 +378,7 @@ class LatticePlanner:
         if self.max_length_ratio is not None:
             max_length = min(max_length, self.max_length_ratio * float(np.linalg.norm(goal - entry)))
         stats: dict = {"kappa_max_per_mm": kappa_max, "primitive_mm": self.primitive_mm,
-                       "heading_bins": self.heading_bins, "bends": 2 if planar else self.bends}
+                       "heading_bins": bins, "bends": 2 if planar else self.bends}
         # The arcs planner's curve is an upper bound the search must beat (and the path if it cannot).
         seed = None
         if self.seed_with_arcs:
@@ -377,7 +386,7 @@ class LatticePlanner:
             stats["arcs"] = facts
         incumbent = float(seed[:, 10].sum()) if seed is not None else np.inf
         stats["seed_length_mm"] = incumbent if seed is not None else None
-        headings = start_headings(grid.ndim, self.heading_bins)
+        headings = start_headings(grid.ndim, bins)
         if device.max_entry_angle_deg is not None:
             normal = checker.inward_normal_mm(problem.start_cell)
             if normal is not None:
@@ -388,7 +397,7 @@ class LatticePlanner:
             nodes = lattice_search(checker.free, checker.clearance, checker.spacing, checker.radius_mm, checker.step_mm,
                                    goal, entry[None, :].repeat(len(headings), 0), headings, np.zeros(len(headings)),
                                    float(kappa_max), kappas, int(2 if planar else self.bends), float(self.primitive_mm),
-                                   planar, int(self.heading_bins), float(max_length), int(self.max_expansions),
+                                   planar, bins, float(max_length), int(self.max_expansions),
                                    int(self.max_nodes), float(remaining), incumbent)
         stats.update(expansions=int(expansions), nodes=int(nodes), search_s=clock.elapsed_s,
                      proven_shortest=bool(outcome == FOUND_OPTIMAL))
@@ -404,10 +413,12 @@ class LatticePlanner:
                                       f"{clock.elapsed_s:.2f} s) before finding a path or proving there is none",
                                       clock.elapsed_s, stats)
         stats["proven"] = True
+        length_rule = ("paths of any length" if self.max_length_ratio is None
+                       else f"paths up to {self.max_length_ratio:g} times the straight distance")
         return PlanResult.failure(self.name, grid, PlanStatus.UNREACHABLE,
                                   "no curve within the device's curvature limit keeps the clearance from the entry to "
                                   f"the target (proven at the lattice's resolution: {self.primitive_mm:g} mm arcs, "
-                                  f"{self.heading_bins} heading bins per quarter turn)", clock.elapsed_s, stats)
+                                  f"{bins} heading bins per quarter turn, {length_rule})", clock.elapsed_s, stats)
 
     def _chain(self, node, last_piece, parents, bend_of, kappa_of, positions, headings, kappas, planar) -> np.ndarray:
         """The pieces from the entry to ``node``, then its goal connection."""

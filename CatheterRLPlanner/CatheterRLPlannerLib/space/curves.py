@@ -10,9 +10,9 @@ when k = 0), its heading ``t cos(k s) + b sin(k s)``. Chains built with :func:`c
 each piece where the last ended, at its heading, so every chain is G1 and its curvature is that of
 its pieces. 2D maps use the same frame with the third component 0.
 
-Validity is the point rule of :mod:`.validity` (inside the grid, nearest cell free, linearly
-interpolated clearance at least the catheter radius), checked in float64 on the grid's own
-clearance map, at every sample of the curve: samples at most ``step_mm`` apart, the same samples a
+Validity is the metrics' rule for a feasible path (inside the grid, linearly interpolated clearance
+at least the catheter radius; with a zero radius also the nearest cell free), checked in float64 on
+the grid's own clearance map, at every sample of the curve: samples at most ``step_mm`` apart, the same samples a
 planner returns and the metrics measure. :class:`CurveChecker` holds one grid's arrays.
 """
 
@@ -97,7 +97,9 @@ def point_valid_mm(free, clearance, spacing, radius, x, y, z):
     i, j, k = x / spacing[0], y / spacing[1], z / spacing[2]
     if i < 0.0 or i > n0 - 1 or j < 0.0 or j > n1 - 1 or k < 0.0 or k > n2 - 1:
         return False
-    if free[int(math.floor(i + 0.5)), int(math.floor(j + 0.5)), int(math.floor(k + 0.5))] == 0:
+    # With a catheter radius the clearance alone decides, exactly as the metrics judge a path; a
+    # zero radius also needs the nearest cell free (a clearance of 0 is not inside an obstacle).
+    if radius <= 0.0 and free[int(math.floor(i + 0.5)), int(math.floor(j + 0.5)), int(math.floor(k + 0.5))] == 0:
         return False
     bi = min(int(math.floor(i)), n0 - 2) if n0 > 1 else 0
     bj = min(int(math.floor(j)), n1 - 2) if n1 > 1 else 0
