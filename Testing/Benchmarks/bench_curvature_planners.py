@@ -4,9 +4,11 @@ For the 7 patients x 20 pairs of the evaluation protocol (the pairs ``evaluate -
 in 2D and 3D:
 
 * **brute force, single arcs**: an independent reference written with numpy and the library's
-  Python point rule only (``space.validity.points_valid_ras``): every single circular arc from the
-  entry to the target with curvature <= kappa_max, over a fine grid of insertion headings (angle to
-  the chord) and bending planes, sampled every 0.5 mm, and the straight line;
+  Python clearance interpolation only (``space.validity.clearance_along``, scipy's
+  ``map_coordinates``): every single circular arc from the entry to the target with curvature <=
+  kappa_max, over a fine grid of insertion headings (angle to the chord) and bending planes,
+  sampled every 0.5 mm, and the straight line, feasible when inside the grid with clearance >= the
+  catheter radius at every sample (the metrics' rule, and the issue's count);
 * ``arcs`` (and ``lattice`` when registered), planned and measured as the CLI does.
 
 It prints, per dimension, how many pairs each solves, whether ``arcs`` solves every pair the brute
@@ -30,14 +32,20 @@ from CatheterRLPlannerLib.evaluation import protocol
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
 from CatheterRLPlannerLib.planning.registry import PLANNERS
 from CatheterRLPlannerLib.planning.measure import plan_and_measure
-from CatheterRLPlannerLib.space.validity import points_valid_ras
+from CatheterRLPlannerLib.space.validity import clearance_along
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def _keeps_clearance(grid, points_ras) -> np.ndarray:
+    """Per point: inside the grid and the interpolated clearance at least the catheter radius."""
+    inside = grid.contains_index(grid.ras_to_index_points(points_ras))
+    return inside & (clearance_along(grid, points_ras) >= grid.catheter_radius_mm)
+
+
 def brute_force_single_arc(grid, entry_cell, target_cell, kappa_max, theta_levels, planes, step_mm=0.5):
     """Whether any straight line or single arc entry -> target with curvature <= kappa_max keeps the
-    point rule at samples every ``step_mm`` (RAS, through the grid's own affine)."""
+    clearance at samples every ``step_mm`` (RAS, through the grid's own affine)."""
     ndim = grid.ndim
     entry_ras = grid.index_to_ras_points(np.asarray(entry_cell, float)[None, :])[0]
     target_ras = grid.index_to_ras_points(np.asarray(target_cell, float)[None, :])[0]
@@ -59,7 +67,7 @@ def brute_force_single_arc(grid, entry_cell, target_cell, kappa_max, theta_level
     theta_max = np.arcsin(min(1.0, kappa_max * distance / 2))
     count = max(2, int(np.ceil(distance / step_mm)) + 1)
     line = entry_ras + np.linspace(0, 1, count)[:, None] * chord
-    if points_valid_ras(grid, line).all():
+    if _keeps_clearance(grid, line).all():
         return True
     thetas = theta_max * np.arange(1, theta_levels + 1) / theta_levels if theta_max > 0 else []
     for theta in thetas:
@@ -75,7 +83,7 @@ def brute_force_single_arc(grid, entry_cell, target_cell, kappa_max, theta_level
             b /= np.linalg.norm(b)
             batch.append(entry_ras + np.outer(np.sin(s / radius) * radius, t)
                          + np.outer((1 - np.cos(s / radius)) * radius, b))
-        valid = points_valid_ras(grid, np.vstack(batch)).reshape(len(normals), count).all(axis=1)
+        valid = _keeps_clearance(grid, np.vstack(batch)).reshape(len(normals), count).all(axis=1)
         if valid.any():
             return True
     return False
