@@ -50,6 +50,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/space/gridgraph.py
   CatheterRLPlannerLib/space/polyline.py
   CatheterRLPlannerLib/space/validity.py
+  CatheterRLPlannerLib/steering.py
   CatheterRLPlannerLib/style.py
   CatheterRLPlannerLib/threads.py
   CatheterRLPlannerLib/training/__init__.py

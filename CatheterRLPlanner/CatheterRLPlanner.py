@@ -386,8 +386,109 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
                 rows.append(row)
                 done += 1
         report("done")
+        self.lastGrid, self.lastDevice = grid, device
         return {"grid": grid, "segmentation": segmentation, "curves": curves, "rows": rows,
                 "table": self.resultsTable(rows)}
+
+    # --- inspecting a path ------------------------------------------------------------------------------------
+    @staticmethod
+    def curvePointsRas(curveNode):
+        """The curve's control points (RAS), which are the measured trajectory of a planned curve."""
+        if curveNode is None or curveNode.GetNumberOfControlPoints() < 2:
+            raise ValueError("select a curve with at least two points")
+        return np.array([curveNode.GetNthControlPointPositionWorld(i) for i in range(curveNode.GetNumberOfControlPoints())])
+
+    def pointAndTangentAtDepth(self, curveNode, depthMm):
+        """The point at ``depthMm`` of arc along the curve's polyline and the unit tangent there."""
+        points = self.curvePointsRas(curveNode)
+        steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        keep = np.concatenate([[True], steps > 1e-9])
+        points = points[keep]
+        depth = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+        if not (np.isfinite(depthMm) and 0.0 <= depthMm <= depth[-1]):
+            raise ValueError(f"the depth {depthMm} mm is not on the curve: it is {depth[-1]:.1f} mm long")
+        segment = min(int(np.searchsorted(depth, depthMm, side="right")) - 1, len(points) - 2)
+        fraction = (depthMm - depth[segment]) / (depth[segment + 1] - depth[segment])
+        tangent = points[segment + 1] - points[segment]
+        return points[segment] + fraction * tangent, tangent / np.linalg.norm(tangent)
+
+    def sliceNodes(self):
+        """The Red, Yellow and Green slice nodes; made when the scene has none (a headless scene)."""
+        found = {}
+        nodes = self.scene.GetNodesByClass("vtkMRMLSliceNode")
+        for index in range(nodes.GetNumberOfItems()):
+            node = nodes.GetItemAsObject(index)
+            found.setdefault(node.GetLayoutName(), node)
+        for name in ("Red", "Yellow", "Green"):
+            if name not in found:
+                node = self.scene.AddNewNodeByClass("vtkMRMLSliceNode", name)
+                node.SetLayoutName(name)
+                found[name] = node
+        return found["Red"], found["Yellow"], found["Green"]
+
+    def alignViewsToPath(self, curveNode, depthMm):
+        """The probe's-eye view (Red, normal to the path) and two views containing the path's
+        tangent (Yellow, Green) at ``depthMm`` along the curve. Returns the point and the tangent."""
+        point, tangent = self.pointAndTangentAtDepth(curveNode, depthMm)      # checks before any change
+        helper = np.eye(3)[int(np.argmin(np.abs(tangent)))]
+        across = np.cross(tangent, helper)
+        across /= np.linalg.norm(across)
+        other = np.cross(tangent, across)
+        red, yellow, green = self.sliceNodes()
+        for node, normal, transverse in ((red, tangent, across), (yellow, across, tangent), (green, other, tangent)):
+            node.SetSliceToRASByNTP(*normal, *transverse, *point, 0)
+        return point, tangent
+
+    def clearanceProfile(self, curveNode, grid=None, name=None):
+        """Depth, clearance and nearest structure along the curve, as a table and a plot chart
+        (clearance against depth, with the catheter radius as a line). Returns (table, chart, profile)."""
+        from CatheterRLPlannerLib.trajectory import clearance_profile
+
+        grid = grid if grid is not None else getattr(self, "lastGrid", None)
+        if grid is None:
+            raise ValueError("plan first (or pass the grid): the profile is measured on the planning grid")
+        profile = clearance_profile(grid, self.curvePointsRas(curveNode))
+        name = name or f"{curveNode.GetName()} clearance"
+        table = self.scene.AddNewNodeByClass("vtkMRMLTableNode", name)
+        columns = {}
+        for column, kind in (("depth_mm", vtk.vtkDoubleArray), ("clearance_mm", vtk.vtkDoubleArray),
+                             ("radius_mm", vtk.vtkDoubleArray), ("nearest", vtk.vtkStringArray)):
+            array = kind()
+            array.SetName(column)
+            table.GetTable().AddColumn(array)
+            columns[column] = array
+        count = len(profile["depth_mm"])
+        table.GetTable().SetNumberOfRows(count)
+        for row in range(count):
+            table.GetTable().SetValue(row, 0, vtk.vtkVariant(float(profile["depth_mm"][row])))
+            table.GetTable().SetValue(row, 1, vtk.vtkVariant(float(profile["clearance_mm"][row])))
+            table.GetTable().SetValue(row, 2, vtk.vtkVariant(float(profile["catheter_radius_mm"])))
+            table.GetTable().SetValue(row, 3, vtk.vtkVariant(profile["nearest"][row]))
+        chart = self.scene.AddNewNodeByClass("vtkMRMLPlotChartNode", f"{name} chart")
+        for column, color in (("clearance_mm", (0.1, 0.6, 0.1)), ("radius_mm", (0.85, 0.1, 0.1))):
+            series = self.scene.AddNewNodeByClass("vtkMRMLPlotSeriesNode", f"{name} {column}")
+            series.SetAndObserveTableNodeID(table.GetID())
+            series.SetXColumnName("depth_mm")
+            series.SetYColumnName(column)
+            series.SetPlotType(slicer.vtkMRMLPlotSeriesNode.PlotTypeScatter)
+            series.SetMarkerStyle(slicer.vtkMRMLPlotSeriesNode.MarkerStyleNone)
+            series.SetColor(*color)
+            chart.AddAndObservePlotSeriesNodeID(series.GetID())
+        chart.SetTitle(f"Clearance along {curveNode.GetName()}")
+        chart.SetXAxisTitle("depth along the path (mm)")
+        chart.SetYAxisTitle("clearance (mm)")
+        return table, chart, profile
+
+    def exportSteering(self, curveNode, path=None, device=None):
+        """The curve as device commands (``CatheterRLPlannerLib.steering``); written as JSON when
+        ``path`` is given. ``device`` defaults to the last plan's."""
+        from CatheterRLPlannerLib.io_utils import write_json_atomic
+        from CatheterRLPlannerLib.steering import steering_plan
+
+        plan = steering_plan(self.curvePointsRas(curveNode), device or getattr(self, "lastDevice", None))
+        if path:
+            write_json_atomic(path, plan)
+        return plan
 
     # --- saving ---------------------------------------------------------------------------------------------
     def saveScene(self, mrmlPath):

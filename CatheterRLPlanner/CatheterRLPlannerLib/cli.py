@@ -210,6 +210,8 @@ def _add_plan_parser(sub) -> None:
     _add_ga3c_arguments(p)
     p.add_argument("--model", help="ga3c: model file (default: the shipped model of --ga3c-action-space)")
     p.add_argument("--out", help="write the trajectory as a Slicer Markups curve (.mrk.json)")
+    p.add_argument("--out-steering", help="write the plan as device commands (.json: entry, insertion direction, "
+                                          "segments of length, curvature and bending-plane angle)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_run_plan)
 
@@ -229,6 +231,8 @@ def _run_plan(args: argparse.Namespace) -> int:
         raise PlannerInputError("give --entry and --target, or --pairs FILE for a batch")
     if args.out and not args.out.endswith(".mrk.json"):
         raise PlannerInputError(f"--out must end with .mrk.json, got '{args.out}'")
+    if args.out_steering and not args.out_steering.endswith(".json"):
+        raise PlannerInputError(f"--out-steering must end with .json, got '{args.out_steering}'")
     entry = _float_list(args.entry, 3, "--entry")
     target = _float_list(args.target, 3, "--target")
     planner = _planner_from_args(args)
@@ -243,7 +247,7 @@ def _run_plan(args: argparse.Namespace) -> int:
     if not measured.reached and cells_connected(grid, problem.start_cell, problem.goal_cell) is False:
         raise PlannerInputError("unreachable: no admissible path connects the entry to the target through free "
                                 "space; move the entry or the target, or reduce the catheter diameter")
-    payload = _plan_payload(measured, device)
+    payload = _plan_payload(measured, device, grid)
     if result.success:
         points, metrics = measured.trajectory_ras, measured.metrics
         if args.out:
@@ -252,6 +256,11 @@ def _run_plan(args: argparse.Namespace) -> int:
                             "clearance min": (metrics.min_clearance_mm, "mm")}
             write_markups(args.out, [curve_markup(points, f"{result.planner}-trajectory",
                                                   planner_color(result.planner), measurements)])
+        if args.out_steering:
+            from .io_utils import write_json_atomic
+            from .steering import steering_plan
+
+            write_json_atomic(args.out_steering, steering_plan(points, device, target))
     if args.json:
         print(json.dumps(payload, indent=2))
     elif result.success:
@@ -264,12 +273,13 @@ def _run_plan(args: argparse.Namespace) -> int:
     return 0 if result.success else 1
 
 
-def _plan_payload(measured, device) -> dict:
+def _plan_payload(measured, device, grid) -> dict:
     """``plan``'s JSON of one measured plan: status, reason, time, waypoints, stats and the summary
     metrics (None where the plan failed, with feasible and collision_free False)."""
     import numpy as np
 
     from .planning.measure import SUMMARY_METRICS
+    from .trajectory import clearance_profile, profile_to_json
 
     result, record = measured.result, measured.record()
     trajectory = None if measured.trajectory_ras is None else np.round(measured.trajectory_ras, 4).tolist()
@@ -279,7 +289,9 @@ def _plan_payload(measured, device) -> dict:
                # The measured curve of a success; a reached but infeasible path only for display.
                "trajectory_ras": trajectory if result.success else None,
                "best_infeasible": trajectory if measured.reached and not result.success else None,
-               "stats": result.stats, **{key: record.get(key) for key in SUMMARY_METRICS}}
+               "stats": result.stats, **{key: record.get(key) for key in SUMMARY_METRICS},
+               "clearance_profile": (profile_to_json(clearance_profile(grid, measured.trajectory_ras))
+                                     if measured.reached else None)}
     if not measured.reached:
         payload.update(feasible=False, collision_free=False)
     return payload
@@ -336,8 +348,8 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
     from .planning.measure import plan_and_measure
     from .trajectory import DEFAULT_STEP_MM
 
-    if args.entry is not None or args.target is not None or args.out:
-        raise PlannerInputError("--pairs plans a batch: it takes no --entry, --target or --out")
+    if args.entry is not None or args.target is not None or args.out or args.out_steering:
+        raise PlannerInputError("--pairs plans a batch: it takes no --entry, --target, --out or --out-steering")
     pairs = _read_pairs(args.pairs)
     planner = _planner_from_args(args)
     grid = load_grid(args.grid)
@@ -356,7 +368,7 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
     results = []
     for index, problem in enumerate(problems):
         measured = plan_and_measure(planner, problem, args.conversion, step_mm)
-        results.append({"pair": index, **_plan_payload(measured, device)})
+        results.append({"pair": index, **_plan_payload(measured, device, grid)})
     print(json.dumps({"planner": planner.name, "grid": str(args.grid), "prepare_s": prepare_s, "results": results},
                      indent=2))
     return 0 if all(r["success"] for r in results) else 1

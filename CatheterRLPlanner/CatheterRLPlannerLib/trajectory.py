@@ -301,3 +301,55 @@ def evaluate_path(waypoints_ras: np.ndarray, grid: OccupancyGrid, step_mm: float
                   conversion: str = DEFAULT_CONVERSION) -> tuple[np.ndarray, TrajectoryMetrics]:
     """:func:`evaluate_paths` of one path."""
     return evaluate_paths([waypoints_ras], grid, step_mm, kappa_max_per_mm, conversion)[0]
+
+
+# --------------------------------------------------------------------------------------------
+# What a path passes
+# --------------------------------------------------------------------------------------------
+STRUCTURE_NAMES = {"vessels": "vessel", "cst": "CST", "outside_brain": "brain boundary"}
+# The nearest structure is looked for within this distance of a sample (a path farther than this
+# from every obstacle is far from all of them).
+NEAREST_SEARCH_MM = 40.0
+
+
+def clearance_profile(grid: OccupancyGrid, points_ras: np.ndarray) -> dict:
+    """Along a trajectory: depth (mm of arc from the entry), clearance (mm, the interpolated map)
+    and the nearest structure at each sample (``vessel``, ``CST``, ``brain boundary``, or ``none``
+    when no obstacle lies within :data:`NEAREST_SEARCH_MM`)."""
+    points = np.asarray(points_ras, float).reshape(-1, 3)
+    if len(points) == 0 or not np.isfinite(points).all():
+        raise PlannerInputError("a clearance profile needs a trajectory of finite points")
+    depth = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    clearance = clearance_along(grid, points)
+    names = [name for name in STRUCTURE_NAMES if name in grid.masks]
+    labels = np.zeros(grid.shape, np.int8)
+    for code, name in enumerate(names, start=1):
+        labels[grid.masks[name] & (labels == 0)] = code
+    axes = np.asarray(grid.index_to_ras, float)[:3, :grid.ndim]
+    spacing = grid.spacing_mm
+    index = grid.ras_to_index_points(points)
+    nearest = []
+    for point_index, value in zip(index, clearance):
+        reach = min(NEAREST_SEARCH_MM, float(value) + 2.0 * float(spacing.max())) if np.isfinite(value) \
+            else NEAREST_SEARCH_MM
+        half = np.ceil(reach / spacing).astype(int)
+        centre = np.rint(point_index).astype(int)
+        lo = np.maximum(centre - half, 0)
+        hi = np.minimum(centre + half + 1, grid.shape)
+        window = labels[tuple(slice(a, b) for a, b in zip(lo, hi))]
+        cells = np.argwhere(window > 0)
+        if not len(cells):
+            nearest.append("none")
+            continue
+        offsets = (cells + lo - point_index) @ axes.T
+        closest = cells[int(np.argmin(np.einsum("ij,ij->i", offsets, offsets)))]
+        nearest.append(STRUCTURE_NAMES[names[int(window[tuple(closest)]) - 1]])
+    return {"depth_mm": depth, "clearance_mm": clearance, "nearest": nearest,
+            "catheter_radius_mm": float(grid.catheter_radius_mm)}
+
+
+def profile_to_json(profile: dict, decimals: int = 3) -> dict:
+    """A clearance profile with lists of rounded numbers (``plan --json``)."""
+    return {"depth_mm": np.round(profile["depth_mm"], decimals).tolist(),
+            "clearance_mm": [None if not np.isfinite(v) else round(float(v), decimals) for v in profile["clearance_mm"]],
+            "nearest": list(profile["nearest"]), "catheter_radius_mm": profile["catheter_radius_mm"]}

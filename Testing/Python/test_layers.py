@@ -21,7 +21,7 @@ LAYERS = (
     ("foundation", ("", "errors", "io_utils", "resources", "style", "threads", "markups", "device")),
     ("anatomy", ("anatomy",)),
     ("space", ("space",)),
-    ("trajectories", ("trajectory", "render")),
+    ("trajectories", ("trajectory", "render", "steering")),
     ("environments", ("rl",)),
     ("model", ("model",)),
     ("planners", ("planning",)),

@@ -117,3 +117,88 @@ def test_bad_inputs_raise_clear_errors(module, scenario):
         logic.plan(outcome["nodes"]["t1"], outcome["nodes"]["tof"], None, empty, empty)
     with pytest.raises(ValueError, match="select the ToF"):
         logic.plan(outcome["nodes"]["t1"], None, None, empty, empty)
+
+
+def _first_curve(outcome):
+    return outcome["curves"][0]
+
+
+def test_views_align_to_the_path_at_a_depth(module, scenario):
+    scene, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    curve = _first_curve(outcome)
+    points = logic.curvePointsRas(curve)
+    depth = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    at = 0.37 * depth[-1]
+    segment = int(np.searchsorted(depth, at, side="right")) - 1
+    expected_tangent = (points[segment + 1] - points[segment]) / np.linalg.norm(points[segment + 1] - points[segment])
+    expected_point = points[segment] + (at - depth[segment]) / (depth[segment + 1] - depth[segment]) * (
+        points[segment + 1] - points[segment])
+    logic.alignViewsToPath(curve, at)
+    red, yellow, green = logic.sliceNodes()
+
+    def column(node, index):
+        matrix = node.GetSliceToRAS()
+        return np.array([matrix.GetElement(row, index) for row in range(3)])
+
+    np.testing.assert_allclose(column(red, 2), expected_tangent, atol=1e-6)       # the probe's-eye view
+    np.testing.assert_allclose(column(red, 3), expected_point, atol=1e-6)
+    for node in (yellow, green):                                                  # views containing the path
+        assert abs(column(node, 2) @ expected_tangent) < 1e-6
+        np.testing.assert_allclose(column(node, 3), expected_point, atol=1e-6)
+    assert abs(column(yellow, 2) @ column(green, 2)) < 1e-6
+
+
+def test_a_depth_beyond_the_curve_is_refused_and_changes_nothing(module, scenario):
+    scene, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    curve = _first_curve(outcome)
+    logic.alignViewsToPath(curve, 1.0)
+    red = logic.sliceNodes()[0]
+    before = [red.GetSliceToRAS().GetElement(r, c) for r in range(4) for c in range(4)]
+    count = scene.GetNumberOfNodes()
+    with pytest.raises(ValueError, match="not on the curve"):
+        logic.alignViewsToPath(curve, 1e4)
+    with pytest.raises(ValueError, match="not on the curve"):
+        logic.alignViewsToPath(curve, -1.0)
+    assert [red.GetSliceToRAS().GetElement(r, c) for r in range(4) for c in range(4)] == before
+    assert scene.GetNumberOfNodes() == count
+
+
+def test_the_clearance_profile_is_a_table_and_a_chart(module, scenario):
+    scene, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    curve = _first_curve(outcome)
+    grid = outcome["grid"]
+    table, chart, profile = logic.clearanceProfile(curve, grid=grid)
+    from CatheterRLPlannerLib.space.validity import clearance_along
+
+    points = logic.curvePointsRas(curve)
+    vtk_table = table.GetTable()
+    assert vtk_table.GetNumberOfRows() == len(points)
+    np.testing.assert_allclose([vtk_table.GetValue(i, 1).ToDouble() for i in range(len(points))],
+                               clearance_along(grid, points), atol=1e-9)
+    assert vtk_table.GetValue(len(points) - 1, 0).ToDouble() == pytest.approx(
+        np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+    assert set(profile["nearest"]) <= {"vessel", "CST", "brain boundary", "none"}
+    assert chart.GetNumberOfPlotSeriesNodes() == 2
+    radius = chart.GetNthPlotSeriesNode(1)
+    assert radius.GetYColumnName() == "radius_mm"
+    assert vtk_table.GetValue(0, 2).ToDouble() == pytest.approx(grid.catheter_radius_mm)
+    with pytest.raises(ValueError, match="plan first"):
+        module.CatheterRLPlannerLogic(scene).clearanceProfile(curve)
+
+
+def test_steering_export_from_the_logic_reintegrates_onto_the_curve(module, scenario, tmp_path):
+    from CatheterRLPlannerLib.steering import integrate_steering
+
+    scene, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    curve = _first_curve(outcome)
+    path = tmp_path / "steering.json"
+    plan = logic.exportSteering(curve, str(path))
+    assert json.loads(path.read_text()) == json.loads(json.dumps(plan))
+    points = logic.curvePointsRas(curve)
+    back = integrate_steering(plan, 0.02)
+    assert np.linalg.norm(back[-1] - points[-1]) < 0.1
+    assert np.min(np.linalg.norm(points[:, None] - back[None], axis=2), axis=1).max() < 0.1

@@ -1,0 +1,162 @@
+"""A planned curve as commands for the device: entry, insertion direction, and constant-curvature segments.
+
+A steerable catheter is driven by inserting it while holding or changing its bending plane (a
+programmable bevel tip, a tendon, a pre-curved stylet turned about the shaft). :func:`steering_plan`
+turns a measured trajectory (RAS points at most a millimetre apart) into that form:
+
+* the **entry point** and the **insertion direction** (unit, RAS);
+* ordered **segments**, each a length (mm), a curvature (1/mm) and a **bending-plane angle**
+  (degrees) about the catheter's axis.
+
+The curve is first written as a G1 arc spline through its samples: from each sample, at the
+current heading, the one circular arc that reaches the next sample (the closed form of
+:func:`..space.curves.arc_to_point`); the first heading is the tangent of the circle through the
+first three samples. Every sample is then met exactly, and consecutive arcs of the same curvature
+and bending plane merge into one segment (an ``arcs`` or ``lattice`` curve gives back its own one
+to three pieces).
+
+**The angle's reference**: 0 degrees is the patient's superior direction (RAS +S) projected normal
+to the insertion direction at the entry (+A when the insertion is within 10 degrees of S), carried
+along the catheter without twist (parallel transport: along an arc the frame turns with the
+heading about the arc's binormal, and not about the heading). Angles grow counter-clockwise looking
+along the insertion direction (right-handed about the heading); a straight segment has curvature 0
+and angle 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .errors import PlannerInputError
+from .space.curves import arc_to_point
+
+STEERING_FORMAT = "catheter-rl-planner-steering"
+STEERING_VERSION = 1
+REFERENCE_TEXT = ("0 deg = RAS +S projected normal to the insertion direction at the entry (+A if the insertion is "
+                  "within 10 deg of S), parallel-transported along the catheter; angles counter-clockwise looking "
+                  "along the insertion direction")
+# Consecutive arcs merge into one segment when their curvature and bending plane agree this well.
+_MERGE_KAPPA_PER_MM = 1e-6
+_MERGE_ANGLE_DEG = 1e-3
+# Below this an arc between two samples is a straight run (1e-7 mm^-1 is a 10 km bend radius).
+_STRAIGHT_KAPPA_PER_MM = 1e-7
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
+
+
+def _first_heading(points: np.ndarray) -> np.ndarray:
+    """The tangent at the first sample of the circle (or line) through the first three samples."""
+    chord = points[1] - points[0]
+    if len(points) < 3:
+        return chord / np.linalg.norm(chord)
+    a, b = points[1] - points[0], points[2] - points[0]
+    normal = np.cross(a, b)
+    if np.linalg.norm(normal) < 1e-12 * np.linalg.norm(a) * np.linalg.norm(b):
+        return chord / np.linalg.norm(chord)
+    # The circle's centre c solves |c - p0| = |c - p1| = |c - p2| in the plane; the tangent at p0 is
+    # normal to (p0 - c) in that plane, pointing towards p1.
+    aa, bb, ab = a @ a, b @ b, a @ b
+    denominator = 2.0 * (aa * bb - ab * ab)
+    centre = points[0] + (bb * (aa - ab) * a + aa * (bb - ab) * b) / denominator
+    radial = points[0] - centre
+    tangent = np.cross(normal, radial)
+    tangent /= np.linalg.norm(tangent)
+    return tangent if tangent @ chord > 0 else -tangent
+
+
+def reference_direction(insertion: np.ndarray) -> np.ndarray:
+    """The 0-degree direction at the entry (see the module docstring)."""
+    up = np.array([0.0, 0.0, 1.0])
+    if abs(insertion @ up) > math.cos(math.radians(10.0)):
+        up = np.array([0.0, 1.0, 0.0])
+    reference = up - (up @ insertion) * insertion
+    return reference / np.linalg.norm(reference)
+
+
+def steering_plan(points_ras: np.ndarray, device=None, target_ras=None) -> dict:
+    """The device commands of a trajectory (see the module docstring), as a JSON-ready dict."""
+    points = np.asarray(points_ras, float).reshape(-1, 3)
+    if len(points) < 2 or not np.isfinite(points).all():
+        raise PlannerInputError("a steering plan needs a trajectory of at least two finite points")
+    gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    points = points[np.concatenate([[True], gaps > 1e-9])]
+    if len(points) < 2:
+        raise PlannerInputError("a steering plan needs a trajectory of non-zero length")
+    heading = _first_heading(points)
+    insertion = heading.copy()
+    u = reference_direction(insertion)
+    v = np.cross(insertion, u)
+    arcs = []
+    for index in range(len(points) - 1):
+        arc = arc_to_point(points[index][None], heading[None], points[index + 1])
+        if not arc["ok"][0]:
+            raise PlannerInputError(f"the trajectory turns back on itself at sample {index} (more than 90 degrees "
+                                    "between two samples); resample it finer")
+        kappa, length, bend = float(arc["kappa"][0]), float(arc["length"][0]), arc["bend"][0]
+        if kappa > _STRAIGHT_KAPPA_PER_MM:
+            angle = math.degrees(math.atan2(bend @ v, bend @ u))
+            # Parallel transport: the frame turns with the heading about the binormal.
+            turn = _rotation(np.cross(heading, bend), kappa * length)
+            u, v = turn @ u, turn @ v
+        else:
+            kappa, angle = 0.0, 0.0
+        arcs.append((length, kappa, angle))
+        heading = arc["end_heading"][0] / np.linalg.norm(arc["end_heading"][0])
+        # Keep the frame exactly normal to the heading (rounding would tilt it over many arcs).
+        u = u - (u @ heading) * heading
+        u /= np.linalg.norm(u)
+        v = np.cross(heading, u)
+    segments = []
+    for length, kappa, angle in arcs:
+        if segments:
+            last = segments[-1]
+            same_plane = kappa == 0.0 or abs(((angle - last["bending_plane_deg"]) + 180.0) % 360.0 - 180.0) \
+                <= _MERGE_ANGLE_DEG
+            if abs(kappa - last["curvature_per_mm"]) <= _MERGE_KAPPA_PER_MM and (same_plane or last["curvature_per_mm"] == 0.0):
+                last["length_mm"] += length
+                continue
+        segments.append({"length_mm": length, "curvature_per_mm": kappa, "bending_plane_deg": angle})
+    plan = {"format": STEERING_FORMAT, "version": STEERING_VERSION, "frame": "RAS",
+            "entry_ras": points[0].tolist(), "insertion_direction_ras": insertion.tolist(),
+            "bending_plane_reference": REFERENCE_TEXT, "reference_direction_ras": reference_direction(insertion).tolist(),
+            "total_length_mm": float(sum(s["length_mm"] for s in segments)),
+            "max_curvature_per_mm": float(max(s["curvature_per_mm"] for s in segments)),
+            "segments": segments, "end_ras": points[-1].tolist()}
+    if target_ras is not None:
+        plan["target_ras"] = [float(v) for v in target_ras]
+    if device is not None:
+        plan["device"] = device.to_dict()
+        plan["within_device_limit"] = bool(plan["max_curvature_per_mm"]
+                                           <= device.kappa_max_per_mm * (1 + 1e-6) + 1e-7)
+    return plan
+
+
+def integrate_steering(plan: dict, step_mm: float = 0.25) -> np.ndarray:
+    """Points (M, 3) of the curve the commands describe: the inverse of :func:`steering_plan`."""
+    position = np.asarray(plan["entry_ras"], float)
+    heading = np.asarray(plan["insertion_direction_ras"], float)
+    heading /= np.linalg.norm(heading)
+    u = reference_direction(heading)
+    v = np.cross(heading, u)
+    points = [position.copy()]
+    for segment in plan["segments"]:
+        length, kappa = float(segment["length_mm"]), float(segment["curvature_per_mm"])
+        angle = math.radians(float(segment["bending_plane_deg"]))
+        bend = math.cos(angle) * u + math.sin(angle) * v
+        steps = max(1, int(math.ceil(length / step_mm)))
+        ds = length / steps
+        for _ in range(steps):
+            if kappa > 0:
+                turn = _rotation(np.cross(heading, bend), kappa * ds)
+                position = position + heading * math.sin(kappa * ds) / kappa + bend * (1 - math.cos(kappa * ds)) / kappa
+                heading, bend, u, v = turn @ heading, turn @ bend, turn @ u, turn @ v
+            else:
+                position = position + heading * ds
+            points.append(position.copy())
+    return np.asarray(points)
