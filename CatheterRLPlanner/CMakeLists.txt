@@ -27,6 +27,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/model/model_io.py
   CatheterRLPlannerLib/model/network.py
   CatheterRLPlannerLib/planning/__init__.py
+  CatheterRLPlannerLib/planning/access.py
   CatheterRLPlannerLib/planning/arcs.py
   CatheterRLPlannerLib/planning/astar.py
   CatheterRLPlannerLib/planning/contract.py

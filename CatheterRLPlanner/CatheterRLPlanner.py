@@ -490,6 +490,50 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
             write_json_atomic(path, plan)
         return plan
 
+    def accessibilityMap(self, targetRas, grid=None, device=None, name="CatheterRLPlanner accessibility"):
+        """Every entry candidate scored for the target (``planning.access``) as a model node of the
+        brain surface coloured by the best feasible path's clearance (dark red: no feasible path).
+        Returns (model node, the AccessMap). ``planFromSurfacePoint`` plans from a clicked point."""
+        from CatheterRLPlannerLib.planning.access import access_map, surface_scores
+
+        grid = grid if grid is not None else getattr(self, "lastGrid", None)
+        if grid is None:
+            raise ValueError("plan first (or pass the grid): the map is computed on the planning grid")
+        device = device or getattr(self, "lastDevice", None)
+        targetCell = grid.ras_to_cell(np.asarray(targetRas, float), "target")
+        result = access_map(grid, targetCell, device=device)
+        surface = surface_scores(grid, result)
+        model = self.scene.AddNewNodeByClass("vtkMRMLModelNode", name)
+        model.SetAndObservePolyData(surface)
+        model.CreateDefaultDisplayNodes()
+        display = model.GetDisplayNode()
+        if display is not None:
+            display.SetActiveScalarName("min_clearance_mm")
+            display.SetScalarVisibility(True)
+            display.SetScalarRangeFlag(slicer.vtkMRMLDisplayNode.UseDataScalarRange)
+        self.lastAccess = (grid, result, np.asarray(targetRas, float))
+        return model, result
+
+    def planFromSurfacePoint(self, pointRas, planner="lattice"):
+        """Plan from the entry candidate nearest a point clicked on the accessibility map to its
+        target. Returns (curve node or None, the measured plan's record)."""
+        from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+        from CatheterRLPlannerLib.planning.measure import plan_and_measure
+
+        if getattr(self, "lastAccess", None) is None:
+            raise ValueError("make the accessibility map first")
+        grid, result, targetRas = self.lastAccess
+        entries = grid.index_to_ras_points(result.entry_cells.astype(float))
+        nearest = int(np.argmin(np.linalg.norm(entries - np.asarray(pointRas, float), axis=1)))
+        problem = PlanningProblem(grid, tuple(int(v) for v in result.entry_cells[nearest]), result.target_cell,
+                                  device=getattr(self, "lastDevice", None))
+        measured = plan_and_measure(make_planner(planner), problem)
+        curve = None
+        if measured.reached:
+            label = f"{planner} from the map" + ("" if measured.result.success else " (infeasible)")
+            curve = self.curveNode(measured.trajectory_ras, label, planner_color(planner))
+        return curve, measured.record()
+
     # --- saving ---------------------------------------------------------------------------------------------
     def saveScene(self, mrmlPath):
         """Write the scene (.mrml) with every node's data beside it (.nrrd, .seg.nrrd, .mrk.json, .tsv)."""

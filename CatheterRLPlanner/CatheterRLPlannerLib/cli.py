@@ -375,6 +375,65 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# access
+# --------------------------------------------------------------------------------------------
+def _add_access_parser(sub) -> None:
+    p = sub.add_parser("access", help="score every entry candidate of a grid for one target",
+                       description="Where to enter: plan from every entry candidate of the grid's entry region to "
+                                   "one target with the arcs planner and write the accessibility map.")
+    p.add_argument("--grid", required=True, help="grid folder written by 'catheter-rl-planner grid'")
+    p.add_argument("--target", required=True, help="target point R,A,S in mm")
+    _add_device_arguments(p, "override the catheter's outer diameter, mm (default: the grid's)")
+    p.add_argument("--fallback", choices=("lattice", "ga3c"), help="also try this planner where arcs finds no "
+                                                                    "feasible path (default: none; see the README)")
+    p.add_argument("--workers", type=int, help="worker processes (default: the thread policy's free cores)")
+    p.add_argument("--out", required=True, help="output folder: access.nrrd, access_length_mm.nrrd, access.vtk, "
+                                                "access.json")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_run_access)
+
+
+def _run_access(args: argparse.Namespace) -> int:
+    from .anatomy.grid import load_grid, write_volume_nrrd
+    from .io_utils import check_output_folder, output_folder, write_json_atomic
+    from .planning.access import access_map, surface_scores, write_surface_vtk
+
+    target = _float_list(args.target, 3, "--target")
+    if args.workers is not None and not 1 <= args.workers <= 64:
+        raise PlannerInputError(f"--workers must be in [1, 64], got {args.workers}")
+    out = check_output_folder(args.out)
+    grid = load_grid(args.grid)
+    if grid.ndim != 3:
+        raise PlannerInputError("the accessibility map needs a 3D grid")
+    device = device_from_args(args, 2 * grid.catheter_radius_mm)
+    grid = grid_for_device(grid, device)
+    target_cell = grid.ras_to_cell(target, "target")
+    bar = ProgressLine(100, "access")
+    state = {"shown": 0}
+
+    def progress(done, total):
+        while state["shown"] < int(100 * done / total):
+            state["shown"] += 1
+            bar.advance(f"{done}/{total} entries")
+
+    result = access_map(grid, target_cell, device=device, fallback=args.fallback, workers=args.workers,
+                        progress=progress)
+    bar.close()
+    summary = {"grid": str(args.grid), "target_ras": list(target), "device": device.to_dict(), **result.summary()}
+    with output_folder(out, {"command": "access", "target_ras": list(target)}) as work:
+        write_volume_nrrd(grid, result.volume(grid.shape, result.min_clearance_mm), work / "access.nrrd")
+        write_volume_nrrd(grid, result.volume(grid.shape, result.length_mm), work / "access_length_mm.nrrd")
+        write_surface_vtk(surface_scores(grid, result), work / "access.vtk")
+        write_json_atomic(work / "access.json", summary)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"{summary['reachable']} of {summary['entries']} entry candidates reach the target with a feasible path "
+              f"({result.time_s:.1f} s, {result.workers} workers); written to {out}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 # train
 # --------------------------------------------------------------------------------------------
 def _add_train_parser(sub) -> None:
@@ -536,8 +595,8 @@ class ProgressLine:
             print(file=sys.stderr)
 
 
-COMMANDS: list[Callable] = [_add_grid_parser, _add_cohort_parser, _add_plan_parser, _add_train_parser,
-                            _add_evaluate_parser, _add_demo_parser]
+COMMANDS: list[Callable] = [_add_grid_parser, _add_cohort_parser, _add_plan_parser, _add_access_parser,
+                            _add_train_parser, _add_evaluate_parser, _add_demo_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -550,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-POINT_FLAGS = ("--entry", "--target")
+POINT_FLAGS = ("--entry", "--target")       # access's --target too
 
 
 def _attach_negative_points(argv: list[str]) -> list[str]:
@@ -572,7 +631,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(_attach_negative_points(list(sys.argv[1:] if argv is None else argv)))
     try:
-        if args.command in ("plan", "evaluate", "demo"):
+        if args.command in ("plan", "access", "evaluate", "demo"):
             from .threads import apply_thread_policy
             apply_thread_policy()
         return int(args.func(args) or 0)

@@ -167,3 +167,90 @@ def render_scene(grid: OccupancyGrid, trajectories: dict[str, list[np.ndarray]],
         writer.Write()
     window.Finalize()
     return out_png
+
+
+def render_access_map(surface_ras, out_png: str | os.PathLike, target_ras=None, view: str = "axial",
+                      size: tuple[int, int] = (900, 750), max_clearance_mm: float | None = None) -> Path:
+    """The accessibility map (a brain surface whose ``min_clearance_mm`` point scalars are the best
+    feasible path's clearance, 0 where no feasible path reaches the target, -1 where no entry
+    candidate lies) to a PNG: grey outside the entry region, dark red where no feasible path
+    starts, then yellow (the catheter radius) to green (the most clearance), with a colour bar."""
+    import vtk
+    from vtk.util import numpy_support
+
+    values = numpy_support.vtk_to_numpy(surface_ras.GetPointData().GetArray("min_clearance_mm"))
+    reachable = values[values > 0]
+    low = float(reachable.min()) if len(reachable) else 1.0          # at least the catheter radius
+    top = float(max_clearance_mm or (reachable.max() if len(reachable) else low + 1.0))
+    top = max(top, low + 1e-3)
+    table = vtk.vtkLookupTable()
+    count = 512
+    table.SetNumberOfTableValues(count)
+    table.SetTableRange(-1.0, top)
+    table.Build()
+    for index in range(count):
+        value = -1.0 + (top + 1.0) * (index + 0.5) / count
+        if value < -0.5:
+            table.SetTableValue(index, 0.75, 0.75, 0.75, 1.0)          # no entry candidate
+        elif value < 0.5 * low:
+            table.SetTableValue(index, 0.6, 0.0, 0.0, 1.0)             # no feasible path from here
+        else:
+            t = min(1.0, max(0.0, (value - low) / (top - low)))
+            table.SetTableValue(index, 1.0 - 0.85 * t, 0.8 + 0.15 * t, 0.1, 1.0)
+    mapper = vtk.vtkPolyDataMapper()
+    mapper.SetInputData(surface_ras)
+    mapper.SetLookupTable(table)
+    mapper.SetScalarRange(-1.0, top)
+    mapper.SetScalarModeToUsePointFieldData()
+    mapper.SelectColorArray("min_clearance_mm")
+    mapper.ScalarVisibilityOn()
+    actor = vtk.vtkActor()
+    actor.SetMapper(mapper)
+    renderer = vtk.vtkRenderer()
+    renderer.SetBackground(1.0, 1.0, 1.0)
+    renderer.AddActor(actor)
+    if target_ras is not None:
+        sphere = vtk.vtkSphereSource()
+        sphere.SetCenter(*target_ras)
+        sphere.SetRadius(3.0)
+        sphere_mapper = vtk.vtkPolyDataMapper()
+        sphere_mapper.SetInputConnection(sphere.GetOutputPort())
+        sphere_actor = vtk.vtkActor()
+        sphere_actor.SetMapper(sphere_mapper)
+        sphere_actor.GetProperty().SetColor(*TARGET_POINT_COLOR)
+        renderer.AddActor(sphere_actor)
+    bar = vtk.vtkScalarBarActor()
+    bar.SetLookupTable(table)
+    bar.SetTitle("clearance mm")
+    bar.SetNumberOfLabels(4)
+    bar.GetTitleTextProperty().SetColor(0, 0, 0)
+    bar.GetLabelTextProperty().SetColor(0, 0, 0)
+    renderer.AddActor2D(bar)
+    directions = {"axial": ((0, 0, 1), (0, 1, 0)), "sagittal": ((1, 0, 0), (0, 0, 1)), "coronal": ((0, 1, 0), (0, 0, 1))}
+    if view not in directions:
+        raise ValueError(f"view must be one of {tuple(directions)}, got {view!r}")
+    direction, view_up = directions[view]
+    bounds = np.asarray(surface_ras.GetBounds(), float).reshape(3, 2)
+    focus = bounds.mean(axis=1)
+    camera = renderer.GetActiveCamera()
+    camera.SetFocalPoint(*focus)
+    camera.SetPosition(*(focus + 450.0 * np.asarray(direction, float)))
+    camera.SetViewUp(*view_up)
+    renderer.ResetCamera()
+    camera.Zoom(1.3)
+    window = vtk.vtkRenderWindow()
+    window.SetOffScreenRendering(1)
+    window.SetSize(*size)
+    window.AddRenderer(renderer)
+    window.Render()
+    grabber = vtk.vtkWindowToImageFilter()
+    grabber.SetInput(window)
+    grabber.Update()
+    out_png = Path(out_png)
+    with atomic_path(out_png) as tmp:
+        writer = vtk.vtkPNGWriter()
+        writer.SetFileName(str(tmp))
+        writer.SetInputConnection(grabber.GetOutputPort())
+        writer.Write()
+    window.Finalize()
+    return out_png

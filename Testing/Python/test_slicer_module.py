@@ -202,3 +202,26 @@ def test_steering_export_from_the_logic_reintegrates_onto_the_curve(module, scen
     back = integrate_steering(plan, 0.02)
     assert np.linalg.norm(back[-1] - points[-1]) < 0.1
     assert np.min(np.linalg.norm(points[:, None] - back[None], axis=2), axis=1).max() < 0.1
+
+
+def test_the_accessibility_map_is_a_coloured_surface_and_plans_from_a_click(module, scenario):
+    scene, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    logic.lastGrid = outcome["grid"]
+    model, result = logic.accessibilityMap(outcome["target_ras"])
+    surface = model.GetPolyData()
+    assert surface.GetNumberOfPoints() > 1000
+    scores = surface.GetPointData().GetArray("min_clearance_mm")
+    values = np.array([scores.GetValue(i) for i in range(scores.GetNumberOfTuples())])
+    assert values.min() >= -1 and (values > 0).any()
+    assert result.reachable.sum() > 0 and len(result.reachable) == outcome["grid"].masks["entry"].sum()
+    best = result.entry_cells[int(np.nanargmax(np.where(result.reachable, result.min_clearance_mm, -1)))]
+    click = outcome["grid"].index_to_ras_points(best[None].astype(float))[0] + 0.3
+    curve, record = logic.planFromSurfacePoint(click, planner="arcs")
+    assert record["success"] and curve is not None
+    np.testing.assert_allclose(logic.curvePointsRas(curve)[0],
+                               outcome["grid"].index_to_ras_points(best[None].astype(float))[0], atol=1e-6)
+    count = scene.GetNumberOfNodes()
+    with pytest.raises(Exception, match="outside the grid"):
+        logic.accessibilityMap((500.0, 0.0, 0.0))
+    assert scene.GetNumberOfNodes() == count

@@ -632,6 +632,47 @@ def _as_3d_array(grid: OccupancyGrid, array: np.ndarray) -> np.ndarray:
     return array if grid.ndim == 3 else np.expand_dims(array, grid.metadata.get("slice_axis", 1))
 
 
+def write_volume_nrrd(grid: OccupancyGrid, array: np.ndarray, path: str | os.PathLike) -> None:
+    """A volume of the grid's shape as NRRD with the grid's LPS geometry (Slicer shows it in place),
+    written atomically."""
+    import nrrd
+
+    from ..io_utils import atomic_path
+
+    if np.shape(array) != grid.shape:
+        raise PlannerInputError(f"a volume of shape {np.shape(array)} does not fit the grid {grid.shape}")
+    with atomic_path(path) as tmp:
+        nrrd.write(str(tmp), _as_3d_array(grid, np.asarray(array)), header=_nrrd_header(grid), index_order="F")
+
+
+def brain_surface_ras(grid: OccupancyGrid):
+    """The brain's outer surface as a vtkPolyData in RAS (flying edges on the brain mask)."""
+    import vtk
+    from vtk.util import numpy_support
+
+    if grid.ndim != 3 or "outside_brain" not in grid.masks:
+        raise PlannerInputError("a brain surface needs a 3D grid with a brain mask")
+    brain = (~grid.masks["outside_brain"]).astype(np.uint8)
+    image = vtk.vtkImageData()
+    image.SetDimensions(*grid.shape)
+    # VTK images are x-fastest: the (i, j, k) array in Fortran order.
+    image.GetPointData().SetScalars(numpy_support.numpy_to_vtk(brain.ravel(order="F"), deep=True))
+    surface = vtk.vtkFlyingEdges3D()
+    surface.SetInputData(image)
+    surface.SetValue(0, 0.5)
+    # A light smoothing (vertices stay within a fraction of a voxel) takes the voxel steps away.
+    smooth = vtk.vtkWindowedSincPolyDataFilter()
+    smooth.SetInputConnection(surface.GetOutputPort())
+    smooth.SetNumberOfIterations(15)
+    smooth.SetPassBand(0.1)
+    smooth.NormalizeCoordinatesOn()
+    smooth.Update()
+    polydata = smooth.GetOutput()
+    points = numpy_support.vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)
+    polydata.GetPoints().SetData(numpy_support.numpy_to_vtk(grid.index_to_ras_points(points), deep=True))
+    return polydata
+
+
 GRID_FILES = ("occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd")
 
 

@@ -1,0 +1,184 @@
+"""Where to enter: every entry candidate of a grid scored for one target.
+
+For each free voxel of the grid's entry region, :func:`access_map` plans to the target with the
+fast curvature-constrained planner (``arcs``), optionally completed by a fallback planner where it
+finds nothing, and measures the plan as every front end does (:func:`.measure.plan_and_measure`):
+an entry is **reachable** when the plan is feasible for the device; its score is that path's
+minimum clearance, with its length beside it.
+
+The fallback is off by default: on the 140 leave-one-out pairs, neither GA3C nor the lattice found
+a feasible path in 3D where ``arcs`` found none (``arcs`` solved all 119 pairs the lattice oracle
+solved); in 2D the lattice added 2 pairs to ``arcs``'s 66 and GA3C 1, and GA3C costs some 60 ms an
+entry, 10 times ``arcs``. Entries are planned in worker processes (one per core the thread policy grants),
+each with the grid prepared once.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..anatomy.grid import OccupancyGrid
+from ..device import Device
+from ..errors import PlannerInputError
+from .contract import PlanningProblem, Stopwatch
+from .measure import plan_and_measure
+from .registry import make_planner
+
+FALLBACKS = ("lattice", "ga3c")
+_CHUNK = 128
+# What a forked worker plans with: set in the parent before the pool starts, inherited by fork.
+_WORK: dict = {}
+
+
+@dataclass
+class AccessMap:
+    """Per entry cell (N, ndim): reachable, the best feasible path's minimum clearance and length
+    (NaN where unreachable), and the planner that found it ('' where none did)."""
+
+    entry_cells: np.ndarray
+    reachable: np.ndarray
+    min_clearance_mm: np.ndarray
+    length_mm: np.ndarray
+    planner: list
+    target_cell: tuple
+    time_s: float
+    workers: int
+    stats: dict = field(default_factory=dict)
+
+    def volume(self, shape, values: np.ndarray, outside: float = -1.0, unreachable: float = 0.0) -> np.ndarray:
+        """A float32 volume of ``values`` at the entry cells, ``unreachable`` at unreachable entries
+        and ``outside`` everywhere else."""
+        volume = np.full(shape, outside, np.float32)
+        cells = tuple(self.entry_cells.T)
+        volume[cells] = np.where(self.reachable, values, unreachable).astype(np.float32)
+        return volume
+
+    def summary(self) -> dict:
+        reachable = self.reachable
+        best = np.argsort(-np.where(reachable, self.min_clearance_mm, -np.inf))[:10]
+        return {"entries": int(len(reachable)), "reachable": int(reachable.sum()),
+                "target_cell": [int(v) for v in self.target_cell], "time_s": self.time_s, "workers": self.workers,
+                "min_clearance_mm_median_of_reachable": (float(np.median(self.min_clearance_mm[reachable]))
+                                                         if reachable.any() else None),
+                "best_entries": [{"cell": [int(v) for v in self.entry_cells[i]],
+                                  "min_clearance_mm": float(self.min_clearance_mm[i]),
+                                  "length_mm": float(self.length_mm[i]), "planner": self.planner[i]}
+                                 for i in best if reachable[i]], **self.stats}
+
+
+def _plan_entries(indices: np.ndarray) -> list:
+    grid, target, device, planners = _WORK["grid"], _WORK["target"], _WORK["device"], _WORK["planners"]
+    rows = []
+    for index in indices:
+        entry = tuple(int(v) for v in _WORK["entries"][index])
+        found = (False, np.nan, np.nan, "")
+        for planner in planners:
+            measured = plan_and_measure(planner, PlanningProblem(grid, entry, target, device=device, seed=int(index)))
+            if measured.result.success:
+                found = (True, measured.metrics.min_clearance_mm, measured.metrics.length_mm, planner.name)
+                break
+        rows.append((int(index),) + found)
+    return rows
+
+
+def access_map(grid: OccupancyGrid, target_cell, device: Device | None = None, fallback: str | None = None,
+               workers: int | None = None, progress=None) -> AccessMap:
+    """Score every entry candidate of ``grid`` for ``target_cell`` (see the module docstring).
+
+    ``progress(done, total)`` is called as chunks finish. Raises ``InvalidProblemError`` for a
+    target outside the grid or occupied, and :class:`PlannerInputError` for an empty entry region
+    or an unknown fallback.
+    """
+    if fallback is not None and fallback not in FALLBACKS:
+        raise PlannerInputError(f"the access map's fallback must be one of {', '.join(FALLBACKS)}, got {fallback!r}")
+    target_cell = tuple(int(v) for v in target_cell)
+    entries = np.argwhere(grid.masks.get("entry", np.zeros(grid.shape, bool)) & grid.free)
+    if not len(entries):
+        raise PlannerInputError("the grid has no free entry candidate (its entry region is empty); rebuild it with a "
+                                "thinner catheter or check the brain mask")
+    # Checks the target (and the device against the grid) once, with the first entry.
+    PlanningProblem(grid, tuple(int(v) for v in entries[0]), target_cell, device=device).validate()
+    if workers is None:
+        from ..threads import choose_threads
+        workers = max(1, choose_threads()[0])
+    workers = max(1, min(int(workers), os.cpu_count() or 1))
+    planners = [make_planner("arcs")] + ([make_planner(fallback)] if fallback else [])
+    for planner in planners:
+        planner.prepare(grid)
+    clock = Stopwatch()
+    _WORK.update(grid=grid, target=target_cell, device=device, planners=planners, entries=entries)
+    chunks = [np.arange(start, min(start + _CHUNK, len(entries))) for start in range(0, len(entries), _CHUNK)]
+    rows = []
+    try:
+        if workers == 1 or len(chunks) == 1:
+            for chunk in chunks:
+                rows.extend(_plan_entries(chunk))
+                if progress is not None:
+                    progress(len(rows), len(entries))
+        else:
+            with multiprocessing.get_context("fork").Pool(workers) as pool:
+                for part in pool.imap_unordered(_plan_entries, chunks):
+                    rows.extend(part)
+                    if progress is not None:
+                        progress(len(rows), len(entries))
+    finally:
+        _WORK.clear()
+    rows.sort()
+    reachable = np.array([r[1] for r in rows], bool)
+    return AccessMap(entry_cells=entries, reachable=reachable, min_clearance_mm=np.array([r[2] for r in rows], float),
+                     length_mm=np.array([r[3] for r in rows], float), planner=[r[4] for r in rows],
+                     target_cell=target_cell, time_s=clock.elapsed_s, workers=workers,
+                     stats={"planners": [p.name for p in planners]})
+
+
+
+def surface_scores(grid: OccupancyGrid, access: AccessMap):
+    """The brain surface (vtkPolyData, RAS) with each vertex's nearest entry candidate's scores as
+    point scalars: ``min_clearance_mm`` (0 unreachable, -1 no entry candidate within 2 voxels),
+    ``reachable`` and ``length_mm``."""
+    from scipy.spatial import cKDTree
+    from vtk.util import numpy_support
+
+    from ..anatomy.grid import brain_surface_ras
+
+    surface = brain_surface_ras(grid)
+    vertices = numpy_support.vtk_to_numpy(surface.GetPoints().GetData()).astype(float)
+    entries_ras = grid.index_to_ras_points(access.entry_cells.astype(float))
+    distance, nearest = cKDTree(entries_ras).query(vertices)
+    near = distance <= 2.0 * float(grid.spacing_mm.max())
+    clearance = np.where(access.reachable[nearest], access.min_clearance_mm[nearest], 0.0)
+    columns = {"min_clearance_mm": np.where(near, clearance, -1.0),
+               "reachable": np.where(near, access.reachable[nearest], False).astype(np.float32),
+               "length_mm": np.where(near & access.reachable[nearest], access.length_mm[nearest], 0.0)}
+    for name, values in columns.items():
+        array = numpy_support.numpy_to_vtk(np.ascontiguousarray(values, np.float32), deep=True)
+        array.SetName(name)
+        surface.GetPointData().AddArray(array)
+    surface.GetPointData().SetActiveScalars("min_clearance_mm")
+    return surface
+
+
+def write_surface_vtk(surface, path) -> None:
+    """A legacy .vtk model in LPS (Slicer's convention for model files), with its point scalars."""
+    import vtk
+
+    from ..io_utils import atomic_path
+
+    flip = vtk.vtkTransform()
+    flip.Scale(-1.0, -1.0, 1.0)
+    transformed = vtk.vtkTransformPolyDataFilter()
+    transformed.SetInputData(surface)
+    transformed.SetTransform(flip)
+    transformed.Update()
+    with atomic_path(path) as tmp:
+        writer = vtk.vtkPolyDataWriter()
+        writer.SetFileName(str(tmp))
+        writer.SetHeader("CatheterRLPlanner accessibility map SPACE=LPS")
+        writer.SetFileTypeToBinary()
+        writer.SetInputData(transformed.GetOutput())
+        if not writer.Write():
+            raise OSError(f"could not write {path}")

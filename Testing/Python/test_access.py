@@ -1,0 +1,105 @@
+"""Where to enter: the accessibility map of every entry candidate for one target (API and CLI)."""
+
+from __future__ import annotations
+
+import json
+
+import nrrd
+import numpy as np
+import pytest
+
+from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
+from CatheterRLPlannerLib.cli import main
+from CatheterRLPlannerLib.errors import PlannerInputError
+from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+from CatheterRLPlannerLib.planning.access import access_map
+from CatheterRLPlannerLib.planning.measure import plan_and_measure
+
+
+def _ball_grid(with_entries=True):
+    """A 'brain' ball of radius 18 mm (1 mm voxels) with a vessel slab that hides part of its surface."""
+    shape = (44, 44, 44)
+    ii = np.indices(shape).transpose(1, 2, 3, 0) - 21.5
+    outside = np.linalg.norm(ii, axis=-1) > 18
+    vessels = np.zeros(shape, bool)
+    vessels[8:36, 8:36, 27:29] = True                 # a sheet above the target, under the top of the ball
+    vessels[18:26, 18:26, 27:29] = False              # with a hole in its middle
+    matrix = np.eye(4)
+    matrix[:3, 3] = -21.5
+    grid = assemble_grid({"outside_brain": outside, "vessels": vessels, "cst": np.zeros(shape, bool)}, None, matrix,
+                         0.5, {}, entry_min_height_mm=None)
+    if not with_entries:
+        grid.masks["entry"][:] = False
+    return grid
+
+
+def test_the_map_scores_every_entry_as_its_own_plan_would():
+    grid = _ball_grid()
+    target = (22, 22, 16)
+    result = access_map(grid, target, workers=2)
+    entries = grid.masks["entry"].sum()
+    assert len(result.reachable) == entries and 0 < result.reachable.sum() < entries
+    assert np.all(result.min_clearance_mm[result.reachable] >= grid.catheter_radius_mm - 1e-6)
+    assert np.isnan(result.min_clearance_mm[~result.reachable]).all()
+    one_worker = access_map(grid, target, workers=1)
+    np.testing.assert_array_equal(one_worker.reachable, result.reachable)
+    rng = np.random.default_rng(0)
+    arcs = make_planner("arcs")
+    for index in rng.choice(len(result.reachable), 12, replace=False):
+        measured = plan_and_measure(arcs, PlanningProblem(grid, tuple(int(v) for v in result.entry_cells[index]),
+                                                          target))
+        assert measured.result.success == result.reachable[index]
+        if measured.result.success:
+            assert measured.metrics.min_clearance_mm == pytest.approx(result.min_clearance_mm[index])
+    # The sheet hides the target from the entries above it, except through its hole and round its edge.
+    above = [i for i, cell in enumerate(result.entry_cells) if cell[2] >= 29]
+    assert above and result.reachable[above].any() and not result.reachable[above].all()
+
+
+def test_bad_access_input_is_refused():
+    grid = _ball_grid()
+    with pytest.raises(PlannerInputError, match="occupied|outside"):
+        access_map(grid, (0, 0, 0))
+    with pytest.raises(PlannerInputError, match="no free entry candidate"):
+        access_map(_ball_grid(with_entries=False), (22, 22, 16))
+    with pytest.raises(PlannerInputError, match="fallback"):
+        access_map(grid, (22, 22, 16), fallback="astar")
+
+
+@pytest.fixture
+def ball_dir(tmp_path):
+    grid = _ball_grid()
+    save_grid(grid, tmp_path / "grid")
+    return tmp_path / "grid", grid
+
+
+def test_access_cli_writes_the_map_volumes_and_the_surface(ball_dir, tmp_path, capsys):
+    import vtk
+
+    folder, grid = ball_dir
+    out = tmp_path / "access"
+    target = ",".join(f"{v:.3f}" for v in grid.index_to_ras_points(np.array([[22, 22, 16.0]]))[0])
+    assert main(["access", "--grid", str(folder), "--target", target, "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    volume, header = nrrd.read(str(out / "access.nrrd"), index_order="F")
+    assert volume.shape == grid.shape
+    entry = grid.masks["entry"]
+    assert np.all(volume[~entry] == -1)
+    assert int((volume[entry] > 0).sum()) == summary["reachable"] and int(entry.sum()) == summary["entries"]
+    assert np.all(volume[entry & (volume > 0)] >= grid.catheter_radius_mm - 1e-5)
+    reader = vtk.vtkPolyDataReader()
+    reader.SetFileName(str(out / "access.vtk"))
+    reader.Update()
+    model = reader.GetOutput()
+    assert model.GetNumberOfPoints() > 100 and model.GetPointData().GetArray("min_clearance_mm") is not None
+    assert (out / "access_length_mm.nrrd").exists() and json.loads((out / "access.json").read_text())["entries"]
+
+
+@pytest.mark.parametrize("target, message", [("500,0,0", "outside the grid"), ("0,0", "3 comma-separated")])
+def test_access_cli_bad_input_is_one_line_exit_2_and_writes_nothing(ball_dir, tmp_path, capsys, target, message):
+    folder, _ = ball_dir
+    out = tmp_path / "access"
+    assert main(["access", "--grid", str(folder), "--target", target, "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert message in captured.err and len(captured.err.strip().splitlines()) == 1 and captured.out == ""
+    assert not out.exists()
