@@ -44,13 +44,14 @@ def test_the_map_scores_every_entry_as_its_own_plan_would():
     one_worker = access_map(grid, target, workers=1)
     np.testing.assert_array_equal(one_worker.reachable, result.reachable)
     rng = np.random.default_rng(0)
-    arcs = make_planner("arcs")
-    for index in rng.choice(len(result.reachable), 12, replace=False):
-        measured = plan_and_measure(arcs, PlanningProblem(grid, tuple(int(v) for v in result.entry_cells[index]),
-                                                          target))
-        assert measured.result.success == result.reachable[index]
-        if measured.result.success:
-            assert measured.metrics.min_clearance_mm == pytest.approx(result.min_clearance_mm[index])
+    arcs, single = make_planner("arcs"), make_planner("arcs", two_arcs=False)
+    for index in rng.choice(len(result.reachable), 16, replace=False):
+        problem = PlanningProblem(grid, tuple(int(v) for v in result.entry_cells[index]), target)
+        assert plan_and_measure(arcs, problem).result.success == result.reachable[index]
+        first = plan_and_measure(single, problem)
+        if first.result.success:      # single arcs first: their shortest is the entry's path
+            assert result.planner[index] == "arcs, single"
+            assert first.metrics.min_clearance_mm == pytest.approx(result.min_clearance_mm[index])
     # The sheet hides the target from the entries above it, except through its hole and round its edge.
     above = [i for i, cell in enumerate(result.entry_cells) if cell[2] >= 29]
     assert above and result.reachable[above].any() and not result.reachable[above].all()

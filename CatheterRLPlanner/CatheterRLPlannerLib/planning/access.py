@@ -1,8 +1,8 @@
 """Where to enter: every entry candidate of a grid scored for one target.
 
 For each free voxel of the grid's entry region, :func:`access_map` plans to the target with the
-fast curvature-constrained planner (``arcs``), optionally completed by a fallback planner where it
-finds nothing, and measures the plan as every front end does (:func:`.measure.plan_and_measure`):
+fast curvature-constrained planner (``arcs``: its single arcs first, its whole family where they
+find nothing), optionally completed by a fallback planner where it finds nothing, and measures the plan as every front end does (:func:`.measure.plan_and_measure`):
 an entry is **reachable** when the plan is feasible for the device; its score is that path's
 minimum clearance, with its length beside it.
 
@@ -79,7 +79,8 @@ def _plan_entries(indices: np.ndarray) -> list:
         for planner in planners:
             measured = plan_and_measure(planner, PlanningProblem(grid, entry, target, device=device, seed=int(index)))
             if measured.result.success:
-                found = (True, measured.metrics.min_clearance_mm, measured.metrics.length_mm, planner.name)
+                stage = "arcs, single" if planner.name == "arcs" and not planner.two_arcs else planner.name
+                found = (True, measured.metrics.min_clearance_mm, measured.metrics.length_mm, stage)
                 break
         rows.append((int(index),) + found)
     return rows
@@ -106,7 +107,10 @@ def access_map(grid: OccupancyGrid, target_cell, device: Device | None = None, f
         from ..threads import choose_threads
         workers = max(1, choose_threads()[0])
     workers = max(1, min(int(workers), os.cpu_count() or 1))
-    planners = [make_planner("arcs")] + ([make_planner(fallback)] if fallback else [])
+    # Single arcs first, the whole arcs family only where they fail: on patient 7's map (2245 of its
+    # entries) single arcs alone took 3.98 s and reached 1968, the whole family 10.0 s and 1976.
+    planners = [make_planner("arcs", two_arcs=False), make_planner("arcs")] + ([make_planner(fallback)] if fallback
+                                                                              else [])
     for planner in planners:
         planner.prepare(grid)
     clock = Stopwatch()
@@ -132,7 +136,7 @@ def access_map(grid: OccupancyGrid, target_cell, device: Device | None = None, f
     return AccessMap(entry_cells=entries, reachable=reachable, min_clearance_mm=np.array([r[2] for r in rows], float),
                      length_mm=np.array([r[3] for r in rows], float), planner=[r[4] for r in rows],
                      target_cell=target_cell, time_s=clock.elapsed_s, workers=workers,
-                     stats={"planners": [p.name for p in planners]})
+                     stats={"planners": ["arcs, single"] + [p.name for p in planners[1:]]})
 
 
 
