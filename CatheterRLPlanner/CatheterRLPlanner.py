@@ -576,8 +576,9 @@ def newHeadlessScene():
     return scene
 
 
-def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None):
-    """Write a scene with the T1, the anatomy segmentation, the trajectories and the metrics table."""
+def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None, accessSurface=None):
+    """Write a scene with the T1, the anatomy segmentation, the trajectories, the metrics table, the
+    first trajectory's clearance profile (table and chart) and, when given, the accessibility map."""
     import SimpleITK as sitk
     from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
 
@@ -586,9 +587,18 @@ def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None):
     image = sitk.ReadImage(str(t1Path))
     logic.addVolumeFromArray(array_from_sitk(image), ImageGeometry.from_sitk(image).ijk_to_ras, "T1")
     logic.obstacleSegmentation(grid)
-    for name, planner, points in trajectories:
-        logic.curveNode(points, name, planner_color(planner))
+    curves = [logic.curveNode(points, name, planner_color(planner)) for name, planner, points in trajectories]
     logic.resultsTable(rows)
+    if curves:
+        logic.clearanceProfile(curves[0], grid=grid)
+    if accessSurface is not None:
+        model = scene.AddNewNodeByClass("vtkMRMLModelNode", "CatheterRLPlanner accessibility")
+        model.SetAndObservePolyData(accessSurface)
+        model.CreateDefaultDisplayNodes()
+        display = model.GetDisplayNode()
+        if display is not None:
+            display.SetActiveScalarName("min_clearance_mm")
+            display.SetScalarVisibility(True)
     return logic.saveScene(mrmlPath)
 
 

@@ -75,7 +75,11 @@ def _run_demo(out_dir: Path, pairs: int, progress, device: Device) -> dict:
         results[dim] = result
     summary = {f"{dim}d": json_summary(result) for dim, result in results.items()}
     summary["pictures"] = render_pictures(grid3d, results[3], out_dir)
-    summary["slicer_scene"] = write_slicer_scene(patient, grid3d, results[3], out_dir / "slicer_scene")
+    access_surface, summary["access"] = write_access_map(grid3d, results[3], device, out_dir / "access")
+    summary["pictures"] += [str(Path("access") / name) for name in summary["access"].get("pictures", [])]
+    summary["steering"] = write_steering(results[3], device, out_dir)
+    summary["slicer_scene"] = write_slicer_scene(patient, grid3d, results[3], out_dir / "slicer_scene",
+                                                 access_surface)
     summary["wall_time_s"] = round(time.perf_counter() - started, 1)
     summary["patient"] = DEMO_PATIENT
     summary["device"] = device.to_dict()
@@ -106,7 +110,45 @@ def render_pictures(grid, result: dict, out_dir: Path) -> list[str]:
     return pictures
 
 
-def write_slicer_scene(patient, grid, result: dict, folder: Path) -> str | None:
+def write_access_map(grid, result: dict, device: Device, folder: Path):
+    """The accessibility map of pair 0's target: volumes, surface model, pictures. Returns (the
+    surface, its summary)."""
+    from .anatomy.grid import write_volume_nrrd
+    from .planning.access import access_map, surface_scores, write_surface_vtk
+    from .render import render_access_map
+
+    first = next(r for r in result["records"] if r["pair"] == 0)
+    target_cell = tuple(first["target_cell"])
+    access = access_map(grid, target_cell, device=device)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_volume_nrrd(grid, access.volume(grid.shape, access.min_clearance_mm), folder / "access.nrrd")
+    write_volume_nrrd(grid, access.volume(grid.shape, access.length_mm), folder / "access_length_mm.nrrd")
+    surface = surface_scores(grid, access)
+    write_surface_vtk(surface, folder / "access.vtk")
+    target_ras = grid.index_to_ras_points(np.asarray(target_cell, float)[None])[0]
+    pictures = []
+    for view in ("axial", "sagittal"):
+        render_access_map(surface, folder / f"access_{view}.png", target_ras, view)
+        pictures.append(f"access_{view}.png")
+    summary = {**access.summary(), "target_ras": target_ras.tolist(), "pictures": pictures}
+    write_json_atomic(folder / "access.json", summary)
+    return surface, summary
+
+
+def write_steering(result: dict, device: Device, out_dir: Path) -> str | None:
+    """Device commands of pair 0's feasible lattice (or first feasible) path."""
+    from .steering import steering_plan
+
+    feasible = [r for r in result["records"] if r["pair"] == 0 and r["success"]]
+    if not feasible:
+        return None
+    record = next((r for r in feasible if r["planner"] == "lattice"), feasible[0])
+    path = out_dir / f"steering_3d_pair0_{record['planner']}.json"
+    write_json_atomic(path, steering_plan(np.asarray(record["trajectory_ras"], float), device))
+    return path.name
+
+
+def write_slicer_scene(patient, grid, result: dict, folder: Path, access_surface=None) -> str | None:
     """A Slicer scene (.mrml with .nrrd, .seg.nrrd, .mrk.json, .tsv) written by the Slicer module's Logic.
 
     The core never imports Slicer: the module file beside this package (a source checkout or the
@@ -130,7 +172,7 @@ def write_slicer_scene(patient, grid, result: dict, folder: Path) -> str | None:
     trajectories = [(f"{r['planner']} pair {r['pair'] + 1}", r["planner"], np.asarray(r["trajectory_ras"], float))
                     for r in result["records"] if r["reached"]]
     return module.writeResultScene(str(folder / "CatheterRLPlanner_demo.mrml"), patient.t1, grid, trajectories,
-                                   result["records"])
+                                   result["records"], accessSurface=access_surface)
 
 
 def summary_table(summary: dict) -> str:

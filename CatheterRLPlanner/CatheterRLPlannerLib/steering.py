@@ -12,8 +12,9 @@ The curve is first written as a G1 arc spline through its samples: from each sam
 current heading, the one circular arc that reaches the next sample (the closed form of
 :func:`..space.curves.arc_to_point`); the first heading is the tangent of the circle through the
 first three samples. Every sample is then met exactly, and consecutive arcs of the same curvature
-and bending plane merge into one segment (an ``arcs`` or ``lattice`` curve gives back its own one
-to three pieces).
+and bending plane merge into one segment (an ``arcs`` or ``lattice`` curve gives back its own
+pieces). Give it the exact samples: rounding them to a micrometre bends a spline through 0.5 mm
+samples by up to some 0.01 mm^-1.
 
 **The angle's reference**: 0 degrees is the patient's superior direction (RAS +S) projected normal
 to the insertion direction at the entry (+A when the insertion is within 10 degrees of S), carried

@@ -164,7 +164,8 @@ def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None =
                           **measured.record()}
                 if measured.reached:
                     record["waypoints_ijk"] = np.asarray(measured.result.waypoints_ijk).tolist()
-                    record["trajectory_ras"] = np.round(measured.trajectory_ras, 3).tolist()
+                    # Kept exact (the JSON records leave it out): a rounded curve bends at the rounding.
+                    record["trajectory_ras"] = np.asarray(measured.trajectory_ras, float).tolist()
                 if name == "lattice":
                     verdict = _verdict(measured)
                 records.append(record)
@@ -346,6 +347,35 @@ def path_picture(grid, records: list[dict], path: Path, title: str) -> None:
     plt.close(figure)
 
 
+def profile_plot(grid, records: list[dict], path: Path, title: str) -> bool:
+    """Clearance against depth along each reached path of ``records`` (one line per planner, dashed
+    where infeasible), with the catheter radius as a red line. False when no record reached."""
+    from ..trajectory import clearance_profile
+
+    reached = [r for r in records if r["reached"]]
+    if not reached:
+        return False
+    plt = _pyplot()
+    figure, axis = plt.subplots(figsize=(7, 3.6))
+    for record in reached:
+        profile = clearance_profile(grid, np.asarray(record["trajectory_ras"], float))
+        label = PLANNER_LABELS.get(record["planner"], record["planner"]) + ("" if record["success"] else " (infeasible)")
+        axis.plot(profile["depth_mm"], np.minimum(profile["clearance_mm"], 1e3), color=hex_color(planner_color(
+            record["planner"])), linestyle="-" if record["success"] else "--", linewidth=1.4, label=label)
+    axis.axhline(grid.catheter_radius_mm, color=hex_color(STRUCTURE_COLORS["vessels"]), linewidth=1.2,
+                 label="catheter radius")
+    axis.set_xlabel("depth along the path (mm)")
+    axis.set_ylabel("clearance (mm)")
+    axis.set_ylim(bottom=0)
+    axis.legend(fontsize=7, loc="upper right")
+    axis.set_title(title, fontsize=10)
+    figure.tight_layout()
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, dpi=110, format="png")
+    plt.close(figure)
+    return True
+
+
 def _ga3c_values(records: list[dict], key: str) -> list:
     """The distinct values of a GA3C record field (what the evaluated models and planner used)."""
     return sorted({record.get(key) for record in records if record["planner"] == "ga3c"} - {None})
@@ -481,6 +511,10 @@ def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.Path
     path_picture(result["grids"][first_fold], pair_records, out_dir / picture_name,
                  f"Patient {first_fold}, pair 0: each planner's path (Fig. 6)")
     figures["Paths of each planner on one pair (Fig. 6)"] = picture_name
+    profile_name = f"clearance_profile_{config.dim}d_patient{first_fold}.png"
+    if profile_plot(result["grids"][first_fold], pair_records, out_dir / profile_name,
+                    f"Patient {first_fold}, pair 0: clearance along each planner's path"):
+        figures["Clearance along each planner's path on that pair"] = profile_name
     if config.dim == 3:
         from ..render import render_scene
         paths: dict = {}
