@@ -28,7 +28,7 @@ try:  # desktop Slicer
                                                ScriptedLoadableModuleTest, ScriptedLoadableModuleWidget)
     from slicer.util import VTKObservationMixin
     from slicer.parameterNodeWrapper import parameterNodeWrapper
-    from slicer import vtkMRMLMarkupsFiducialNode, vtkMRMLNode, vtkMRMLScalarVolumeNode
+    from slicer import vtkMRMLMarkupsCurveNode, vtkMRMLMarkupsFiducialNode, vtkMRMLNode, vtkMRMLScalarVolumeNode
     IN_DESKTOP_SLICER = True
 except ImportError:  # slicer-core (no Qt): the Logic stays usable, the module classes are not defined
     import vtk
@@ -85,6 +85,8 @@ if IN_DESKTOP_SLICER:
         runLattice: bool = True
         runArcs: bool = False
         modelFile: str = ""
+        inspectCurve: vtkMRMLMarkupsCurveNode
+        depthMm: float = 0.0
 
     class CatheterRLPlannerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         """Wires the panel to the Logic; nothing else."""
@@ -106,7 +108,12 @@ if IN_DESKTOP_SLICER:
             self.logic = CatheterRLPlannerLogic()
             self.ui.planButton.connect("clicked(bool)", self.onPlan)
             self.ui.cancelButton.connect("clicked(bool)", self.onCancel)
+            self.ui.depthSlider.connect("valueChanged(double)", self.onDepthChanged)
+            self.ui.profileButton.connect("clicked(bool)", self.onProfile)
+            self.ui.accessButton.connect("clicked(bool)", self.onAccessibilityMap)
+            self.ui.steeringButton.connect("clicked(bool)", self.onExportSteering)
             self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
+            self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
             self.initializeParameterNode()
 
         def cleanup(self):
@@ -117,6 +124,21 @@ if IN_DESKTOP_SLICER:
 
         def onSceneStartClose(self, caller, event):
             self.setParameterNode(None)
+            self.logic.clearCache()
+
+        def onSceneEndClose(self, caller, event):
+            if self.parent.isEntered:
+                self.initializeParameterNode()
+
+        def updatePlanButton(self, caller=None, event=None):
+            p = self._parameterNode
+            problems = (["no parameters"] if p is None else
+                        self.logic.inputProblems(p.t1Volume, p.tofVolume, p.entryPoints, p.targetPoints,
+                                                 p.catheterDiameterMm, p.kappaMaxPerMm))
+            if p is not None and not (p.runLattice or p.runArcs or p.runGA3C or p.runAStar or p.runRRTStar):
+                problems.append("choose at least one planner")
+            self.ui.planButton.enabled = not problems
+            self.ui.planButton.toolTip = "Plan every entry/target pair" if not problems else "; ".join(problems)
 
         def initializeParameterNode(self):
             self.setParameterNode(CatheterRLPlannerParameterNode(self.logic.getParameterNode()))
@@ -124,12 +146,43 @@ if IN_DESKTOP_SLICER:
         def setParameterNode(self, parameterNode):
             if self._parameterNode and self._guiConnections:
                 self._parameterNode.disconnectGui(self._guiConnections)
+                self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self.updatePlanButton)
             self._parameterNode = parameterNode
             if parameterNode:
                 self._guiConnections = parameterNode.connectGui(self.ui)
+                self.addObserver(parameterNode, vtk.vtkCommand.ModifiedEvent, self.updatePlanButton)
+            self.updatePlanButton()
 
         def onCancel(self):
             self._cancelled = True
+
+        def onDepthChanged(self, depthMm):
+            curve = self._parameterNode.inspectCurve if self._parameterNode else None
+            if curve is None:
+                return
+            self.ui.depthSlider.maximum = curve.GetCurveLengthWorld()
+            with slicer.util.tryWithErrorDisplay("Cannot align the views.", waitCursor=False):
+                self.logic.alignViewsToPath(curve, min(depthMm, curve.GetCurveLengthWorld()))
+
+        def onProfile(self):
+            curve = self._parameterNode.inspectCurve
+            with slicer.util.tryWithErrorDisplay("Cannot measure the clearance profile.", waitCursor=True):
+                table, chart, _ = self.logic.clearanceProfile(curve)
+                slicer.modules.plots.logic().ShowChartInLayout(chart)
+
+        def onAccessibilityMap(self):
+            p = self._parameterNode
+            with slicer.util.tryWithErrorDisplay("Cannot make the accessibility map.", waitCursor=True):
+                target = self.logic.pointsRas(p.targetPoints)[0]
+                self.logic.accessibilityMap(target)
+                self.ui.statusLabel.setText("accessibility map ready: place an entry point on it to plan from there")
+
+        def onExportSteering(self):
+            curve = self._parameterNode.inspectCurve
+            path = qt.QFileDialog.getSaveFileName(None, "Export steering", "steering.json", "JSON (*.json)")
+            if path:
+                with slicer.util.tryWithErrorDisplay("Cannot export the steering plan.", waitCursor=True):
+                    self.logic.exportSteering(curve, path)
 
         def onPlan(self):
             if not self.logic.ensureDependencies(askUser=True):
@@ -168,29 +221,71 @@ class PlanningCancelled(Exception):
 class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
     """Builds the occupancy grid from volume nodes, plans, and writes curves, segments and a table."""
 
-    REQUIRED_PACKAGES = {"SimpleITK": "SimpleITK", "numba": "numba", "torch": "torch", "nrrd": "pynrrd",
-                         "nibabel": "nibabel", "slicerio": "slicerio", "safetensors": "safetensors",
-                         "gymnasium": "gymnasium", "matplotlib": "matplotlib"}
+    REQUIREMENTS_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "Resources", "requirements.txt")
 
     def __init__(self, scene=None):
         ScriptedLoadableModuleLogic.__init__(self)
         self.scene = scene if scene is not None else slicer.mrmlScene
         self._planners = {}
+        self.lastGrid = self.lastDevice = self.lastAccess = None
 
     # --- dependencies, installed the Slicer way ---------------------------------------------------
+    @classmethod
+    def requirements(cls):
+        """The requirement lines of ``Resources/requirements.txt`` (the module's declared dependencies)."""
+        with open(cls.REQUIREMENTS_FILE) as handle:
+            return [line.strip() for line in handle if line.strip() and not line.lstrip().startswith("#")]
+
     def missingDependencies(self):
-        import importlib.util
-        return [pip for module, pip in self.REQUIRED_PACKAGES.items() if importlib.util.find_spec(module) is None]
+        """The requirements not installed, or installed at a version they do not allow."""
+        import importlib.metadata
+        import re
+
+        missing = []
+        for requirement in self.requirements():
+            name = re.split(r"[<>=!~ ]", requirement, maxsplit=1)[0]
+            try:
+                installed = importlib.metadata.version(name)
+            except importlib.metadata.PackageNotFoundError:
+                missing.append(requirement)
+                continue
+            pinned = re.match(r"^[A-Za-z0-9_.-]+==(.+)$", requirement)
+            if pinned and installed.split("+")[0] != pinned.group(1):
+                missing.append(requirement)
+        return missing
 
     def ensureDependencies(self, askUser=True):
+        """Install the missing requirements with ``slicer.util.pip_install``, once the user agrees."""
         missing = self.missingDependencies()
         if not missing:
             return True
         if askUser and not slicer.util.confirmOkCancelDisplay(
                 f"CatheterRLPlanner needs these Python packages: {', '.join(missing)}. Install them now?"):
             return False
-        slicer.util.pip_install(" ".join("torch==2.13.0" if name == "torch" else name for name in missing))
+        slicer.util.pip_install(" ".join(f'"{requirement}"' for requirement in missing))
         return not self.missingDependencies()
+
+    def inputProblems(self, t1Node, tofNode, entryPointsNode, targetPointsNode, catheterDiameterMm=2.5,
+                      kappaMaxPerMm=0.014):
+        """What keeps the Plan button disabled, in words (empty when planning can start)."""
+        problems = []
+        for role, node in (("a T1 volume", t1Node), ("a ToF volume", tofNode)):
+            if node is None or node.GetImageData() is None:
+                problems.append(f"select {role}")
+        for role, node in (("entry", entryPointsNode), ("target", targetPointsNode)):
+            if node is None or node.GetNumberOfControlPoints() == 0:
+                problems.append(f"place at least one {role} point")
+        from CatheterRLPlannerLib.device import default_device
+        from CatheterRLPlannerLib.errors import PlannerInputError
+        try:
+            default_device().with_overrides(kappa_max_per_mm=kappaMaxPerMm, diameter_mm=catheterDiameterMm)
+        except PlannerInputError as error:
+            problems.append(str(error))
+        return problems
+
+    def clearCache(self):
+        """Forget the last plan's grid, device and map (their nodes go with a closed scene)."""
+        self.lastGrid = self.lastDevice = self.lastAccess = None
 
     # --- nodes -> core inputs -----------------------------------------------------------------------
     @staticmethod
@@ -368,8 +463,9 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         curves, rows = [], []
         for name in planners:
             options = {"model_path": modelFile, "kappa_max_per_mm": device.kappa_max_per_mm} if name == "ga3c" else {}
-            # Keyed by every option that changes a plan.
-            key = (name, modelFile, device.kappa_max_per_mm if name == "ga3c" else None)
+            # Keyed by every option that changes a plan: the device (its kappa_max ranks GA3C's
+            # rollouts) and the model; the other planners take the device from each problem.
+            key = (name, modelFile, device if name == "ga3c" else None)
             planner = self._planners.get(key) or make_planner(name, **options)
             self._planners[key] = planner
             for pairIndex, (entry, targetPoint) in enumerate(pairs):
@@ -444,7 +540,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         (clearance against depth, with the catheter radius as a line). Returns (table, chart, profile)."""
         from CatheterRLPlannerLib.trajectory import clearance_profile
 
-        grid = grid if grid is not None else getattr(self, "lastGrid", None)
+        grid = grid if grid is not None else self.lastGrid
         if grid is None:
             raise ValueError("plan first (or pass the grid): the profile is measured on the planning grid")
         profile = clearance_profile(grid, self.curvePointsRas(curveNode))
@@ -485,7 +581,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         from CatheterRLPlannerLib.io_utils import write_json_atomic
         from CatheterRLPlannerLib.steering import steering_plan
 
-        plan = steering_plan(self.curvePointsRas(curveNode), device or getattr(self, "lastDevice", None))
+        plan = steering_plan(self.curvePointsRas(curveNode), device or self.lastDevice)
         if path:
             write_json_atomic(path, plan)
         return plan
@@ -496,10 +592,10 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         Returns (model node, the AccessMap). ``planFromSurfacePoint`` plans from a clicked point."""
         from CatheterRLPlannerLib.planning.access import access_map, surface_scores
 
-        grid = grid if grid is not None else getattr(self, "lastGrid", None)
+        grid = grid if grid is not None else self.lastGrid
         if grid is None:
             raise ValueError("plan first (or pass the grid): the map is computed on the planning grid")
-        device = device or getattr(self, "lastDevice", None)
+        device = device or self.lastDevice
         targetCell = grid.ras_to_cell(np.asarray(targetRas, float), "target")
         result = access_map(grid, targetCell, device=device)
         surface = surface_scores(grid, result)
@@ -520,13 +616,13 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
         from CatheterRLPlannerLib.planning.measure import plan_and_measure
 
-        if getattr(self, "lastAccess", None) is None:
+        if self.lastAccess is None:
             raise ValueError("make the accessibility map first")
         grid, result, targetRas = self.lastAccess
         entries = grid.index_to_ras_points(result.entry_cells.astype(float))
         nearest = int(np.argmin(np.linalg.norm(entries - np.asarray(pointRas, float), axis=1)))
         problem = PlanningProblem(grid, tuple(int(v) for v in result.entry_cells[nearest]), result.target_cell,
-                                  device=getattr(self, "lastDevice", None))
+                                  device=self.lastDevice)
         measured = plan_and_measure(make_planner(planner), problem)
         curve = None
         if measured.reached:

@@ -90,3 +90,15 @@ def test_resources_are_found_in_an_installed_slicer_extension_layout(tmp_path, m
     assert resources.models_dir() == scripted / "Resources" / "Models"
     module_cmake = (ROOT / "CatheterRLPlanner" / "CMakeLists.txt").read_text()
     assert "Slicer_INSTALL_QTSCRIPTEDMODULES_LIB_DIR}/Resources" in module_cmake
+
+
+def test_the_slicer_requirements_are_pyprojects_own():
+    """Resources/requirements.txt (what the module installs inside Slicer) repeats no requirement
+    differently from pyproject.toml: every line is one of its dependencies, spelt the same."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[2]
+    declared = set(tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"])
+    lines = [line.strip() for line in (root / "CatheterRLPlanner" / "Resources" / "requirements.txt").read_text()
+             .splitlines() if line.strip() and not line.startswith("#")]
+    assert lines and set(lines) <= declared, set(lines) - declared

@@ -225,3 +225,44 @@ def test_the_accessibility_map_is_a_coloured_surface_and_plans_from_a_click(modu
     with pytest.raises(Exception, match="outside the grid"):
         logic.accessibilityMap((500.0, 0.0, 0.0))
     assert scene.GetNumberOfNodes() == count
+
+
+def test_the_plan_button_says_what_is_missing(module, scenario):
+    scene, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    nodes = outcome["nodes"]
+    empty = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "no points")
+    problems = logic.inputProblems(None, nodes["tof"], empty, None)
+    assert "select a T1 volume" in problems and "place at least one entry point" in problems
+    assert "place at least one target point" in problems
+    assert any("kappa_max" in p for p in logic.inputProblems(nodes["t1"], nodes["tof"], empty, empty,
+                                                             kappaMaxPerMm=-1.0))
+    targets = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "one target")
+    targets.AddControlPoint(0.0, 0.0, 0.0)
+    assert logic.inputProblems(nodes["t1"], nodes["tof"], targets, targets) == []
+    scene.RemoveNode(empty)
+    scene.RemoveNode(targets)
+
+
+def test_dependencies_are_declared_once_and_installed(module):
+    logic_class = module.CatheterRLPlannerLogic
+    assert "torch==2.13.0" in logic_class.requirements()
+    assert logic_class(module.newHeadlessScene()).missingDependencies() == []
+
+
+def test_the_planner_cache_is_keyed_by_the_device(module, scenario):
+    scene, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    nodes = outcome["nodes"]
+    entries = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "cache entry")
+    entries.AddControlPoint(*outcome["entries_ras"][0])
+    target = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "cache target")
+    target.AddControlPoint(*outcome["target_ras"])
+    for kappa in (0.01, 0.03):
+        out = logic.plan(nodes["t1"], nodes["tof"], nodes["cst"], entries, target, planners=("lattice",),
+                         kappaMaxPerMm=kappa)
+        row = out["rows"][0]
+        assert row["kappa_max_per_mm"] == kappa if row["reached"] else True
+        if row["success"]:
+            assert row["max_curvature_per_mm"] <= kappa * (1 + 1e-6) + 1e-7
+    assert logic.lastDevice.kappa_max_per_mm == 0.03

@@ -23,7 +23,6 @@ counted as a planner's failure. Outputs:
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
