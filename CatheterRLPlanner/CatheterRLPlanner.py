@@ -175,7 +175,23 @@ if IN_DESKTOP_SLICER:
             with slicer.util.tryWithErrorDisplay("Cannot make the accessibility map.", waitCursor=True):
                 target = self.logic.pointsRas(p.targetPoints)[0]
                 self.logic.accessibilityMap(target)
-                self.ui.statusLabel.setText("accessibility map ready: place an entry point on it to plan from there")
+                # A click on the map places a point; placing it plans from the nearest candidate.
+                picks = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "Entry picked on the map")
+                self.addObserver(picks, slicer.vtkMRMLMarkupsNode.PointPositionDefinedEvent, self.onEntryPicked)
+                slicer.modules.markups.logic().SetActiveList(picks)
+                interaction = slicer.app.applicationLogic().GetInteractionNode()
+                interaction.SetCurrentInteractionMode(interaction.Place)
+                self.ui.statusLabel.setText("accessibility map ready: click on it to plan from that entry")
+
+        def onEntryPicked(self, caller, event):
+            point = [0.0, 0.0, 0.0]
+            caller.GetNthControlPointPositionWorld(caller.GetNumberOfControlPoints() - 1, point)
+            with slicer.util.tryWithErrorDisplay("Cannot plan from that point.", waitCursor=True):
+                curve, record = self.logic.planFromSurfacePoint(point)
+                state = "feasible" if record["success"] else (record["reason"] or "no path")
+                self.ui.statusLabel.setText(f"planned from the map: {state}")
+                if curve is not None:
+                    self._parameterNode.inspectCurve = curve
 
         def onExportSteering(self):
             curve = self._parameterNode.inspectCurve

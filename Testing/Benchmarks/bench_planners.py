@@ -29,7 +29,8 @@ with the same point rule and the same budget:
 * 3D: OMPL's Python bindings cannot set a ``VanaOwenStateSpace`` position, so the control-based
   ``KPIECE1`` and ``RRT`` on an SE(3) state (the 2.x bindings give ``SST`` no constructor), with a
   Python state propagator that advances the tip along arcs of curvature <= kappa_max (controls:
-  curvature and bending direction; 2-20 steps of 1 mm), the start heading along the chord, and a
+  curvature and bending direction; 2-20 steps of 1 mm), 25 start headings (the chord and two rings
+  of 12 at 15 and 30 degrees around it), and a
   goal region of 5 mm around the target (a control planner cannot steer onto a point; at 2 mm it
   found no path in 3 s on an empty map). The distance by which its path misses the target is
   reported (``end_miss_mm``).
@@ -318,12 +319,17 @@ def _ompl_curvature_plan(grid, checker, entry_mm, target_mm, kappa, planner_name
     si.setup()
     pdef = ob.ProblemDefinition(si)
     chord = np.asarray(target_mm) - np.asarray(entry_mm)
-    start = space.allocState()
-    start.setXYZ(*(float(v) for v in entry_mm))
-    w, x, y, z = _matrix_quaternion(_frame_towards(chord))
-    r = start.rotation()
-    r.w, r.x, r.y, r.z = w, x, y, z
-    pdef.addStartState(start)
+    # 25 start headings: the chord and two rings of 12 at 15 and 30 degrees around it.
+    frame = _frame_towards(chord)
+    headings = [frame[:, 0]] + [np.cos(a) * frame[:, 0] + np.sin(a) * (np.cos(b) * frame[:, 1] + np.sin(b) * frame[:, 2])
+                                for a in np.radians([15.0, 30.0]) for b in 2 * np.pi * np.arange(12) / 12]
+    for heading in headings:
+        start = space.allocState()
+        start.setXYZ(*(float(v) for v in entry_mm))
+        w, x, y, z = _matrix_quaternion(_frame_towards(heading))
+        r = start.rotation()
+        r.w, r.x, r.y, r.z = w, x, y, z
+        pdef.addStartState(start)
     pdef.setGoal(TargetRegion(si, CONTROL_GOAL_MM))
     planner = getattr(oc, planner_name)(si)
     planner.setProblemDefinition(pdef)

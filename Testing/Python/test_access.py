@@ -12,7 +12,7 @@ from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
 from CatheterRLPlannerLib.cli import main
 from CatheterRLPlannerLib.errors import PlannerInputError
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
-from CatheterRLPlannerLib.planning.access import access_map
+from CatheterRLPlannerLib.planning.access import STAGES, access_map
 from CatheterRLPlannerLib.planning.measure import plan_and_measure
 
 
@@ -44,14 +44,18 @@ def test_the_map_scores_every_entry_as_its_own_plan_would():
     one_worker = access_map(grid, target, workers=1)
     np.testing.assert_array_equal(one_worker.reachable, result.reachable)
     rng = np.random.default_rng(0)
-    arcs, single = make_planner("arcs"), make_planner("arcs", two_arcs=False)
+    arcs = make_planner("arcs")
+    stages = {name: make_planner("arcs", **options) for name, options in STAGES}
     for index in rng.choice(len(result.reachable), 16, replace=False):
         problem = PlanningProblem(grid, tuple(int(v) for v in result.entry_cells[index]), target)
+        # Reached exactly when the whole arcs family reaches it ...
         assert plan_and_measure(arcs, problem).result.success == result.reachable[index]
-        first = plan_and_measure(single, problem)
-        if first.result.success:      # single arcs first: their shortest is the entry's path
-            assert result.planner[index] == "arcs, single"
-            assert first.metrics.min_clearance_mm == pytest.approx(result.min_clearance_mm[index])
+        if result.reachable[index]:
+            # ... by the path of the first stage that succeeds.
+            first = next(name for name, planner in stages.items() if planner.solve(problem).success)
+            assert result.planner[index] == first
+            measured = plan_and_measure(stages[first], problem)
+            assert measured.metrics.min_clearance_mm == pytest.approx(result.min_clearance_mm[index])
     # The sheet hides the target from the entries above it, except through its hole and round its edge.
     above = [i for i, cell in enumerate(result.entry_cells) if cell[2] >= 29]
     assert above and result.reachable[above].any() and not result.reachable[above].all()
@@ -103,4 +107,13 @@ def test_access_cli_bad_input_is_one_line_exit_2_and_writes_nothing(ball_dir, tm
     assert main(["access", "--grid", str(folder), "--target", target, "--out", str(out)]) == 2
     captured = capsys.readouterr()
     assert message in captured.err and len(captured.err.strip().splitlines()) == 1 and captured.out == ""
+    assert not out.exists()
+
+
+def test_access_cli_refuses_a_grid_without_entry_candidates(tmp_path, capsys):
+    save_grid(_ball_grid(with_entries=False), tmp_path / "grid")
+    out = tmp_path / "access"
+    assert main(["access", "--grid", str(tmp_path / "grid"), "--target", "0.5,0.5,-5.5", "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert "no free entry candidate" in captured.err and len(captured.err.strip().splitlines()) == 1
     assert not out.exists()

@@ -21,7 +21,6 @@ import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-
 import numpy as np
 import SimpleITK as sitk
 

@@ -1,10 +1,13 @@
 """Where to enter: every entry candidate of a grid scored for one target.
 
 For each free voxel of the grid's entry region, :func:`access_map` plans to the target with the
-fast curvature-constrained planner (``arcs``: its single arcs first, its whole family where they
-find nothing), optionally completed by a fallback planner where it finds nothing, and measures the plan as every front end does (:func:`.measure.plan_and_measure`):
-an entry is **reachable** when the plan is feasible for the device; its score is that path's
-minimum clearance, with its length beside it.
+fast curvature-constrained planner (``arcs``, in :data:`STAGES`: coarse single arcs, then its
+default single arcs, then its whole family, each only where the previous found nothing),
+optionally completed by a fallback planner, and measures the plan as every front end does
+(:func:`.measure.plan_and_measure`): an entry is **reachable** when the plan is feasible for the
+device, which happens exactly when the whole arcs family (or the fallback) finds a feasible path;
+its score is the minimum clearance of the path the first successful stage returns (its shortest),
+with its length beside it.
 
 The fallback is off by default: on the 140 leave-one-out pairs, neither GA3C nor the lattice found
 a feasible path in 3D where ``arcs`` found none (``arcs`` solved all 119 pairs the lattice oracle
@@ -29,6 +32,13 @@ from .measure import plan_and_measure
 from .registry import make_planner
 
 FALLBACKS = ("lattice", "ga3c")
+# The staged search: each entry takes the first stage that finds a feasible path, so it is reached
+# exactly when the whole arcs family reaches it. Measured on a fifth of patient 7's entry region
+# (2245 candidates, 2 mm): coarse single arcs (16 angles x 24 planes) took 1.0 s and reached 1929,
+# the default single arcs (48 x 72) 5.3 s and 1968, the whole family 10.0 s and 1976.
+STAGES = (("arcs, coarse single", {"two_arcs": False, "heading_levels": 16, "bend_planes": 24}),
+          ("arcs, single", {"two_arcs": False}),
+          ("arcs", {}))
 _CHUNK = 128
 # What a forked worker plans with: set in the parent before the pool starts, inherited by fork.
 _WORK: dict = {}
@@ -76,10 +86,9 @@ def _plan_entries(indices: np.ndarray) -> list:
     for index in indices:
         entry = tuple(int(v) for v in _WORK["entries"][index])
         found = (False, np.nan, np.nan, "")
-        for planner in planners:
+        for stage, planner in zip(_WORK["stages"], planners):
             measured = plan_and_measure(planner, PlanningProblem(grid, entry, target, device=device, seed=int(index)))
             if measured.result.success:
-                stage = "arcs, single" if planner.name == "arcs" and not planner.two_arcs else planner.name
                 found = (True, measured.metrics.min_clearance_mm, measured.metrics.length_mm, stage)
                 break
         rows.append((int(index),) + found)
@@ -107,14 +116,13 @@ def access_map(grid: OccupancyGrid, target_cell, device: Device | None = None, f
         from ..threads import choose_threads
         workers = max(1, choose_threads()[0])
     workers = max(1, min(int(workers), os.cpu_count() or 1))
-    # Single arcs first, the whole arcs family only where they fail: on patient 7's map (2245 of its
-    # entries) single arcs alone took 3.98 s and reached 1968, the whole family 10.0 s and 1976.
-    planners = [make_planner("arcs", two_arcs=False), make_planner("arcs")] + ([make_planner(fallback)] if fallback
+    planners = [make_planner("arcs", **options) for _, options in STAGES] + ([make_planner(fallback)] if fallback
                                                                               else [])
     for planner in planners:
         planner.prepare(grid)
     clock = Stopwatch()
-    _WORK.update(grid=grid, target=target_cell, device=device, planners=planners, entries=entries)
+    stages = [name for name, _ in STAGES] + ([fallback] if fallback else [])
+    _WORK.update(grid=grid, target=target_cell, device=device, planners=planners, entries=entries, stages=stages)
     chunks = [np.arange(start, min(start + _CHUNK, len(entries))) for start in range(0, len(entries), _CHUNK)]
     rows = []
     try:
@@ -136,7 +144,7 @@ def access_map(grid: OccupancyGrid, target_cell, device: Device | None = None, f
     return AccessMap(entry_cells=entries, reachable=reachable, min_clearance_mm=np.array([r[2] for r in rows], float),
                      length_mm=np.array([r[3] for r in rows], float), planner=[r[4] for r in rows],
                      target_cell=target_cell, time_s=clock.elapsed_s, workers=workers,
-                     stats={"planners": ["arcs, single"] + [p.name for p in planners[1:]]})
+                     stats={"stages": stages})
 
 
 
