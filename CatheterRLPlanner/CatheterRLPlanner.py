@@ -614,7 +614,12 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         device = device or self.lastDevice
         targetCell = grid.ras_to_cell(np.asarray(targetRas, float), "target")
         result = access_map(grid, targetCell, device=device)
-        surface = surface_scores(grid, result)
+        model = self.accessModelNode(surface_scores(grid, result), name)
+        self.lastAccess = (grid, result, np.asarray(targetRas, float))
+        return model, result
+
+    def accessModelNode(self, surface, name):
+        """A model node of an accessibility surface, coloured by its ``min_clearance_mm`` scalars."""
         model = self.scene.AddNewNodeByClass("vtkMRMLModelNode", name)
         model.SetAndObservePolyData(surface)
         model.CreateDefaultDisplayNodes()
@@ -623,8 +628,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
             display.SetActiveScalarName("min_clearance_mm")
             display.SetScalarVisibility(True)
             display.SetScalarRangeFlag(slicer.vtkMRMLDisplayNode.UseDataScalarRange)
-        self.lastAccess = (grid, result, np.asarray(targetRas, float))
-        return model, result
+        return model
 
     def planFromSurfacePoint(self, pointRas, planner="lattice"):
         """Plan from the entry candidate nearest a point clicked on the accessibility map to its
@@ -704,13 +708,7 @@ def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None, acc
     if curves:
         logic.clearanceProfile(curves[0], grid=grid)
     if accessSurface is not None:
-        model = scene.AddNewNodeByClass("vtkMRMLModelNode", "CatheterRLPlanner accessibility")
-        model.SetAndObservePolyData(accessSurface)
-        model.CreateDefaultDisplayNodes()
-        display = model.GetDisplayNode()
-        if display is not None:
-            display.SetActiveScalarName("min_clearance_mm")
-            display.SetScalarVisibility(True)
+        logic.accessModelNode(accessSurface, "CatheterRLPlanner accessibility")
     return logic.saveScene(mrmlPath)
 
 

@@ -80,6 +80,28 @@ def _tube(points_ras: np.ndarray, radius_mm: float):
     return tube.GetOutput()
 
 
+def _write_png(renderer, size: tuple[int, int], out_png: str | os.PathLike) -> Path:
+    """Render offscreen and write the picture atomically."""
+    import vtk
+
+    window = vtk.vtkRenderWindow()
+    window.SetOffScreenRendering(1)
+    window.SetSize(*size)
+    window.AddRenderer(renderer)
+    window.Render()
+    grabber = vtk.vtkWindowToImageFilter()
+    grabber.SetInput(window)
+    grabber.Update()
+    out_png = Path(out_png)
+    with atomic_path(out_png) as tmp:
+        writer = vtk.vtkPNGWriter()
+        writer.SetFileName(str(tmp))
+        writer.SetInputConnection(grabber.GetOutputPort())
+        writer.Write()
+    window.Finalize()
+    return out_png
+
+
 def render_scene(grid: OccupancyGrid, trajectories: dict[str, list[np.ndarray]], out_png: str | os.PathLike,
                  view: str = "sagittal", size: tuple[int, int] = (900, 750), entries_ras=None, target_ras=None) -> Path:
     """Render the anatomy and trajectories (``{planner: [points_ras, ...]}``) to a PNG."""
@@ -151,22 +173,7 @@ def render_scene(grid: OccupancyGrid, trajectories: dict[str, list[np.ndarray]],
         renderer.ResetCamera()
         camera.Zoom(1.3)
 
-    window = vtk.vtkRenderWindow()
-    window.SetOffScreenRendering(1)
-    window.SetSize(*size)
-    window.AddRenderer(renderer)
-    window.Render()
-    grabber = vtk.vtkWindowToImageFilter()
-    grabber.SetInput(window)
-    grabber.Update()
-    out_png = Path(out_png)
-    with atomic_path(out_png) as tmp:
-        writer = vtk.vtkPNGWriter()
-        writer.SetFileName(str(tmp))
-        writer.SetInputConnection(grabber.GetOutputPort())
-        writer.Write()
-    window.Finalize()
-    return out_png
+    return _write_png(renderer, size, out_png)
 
 
 def render_access_map(surface_ras, out_png: str | os.PathLike, target_ras=None, view: str = "axial",
@@ -238,19 +245,4 @@ def render_access_map(surface_ras, out_png: str | os.PathLike, target_ras=None, 
     camera.SetViewUp(*view_up)
     renderer.ResetCamera()
     camera.Zoom(1.3)
-    window = vtk.vtkRenderWindow()
-    window.SetOffScreenRendering(1)
-    window.SetSize(*size)
-    window.AddRenderer(renderer)
-    window.Render()
-    grabber = vtk.vtkWindowToImageFilter()
-    grabber.SetInput(window)
-    grabber.Update()
-    out_png = Path(out_png)
-    with atomic_path(out_png) as tmp:
-        writer = vtk.vtkPNGWriter()
-        writer.SetFileName(str(tmp))
-        writer.SetInputConnection(grabber.GetOutputPort())
-        writer.Write()
-    window.Finalize()
-    return out_png
+    return _write_png(renderer, size, out_png)

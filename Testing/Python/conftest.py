@@ -157,3 +157,25 @@ def _straight_steering_model(tmp_path, ndim):
 def straight_steering_model():
     """``make(tmp_path, ndim)`` -> the path of a steering model that always goes straight."""
     return _straight_steering_model
+
+
+@pytest.fixture
+def open_grid_dir(tmp_path):
+    """A saved 60 x 40 x 40 mm grid (1 mm, catheter 2.5 mm) with a small vessel on the chord from
+    cell (5, 20, 20) to (55, 20, 20): a catheter bending at 0.014 mm^-1 passes it (sagitta 4.5 mm)."""
+    from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
+
+    vessels = np.zeros((60, 40, 40), bool)
+    vessels[28:32, 18:22, 18:22] = True
+    matrix = np.eye(4)
+    matrix[:3, 3] = (-30.0, -20.0, -20.0)
+    empty = np.zeros_like(vessels)
+    grid = assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, matrix, 1.25, {},
+                         entry_min_height_mm=None)
+    save_grid(grid, tmp_path / "grid")
+    return tmp_path / "grid", grid
+
+
+def ras_text(grid, cell) -> str:
+    """A grid cell's centre as the CLI's R,A,S text."""
+    return ",".join(f"{v:.3f}" for v in grid.index_to_ras_points(np.array(cell, float)))

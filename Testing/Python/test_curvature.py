@@ -16,11 +16,12 @@ import pytest
 from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
 from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
 from CatheterRLPlannerLib.cli import main
+from conftest import ras_text
 from CatheterRLPlannerLib.device import Device, device_from_dict, device_names, load_device
 from CatheterRLPlannerLib.errors import EmptyMaskError, InputReadError, PlannerInputError
 from CatheterRLPlannerLib.planning import PlanningProblem, PlanStatus, make_planner
 from CatheterRLPlannerLib.planning.measure import plan_and_measure
-from CatheterRLPlannerLib.space.curves import CurveChecker, advance, arc_to_point, curve_samples, pack_pieces
+from CatheterRLPlannerLib.space.curves import advance, arc_to_point, curve_samples, pack_pieces
 from CatheterRLPlannerLib.space.validity import clearance_along
 from CatheterRLPlannerLib.trajectory import menger_curvature, trajectory_metrics
 
@@ -322,28 +323,11 @@ def test_a_problem_refuses_a_device_the_grid_was_not_margined_for():
 # --------------------------------------------------------------------------------------------
 # The CLI
 # --------------------------------------------------------------------------------------------
-@pytest.fixture
-def open_grid_dir(tmp_path):
-    vessels = np.zeros((60, 40, 40), bool)
-    vessels[28:32, 18:22, 18:22] = True        # a bend of the catheter (sagitta 4.5 mm over 50 mm) passes it
-    matrix = np.eye(4)
-    matrix[:3, 3] = (-30.0, -20.0, -20.0)
-    empty = np.zeros_like(vessels)
-    grid = assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, matrix, 1.25, {},
-                         entry_min_height_mm=None)
-    save_grid(grid, tmp_path / "grid")
-    return tmp_path / "grid", grid
-
-
-def _ras(grid, cell):
-    return ",".join(f"{v:.3f}" for v in grid.index_to_ras_points(np.array(cell, float)))
-
-
 @pytest.mark.parametrize("planner", ["lattice", "arcs", "astar", "rrtstar"])
 def test_plan_json_prints_the_measured_curve_for_every_planner(open_grid_dir, capsys, planner):
     folder, grid = open_grid_dir
-    code = main(["plan", "--grid", str(folder), "--planner", planner, "--entry", _ras(grid, (5, 20, 20)),
-                 "--target", _ras(grid, (55, 20, 20)), "--json"] + (["--iterations", "2000"] if planner == "rrtstar"
+    code = main(["plan", "--grid", str(folder), "--planner", planner, "--entry", ras_text(grid, (5, 20, 20)),
+                 "--target", ras_text(grid, (55, 20, 20)), "--json"] + (["--iterations", "2000"] if planner == "rrtstar"
                                                                     else []))
     result = json.loads(capsys.readouterr().out)
     assert code == (0 if result["success"] else 1)
@@ -362,8 +346,8 @@ def test_plan_json_prints_the_measured_curve_for_every_planner(open_grid_dir, ca
 
 def test_plan_device_flags(open_grid_dir, capsys, tmp_path):
     folder, grid = open_grid_dir
-    args = ["plan", "--grid", str(folder), "--planner", "arcs", "--entry", _ras(grid, (5, 20, 20)),
-            "--target", _ras(grid, (55, 20, 20)), "--json"]
+    args = ["plan", "--grid", str(folder), "--planner", "arcs", "--entry", ras_text(grid, (5, 20, 20)),
+            "--target", ras_text(grid, (55, 20, 20)), "--json"]
     assert main(args + ["--device", "unc100"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["device"]["name"] == "unc100" and result["device"]["diameter_mm"] == 2.0
@@ -386,8 +370,8 @@ def test_plan_device_flags(open_grid_dir, capsys, tmp_path):
 def test_bad_device_input_is_one_line_exit_2_and_writes_nothing(open_grid_dir, tmp_path, capsys, flags, message):
     folder, grid = open_grid_dir
     out = tmp_path / "curve.mrk.json"
-    code = main(["plan", "--grid", str(folder), "--entry", _ras(grid, (5, 20, 20)), "--target",
-                 _ras(grid, (55, 20, 20)), "--out", str(out)] + flags)
+    code = main(["plan", "--grid", str(folder), "--entry", ras_text(grid, (5, 20, 20)), "--target",
+                 ras_text(grid, (55, 20, 20)), "--out", str(out)] + flags)
     captured = capsys.readouterr()
     assert code == 2 and captured.out == ""
     assert len(captured.err.strip().splitlines()) == 1 and message in captured.err
@@ -402,8 +386,8 @@ def test_a_diameter_that_leaves_no_free_space_is_one_line_exit_2(tmp_path, capsy
                          entry_min_height_mm=None)
     save_grid(grid, tmp_path / "grid")
     out = tmp_path / "curve.mrk.json"
-    code = main(["plan", "--grid", str(tmp_path / "grid"), "--entry", _ras(grid, (5, 8, 8)), "--target",
-                 _ras(grid, (10, 8, 8)), "--catheter-diameter", "16", "--out", str(out)])
+    code = main(["plan", "--grid", str(tmp_path / "grid"), "--entry", ras_text(grid, (5, 8, 8)), "--target",
+                 ras_text(grid, (10, 8, 8)), "--catheter-diameter", "16", "--out", str(out)])
     captured = capsys.readouterr()
     assert code == 2 and captured.out == "" and "leaves no free voxel" in captured.err
     assert len(captured.err.strip().splitlines()) == 1 and not out.exists()

@@ -4,14 +4,14 @@ clearance profile along a path."""
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pytest
 
-from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
+from CatheterRLPlannerLib.anatomy.grid import assemble_grid
 from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
 from CatheterRLPlannerLib.cli import main
+from conftest import ras_text
 from CatheterRLPlannerLib.device import Device
 from CatheterRLPlannerLib.errors import PlannerInputError
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
@@ -102,28 +102,11 @@ def test_the_clearance_profile_names_the_nearest_structure():
     np.testing.assert_allclose(profile["clearance_mm"][16], 10.0, atol=1e-6)
 
 
-@pytest.fixture
-def grid_dir(tmp_path):
-    vessels = np.zeros((60, 40, 40), bool)
-    vessels[28:32, 18:22, 18:22] = True
-    matrix = np.eye(4)
-    matrix[:3, 3] = (-30.0, -20.0, -20.0)
-    empty = np.zeros_like(vessels)
-    grid = assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, matrix, 1.25, {},
-                         entry_min_height_mm=None)
-    save_grid(grid, tmp_path / "grid")
-    return tmp_path / "grid", grid
-
-
-def _ras(grid, cell):
-    return ",".join(f"{v:.3f}" for v in grid.index_to_ras_points(np.array(cell, float)))
-
-
-def test_plan_writes_the_steering_file_and_the_profile(grid_dir, tmp_path, capsys):
-    folder, grid = grid_dir
+def test_plan_writes_the_steering_file_and_the_profile(open_grid_dir, tmp_path, capsys):
+    folder, grid = open_grid_dir
     steering = tmp_path / "steer.json"
-    code = main(["plan", "--grid", str(folder), "--entry", _ras(grid, (5, 20, 20)), "--target",
-                 _ras(grid, (55, 20, 20)), "--out-steering", str(steering), "--json"])
+    code = main(["plan", "--grid", str(folder), "--entry", ras_text(grid, (5, 20, 20)), "--target",
+                 ras_text(grid, (55, 20, 20)), "--out-steering", str(steering), "--json"])
     result = json.loads(capsys.readouterr().out)
     assert code == 0 and result["success"]
     plan = json.loads(steering.read_text())
@@ -136,10 +119,10 @@ def test_plan_writes_the_steering_file_and_the_profile(grid_dir, tmp_path, capsy
     assert profile["catheter_radius_mm"] == 1.25
 
 
-def test_a_bad_steering_path_is_one_line_exit_2(grid_dir, tmp_path, capsys):
-    folder, grid = grid_dir
-    code = main(["plan", "--grid", str(folder), "--entry", _ras(grid, (5, 20, 20)), "--target",
-                 _ras(grid, (55, 20, 20)), "--out-steering", str(tmp_path / "steer.txt")])
+def test_a_bad_steering_path_is_one_line_exit_2(open_grid_dir, tmp_path, capsys):
+    folder, grid = open_grid_dir
+    code = main(["plan", "--grid", str(folder), "--entry", ras_text(grid, (5, 20, 20)), "--target",
+                 ras_text(grid, (55, 20, 20)), "--out-steering", str(tmp_path / "steer.txt")])
     captured = capsys.readouterr()
     assert code == 2 and "--out-steering must end with .json" in captured.err
     assert not (tmp_path / "steer.txt").exists()
