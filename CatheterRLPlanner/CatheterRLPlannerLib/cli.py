@@ -179,11 +179,6 @@ def device_from_args(args: argparse.Namespace, grid_diameter_mm: float | None = 
     return device.with_overrides(kappa_max_per_mm=args.kappa_max, diameter_mm=args.catheter_diameter)
 
 
-def grid_for_device(grid, device):
-    """The grid re-margined for the device's diameter when it differs from the grid's catheter."""
-    return grid.with_catheter_radius(device.radius_mm)
-
-
 def _on_off(value: str | None) -> bool | None:
     return None if value is None else value == "on"
 
@@ -238,7 +233,7 @@ def _run_plan(args: argparse.Namespace) -> int:
     planner = _planner_from_args(args)
     grid = load_grid(args.grid)
     device = device_from_args(args, 2 * grid.catheter_radius_mm)
-    grid = grid_for_device(grid, device)
+    grid = grid.with_catheter_radius(device.radius_mm)
     problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
                                        seed=args.seed, device=device)
     step_mm = args.step_mm if args.step_mm is not None else DEFAULT_STEP_MM
@@ -354,7 +349,7 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
     planner = _planner_from_args(args)
     grid = load_grid(args.grid)
     device = device_from_args(args, 2 * grid.catheter_radius_mm)
-    grid = grid_for_device(grid, device)
+    grid = grid.with_catheter_radius(device.radius_mm)
     # Every point is checked before anything is planned: a bad pair refuses the whole batch.
     problems = [PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
                                          seed=args.seed + index, device=device)
@@ -394,9 +389,9 @@ def _add_access_parser(sub) -> None:
 
 
 def _run_access(args: argparse.Namespace) -> int:
-    from .anatomy.grid import load_grid, write_volume_nrrd
-    from .io_utils import check_output_folder, output_folder, write_json_atomic
-    from .planning.access import access_map, surface_scores, write_surface_vtk
+    from .anatomy.grid import load_grid
+    from .io_utils import check_output_folder, output_folder
+    from .planning.access import access_map, write_access_outputs
 
     target = _float_list(args.target, 3, "--target")
     if args.workers is not None and not 1 <= args.workers <= 64:
@@ -406,7 +401,7 @@ def _run_access(args: argparse.Namespace) -> int:
     if grid.ndim != 3:
         raise PlannerInputError("the accessibility map needs a 3D grid")
     device = device_from_args(args, 2 * grid.catheter_radius_mm)
-    grid = grid_for_device(grid, device)
+    grid = grid.with_catheter_radius(device.radius_mm)
     target_cell = grid.ras_to_cell(target, "target")
     bar = ProgressLine(100, "access")
     state = {"shown": 0}
@@ -421,10 +416,7 @@ def _run_access(args: argparse.Namespace) -> int:
     bar.close()
     summary = {"grid": str(args.grid), "target_ras": list(target), "device": device.to_dict(), **result.summary()}
     with output_folder(out, {"command": "access", "target_ras": list(target)}) as work:
-        write_volume_nrrd(grid, result.volume(grid.shape, result.min_clearance_mm), work / "access.nrrd")
-        write_volume_nrrd(grid, result.volume(grid.shape, result.length_mm), work / "access_length_mm.nrrd")
-        write_surface_vtk(surface_scores(grid, result), work / "access.vtk")
-        write_json_atomic(work / "access.json", summary)
+        write_access_outputs(grid, result, work, summary)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

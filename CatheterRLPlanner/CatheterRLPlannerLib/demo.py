@@ -113,25 +113,18 @@ def render_pictures(grid, result: dict, out_dir: Path) -> list[str]:
 def write_access_map(grid, result: dict, device: Device, folder: Path):
     """The accessibility map of pair 0's target: volumes, surface model, pictures. Returns (the
     surface, its summary)."""
-    from .anatomy.grid import write_volume_nrrd
-    from .planning.access import access_map, surface_scores, write_surface_vtk
+    from .planning.access import access_map, write_access_outputs
     from .render import render_access_map
 
     first = next(r for r in result["records"] if r["pair"] == 0)
     target_cell = tuple(first["target_cell"])
     access = access_map(grid, target_cell, device=device)
-    folder.mkdir(parents=True, exist_ok=True)
-    write_volume_nrrd(grid, access.volume(grid.shape, access.min_clearance_mm), folder / "access.nrrd")
-    write_volume_nrrd(grid, access.volume(grid.shape, access.length_mm), folder / "access_length_mm.nrrd")
-    surface = surface_scores(grid, access)
-    write_surface_vtk(surface, folder / "access.vtk")
     target_ras = grid.index_to_ras_points(np.asarray(target_cell, float)[None])[0]
-    pictures = []
-    for view in ("axial", "sagittal"):
-        render_access_map(surface, folder / f"access_{view}.png", target_ras, view)
-        pictures.append(f"access_{view}.png")
+    pictures = [f"access_{view}.png" for view in ("axial", "sagittal")]
     summary = {**access.summary(), "target_ras": target_ras.tolist(), "pictures": pictures}
-    write_json_atomic(folder / "access.json", summary)
+    surface = write_access_outputs(grid, access, folder, summary)
+    for view, name in zip(("axial", "sagittal"), pictures):
+        render_access_map(surface, folder / name, target_ras, view)
     return surface, summary
 
 

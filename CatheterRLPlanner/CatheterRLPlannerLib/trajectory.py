@@ -41,7 +41,7 @@ from scipy import ndimage
 from scipy.interpolate import CubicSpline
 from scipy.linalg import solveh_banded
 
-from .anatomy.grid import OccupancyGrid
+from .anatomy.grid import LABELS, OccupancyGrid
 from .device import CURVATURE_ABSOLUTE_TOLERANCE_PER_MM, CURVATURE_RELATIVE_TOLERANCE
 from .errors import PlannerInputError
 from .space.polyline import arc_samples, deduplicate, resample_polyline
@@ -321,10 +321,10 @@ def clearance_profile(grid: OccupancyGrid, points_ras: np.ndarray) -> dict:
         raise PlannerInputError("a clearance profile needs a trajectory of finite points")
     depth = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
     clearance = clearance_along(grid, points)
-    names = [name for name in STRUCTURE_NAMES if name in grid.masks]
-    labels = np.zeros(grid.shape, np.int8)
-    for code, name in enumerate(names, start=1):
-        labels[grid.masks[name] & (labels == 0)] = code
+    # The grid's label map gives overlapping obstacles the same priority as STRUCTURE_NAMES' order.
+    codes = {LABELS[name]: label for name, label in STRUCTURE_NAMES.items()}
+    labels = grid.labels
+    labels = np.where(np.isin(labels, list(codes)), labels, 0)
     axes = np.asarray(grid.index_to_ras, float)[:3, :grid.ndim]
     spacing = grid.spacing_mm
     index = grid.ras_to_index_points(points)
@@ -343,7 +343,7 @@ def clearance_profile(grid: OccupancyGrid, points_ras: np.ndarray) -> dict:
             continue
         offsets = (cells + lo - point_index) @ axes.T
         closest = cells[int(np.argmin(np.einsum("ij,ij->i", offsets, offsets)))]
-        nearest.append(STRUCTURE_NAMES[names[int(window[tuple(closest)]) - 1]])
+        nearest.append(codes[int(window[tuple(closest)])])
     return {"depth_mm": depth, "clearance_mm": clearance, "nearest": nearest,
             "catheter_radius_mm": float(grid.catheter_radius_mm)}
 

@@ -194,3 +194,21 @@ def write_surface_vtk(surface, path) -> None:
         writer.SetInputData(transformed.GetOutput())
         if not writer.Write():
             raise OSError(f"could not write {path}")
+
+
+def write_access_outputs(grid: OccupancyGrid, access: AccessMap, folder, summary: dict):
+    """The map's files in ``folder``: ``access.nrrd`` (clearance), ``access_length_mm.nrrd``,
+    ``access.vtk`` (the scored brain surface) and ``access.json`` (``summary``). Returns the surface."""
+    from pathlib import Path
+
+    from ..anatomy.grid import write_volume_nrrd
+    from ..io_utils import write_json_atomic
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_volume_nrrd(grid, access.volume(grid.shape, access.min_clearance_mm), folder / "access.nrrd")
+    write_volume_nrrd(grid, access.volume(grid.shape, access.length_mm), folder / "access_length_mm.nrrd")
+    surface = surface_scores(grid, access)
+    write_surface_vtk(surface, folder / "access.vtk")
+    write_json_atomic(folder / "access.json", summary)
+    return surface

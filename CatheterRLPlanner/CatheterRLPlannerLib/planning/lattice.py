@@ -39,7 +39,7 @@ from numba.typed import Dict
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
-from ..space.curves import DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, curve_valid
+from ..space.curves import DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, curve_valid, piece_heading, piece_point
 from .arcs import ArcsPlanner, curve_result
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 from .heap import heap_pop, heap_push
@@ -245,18 +245,9 @@ def lattice_search(free, clearance, spacing, radius, step, goal, start_positions
                     child[0, 6 + a] = bend[a]
                 child[0, 9] = kappa
                 child[0, 10] = primitive
-                # The child's state: the end of the piece (the same formula as space.curves.piece_point).
-                if kappa == 0.0:
-                    for a in range(3):
-                        position[nodes, a] = position[node, a] + heading[node, a] * primitive
-                        heading[nodes, a] = heading[node, a]
-                else:
-                    along = math.sin(kappa * primitive) / kappa
-                    across = (1.0 - math.cos(kappa * primitive)) / kappa
-                    c, s = math.cos(kappa * primitive), math.sin(kappa * primitive)
-                    for a in range(3):
-                        position[nodes, a] = position[node, a] + heading[node, a] * along + bend[a] * across
-                        heading[nodes, a] = heading[node, a] * c + bend[a] * s
+                # The child's state: the end of the piece, by the formulas its samples are checked with.
+                piece_point(child[0], primitive, position[nodes])
+                piece_heading(child[0], primitive, heading[nodes])
                 norm = math.sqrt(heading[nodes, 0] ** 2 + heading[nodes, 1] ** 2 + heading[nodes, 2] ** 2)
                 for a in range(3):
                     heading[nodes, a] /= norm
