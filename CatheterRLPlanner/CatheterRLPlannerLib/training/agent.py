@@ -1,18 +1,26 @@
 """GA3C agents (NVlabs GA3C's ProcessAgent): processes that step environment batches.
 
-Each agent steps a batch of environments (:func:`..rl.environments.make_env`), puts a prediction
-request on the shared queue and waits for the actions, and after ``t_max`` steps hands the segment
-to the trainer. Observations, actions and rewards live in shared memory (:class:`SharedArrays`), so
-the queues carry only small messages.
+Each agent steps a batch of environments (:func:`..rl.environments.make_env`), sends a prediction
+request on its own pipe and waits for the actions, and after ``t_max`` steps hands the segment to
+the trainer on a second pipe. Observations, actions and rewards live in shared memory
+(:class:`SharedArrays`), so the pipes carry only small messages.
+
+Nothing an agent touches is shared with another agent: no queue, no lock, no event. A process
+killed while it holds a lock that others share (a ``multiprocessing.Queue``'s write lock, an
+``Event``'s condition) leaves them blocked for good, which is how a killed agent once stalled the
+whole run. So each agent writes only to its own pipes, which its restart replaces, and reads the
+stop request from a lock-free shared byte.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import pickle
 import queue
 import signal
-from multiprocessing import shared_memory
+import time
+from multiprocessing import connection, shared_memory
 
 import numpy as np
 import torch
@@ -77,6 +85,41 @@ def buffer_specs(env_config: EnvConfig, n_envs: int, t_max: int) -> dict:
 
 
 # --------------------------------------------------------------------------------------------
+# The server's side of the agents' pipes
+# --------------------------------------------------------------------------------------------
+class PipeReader:
+    """Receives from the agents' pipes for one server thread, skipping the pipes of dead agents.
+
+    A dead agent's pipe reads as end-of-file (or as a message cut short) for ever after; it is
+    remembered and left out, and the agent's restart brings a new pipe.
+    """
+
+    def __init__(self):
+        self.dead: list = []
+
+    def receive(self, pipes, timeout_s: float) -> list:
+        """The messages waiting on ``pipes`` (receiving ends, ``None`` for no agent), waiting at most
+        ``timeout_s`` for the first."""
+        live = [pipe for pipe in pipes if pipe is not None and not any(pipe is d for d in self.dead)]
+        if not live:
+            time.sleep(timeout_s)
+            return []
+        try:
+            ready = connection.wait(live, timeout_s)
+        except OSError:             # the server closed the pipes while stopping
+            return []
+        messages = []
+        for pipe in ready:
+            try:
+                while pipe.poll():
+                    messages.append(pipe.recv())
+            except (EOFError, OSError, pickle.UnpicklingError):
+                self.dead.append(pipe)
+                pipe.close()
+        return messages
+
+
+# --------------------------------------------------------------------------------------------
 # Agent process
 # --------------------------------------------------------------------------------------------
 def die_with_parent(parent_pid: int) -> None:
@@ -94,9 +137,14 @@ def die_with_parent(parent_pid: int) -> None:
 
 
 def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_envs: int, t_max: int, seed: int,
-               shm_names: dict, request_queue, reply_queue, segment_queue, stop_event, restore_env: bool,
+               shm_names: dict, request_pipe, reply_queue, segment_pipe, stop_flag, restore_env: bool,
                parent_pid: int | None = None) -> None:
-    """One agent process's loop (module docstring); it ends when ``stop_event`` is set or its parent dies."""
+    """One agent process's loop (module docstring).
+
+    ``request_pipe`` and ``segment_pipe`` are the sending ends of this agent's own pipes;
+    ``stop_flag`` is a lock-free shared value (``multiprocessing.RawValue``). The loop ends when the
+    flag is set or the parent dies.
+    """
     if parent_pid is not None:
         die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # the main process decides when to stop
@@ -116,7 +164,7 @@ def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_e
         buffers["mask"][slot] = env.action_mask
 
     def wait_reply(expected: str) -> bool:
-        while not stop_event.is_set():
+        while not stop_flag.value:
             if parent_pid is not None and os.getppid() != parent_pid:      # where no death signal exists
                 return False
             try:
@@ -129,10 +177,10 @@ def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_e
 
     write_observation(0)
     try:
-        while not stop_event.is_set():
+        while not stop_flag.value:
             returns, lengths, successes = [], [], []
             for t in range(t_max):
-                request_queue.put((agent_id, generation, t))
+                request_pipe.send((agent_id, generation, t))
                 if not wait_reply("acted"):
                     return
                 _, reward, terminated, truncated, info = env.step(buffers["action"][t])
@@ -147,14 +195,16 @@ def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_e
             # The environments' state at this segment boundary, for checkpoints.
             for name, values in env.state_dict().items():
                 buffers[f"env_{name}"][:] = values
-            segment_queue.put((agent_id, generation, {"returns": returns, "lengths": lengths,
-                                                      "successes": successes}))
+            segment_pipe.send((agent_id, generation, {"returns": returns, "lengths": lengths,
+                                                     "successes": successes}))
             if not wait_reply("released"):
                 return
             buffers["patch"][0] = buffers["patch"][t_max]
             buffers["vector"][0] = buffers["vector"][t_max]
             buffers["mask"][0] = buffers["mask"][t_max]
             buffers["prev_done"][:] = buffers["done"][t_max - 1]
+    except OSError:          # the server closed its ends of the pipes: it is stopping
+        return
     finally:
         buffers.close()
 

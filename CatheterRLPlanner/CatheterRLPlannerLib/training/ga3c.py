@@ -3,9 +3,9 @@
 The roles are separate modules, as NVlabs' ProcessAgent, ThreadPredictor and ThreadTrainer:
 
 * **Agents** (:mod:`.agent`) are processes. Each steps a batch of environments (:func:`..rl.environments.make_env`: cell moves
-  or bounded-curvature steering), puts a prediction request on the shared queue and waits for the
+  or bounded-curvature steering), sends a prediction request on its own pipe and waits for the
   actions, and after ``t_max`` steps hands the segment to the trainer. Observations, actions and
-  rewards live in shared memory, so queues carry only small messages.
+  rewards live in shared memory, so the pipes carry only small messages.
 * The **predictor** thread (:mod:`.predictor`) batches the requests of several agents into one forward pass (MC dropout
   at the annealed rate, Boltzmann sampling at the annealed temperature, masked to admissible moves)
   and keeps every environment's LSTM state, reset with ``(1 - done)`` at each step.
@@ -19,8 +19,9 @@ truncated episode is bootstrapped as terminal (its final observation is replaced
 episode's first one on auto-reset); episodes rarely reach the step limit once the agent learns.
 
 Robustness: an agent process that dies is restarted with a fresh environment batch (stale messages
-of the dead one are recognised by a generation number and dropped); every queue wait has a timeout
-and every join a limit, so shutdown never hangs. Checkpoints hold the model, the optimiser, the
+of the dead one are recognised by a generation number and dropped). Agents share no lock, queue or
+event with each other, so a killed one cannot leave the others blocked (see :mod:`.agent`). Every
+wait has a timeout and every join a limit, so shutdown never hangs. Checkpoints hold the model, the optimiser, the
 counters, the random generators, and every agent's environments and LSTM states at a segment
 boundary, so ``resume`` continues the same episodes from the same step. This module is the
 server: it starts and restarts the agents, runs the two threads, logs, checkpoints and exports.
@@ -171,15 +172,21 @@ class GA3C:
     def _start_agent(self, agent_id: int) -> None:
         context = mp.get_context("spawn")
         self.reply_queues[agent_id] = context.Queue()
+        request_pipe, request_sender = context.Pipe(duplex=False)
+        segment_pipe, segment_sender = context.Pipe(duplex=False)
         generation = self.generation[agent_id]
         seed = (self.config.seed * 1_000_003 + agent_id * 10_007 + generation * 101 + self.counters["resumes"] * 7919
                 ) * self.n_envs
         process = context.Process(
             target=agent_main, name=f"ga3c-agent-{agent_id}",
             args=(agent_id, generation, self.grids, self.env_config, self.n_envs, self.config.t_max, seed,
-                  self.buffers[agent_id].names, self.request_queue, self.reply_queues[agent_id], self.segment_queue,
+                  self.buffers[agent_id].names, request_sender, self.reply_queues[agent_id], segment_sender,
                   self.agent_stop, self.restore_env[agent_id], os.getpid()), daemon=True)
         process.start()
+        # Only the agent holds the sending ends, so its death reads as end-of-file here.
+        request_sender.close()
+        segment_sender.close()
+        self.request_pipes[agent_id], self.segment_pipes[agent_id] = request_pipe, segment_pipe
         self.processes[agent_id] = process
         self.restore_env[agent_id] = False
 
@@ -342,9 +349,9 @@ class GA3C:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         config.save(self.run_dir / "config.json")
         context = mp.get_context("spawn")
-        self.request_queue = context.Queue()
-        self.segment_queue = context.Queue()
-        self.agent_stop = context.Event()
+        self.agent_stop = context.RawValue("b", 0)       # lock-free: see the module docstring
+        self.request_pipes = [None] * config.agents
+        self.segment_pipes = [None] * config.agents
         self.reply_queues = [None] * config.agents
         self.processes = [None] * config.agents
         writer = None
@@ -397,9 +404,10 @@ class GA3C:
                     last_checkpoint = now
         finally:
             self.stop_event.set()
-            self.agent_stop.set()
+            self.agent_stop.value = 1
             for thread in threads:
-                thread.join(timeout=JOIN_TIMEOUT_S)
+                if thread.ident is not None:          # an agent that failed to start leaves them unstarted
+                    thread.join(timeout=JOIN_TIMEOUT_S)
             self._stop_agents()
             self._stamp_time(started)
             for signum, handler in previous_handlers.items():
@@ -439,9 +447,13 @@ class GA3C:
             if process is not None and process.is_alive():
                 process.kill()
                 process.join(timeout=1.0)
-        for q in [self.request_queue, self.segment_queue] + [q for q in self.reply_queues if q is not None]:
-            q.cancel_join_thread()
-            q.close()
+        for q in self.reply_queues:
+            if q is not None:
+                q.cancel_join_thread()
+                q.close()
+        for pipe in self.request_pipes + self.segment_pipes:
+            if pipe is not None:
+                pipe.close()
 
     # --- the shipped model ---------------------------------------------------------------------
     def export_model(self, summary: dict) -> Path:

@@ -8,11 +8,9 @@ whose network, queues and shared buffers it uses.
 
 from __future__ import annotations
 
-import queue
-
 import torch
 
-from .agent import QUEUE_TIMEOUT_S
+from .agent import QUEUE_TIMEOUT_S, PipeReader
 
 
 class Predictor:
@@ -24,17 +22,12 @@ class Predictor:
     def run(self) -> None:
         server = self.server
         config = server.config
+        reader = PipeReader()
+        waiting: list = []
         while not server.stop_event.is_set():
-            try:
-                first = server.request_queue.get(timeout=QUEUE_TIMEOUT_S)
-            except queue.Empty:
-                continue
-            requests = [first]
-            while len(requests) < config.predictor_max_batch_agents:
-                try:
-                    requests.append(server.request_queue.get_nowait())
-                except queue.Empty:
-                    break
+            # Requests beyond one batch wait for the next pass, so look for new ones without waiting.
+            waiting += reader.receive(server.request_pipes, 0.0 if waiting else QUEUE_TIMEOUT_S)
+            requests, waiting = waiting[:config.predictor_max_batch_agents], waiting[config.predictor_max_batch_agents:]
             requests = [r for r in requests if r[1] == server.generation[r[0]]]
             if not requests:
                 continue

@@ -8,13 +8,11 @@ It runs as a thread of the training process (:class:`.ga3c.GA3C`).
 
 from __future__ import annotations
 
-import queue
-
 import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .agent import QUEUE_TIMEOUT_S
+from .agent import QUEUE_TIMEOUT_S, PipeReader
 
 
 def n_step_returns(reward: torch.Tensor, done: torch.Tensor, bootstrap_value: torch.Tensor, gamma: float
@@ -40,38 +38,43 @@ class Trainer:
 
     def run(self) -> None:
         server = self.server
-        config = server.config
         pending = []
+        reader = PipeReader()
         while not server.stop_event.is_set():
-            try:
-                agent_id, generation, episode_stats = server.segment_queue.get(timeout=QUEUE_TIMEOUT_S)
-            except queue.Empty:
-                continue
-            if generation != server.generation[agent_id]:
-                continue
-            buffers = server.buffers[agent_id]
-            segment = {key: torch.from_numpy(buffers[key].copy()) for key in
-                       ("patch", "vector", "mask", "action", "reward", "done")}
-            segment["state"] = server.segment_state[agent_id]
-            segment["temperature"] = torch.from_numpy(server.step_temperature[agent_id].copy())
-            segment["dropout"] = float(server.step_dropout[agent_id].mean())
-            segment["pred_update"] = server.pred_update[agent_id].copy()
-            # Until released, the agent waits at this segment boundary: its environments, the LSTM state
-            # after the segment and the last done flags belong together. Checkpoints save this snapshot.
-            h, c = server.hidden[agent_id]
-            server.boundary[agent_id] = {"h": h.clone(), "c": c.clone(),
-                                       "prev_done": buffers["done"][config.t_max - 1].copy(),
-                                       "env": server.env_snapshot(buffers)}
-            server.reply_queues[agent_id].put("released")
-            server.stats.add(episode_stats["returns"], episode_stats["lengths"], episode_stats["successes"])
-            pending.append(segment)
-            if len(pending) >= config.segments_per_update:
-                self.update(pending)
-                pending = []
+            for agent_id, generation, episode_stats in reader.receive(server.segment_pipes, QUEUE_TIMEOUT_S):
+                if generation == server.generation[agent_id]:
+                    pending = self.take_segment(agent_id, episode_stats, pending)
+
+    def take_segment(self, agent_id: int, episode_stats: dict, pending: list) -> list:
+        """Copy one agent's finished segment out of its buffers, release the agent, and train once
+        ``segments_per_update`` segments are pending; returns the segments still pending."""
+        server = self.server
+        config = server.config
+        buffers = server.buffers[agent_id]
+        segment = {key: torch.from_numpy(buffers[key].copy()) for key in
+                   ("patch", "vector", "mask", "action", "reward", "done")}
+        segment["state"] = server.segment_state[agent_id]
+        segment["temperature"] = torch.from_numpy(server.step_temperature[agent_id].copy())
+        segment["dropout"] = float(server.step_dropout[agent_id].mean())
+        segment["pred_update"] = server.pred_update[agent_id].copy()
+        # Until released, the agent waits at this segment boundary: its environments, the LSTM state
+        # after the segment and the last done flags belong together. Checkpoints save this snapshot.
+        h, c = server.hidden[agent_id]
+        server.boundary[agent_id] = {"h": h.clone(), "c": c.clone(),
+                                   "prev_done": buffers["done"][config.t_max - 1].copy(),
+                                   "env": server.env_snapshot(buffers)}
+        server.reply_queues[agent_id].put("released")
+        server.stats.add(episode_stats["returns"], episode_stats["lengths"], episode_stats["successes"])
+        pending.append(segment)
+        if len(pending) >= config.segments_per_update:
+            self.update(pending)
+            pending = []
+        return pending
+
 
     def update(self, segments: list[dict]) -> None:
-        server = self.server
         """One gradient step on a batch of segments (each a t_max x n_envs rollout)."""
+        server = self.server
         config = server.config
         cat = lambda key: torch.cat([s[key] for s in segments], dim=1)       # env axis is 1
         patch, vector, mask = cat("patch"), cat("vector"), cat("mask")        # (T+1, B, ...)
