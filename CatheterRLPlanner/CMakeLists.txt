@@ -35,7 +35,6 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/planning/heap.py
   CatheterRLPlannerLib/planning/lattice.py
   CatheterRLPlannerLib/planning/measure.py
-  CatheterRLPlannerLib/planning/meetings.py
   CatheterRLPlannerLib/planning/registry.py
   CatheterRLPlannerLib/planning/rrtstar.py
   CatheterRLPlannerLib/render.py

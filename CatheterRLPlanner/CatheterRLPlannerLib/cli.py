@@ -158,9 +158,9 @@ def _add_ga3c_arguments(p) -> None:
     p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default: 64 steering, 8 grid)")
     p.add_argument("--ga3c-reversed", type=float,
                    help="fraction of the steering rollouts planned from the target back to the entry (default 0.5)")
-    p.add_argument("--ga3c-meet", choices=("on", "off"),
-                   help="join forward and reversed steering rollouts where they meet, and stop there "
-                        "(default: on in 3D, off in 2D)")
+    p.add_argument("--ga3c-fallback", choices=("lattice", "astar"),
+                   help="where GA3C's rollouts find no feasible path: plan with the lattice planner (or complete "
+                        "cell-move rollouts with A*); the result says so")
 
 
 def _add_device_arguments(p, diameter_help: str) -> None:
@@ -177,10 +177,6 @@ def device_from_args(args: argparse.Namespace, grid_diameter_mm: float | None = 
 
     device = load_device(args.device) if args.device else default_device(diameter_mm=grid_diameter_mm)
     return device.with_overrides(kappa_max_per_mm=args.kappa_max, diameter_mm=args.catheter_diameter)
-
-
-def _on_off(value: str | None) -> bool | None:
-    return None if value is None else value == "on"
 
 
 def _add_plan_parser(sub) -> None:
@@ -299,10 +295,10 @@ def _planner_from_args(args: argparse.Namespace):
     options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
     if args.planner == "ga3c":
         options = {"action_space": args.ga3c_action_space, "k": args.ga3c_k, "reversed_fraction": args.ga3c_reversed,
-                   "meet": _on_off(args.ga3c_meet), "model_path": args.model, "conversion": args.conversion}
+                   "fallback": args.ga3c_fallback, "model_path": args.model, "conversion": args.conversion}
     else:
         for flag, value in (("--model", args.model), ("--ga3c-k", args.ga3c_k), ("--ga3c-reversed", args.ga3c_reversed),
-                            ("--ga3c-meet", args.ga3c_meet), ("--ga3c-action-space", args.ga3c_action_space)):
+                            ("--ga3c-fallback", args.ga3c_fallback), ("--ga3c-action-space", args.ga3c_action_space)):
             if value is not None:
                 raise PlannerInputError(f"{flag} is for the ga3c planner, not {args.planner}")
     return make_planner(args.planner, **options)
@@ -474,7 +470,6 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--oracle-budget-s", type=float, default=10.0,
                    help="time budget of the lattice oracle per pair (default 10 s)")
     p.add_argument("--rrtstar-budget-s", type=float, default=1.0)
-    p.add_argument("--fallback", choices=("astar",), help="complete or replace failed GA3C plans with A*")
     _add_conversion_argument(p)
     _add_ga3c_arguments(p)
     p.add_argument("--out", required=True)
@@ -513,10 +508,9 @@ def _evaluation_config(args: argparse.Namespace):
     if not (args.oracle_budget_s is not None and args.oracle_budget_s > 0 and args.oracle_budget_s < 3600):
         raise PlannerInputError(f"--oracle-budget-s must be in (0, 3600) s, got {args.oracle_budget_s}")
     return EvaluationConfig(device=device_from_args(args), oracle_budget_s=args.oracle_budget_s, dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
-                            rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.fallback,
+                            rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.ga3c_fallback,
                             conversion=args.conversion, ga3c_action_space=args.ga3c_action_space,
-                            ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed,
-                            ga3c_meet=_on_off(args.ga3c_meet))
+                            ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

@@ -39,29 +39,21 @@ import numpy as np
 from CatheterRLPlannerLib.evaluation import protocol
 from CatheterRLPlannerLib.io_utils import write_json_atomic
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
-from CatheterRLPlannerLib.planning.ga3c_planner import DEFAULT_K, DEFAULT_MEET
+from CatheterRLPlannerLib.planning.ga3c_planner import DEFAULT_K
 
 TARGET_S = 0.050
 STEERING_ROLLOUTS = (16, 32, 64)
 
 
 def configurations(dim: int) -> dict[str, dict]:
-    """The cell-move models at their default K; steering at several K, with meeting rollouts as the
-    dimension's default has them (the default marked), and the default K the other way too."""
-    meet = DEFAULT_MEET[dim]
-
-    def label(action_space: str, k: int, meeting: bool = meet) -> str:
-        if action_space == "grid":
-            return f"grid K={k}" + (" (default)" if DEFAULT_K[action_space, dim] == k else "")
-        kind = "steer, half reversed, " + ("meeting" if meeting else "run to the end")
-        default = DEFAULT_K[action_space, dim] == k and meeting == meet
-        return f"{kind}, K={k}" + (" (default)" if default else "")
+    """The cell-move models at their default K; steering (half reversed) at several K, the default marked."""
+    def label(action_space: str, k: int) -> str:
+        kind = "grid" if action_space == "grid" else "steer, half reversed,"
+        return f"{kind} K={k}" + (" (default)" if DEFAULT_K[action_space, dim] == k else "")
 
     options = {label("grid", DEFAULT_K["grid", dim]): {"action_space": "grid", "k": DEFAULT_K["grid", dim]}}
     for k in STEERING_ROLLOUTS:
-        options[label("steer", k)] = {"action_space": "steer", "k": k, "meet": meet}
-    k = DEFAULT_K["steer", dim]
-    options[label("steer", k, not meet)] = {"action_space": "steer", "k": k, "meet": not meet}
+        options[label("steer", k)] = {"action_space": "steer", "k": k}
     return options
 
 

@@ -139,8 +139,9 @@ def _straight_steering_model(tmp_path, ndim):
     from CatheterRLPlannerLib.model.model_io import card_path_for
     from CatheterRLPlannerLib.model.network import ActorCritic
 
-    env_config = EnvConfig(ndim=ndim, action_space="steer", kappa_max_per_mm=0.1, bend_levels=(0.5, 1.0),
-                           start_region="free", target_region="free")
+    env_config = EnvConfig(ndim=ndim, action_space="steer", kappa_max_per_mm=0.014, bend_levels=(0.5, 1.0),
+                           start_region="free", target_region="free", kappa_range_per_mm=(0.005, 0.05),
+                           observe_device=True)
     config = TrainConfig(map_source="synthetic", env=env_config)
     network = ActorCritic(env_config, config.network)
     with torch.no_grad():

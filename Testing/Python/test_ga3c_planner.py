@@ -162,114 +162,6 @@ def test_shipped_leave_one_out_models_never_saw_their_patient(dim, action_space)
             card["holdout_evaluation"]
 
 
-# --------------------------------------------------------------------------------------------
-# The steering action space: planner mechanics with a hand-set policy that always goes straight
-# (the straight_steering_model fixture of conftest.py)
-# --------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("ndim", [2, 3])
-def test_steering_planner_returns_the_arc_path_to_the_target(tmp_path, ndim, straight_steering_model):
-    from CatheterRLPlannerLib.trajectory import menger_curvature
-
-    model = straight_steering_model(tmp_path, ndim)
-    shape = (40,) * ndim
-    grid = synthetic_map(shape, seed=0, obstacle_fraction=0.0)
-    start = (4,) + (20,) * (ndim - 1)
-    goal = (33,) + (24,) + (20,) * (ndim - 2)
-    for mode in ("greedy", "best_of_k"):
-        result = make_planner("ga3c", model_path=model, mode=mode, k=6).solve(PlanningProblem(grid, start, goal,
-                                                                                              seed=2))
-        assert result.success, result.reason
-        points = result.waypoints_ijk
-        assert np.allclose(points[0], start) and np.allclose(points[-1], goal)
-        # Rollout 0 heads straight at the target and the policy never bends: a straight line.
-        assert result.stats["chosen_rollout"] == 0
-        direction = (np.asarray(goal) - np.asarray(start)) / np.linalg.norm(np.subtract(goal, start))
-        offsets = points - np.asarray(start)
-        across = offsets - np.outer(offsets @ direction, direction)
-        assert np.abs(across).max() < 1e-6
-        points3 = np.zeros((len(points), 3))
-        points3[:, :ndim] = points
-        assert menger_curvature(points3).max() < 1e-6
-        assert result.stats["rollouts"] == (1 if mode == "greedy" else 6)
-
-
-@pytest.mark.parametrize("ndim", [2, 3])
-def test_reversed_steering_rollouts_are_read_from_the_entry_to_the_target(tmp_path, ndim, straight_steering_model):
-    model = straight_steering_model(tmp_path, ndim)
-    grid = synthetic_map((40,) * ndim, seed=0, obstacle_fraction=0.0)
-    start = (4,) + (20,) * (ndim - 1)
-    goal = (33,) + (24,) + (20,) * (ndim - 2)
-    result = make_planner("ga3c", model_path=model, k=2, reversed_fraction=1.0).solve(
-        PlanningProblem(grid, start, goal, seed=0))
-    assert result.success, result.reason
-    assert result.stats["reversed_rollouts"] == 2 and result.stats["chosen_reversed"]
-    points = result.waypoints_ijk
-    # Rollout 0 leaves the target straight at the entry: the same straight line, entry first.
-    assert np.allclose(points[0], start) and np.allclose(points[-1], goal)
-    direction = (np.asarray(goal) - np.asarray(start)) / np.linalg.norm(np.subtract(goal, start))
-    offsets = points - np.asarray(start)
-    assert np.abs(offsets - np.outer(offsets @ direction, direction)).max() < 1e-6
-    assert np.all(np.diff(offsets @ direction) > 0)               # monotone from the entry on
-    # Half reversed is the default; a fraction outside [0, 1] is refused.
-    default = make_planner("ga3c", model_path=model, k=6).solve(PlanningProblem(grid, start, goal, seed=0))
-    assert default.stats["reversed_rollouts"] == 3
-    with pytest.raises(PlannerInputError, match="reversed rollouts"):
-        make_planner("ga3c", model_path=model, reversed_fraction=1.5)
-
-
-def test_steering_planner_failure_and_fallback(tmp_path, straight_steering_model):
-    model = straight_steering_model(tmp_path, 2)
-    wall = np.zeros((40, 40), bool)
-    wall[20, 5:35] = True                                     # a wall across the straight line
-    grid = vessel_grid_2d(wall, 0.0)
-    problem = PlanningProblem(grid, (4, 20), (34, 20))
-    failed = make_planner("ga3c", model_path=model, mode="greedy").solve(problem)
-    assert not failed.success and failed.reason.startswith("collision")
-    rescued = make_planner("ga3c", model_path=model, mode="greedy", fallback="astar").solve(problem)
-    assert rescued.success and rescued.stats["fallback"] == "astar-completed"
-    assert np.allclose(rescued.waypoints_ijk[0], (4, 20)) and np.allclose(rescued.waypoints_ijk[-1], (34, 20))
-    # The straight prefix ends before the wall, then A* goes round it through free cells.
-    assert rescued.stats["ga3c_prefix_cells"] > 5
-    # With reversed rollouts in the batch (they fail too), the prefix is still a forward one.
-    batch = make_planner("ga3c", model_path=model, k=4, reversed_fraction=0.5, fallback="astar").solve(problem)
-    assert batch.success and batch.stats["fallback"] == "astar-completed" and batch.stats["ga3c_prefix_cells"] > 5
-    assert np.allclose(batch.waypoints_ijk[0], (4, 20)) and np.allclose(batch.waypoints_ijk[-1], (34, 20))
-    cells = np.rint(rescued.waypoints_ijk).astype(int)
-    assert grid.free[tuple(cells.T)].all()
-
-
-def test_steering_paths_land_on_the_target_without_a_kink():
-    from CatheterRLPlannerLib.trajectory import menger_curvature
-    from CatheterRLPlannerLib.planning.ga3c_planner import land_on_target
-
-    grid = synthetic_map((60, 60), seed=0, obstacle_fraction=0.0)
-    # A straight tip path along i at j = 30 that passes the target 0.8 voxel to the side.
-    tip = np.stack([np.arange(5.0, 46.0), np.full(41, 30.0)], axis=1)
-    goal = np.array([44.5, 30.8])
-    landed = land_on_target(grid, tip, goal, landing_mm=20.0)
-    assert np.allclose(landed[-1], goal)
-    assert np.allclose(landed[:20], tip[:20])                    # untouched before the landing stretch
-    assert np.abs(landed[:, 1] - 30.0).max() <= 0.8 + 1e-9       # never further from the tip's path than the miss
-    points = np.zeros((len(landed), 3))
-    points[:, :2] = landed
-    joined = np.zeros((len(tip), 3))
-    joined[:, :2] = np.vstack([tip[:-1], goal])
-    # Spread over 20 mm, the 0.8 mm miss bends the path far less than joining the target directly.
-    assert menger_curvature(points).max() < 0.02 < menger_curvature(joined).max()
-    # Next to an obstacle the landing would cut into, the path joins the target straight instead.
-    wall = np.zeros((60, 60), bool)
-    wall[30:44, 31:] = True
-    walled = vessel_grid_2d(wall, 0.9)
-    fallback = land_on_target(walled, tip, np.array([44.5, 30.3]), landing_mm=20.0)
-    assert np.allclose(fallback, np.vstack([tip[:-1], [44.5, 30.3]]))
-    # When the straight join loses the clearance too (here the target itself is too close to an
-    # obstacle), there is no safe landing.
-    beside = np.zeros((60, 60), bool)
-    beside[45, 32] = True
-    crowded = vessel_grid_2d(beside, 1.5)
-    assert land_on_target(crowded, tip, goal, landing_mm=20.0) is None
-
-
 def test_landing_is_checked_between_its_points_not_only_at_them():
     from CatheterRLPlannerLib.space.validity import clearance_along
     from CatheterRLPlannerLib.space.validity import polyline_keeps_clearance
@@ -387,7 +279,6 @@ def test_the_split_forward_pass_matches_the_fused_sequence_pass():
 
 
 def test_batched_clearance_checks_match_single_ones():
-    from CatheterRLPlannerLib.planning.ga3c_planner import land_on_targets
     from CatheterRLPlannerLib.space.validity import polyline_keeps_clearance, polylines_keep_clearance
 
     vessels = np.zeros((60, 60), bool)
@@ -396,21 +287,14 @@ def test_batched_clearance_checks_match_single_ones():
     polylines = [np.array([[10.0, 10.0], [50.0, 10.0]]), np.array([[10.0, 30.0], [50.0, 30.0]]),
                  np.array([[25.0, 45.0], [35.0, 50.0], [45.0, 45.0]])]
     assert list(polylines_keep_clearance(grid, polylines)) == [polyline_keeps_clearance(grid, p) for p in polylines] == [True, False, True]
-    tips = [np.array([[10.0, 5.0 + 2 * i] for i in range(12)]), np.array([[20.0 + 2 * i, 27.0] for i in range(6)])]
-    goals = [np.array([11.0, 27.5]), np.array([31.0, 28.4])]
-    batched = land_on_targets(grid, tips, goals, landing_mm=20.0)
-    single = [land_on_targets(grid, [tip], [goal], 20.0)[0] for tip, goal in zip(tips, goals)]
-    for one, other in zip(batched, single):
-        assert (one is None and other is None) or np.array_equal(one, other)
-    assert batched[0] is not None and batched[1] is None
 
 
 def test_plans_on_a_1mm_grid_agree_with_the_2mm_grid(cohort_root):
     """The 2 mm models plan the default 1 mm grids on their 2 mm view: the same pairs succeed alike
-    (within 2 of 8), and every 1 mm path keeps the clearance on the 1 mm grid itself."""
+    (within 2 of 8), and every 1 mm plan is feasible on the 1 mm grid itself."""
     from CatheterRLPlannerLib.anatomy import cohort
     from CatheterRLPlannerLib.evaluation.protocol import draw_pairs
-    from CatheterRLPlannerLib.space.validity import polylines_keep_clearance
+    from CatheterRLPlannerLib.planning.measure import measure_result
 
     coarse = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root)
     fine = cohort.get_grid(2, "reduced", spacing_mm=1.0, root=cohort_root)
@@ -430,7 +314,10 @@ def test_plans_on_a_1mm_grid_agree_with_the_2mm_grid(cohort_root):
         assert result.stats["planning_view"]["factor"] == 2
         if result.success:
             fine_success += 1
-            assert polylines_keep_clearance(fine, [result.waypoints_ijk])[0]
-            np.testing.assert_allclose(result.waypoints_ijk[[0, -1]], np.asarray(fine_pair, float))
+            # The exact curve, measured on the 1 mm grid itself, is feasible and ends on the pair.
+            measured = measure_result(result, PlanningProblem(fine, *fine_pair))
+            assert measured.result.success, measured.result.reason
+            np.testing.assert_allclose(fine.ras_to_index_points(result.trajectory_ras)[[0, -1]],
+                                       np.asarray(fine_pair, float), atol=1e-6)
     assert abs(coarse_success - fine_success) <= 2, (coarse_success, fine_success)
     assert fine_success >= 5

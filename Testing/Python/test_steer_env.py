@@ -1,5 +1,6 @@
 """The bounded-curvature steering MDP: kinematics, admissibility, reward, reproducibility."""
 
+import json
 import math
 
 import numpy as np
@@ -309,3 +310,57 @@ def test_placing_environments_together_observes_as_placing_them_one_by_one(ndim)
     for name in ("position", "heading", "target", "patch", "vector", "action_mask"):
         assert np.array_equal(getattr(together, name), getattr(one_by_one, name)), name
     assert np.array_equal(together.patch_keys(), one_by_one.patch_keys())
+
+
+def test_each_episode_draws_its_curvature_limit_and_observes_the_device():
+    """kappa_range_per_mm: limits drawn log-uniformly per episode, every step's turn within its own
+    episode's limit; observe_device: the vector carries the limit and the radius; checkpoints keep them."""
+    from CatheterRLPlannerLib.rl.steer_env import DEVICE_RADIUS_SCALE_MM, DEVICE_TURN_SCALE
+
+    grid = empty_map((48, 48)).with_catheter_radius(1.0)
+    config = steer_config(2, kappa_range_per_mm=(0.005, 0.05), observe_device=True, heading_cone_deg=0.0)
+    assert config.vector_size == steer_config(2).vector_size + 2
+    env = make_env([grid], 256, config, seed=4)
+    kappas = env.kappa.copy()
+    assert kappas.min() >= 0.005 and kappas.max() <= 0.05
+    # Log-uniform: about half of the draws below the geometric mean of the range.
+    assert 0.4 < np.mean(kappas < math.sqrt(0.005 * 0.05)) < 0.6
+    actions = env.fractions.shape[0]
+    device = env.vector[:, 3 * 2 + 1 + actions:3 * 2 + 3 + actions]
+    np.testing.assert_allclose(device[:, 0], kappas * env.step_mm / DEVICE_TURN_SCALE, rtol=1e-6)
+    np.testing.assert_allclose(device[:, 1], 1.0 / DEVICE_RADIUS_SCALE_MM, rtol=1e-6)
+    before = env.heading.copy()
+    full_left = int(np.flatnonzero(env.fractions == 1.0)[0])
+    env.step(np.where(env.action_mask[:, full_left], full_left, 0))
+    turned = np.arccos(np.clip(np.einsum("na,na->n", before, env.heading), -1, 1))
+    moved = ~(env.terminated | env.truncated)
+    assert np.all(turned[moved] <= kappas[moved] * env.step_mm + 1e-9)
+    took_full = moved & (env.previous_action == full_left)
+    np.testing.assert_allclose(turned[took_full], kappas[took_full] * env.step_mm, rtol=1e-6)
+    # A checkpoint restores each environment's limit and so its arcs.
+    state = env.state_dict()
+    other = make_env([grid], 256, config, seed=99)
+    other.load_state_dict(state)
+    np.testing.assert_array_equal(other.kappa, env.kappa)
+    np.testing.assert_array_equal(other.arc_tables, env.arc_tables)
+    # A planner sets the device's limit; a fixed-limit config draws none.
+    env.set_kappa(0.02)
+    assert np.all(env.kappa == 0.02)
+    fixed = make_env([grid], 8, steer_config(2), seed=1)
+    assert np.all(fixed.kappa == KAPPA)
+    with pytest.raises(PlannerInputError, match="kappa_range_per_mm"):
+        steer_config(2, kappa_range_per_mm=(0.05, 0.01)).resolved()
+
+
+def test_training_maps_at_several_diameters():
+    from CatheterRLPlannerLib.model.config import TrainConfig
+    from CatheterRLPlannerLib.training.maps import describe_maps, training_maps
+
+    config = TrainConfig(map_source="synthetic", synthetic_maps=2, catheter_diameters_mm=(1.0, 3.0),
+                         env=steer_config(2, observe_device=True))
+    maps = training_maps(config)
+    assert [grid.catheter_radius_mm for grid in maps] == [0.5, 1.5, 0.5, 1.5]
+    assert [row["catheter_diameter_mm"] for row in describe_maps(config)] == [1.0, 3.0, 1.0, 3.0]
+    assert TrainConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    with pytest.raises(PlannerInputError, match="catheter_diameters_mm"):
+        TrainConfig(map_source="synthetic", catheter_diameters_mm=(0.0,)).validate()

@@ -67,7 +67,6 @@ class EvaluationConfig:
     ga3c_k: int | None = None                         # default: the planner's, per action space
     ga3c_action_space: str | None = None              # default per dimension (planning.ga3c_planner)
     ga3c_reversed_fraction: float | None = None       # steering rollouts run target -> entry (default the planner's)
-    ga3c_meet: bool | None = None                     # join meeting steering rollouts (default the planner's)
     fallback: str | None = None
     cohort_resolution: str = "reduced"
     grid_spacing_mm: float = 2.0
@@ -125,7 +124,7 @@ def _planner(name: str, config: EvaluationConfig, fold: int):
                                      "Resources/Models/configs/train_folds.py or pass --model-dir")
         return make_planner("ga3c", model_path=model, mode=config.ga3c_mode, k=config.ga3c_k,
                             action_space=config.ga3c_action_space, reversed_fraction=config.ga3c_reversed_fraction,
-                            meet=config.ga3c_meet, fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm,
+                            fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm,
                             conversion=config.conversion)
     return make_planner(name)
 
@@ -386,10 +385,6 @@ def _k_label(records: list[dict]) -> str:
     reversed_counts = [count for count in _ga3c_values(records, "reversed_rollouts") if count]
     if reversed_counts:
         label += f", {'/'.join(str(count) for count in reversed_counts)} of them reversed"
-    ga3c = [record for record in records if record["planner"] == "ga3c"]
-    met = sum(bool(record.get("meeting")) for record in ga3c)
-    if met:
-        label += f"; {met} of {len(ga3c)} plans joined a forward and a reversed rollout where they met"
     return label
 
 

@@ -65,6 +65,9 @@ class TrainConfig:
     holdout_patient: int | None = 7             # leave-one-out: never trained on
     cohort_resolution: str = "reduced"
     grid_spacing_mm: float = 2.0
+    # One policy for several catheters: every training map is used at each of these diameters
+    # (None: the grids' own diameter). The steering observation carries the radius (env.observe_device).
+    catheter_diameters_mm: tuple[float, ...] | None = None
     synthetic_maps: int = 6
     synthetic_shape: tuple[int, ...] = (32, 32)
     synthetic_seed: int = 0
@@ -120,6 +123,10 @@ class TrainConfig:
         for name in ("predictor_max_batch_agents", "torch_threads", "anneal_steps", "synthetic_maps"):
             if getattr(self, name) < 1:
                 raise PlannerInputError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.catheter_diameters_mm is not None:
+            diameters = self.catheter_diameters_mm
+            if not diameters or not all(isinstance(d, (int, float)) and 0 < d <= 10 for d in diameters):
+                raise PlannerInputError(f"catheter_diameters_mm must be diameters in (0, 10] mm, got {diameters}")
         if self.map_source == "cohort" and not self.train_patients:
             raise PlannerInputError("train_patients is empty: a cohort run needs at least one training patient")
         for patient in self.train_patients + ((self.holdout_patient,) if self.holdout_patient is not None else ()):
@@ -176,8 +183,9 @@ class TrainConfig:
             if bad:
                 raise PlannerInputError(f"unknown env settings: {', '.join(sorted(bad))}")
             env = dict(values["env"])
-            if "bend_levels" in env:
-                env["bend_levels"] = tuple(env["bend_levels"])      # JSON has lists; the config holds tuples
+            for name in ("bend_levels", "kappa_range_per_mm"):       # JSON has lists; the config holds tuples
+                if isinstance(env.get(name), list):
+                    env[name] = tuple(env[name])
             values["env"] = EnvConfig(**env)
         if "network" in values:
             network = dict(values["network"])
@@ -187,8 +195,8 @@ class TrainConfig:
             if bad:
                 raise PlannerInputError(f"unknown network settings: {', '.join(sorted(bad))}")
             values["network"] = NetworkConfig(**network)
-        for name in ("train_patients", "synthetic_shape"):
-            if name in values:
+        for name in ("train_patients", "synthetic_shape", "catheter_diameters_mm"):
+            if isinstance(values.get(name), list):
                 values[name] = tuple(values[name])
         config = cls(**values)
         _check_field_types(config.env)

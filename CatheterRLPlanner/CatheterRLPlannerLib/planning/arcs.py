@@ -105,41 +105,57 @@ def single_arc_candidates(entry_mm, target_mm, kappa_max: float, heading_levels:
 def two_arc_candidates(entry_mm, target_mm, kappa_max: float, start_levels: int, start_planes: int,
                        max_angle_rad: float, first_bends: int, fractions, straight_fractions,
                        planar: bool) -> CurveCandidates:
-    """First piece (arc or straight), optional straight run, closing arc; all with curvature <= ``kappa_max``."""
+    """First piece (arc or straight), optional straight run, closing arc; all with curvature <= ``kappa_max``,
+    from the entry at start headings within ``max_angle_rad`` of the chord."""
     chord = target_mm - entry_mm
-    distance = float(np.linalg.norm(chord))
     angles = max_angle_rad * np.arange(1, start_levels + 1) / start_levels
     planes = 2 * np.pi * np.arange(start_planes) / start_planes
     headings = np.concatenate([unit(chord)[None, :], _around(chord, angles, planes, planar)])   # (H, 3)
-    bends = _bends_normal_to(headings, first_bends, planar)                                    # (H, B, 3)
+    return connection_candidates(np.broadcast_to(entry_mm, headings.shape), headings, target_mm, kappa_max,
+                                 first_bends, fractions, straight_fractions, planar)[0]
+
+
+def connection_candidates(starts_mm: np.ndarray, headings: np.ndarray, target_mm, kappa_max: float, first_bends: int,
+                          fractions, straight_fractions, planar: bool) -> tuple[CurveCandidates, np.ndarray]:
+    """Two- and three-piece curves from given states (starts (H, 3) at unit headings (H, 3)) to the target.
+
+    A first piece (an arc of kappa_max or kappa_max / 2 in one of ``first_bends`` directions, or a
+    straight run) of each ``fractions`` of the state's distance to the target, optionally a straight
+    run (``straight_fractions`` of that distance), then the one arc that reaches the target, kept
+    when it is within the limit. Returns the candidates and the index of each one's state.
+    """
+    starts_mm = np.asarray(starts_mm, float)
+    headings = np.asarray(headings, float)
+    distance = np.linalg.norm(np.asarray(target_mm, float) - starts_mm, axis=1)          # (H,)
+    bends = _bends_normal_to(headings, first_bends, planar)                                # (H, B, 3)
     kappas = np.array([kappa_max, 0.5 * kappa_max, 0.0])
-    lengths = np.asarray(fractions, float) * distance
-    runs = np.asarray(straight_fractions, float) * distance
-    # Broadcast over (H, B, K, L): heading, bend, first curvature, first length.
-    h = headings[:, None, None, None, :]
-    b = bends[:, :, None, None, :]
-    k = kappas[None, None, :, None]
-    s = lengths[None, None, None, :]
-    shape = (len(headings), bends.shape[1], len(kappas), len(lengths))
-    h, b = np.broadcast_to(h, shape + (3,)), np.broadcast_to(b, shape + (3,))
-    k, s = np.broadcast_to(k, shape), np.broadcast_to(s, shape)
+    # Broadcast over (H, B, K, L): state, bend, first curvature, first length.
+    shape = (len(headings), bends.shape[1], len(kappas), len(fractions))
+    h = np.broadcast_to(headings[:, None, None, None, :], shape + (3,))
+    x = np.broadcast_to(starts_mm[:, None, None, None, :], shape + (3,))
+    b = np.broadcast_to(bends[:, :, None, None, :], shape + (3,))
+    k = np.broadcast_to(kappas[None, None, :, None], shape)
+    s = np.asarray(fractions, float)[None, None, None, :] * distance[:, None, None, None]
+    s = np.broadcast_to(s, shape)
+    d = np.broadcast_to(distance[:, None, None, None], shape)
     # A straight first piece does not depend on the bend: keep one bend for it.
     distinct = (k > 0) | (np.arange(shape[1])[None, :, None, None] == 0)
-    h, b, k, s = h[distinct], b[distinct], k[distinct], s[distinct]
-    start = np.broadcast_to(entry_mm, h.shape)
-    mid, mid_heading = advance(start, h, b, k, s)
-    first = pack_pieces(start, h, b, k, s)
-    parts = []
-    for run in runs:
-        if run > 0:
-            run_end = mid + mid_heading * run
-            straight = pack_pieces(mid, mid_heading, np.zeros_like(mid), np.zeros(len(mid)), np.full(len(mid), run))
+    origin = np.broadcast_to(np.arange(shape[0])[:, None, None, None], shape)[distinct]
+    h, x, b, k, s, d = h[distinct], x[distinct], b[distinct], k[distinct], s[distinct], d[distinct]
+    mid, mid_heading = advance(x, h, b, k, s)
+    first = pack_pieces(x, h, b, k, s)
+    parts, origins = [], []
+    for run_fraction in np.asarray(straight_fractions, float):
+        run = run_fraction * d
+        if run_fraction > 0:
+            run_end = mid + mid_heading * run[:, None]
+            straight = pack_pieces(mid, mid_heading, np.zeros_like(mid), np.zeros(len(mid)), run)
         else:
             run_end = mid
         closing = arc_to_point(run_end, mid_heading, target_mm)
         last = pack_pieces(run_end, mid_heading, closing["bend"], closing["kappa"], closing["length"])
         ok = closing["ok"] & (closing["kappa"] <= kappa_max * (1 + 1e-9))
-        if run > 0:
+        if run_fraction > 0:
             pieces = np.stack([first, straight, last], axis=1)
             counts = np.full(len(first), 3, np.int64)
             total = s + run + closing["length"]
@@ -150,7 +166,8 @@ def two_arc_candidates(entry_mm, target_mm, kappa_max: float, start_levels: int,
             total = s + closing["length"]
             code = SHAPES.index("two_arcs")
         parts.append(CurveCandidates(pieces, counts, total, np.full(len(first), code)).keep(ok))
-    return CurveCandidates.concatenate(parts)
+        origins.append(origin[ok])
+    return CurveCandidates.concatenate(parts), np.concatenate(origins)
 
 
 @dataclass

@@ -18,27 +18,28 @@ visited ``loop_visits`` times), or on a collision (a move the environment refuse
 target, or replaced by A* entirely when that does not connect; the result says which.
 
 A model trained in the steering action space (``action_space="steer"``, :mod:`..rl.steer_env`)
-rolls out a continuous catheter tip instead: every step is a circular arc of bounded curvature,
-and the path is the tip's positions, ending on the target. Rollout 0 is inserted straight at the
-target; the other rollouts of ``best_of_k`` are inserted at headings drawn within the training
-cone around it (the insertion direction is the planner's choice). A steering rollout fails on the
-step limit or when no bend is admissible.
+rolls out a continuous catheter tip instead, and its plans are **feasible by construction**:
 
-Steering rollouts can also run backwards: with ``reversed_fraction`` (default one half), that share
-of the K rollouts starts at the target and steers to the entry, and its path is read in reverse.
-Curvature and clearance do not depend on the direction a curve is traced, so a reversed path is
-as valid a catheter trajectory as a forward one. It helps because the crowded end of a path is the
-target's: a rollout that ends there must arrive at whatever heading it has, one that starts there
-may leave at any heading in the cone. On the 2D leave-one-out pairs, 64 rollouts with half of them
-reversed are smoother than 64 forward ones (README).
+* every step is a circular arc at a fraction of the device's κ_max (the environment bends at the
+  problem's device, whatever the model was trained at; a model refuses a device outside the range
+  of curvature limits and diameters it was trained for);
+* after every step, each rollout tries the one arc from its tip to its goal; when that arc is
+  within κ_max and keeps the clearance on the user's own grid, the rollout ends with a path: the
+  exact chain of its arcs and that arc, a G1 curve whose curvature is at most κ_max everywhere;
+* the plan is the best such path, checked whole on the user's grid (every 0.5 mm, the metrics'
+  rule) and against the device's length and entry-angle limits: among the paths within
+  ``LENGTH_SLACK`` of the shortest, the one that keeps the most clearance. The returned
+  trajectory is that curve, as for ``arcs`` and ``lattice``.
 
-In 3D the forward and the reversed rollouts also meet (``meet``, ``DEFAULT_MEET``;
-:mod:`.meetings`): a forward trail and a reversed trail that pass close to each other, heading
-the same way, join into a path from the entry to the target, so that each rollout only has to go
-about half of the way. Once enough pairs have met, their best joins are measured, and the
-rollouts stop as soon as the best path so far keeps the catheter's clearance and is feasible
-(smoothness index <= 1); otherwise they run on, meeting more and reaching their goals, and the
-plan is the best of everything measured.
+Where no rollout finds one, the plan fails and says why; ``fallback="lattice"`` then plans with the
+lattice planner and says so in the stats.
+
+Rollout 0 is inserted straight at the target; the other forward rollouts at headings drawn within
+the training cone around it (the insertion direction is the planner's choice). With
+``reversed_fraction`` (default one half), that share of the rollouts starts at the target and
+steers to the entry, and its path is read in reverse: curvature and clearance do not depend on
+the direction a curve is traced, and a rollout that starts in the crowded target region may leave
+it at any heading, where one that ends there must arrive at whatever heading it has.
 """
 
 from __future__ import annotations
@@ -56,12 +57,15 @@ from ..errors import InputReadError, PlannerInputError
 from ..model.model_io import ACTION_SPACES, default_model_path, load_model
 from ..rl.env_base import EnvConfig
 from ..rl.environments import make_env
+from ..rl.steer_env import bend_directions
+from ..space.curves import PIECE_WIDTH, CurveChecker, arc_to_point, pack_pieces, reverse_pieces
 from ..space.validity import polylines_keep_clearance
 from ..threads import apply_thread_policy
 from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
+from .arcs import ArcsPlanner, CurveCandidates, connection_candidates, curve_result
 from .astar import AStarPlanner
-from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
-from .meetings import MeetingSearch, join_at_meeting
+from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
+from .lattice import LatticePlanner
 
 MODES = ("greedy", "best_of_k")
 # A grid whose voxels are at least this many times finer than the model's training maps is planned
@@ -80,24 +84,14 @@ DEFAULT_REVERSED_FRACTION = 0.5
 # patient with seed 9000 + patient, the fold models, 2D and 3D), the chosen rollout was at most 1.12
 # times the shortest successful one in 3D, and beyond 1.5 times in one 2D plan of 69.
 DROP_AFTER_FIRST_SUCCESS = 1.5
-# Meeting rollouts (planning.meetings), per dimension: a forward and a reversed trail that pass
-# within MEETING_GAP_VOXELS of each other with headings within MEETING_ANGLE_DEG make a path. Once
-# MEETING_PAIRS pairs have met, the best MEETING_CANDIDATES joins are measured, and again after
-# each MEETING_PAIRS more, until one is feasible (MEETING_FEASIBLE_INDEX). On 280
-# validation plans in 3D (20 pairs per patient with seeds 8000 + and 9000 + patient, the fold
-# models) this took 0.58 of the rollout steps, about half the time, for a median index of 0.52
-# against 0.56 with the rollouts run to the end (upper quartiles 1.18 and 1.18). In 2D it made the
-# upper quartile rougher (3.3 against 2.5 on 140 plans), so 2D plans run their rollouts to the end.
-DEFAULT_MEET = {2: False, 3: True}
-MEETING_GAP_VOXELS = 2.0
-MEETING_ANGLE_DEG = 30.0
-MEETING_PAIRS = 16
-MEETING_CANDIDATES = 16
-# The rollouts stop at a try whose best path so far is feasible (smoothness index <= 1: its
-# curvature within the catheter's limit); a plan without one goes on meeting, and its rollouts
-# reaching their goals. On the 280 validation plans, 72 % stopped at a try, the median plan's
-# rollout steps did not change, and the upper quartile of the index fell from 1.18 to 1.08.
-MEETING_FEASIBLE_INDEX = 1.0
+# A steering plan is the path keeping the most clearance among those at most this much longer
+# than the shortest one its rollouts found.
+LENGTH_SLACK = 0.03
+# Where no rollout's tip reached its goal with one arc, two-piece connections are tried from at
+# most this many of the rollouts' states (evenly spaced along each trail), and the shortest valid
+# path's whole chain is checked up to this many times.
+MAX_CONNECTION_STATES = 512
+MAX_CONNECTION_TRIES = 8
 
 
 class Rollout(enum.Enum):
@@ -110,8 +104,7 @@ class Rollout(enum.Enum):
     DEAD_END = enum.auto()              # steering: no admissible bend
     STEP_LIMIT = enum.auto()
     DROPPED = enum.auto()               # still running at DROP_AFTER_FIRST_SUCCESS x the first success's steps
-    STOPPED = enum.auto()               # the plan was made of meeting rollouts before this one ended
-    NO_SAFE_LANDING = enum.auto()       # steering: reached, but no landing on the target keeps the clearance
+    NO_SAFE_LANDING = enum.auto()       # steering: reached, but no arc within κ_max lands on the target safely
     UNSAFE = enum.auto()                # reached, but its measured trajectory loses the clearance
 
     @property
@@ -126,8 +119,8 @@ class Rollout(enum.Enum):
                 Rollout.DEAD_END: "collision: no admissible bend (a dead end)",
                 Rollout.STEP_LIMIT: f"step limit: {max_steps} steps without reaching the target",
                 Rollout.DROPPED: f"dropped: {DROP_AFTER_FIRST_SUCCESS} times as long as the first successful rollout",
-                Rollout.STOPPED: "stopped: the plan was made of meeting rollouts",
-                Rollout.NO_SAFE_LANDING: "collision: no landing on the target keeps the catheter's clearance",
+                Rollout.NO_SAFE_LANDING: "reached the target's neighbourhood, but no arc within the curvature limit "
+                                         "lands on it keeping the catheter's clearance",
                 Rollout.UNSAFE: "collision: the reached trajectory loses the catheter's clearance"}[self]
 
 
@@ -138,8 +131,8 @@ class GA3CPlanner:
     Options: ``model_path`` (default: the shipped model of the grid's dimension and
     ``action_space``), ``mode`` (``greedy`` or ``best_of_k``), ``k`` rollouts, sampling
     ``temperature`` and MC ``dropout``, ``max_steps``, ``loop_visits`` (cell moves),
-    ``fallback="astar"``, ``kappa_max_per_mm`` and ``conversion`` for ranking, ``landing_mm``,
-    ``reversed_fraction`` and ``meet`` (steering).
+    ``fallback`` (``"lattice"``, or ``"astar"`` for cell-move models), ``kappa_max_per_mm`` and
+    ``conversion`` for ranking cell-move rollouts, ``reversed_fraction`` (steering).
     """
 
     model_path: str | os.PathLike | None = None
@@ -153,17 +146,16 @@ class GA3CPlanner:
     kappa_max_per_mm: float | None = None
     conversion: str | None = None              # the trajectory conversion used to rank rollouts
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
-    landing_mm: float = 20.0                   # steering: the tip's last miss of the target is spread over this
     reversed_fraction: float | None = None     # steering: share run target -> entry (DEFAULT_REVERSED_FRACTION)
-    meet: bool | None = None                   # steering: join meeting forward and reversed rollouts (DEFAULT_MEET)
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
+    prepared: PreparedGrids = field(default_factory=PreparedGrids, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise PlannerInputError(f"GA3C mode must be one of {MODES}, got {self.mode!r}")
-        if self.fallback not in (None, "astar"):
-            raise PlannerInputError(f"fallback must be 'astar' or none, got {self.fallback!r}")
+        if self.fallback not in (None, "astar", "lattice"):
+            raise PlannerInputError(f"fallback must be 'lattice', 'astar' or none, got {self.fallback!r}")
         if self.k is not None and self.k < 1:
             raise PlannerInputError(f"k must be >= 1, got {self.k}")
         if not 0.0 <= self.dropout < 1.0:
@@ -235,7 +227,7 @@ class GA3CPlanner:
 
     # --- planning ---------------------------------------------------------------------------------
     def solve(self, problem: PlanningProblem) -> PlanResult:
-        """The best safe rollout (or meeting) of the plan; the status says why there is none.
+        """The best safe rollout of the plan; the status says why there is none.
 
         On a grid finer than the model's training maps the rollouts run on its model-resolution
         view (:meth:`_view`), and the path is mapped back, its ends moved onto the exact entry and
@@ -244,8 +236,31 @@ class GA3CPlanner:
         problem.validate()
         network, view, factor = self._prepare(problem.grid)
         clock = Stopwatch()
-        if factor == 1:
-            return self._solve(problem, network, clock)
+        if network.env_config.action_space == "steer":
+            result = self._solve_steering(problem, network, self._network(problem.grid.ndim)[1], view, factor, clock)
+        elif factor == 1:
+            result = self._solve(problem, network, clock)
+        else:
+            result = self._solve_on_view(problem, network, view, factor, clock)
+        if not result.success and self.fallback == "lattice":
+            return self._lattice_fallback(problem, result, clock)
+        return result
+
+    def _lattice_fallback(self, problem: PlanningProblem, failed: PlanResult, clock: Stopwatch) -> PlanResult:
+        """The lattice planner's plan where GA3C's rollouts found none; the stats say so."""
+        lattice = self._cache.setdefault(("lattice",), LatticePlanner())
+        result = lattice.solve(problem)
+        stats = {**failed.stats, "fallback": "lattice" if result.success else None, "ga3c_failure": failed.reason,
+                 "lattice": {"status": result.status.name.lower(), "time_s": result.time_s}}
+        if not result.success:
+            return PlanResult.failure(self.name, problem.grid, failed.status, f"{failed.reason}; the lattice "
+                                      f"fallback found none either ({result.reason})", clock.elapsed_s, stats)
+        return PlanResult.from_waypoints(self.name, problem.grid, result.waypoints_ijk, clock.elapsed_s,
+                                         {**result.stats, **stats}, trajectory_ras=result.trajectory_ras)
+
+    def _solve_on_view(self, problem: PlanningProblem, network, view: OccupancyGrid, factor: int,
+                       clock: Stopwatch) -> PlanResult:
+        """Cell-move rollouts on the model-resolution view, mapped back and checked on the grid."""
         start = _nearest_free_view_cell(view, factor, problem.start_cell)
         goal = _nearest_free_view_cell(view, factor, problem.goal_cell)
         if start is None or goal is None or start == goal:
@@ -260,8 +275,7 @@ class GA3CPlanner:
             return PlanResult.failure(self.name, problem.grid, coarse.status, coarse.reason, clock.elapsed_s,
                                       {**coarse.stats, "planning_view": view_stats})
         fine = coarse.waypoints_ijk * factor + (factor - 1) / 2.0
-        fine = _moved_ends(fine, np.asarray(problem.start_cell, float), np.asarray(problem.goal_cell, float),
-                           problem.grid.spacing_mm, self.landing_mm)
+        fine[0], fine[-1] = problem.start_cell, problem.goal_cell
         stats = {**coarse.stats, "planning_view": view_stats}
         if not polylines_keep_clearance(problem.grid, [fine])[0]:
             return PlanResult.failure(self.name, problem.grid, PlanStatus.INFEASIBLE,
@@ -273,11 +287,10 @@ class GA3CPlanner:
         return RolloutPolicy(network, batch, self.temperature, self.dropout if batch > 1 else 0.0, seed)
 
     def _solve(self, problem: PlanningProblem, network, clock: Stopwatch) -> PlanResult:
+        """Cell-move rollouts on the problem's grid."""
         grid = problem.grid
         batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K[network.env_config.action_space, grid.ndim])
         env = self._environment(grid, network.env_config, batch)
-        if network.env_config.action_space == "steer":
-            return self._solve_steering(problem, network, env, batch, clock)
         for rollout in range(batch):
             env.set_state(rollout, 0, problem.start_cell, problem.goal_cell)
         policy = self._policy(network, batch, int(problem.seed))
@@ -323,26 +336,18 @@ class GA3CPlanner:
                             max_steps=max_steps)
 
     def _finish(self, problem: PlanningProblem, paths: list[np.ndarray], status: list[Rollout], steps: int,
-                clock: Stopwatch, action_space: str, max_steps: int, meetings: list | None = None,
-                measured: dict | None = None) -> PlanResult:
-        """Rank the successful rollouts (and the paths of meeting rollouts), or report the failure
-        (and fall back when asked)."""
+                clock: Stopwatch, action_space: str, max_steps: int) -> PlanResult:
+        """Rank the successful cell-move rollouts, or report the failure (and fall back when asked)."""
         grid = problem.grid
         stats = {"mode": self.mode, "action_space": action_space, "rollouts": len(paths), "steps": steps,
                  "successful_rollouts": sum(s is Rollout.SUCCESS for s in status), "fallback": None,
                  "model": str(self.model_path or default_model_path(grid.ndim, self.action_space))}
         successes = [r for r in range(len(paths)) if status[r] is Rollout.SUCCESS]
-        meetings = meetings or []
-        candidates = [paths[r] for r in successes] + [path for _, path in meetings]
+        candidates = [paths[r] for r in successes]
         if candidates:
-            best = self.rank(grid, candidates, measured, self._kappa(problem))
+            best = self.rank(grid, candidates, None, self._kappa(problem))
             if best is not None:
-                if best < len(successes):
-                    stats["chosen_rollout"] = successes[best]
-                else:
-                    forward, backward, forward_steps, backward_steps = meetings[best - len(successes)][0]
-                    stats["chosen_meeting"] = {"forward_rollout": forward, "reversed_rollout": backward,
-                                               "forward_steps": forward_steps, "reversed_steps": backward_steps}
+                stats["chosen_rollout"] = successes[best]
                 return PlanResult.from_waypoints(self.name, grid, candidates[best], clock.elapsed_s, stats)
             for rollout in successes:
                 status[rollout] = Rollout.UNSAFE
@@ -359,12 +364,36 @@ class GA3CPlanner:
             plan_status = PlanStatus.NO_SOLUTION
         return PlanResult.failure(self.name, grid, plan_status, reason, clock.elapsed_s, stats)
 
-    def _solve_steering(self, problem: PlanningProblem, network, env, batch: int, clock: Stopwatch) -> PlanResult:
-        """Rollouts in the bounded-curvature steering MDP (rl.steer_env): continuous tips, arcs."""
+    def _solve_steering(self, problem: PlanningProblem, network, card: dict, view: OccupancyGrid, factor: int,
+                        clock: Stopwatch) -> PlanResult:
+        """Rollouts in the bounded-curvature steering MDP (rl.steer_env), feasible by construction.
+
+        Every step is an arc at a fraction of the device's κ_max. After every step each rollout
+        tries the one arc from its tip to its goal (the target, or the entry for a reversed
+        rollout); within κ_max and keeping the clearance on the user's grid, it ends the rollout
+        with a path: the exact chain of its arcs and that arc. The plan is the best of them
+        (:meth:`_best_curve`), checked whole on the user's grid.
+        """
         grid = problem.grid
         ndim = grid.ndim
-        start = np.asarray(problem.start_cell, float)
-        goal = np.asarray(problem.goal_cell, float)
+        if self.fallback == "astar":
+            raise PlannerInputError("the A* fallback completes cell-move rollouts; a steering model's fallback is "
+                                    "'lattice' (A*'s cell paths exceed the curvature limit)")
+        device = problem.resolved_device
+        kappa = self._check_device(card, device)
+        batch = 1 if self.mode == "greedy" else (self.k or DEFAULT_K["steer", ndim])
+        checker = self.prepared.get(grid, CurveChecker)
+        if factor > 1 and (_nearest_free_view_cell(view, factor, problem.start_cell) is None
+                           or _nearest_free_view_cell(view, factor, problem.goal_cell) is None):
+            view, factor = grid, 1            # the conservative view closes an end: roll out at full resolution
+        env = self._environment(view, network.env_config, batch)
+        # The view's mm frame is the grid's shifted by half a view voxel less half a grid voxel.
+        offset_mm = np.zeros(3)
+        offset_mm[:ndim] = (factor - 1) / 2.0 * grid.spacing_mm
+        view_spacing = np.ones(3)
+        view_spacing[:ndim] = view.spacing_mm
+        entry_mm, target_mm = checker.cell_to_mm(problem.start_cell), checker.cell_to_mm(problem.goal_cell)
+        to_view = lambda point_mm: (point_mm - offset_mm)[:ndim] / view_spacing[:ndim]
         # Forward rollouts go from the entry to the target, reversed ones (the last of the batch)
         # from the target to the entry. The first of each kind starts straight at its goal, the
         # others at headings within the training cone: the heading is the planner's choice.
@@ -372,109 +401,208 @@ class GA3CPlanner:
         reversed_count = int(round(fraction * batch)) if batch > 1 else 0
         first_reversed = batch - reversed_count
         is_reversed = np.arange(batch) >= first_reversed
-        env.set_states(range(batch), 0, np.where(is_reversed[:, None], goal, start),
-                       np.where(is_reversed[:, None], start, goal))
+        goals_mm = np.where(is_reversed[:, None], entry_mm, target_mm)
+        env.set_kappa(kappa)
+        env.set_states(range(batch), 0, np.where(is_reversed[:, None], to_view(target_mm), to_view(entry_mm)),
+                       np.where(is_reversed[:, None], to_view(entry_mm), to_view(target_mm)))
         env.draw_headings([r for r in range(batch) if r not in (0, first_reversed)], int(problem.seed))
         policy = self._policy(network, batch, int(problem.seed))
-        voxel_mm = float(np.mean(grid.spacing_mm))
-        trails = MeetingSearch(batch, first_reversed, env.max_steps, grid.spacing_mm, MEETING_GAP_VOXELS * voxel_mm,
-                               MEETING_ANGLE_DEG, DEFAULT_MEET[ndim] if self.meet is None else self.meet)
-        trails.record(0, env.position[:, :ndim], env.heading[:, :ndim], np.ones(batch, bool))
+        pieces = np.zeros((env.max_steps + 1, batch, PIECE_WIDTH))
+        counts = np.zeros(batch, np.int64)
+        # Every rollout's tip states (mm on the user's grid, heading) after 0, 1, ... of its steps.
+        state_mm = np.zeros((env.max_steps + 2, batch, 3))
+        state_heading = np.zeros((env.max_steps + 2, batch, 3))
+        state_mm[0] = env.position[:, :3] * view_spacing + offset_mm
+        state_mm[0, :, ndim:] = 0.0
+        state_heading[0] = env.heading[:, :3]
         status = [Rollout.RUNNING] * batch
-        ends = [0] * batch
+        found: dict[int, np.ndarray] = {}            # rollout -> its path's pieces, from its own start
+        alive = np.ones(batch, bool)
         steps = 0
         first_success_step = None
-        # A small batch has fewer pairs than MEETING_PAIRS: it tries once all of its pairs have met.
-        meeting_pairs = min(MEETING_PAIRS, first_reversed * reversed_count)
-        next_meeting_try = meeting_pairs
-        met: dict = {}                       # meeting -> joined path (None when unsafe), of every try
-        stopped = False
-        measured: dict = {}
-        alive = np.ones(batch, bool)                # the rollouts whose status is "running"
+
+        def connect(rollouts: np.ndarray) -> None:
+            nonlocal first_success_step
+            tips = env.position[rollouts, :3] * view_spacing + offset_mm
+            tips[:, ndim:] = 0.0
+            heads = env.heading[rollouts, :3]
+            arcs = arc_to_point(tips, heads, goals_mm[rollouts])
+            within = arcs["ok"] & (arcs["kappa"] <= kappa * (1.0 + 1e-9))
+            closing = pack_pieces(tips, heads, arcs["bend"], arcs["kappa"], arcs["length"])
+            valid = np.zeros(len(rollouts), bool)
+            valid[within] = checker.valid_each(closing[within][:, None, :], np.ones(int(within.sum()), np.int64))
+            for index in np.flatnonzero(valid).tolist():
+                rollout = int(rollouts[index])
+                found[rollout] = np.vstack([pieces[:counts[rollout], rollout], closing[index][None, :]])
+                status[rollout] = Rollout.SUCCESS
+                alive[rollout] = False
+                if first_success_step is None:
+                    first_success_step = steps
+
         with torch.inference_mode():
-            while steps < env.max_steps and alive.any():
-                if _past_drop(steps, first_success_step):
-                    break
+            connect(np.arange(batch))
+            while steps < env.max_steps and alive.any() and not _past_drop(steps, first_success_step):
                 running = np.flatnonzero(alive)
+                before = env.position[running, :3].copy()
+                headings = env.heading[running, :3].copy()
                 actions = policy.act(env, running)
                 _, _, terminated, truncated, _ = env.step(actions)
                 steps += 1
-                moved = alive.copy()
-                for rollout in running.tolist():
-                    ends[rollout] = steps
-                for rollout in running[terminated[running] | truncated[running]].tolist():
+                moved = np.any(env.position[running, :3] != before, axis=1)
+                chosen = actions[running]
+                starts_mm = before * view_spacing + offset_mm
+                starts_mm[:, ndim:] = 0.0
+                bends = bend_directions(ndim, env.axes[chosen], headings)
+                piece = pack_pieces(starts_mm, headings, bends, env.fractions[chosen] * kappa,
+                                    np.full(len(running), env.step_mm))
+                pieces[counts[running[moved]], running[moved]] = piece[moved]
+                counts[running[moved]] += 1
+                tips = env.position[running[moved], :3] * view_spacing + offset_mm
+                tips[:, ndim:] = 0.0
+                state_mm[counts[running[moved]], running[moved]] = tips
+                state_heading[counts[running[moved]], running[moved]] = env.heading[running[moved], :3]
+                for index in np.flatnonzero(~moved).tolist():
+                    rollout = int(running[index])
+                    status[rollout] = Rollout.DEAD_END
                     alive[rollout] = False
-                    if terminated[rollout]:
-                        status[rollout] = Rollout.SUCCESS
-                        if first_success_step is None:
-                            first_success_step = steps
-                    elif steps >= env.max_steps:
-                        # A steering episode ends unreached at the step limit or at a dead end.
-                        status[rollout] = Rollout.STEP_LIMIT
-                    else:
-                        status[rollout] = Rollout.DEAD_END
-                        ends[rollout] = steps - 1
-                        moved[rollout] = False          # its tip did not move: the trail ends before
-                trails.record(steps, env.position[:, :ndim], env.heading[:, :ndim], moved)
-                if trails.find_meetings and trails.pairs >= next_meeting_try and alive.any():
-                    met.update(self.meeting_paths(grid, trails, met))
-                    if self._feasible_among(grid, [path for path in met.values() if path is not None], measured,
-                                            self._kappa(problem)):
-                        stopped = True
-                        break
-                    next_meeting_try = trails.pairs + meeting_pairs
-        if stopped:
-            for rollout in np.flatnonzero(alive).tolist():
-                status[rollout] = Rollout.STOPPED
+                connect(running[moved])
+                for rollout in running[moved].tolist():
+                    if alive[rollout] and (terminated[rollout] or truncated[rollout]):
+                        alive[rollout] = False
+                        status[rollout] = Rollout.NO_SAFE_LANDING if terminated[rollout] else Rollout.STEP_LIMIT
         _close_running(status, first_success_step)
-        reached = [r for r in range(batch) if status[r] is Rollout.SUCCESS]
-        landings = dict(zip(reached, land_on_targets(
-            grid, [trails.positions[:ends[r] + 1, r] for r in reached],
-            [start if is_reversed[r] else goal for r in reached], self.landing_mm)))
-        paths = []
-        for rollout in range(batch):
-            landed = landings.get(rollout)
-            if rollout in landings and landed is None:
-                status[rollout] = Rollout.NO_SAFE_LANDING
-            if landed is not None:
-                paths.append(landed[::-1].copy() if is_reversed[rollout] else landed)
-            elif is_reversed[rollout]:
-                # A failed reversed rollout is no prefix from the entry: the fallback gets the entry.
-                paths.append(start[None, :].copy())
-            else:
-                paths.append(trails.positions[:ends[rollout] + 1, rollout].copy())
-        meetings = [(meeting, path) for meeting, path in met.items() if path is not None]
-        result = self._finish(problem, paths, status, steps, clock, "steer", env.max_steps, meetings=meetings,
-                              measured=measured)
-        result.stats["reversed_rollouts"] = reversed_count
-        result.stats["meeting_pairs"] = trails.pairs if trails.find_meetings else None
-        if "chosen_rollout" in result.stats:
-            result.stats["chosen_reversed"] = bool(is_reversed[result.stats["chosen_rollout"]])
-        return result
+        two_arc = None
+        if not found:
+            two_arc = self._connect_trails(checker, problem, pieces, counts, state_mm, state_heading, goals_mm,
+                                           is_reversed, kappa, env.step_mm)
+            if two_arc is not None:
+                found[two_arc[0]] = two_arc[1]
+                status[two_arc[0]] = Rollout.SUCCESS
+        stats = {"mode": self.mode, "action_space": "steer", "rollouts": batch, "steps": steps,
+                 "reversed_rollouts": reversed_count, "kappa_max_per_mm": kappa, "fallback": None,
+                 "model": str(self.model_path or default_model_path(ndim, self.action_space)),
+                 "planning_view": {"factor": factor, "spacing_mm": [float(v) for v in view.spacing_mm]}}
+        chosen_rollout, best = self._best_curve(checker, problem, found, is_reversed)
+        stats["successful_rollouts"] = len(found)
+        stats["connection"] = "one arc" if two_arc is None else "two arcs"
+        if best is not None:
+            stats.update(chosen_rollout=chosen_rollout, chosen_reversed=bool(is_reversed[chosen_rollout]))
+            return curve_result(self.name, checker, best, clock, stats)
+        for rollout in found:
+            status[rollout] = Rollout.UNSAFE
+        reasons = [state.reason(env.max_steps, self.loop_visits) for state in status]
+        stats["failure_reasons"] = sorted(set(reasons))
+        if any(state.reached for state in status):
+            plan_status = PlanStatus.INFEASIBLE
+        elif all(state is Rollout.STEP_LIMIT for state in status):
+            plan_status = PlanStatus.TIMEOUT
+        else:
+            plan_status = PlanStatus.NO_SOLUTION
+        return PlanResult.failure(self.name, grid, plan_status, reasons[0], clock.elapsed_s, stats)
+
+    def _connect_trails(self, checker: CurveChecker, problem: PlanningProblem, pieces, counts, state_mm,
+                        state_heading, goals_mm, is_reversed, kappa: float, step_mm: float):
+        """Where no single arc connected, the shortest path made of a rollout's trail up to one of
+        its states and a two- or three-piece connection from there (``arcs``' closed-form family
+        with the state's heading fixed) that is valid whole; (rollout, pieces) or None."""
+        batch = len(counts)
+        stride = max(1, int(np.ceil((counts + 1).sum() / MAX_CONNECTION_STATES)))
+        shapes = ArcsPlanner()
+        candidates = []
+        for reversed_group in (False, True):
+            rollouts = [r for r in range(batch) if bool(is_reversed[r]) == reversed_group]
+            states = [(r, t) for r in rollouts for t in range(0, int(counts[r]) + 1, stride)]
+            if not states:
+                continue
+            rows, steps = np.asarray([r for r, _ in states]), np.asarray([t for _, t in states])
+            found, per_state = connection_candidates(state_mm[steps, rows], state_heading[steps, rows],
+                                                     goals_mm[rows[0]], kappa, shapes.first_bends,
+                                                     shapes.first_fractions, shapes.straight_fractions,
+                                                     checker.ndim == 2)
+            candidates.append((found, rows[per_state], steps[per_state]))
+        if not candidates:
+            return None
+        for found, rows, steps in candidates:
+            found.lengths = found.lengths + steps * step_mm
+        lengths = np.concatenate([found.lengths for found, _, _ in candidates])
+        if not len(lengths):
+            return None
+        merged = CurveCandidates.concatenate([found for found, _, _ in candidates])
+        rows = np.concatenate([r for _, r, _ in candidates])
+        steps = np.concatenate([t for _, _, t in candidates])
+        order = np.argsort(lengths, kind="stable")
+        for _ in range(MAX_CONNECTION_TRIES):
+            index = checker.first_valid(merged.pieces, merged.counts, order) if len(order) else -1
+            if index < 0:
+                return None
+            rollout, step = int(rows[index]), int(steps[index])
+            chain = np.vstack([pieces[:step, rollout], merged.pieces[index, :merged.counts[index]]])
+            if checker.valid(chain):
+                return rollout, chain
+            order = order[order != index]          # its trail loses the clearance on the user's grid
+        return None
+
+    def _best_curve(self, checker: CurveChecker, problem: PlanningProblem, found: dict,
+                    is_reversed: np.ndarray) -> tuple[int | None, np.ndarray | None]:
+        """The rollout whose path is best, and its pieces from the entry to the target.
+
+        Every path is checked whole on the user's grid and against the device's length and entry
+        angle. Among those within ``LENGTH_SLACK`` of the shortest, the one keeping the most
+        clearance wins: a few per cent longer buys distance from the vessels.
+        """
+        device = problem.resolved_device
+        rollouts = sorted(found)
+        if not rollouts:
+            return None, None
+        chains = [reverse_pieces(found[r]) if is_reversed[r] else found[r] for r in rollouts]
+        width = max(len(chain) for chain in chains)
+        packed = np.zeros((len(chains), width, PIECE_WIDTH))
+        for index, chain in enumerate(chains):
+            packed[index, :len(chain)] = chain
+        valid = checker.valid_each(packed, np.asarray([len(chain) for chain in chains], np.int64))
+        lengths = np.asarray([chain[:, 10].sum() for chain in chains])
+        if device.max_length_mm is not None:
+            valid &= lengths <= device.max_length_mm
+        if device.max_entry_angle_deg is not None:
+            normal = checker.inward_normal_mm(problem.start_cell)
+            if normal is not None:
+                entry_cos = np.asarray([chain[0, 3:6] @ normal for chain in chains])
+                valid &= entry_cos >= np.cos(np.radians(device.max_entry_angle_deg)) - 1e-12
+        if not valid.any():
+            return None, None
+        shortest = lengths[valid].min()
+        close = np.flatnonzero(valid & (lengths <= shortest * (1.0 + LENGTH_SLACK)))
+        clearances = [checker.min_clearance_mm(chains[index]) for index in close]
+        best = int(close[int(np.argmax(clearances))])
+        return rollouts[best], chains[best]
+
+    def _check_device(self, card: dict, device) -> float:
+        """The device's κ_max, refused (with the model's range) when the model was not trained for it."""
+        env = card.get("config", {}).get("env", {})
+        kappa = float(device.kappa_max_per_mm)
+        path = self.model_path or default_model_path(env.get("ndim", 3), self.action_space)
+        if env.get("kappa_range_per_mm"):
+            low, high = (float(v) for v in env["kappa_range_per_mm"])
+            trained = f"{low:g} to {high:g} mm^-1"
+        else:
+            # A model trained at one limit bends at any smaller one: its actions are fractions of
+            # the limit, and it has bent at every fraction down to the smallest bend level.
+            low, high = 0.0, float(env.get("kappa_max_per_mm", 0.0))
+            trained = f"up to {high:g} mm^-1"
+        if not (kappa > 0 and low * (1 - 1e-6) <= kappa <= high * (1 + 1e-6)):
+            raise PlannerInputError(f"the GA3C model '{path}' was trained for kappa_max {trained}; the device's is "
+                                    f"{kappa:g} mm^-1 (plan with --planner lattice or arcs, or train a model for it)")
+        diameters = card.get("config", {}).get("catheter_diameters_mm")
+        if diameters and not min(diameters) - 1e-6 <= device.diameter_mm <= max(diameters) + 1e-6:
+            raise PlannerInputError(f"the GA3C model '{path}' was trained for catheter diameters {min(diameters):g} to "
+                                    f"{max(diameters):g} mm; the device's is {device.diameter_mm:g} mm")
+        return kappa
 
     def _kappa(self, problem: PlanningProblem) -> float:
         """The curvature limit rollouts are ranked by: the option, else the problem's device."""
         if self.kappa_max_per_mm is not None:
             return float(self.kappa_max_per_mm)
         return problem.resolved_device.kappa_max_per_mm
-
-    def _feasible_among(self, grid, paths: list[np.ndarray], measured: dict, kappa: float) -> bool:
-        """Whether the best of these paths keeps the clearance and is feasible: its smoothness
-        index at most MEETING_FEASIBLE_INDEX (measurements kept in ``measured``)."""
-        best = self.rank(grid, paths, measured, kappa) if paths else None
-        if best is None:
-            return False
-        return measured[_signature(paths[best])][0] <= MEETING_FEASIBLE_INDEX
-
-    def meeting_paths(self, grid, trails: MeetingSearch, tried=()) -> dict:
-        """The best ``MEETING_CANDIDATES`` meetings not in ``tried``, joined: meeting -> path, or
-        None where the join loses the catheter's clearance (checked as the landing is: every tenth
-        of a voxel). A meeting's join never changes, so an earlier try's need not be redone."""
-        joined = [(meeting, *join_at_meeting(trails.trail(meeting[0]), trails.trail(meeting[1]), meeting[2],
-                                             meeting[3], grid.spacing_mm, self.landing_mm))
-                  for meeting in trails.best(MEETING_CANDIDATES) if meeting not in tried]
-        safe = polylines_keep_clearance(grid, [moved for _, _, moved in joined])
-        return {meeting: path if ok else None for (meeting, path, _), ok in zip(joined, safe)}
 
     @staticmethod
     def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:
@@ -641,65 +769,3 @@ def _nearest_free_view_cell(view: OccupancyGrid, factor: int, cell) -> tuple[int
             best, best_distance = tuple(int(v) for v in candidate), distance
     return best
 
-
-def _moved_ends(path: np.ndarray, start: np.ndarray, goal: np.ndarray, spacing_mm: np.ndarray,
-                landing_mm: float) -> np.ndarray:
-    """The path with its ends moved exactly onto ``start`` and ``goal`` (grid indices), each miss
-    spread over the first and last ``landing_mm`` with a smoothstep weight (as a landing is)."""
-    path = np.asarray(path, float).copy()
-    if len(path) < 2:
-        return np.vstack([start, goal])
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0) * spacing_mm, axis=1))])
-    span = max(min(landing_mm, arc[-1] / 2), 1e-9)
-    for miss, fraction in ((start - path[0], np.clip(1.0 - arc / span, 0.0, 1.0)),
-                           (goal - path[-1], np.clip((arc - (arc[-1] - span)) / span, 0.0, 1.0))):
-        weight = fraction * fraction * (3.0 - 2.0 * fraction)
-        path += weight[:, None] * miss
-    path[0], path[-1] = start, goal
-    return path
-
-
-def land_on_target(grid, tip_path: np.ndarray, goal: np.ndarray, landing_mm: float) -> np.ndarray | None:
-    """:func:`land_on_targets` of one path."""
-    return land_on_targets(grid, [tip_path], [goal], landing_mm)[0]
-
-
-def land_on_targets(grid, tip_paths: list[np.ndarray], goals: list[np.ndarray],
-                     landing_mm: float) -> list[np.ndarray | None]:
-    """Successful steering paths, each ending exactly on its target, or None where no landing is safe.
-
-    The tip's last step passed within the goal radius of the target: the path is cut at the
-    closest point of that step, and the remaining miss (at most the goal radius) is spread over the
-    last ``landing_mm`` of the path with a smoothstep weight, so that ending on the target adds a
-    curvature of about 6 miss / landing^2 instead of a kink. When the shifted curve would lose the
-    catheter's clearance anywhere along it (checked every tenth of a voxel, not only at its
-    points), the path instead joins the target straight from the tip's last position; when that
-    loses it too, there is no safe landing. All paths' checks run in one batch.
-    """
-    spacing = grid.spacing_mm
-    landed, changed = [], []
-    for tip_path, goal in zip(tip_paths, goals):
-        before, after = tip_path[-2], tip_path[-1]
-        chord = (after - before) * spacing
-        t = float(np.clip(np.dot((goal - before) * spacing, chord) / max(np.dot(chord, chord), 1e-12), 0.0, 1.0))
-        path = np.vstack([tip_path[:-1], before + t * (after - before)])
-        miss = goal - path[-1]
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0) * spacing, axis=1))])
-        fraction = np.clip((arc - (arc[-1] - landing_mm)) / landing_mm, 0.0, 1.0) if landing_mm > 0 else arc * 0
-        weight = fraction * fraction * (3.0 - 2.0 * fraction)
-        weight[-1] = 1.0
-        landed.append(path + weight[:, None] * miss)
-        # Only the stretch from the last unmoved point on changed; the tip's arcs before it are safe.
-        changed.append(landed[-1][max(int(np.argmax(weight > 0)) - 1, 0):])
-    results: list[np.ndarray | None] = [None] * len(tip_paths)
-    retry = []
-    for index, safe in enumerate(polylines_keep_clearance(grid, changed)):
-        if safe:
-            results[index] = landed[index]
-        else:
-            retry.append(index)
-    joins = [np.vstack([tip_paths[index][-2], goals[index]]) for index in retry]
-    for index, safe in zip(retry, polylines_keep_clearance(grid, joins)):
-        if safe:
-            results[index] = np.vstack([tip_paths[index][:-1], goals[index]])
-    return results

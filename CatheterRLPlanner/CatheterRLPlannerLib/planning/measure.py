@@ -52,7 +52,6 @@ class MeasuredPlan:
             record["action_space"] = result.stats.get("action_space")
             record["rollouts"] = result.stats.get("rollouts")
             record["reversed_rollouts"] = result.stats.get("reversed_rollouts", 0)
-            record["meeting"] = "chosen_meeting" in result.stats
         if self.metrics is not None:
             record.update(self.metrics.to_dict())
         return record

@@ -58,6 +58,10 @@ class EnvConfig:
     k_bend: float = 0.1                     # the cost of a full bend (replaces beta)
     k_progress: float = 0.5                 # reward per voxel of progress to the target (replaces k1 D)
     lookahead_steps: int = 12               # how far the per-bend look-ahead feature looks
+    # One policy for many devices: each episode draws its curvature limit log-uniformly from this
+    # range (a planner sets the device's), and the observation carries it and the catheter radius.
+    kappa_range_per_mm: tuple[float, float] | None = None
+    observe_device: bool = False            # the vector carries the limit and the radius (steering)
 
     def resolved(self) -> "EnvConfig":
         config = EnvConfig(**asdict(self))
@@ -86,6 +90,11 @@ class EnvConfig:
                 raise PlannerInputError(f"lookahead_steps must be >= 1, got {config.lookahead_steps}")
             if not 0 <= config.heading_cone_deg < 90:
                 raise PlannerInputError(f"heading_cone_deg must be in [0, 90), got {config.heading_cone_deg}")
+            if config.kappa_range_per_mm is not None:
+                low, high = (float(v) for v in config.kappa_range_per_mm)
+                if not 0 < low <= high:
+                    raise PlannerInputError(f"kappa_range_per_mm must be 0 < low <= high, got {config.kappa_range_per_mm}")
+                config.kappa_range_per_mm = (low, high)
         return config
 
     @property
@@ -96,8 +105,9 @@ class EnvConfig:
 
     @property
     def vector_size(self) -> int:
-        if self.action_space == "steer":      # direction, distance, heading, offset in the cell; per action
-            return 3 * self.ndim + 1 + 3 * self.action_count     # the previous one-hot, look-ahead and aim
+        if self.action_space == "steer":      # direction, distance, heading, offset in the cell, the previous
+            # action's one-hot, the device (limit, radius) when observed, per action the look-ahead and aim
+            return 3 * self.ndim + 1 + 3 * self.action_count + (2 if self.observe_device else 0)
         return self.ndim + 1 + self.action_count
 
 

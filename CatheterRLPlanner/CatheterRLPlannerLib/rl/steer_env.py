@@ -64,6 +64,10 @@ from .env_base import (BatchedEnvironmentBase, EnvConfig, copy_patch, next_rando
 
 _DEGENERATE_COS = math.cos(math.radians(20.0))
 _ARC_SAMPLES = 4
+# The device features' scales: a full bend of 0.1 rad per step (0.05 mm^-1 over a 2 mm step) and a
+# 2 mm radius read as 1.
+DEVICE_TURN_SCALE = 0.1
+DEVICE_RADIUS_SCALE_MM = 2.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -86,8 +90,16 @@ def _arc_table(fractions, kappa_max, step_mm, samples):
     """(A, samples, 4): per action and sample along a step (at arc length ``step_mm * (sample + 1) /
     samples``) the arc's advance along the heading and across it (mm), and the cosine and sine of
     its turn. Every arc of one action and step length is the same circle, so its trigonometry is
-    computed once per environment, not at every sample of every look-ahead."""
+    computed once per environment and curvature limit, not at every sample of every look-ahead."""
     table = np.empty((fractions.shape[0], samples, 4))
+    _fill_arc_table(table, fractions, kappa_max, step_mm)
+    return table
+
+
+@numba.njit(cache=True)
+def _fill_arc_table(table, fractions, kappa_max, step_mm):
+    """:func:`_arc_table` into ``table`` (A, samples, 4)."""
+    samples = table.shape[1]
     for a in range(fractions.shape[0]):
         kappa = fractions[a] * kappa_max
         for sample in range(1, samples + 1):
@@ -103,7 +115,6 @@ def _arc_table(fractions, kappa_max, step_mm, samples):
                 table[a, sample - 1, 1] = 0.0
                 table[a, sample - 1, 2] = 1.0
                 table[a, sample - 1, 3] = 0.0
-    return table
 
 
 @numba.njit(cache=True)
@@ -156,10 +167,11 @@ def _segment_distance_mm(start, end, point, spacing, ndim):
 
 
 @numba.njit(cache=True)
-def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
-             clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target, previous_action,
-             patch_out, vector_out, mask_out, key_out):
+def _observe(env, pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape, spacing,
+             clip_mm, radius_mm, sure_free, ndim, lookahead_steps, kappa, device_params, map_id, position, heading,
+             target, previous_action, patch_out, vector_out, mask_out, key_out):
     m = map_id[env]
+    arc_table = arc_tables[env]
     offset = offsets[m]
     ps0, ps1, ps2 = padded_shape[m, 0], padded_shape[m, 1], padded_shape[m, 2]
     s0, s1, s2 = spacing[m, 0], spacing[m, 1], spacing[m, 2]
@@ -171,7 +183,8 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
     end_sample = arc_table.shape[1] - 1
     action_count = fractions.shape[0]
     any_admissible = False
-    base_index = 3 * ndim + 1 + action_count
+    device_features = int(device_params[3])
+    base_index = 3 * ndim + 1 + action_count + device_features
     for a in range(action_count):
         ok, y0, y1, y2, g0, g1, g2 = _arc_admissible(a, fractions, axes, arc_table, 0, ndim, x0, x1, x2, h0, h1, h2,
                                                      s0, s1, s2, occupancy, clearance, offset, ps0, ps1, ps2, pad,
@@ -220,6 +233,10 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
         vector_out[env, 3 * ndim + 1 + a] = 0.0
     if previous_action[env] >= 0:
         vector_out[env, 3 * ndim + 1 + previous_action[env]] = 1.0
+    if device_features:
+        # The device: its full bend per step (radians) and its radius, both scaled to about [0, 1].
+        vector_out[env, 3 * ndim + 1 + action_count] = kappa[env] * device_params[2] / device_params[4]
+        vector_out[env, 3 * ndim + 2 + action_count] = radius / device_params[5]
     # The patch around the nearest cell (clamped into the padded map).
     ps = padded_shape[m]
     goal_offset = np.empty(3, np.int64)
@@ -238,13 +255,13 @@ def _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets
 
 
 @numba.njit(cache=True, parallel=True)
-def _observe_selected(envs, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
-                      clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target,
-                      previous_action, patch_out, vector_out, mask_out, key_out):
+def _observe_selected(envs, pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape, spacing,
+                      clip_mm, radius_mm, sure_free, ndim, lookahead_steps, kappa, device_params, map_id, position,
+                      heading, target, previous_action, patch_out, vector_out, mask_out, key_out):
     for index in numba.prange(envs.shape[0]):
-        _observe(envs[index], pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
-                 clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target,
-                 previous_action, patch_out, vector_out, mask_out, key_out)
+        _observe(envs[index], pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape, spacing,
+                 clip_mm, radius_mm, sure_free, ndim, lookahead_steps, kappa, device_params, map_id, position, heading,
+                 target, previous_action, patch_out, vector_out, mask_out, key_out)
 
 
 @numba.njit(cache=True)
@@ -290,8 +307,14 @@ def _initial_heading(env, rng_state, position, target, spacing, ndim, cone_rad, 
 @numba.njit(cache=True)
 def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cells, target_ranges, offsets,
                padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position, heading, target,
-               previous_action, steps, episode_return):
+               previous_action, steps, episode_return, fractions, arc_tables, kappa, device_params):
     m = int(next_random(rng_state, env) * map_count)
+    kappa_low, kappa_high = device_params[0], device_params[1]
+    if kappa_high > kappa_low:
+        # Log-uniform: a policy for limits from 0.005 to 0.05 mm^-1 sees every decade alike.
+        u = next_random(rng_state, env)
+        kappa[env] = math.exp(math.log(kappa_low) + u * (math.log(kappa_high) - math.log(kappa_low)))
+        _fill_arc_table(arc_tables[env], fractions, kappa[env], device_params[2])
     ps = padded_shape[m]
     lead = np.zeros(3, np.int64)
     for axis in range(ndim):
@@ -320,14 +343,15 @@ def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cell
 
 
 @numba.njit(cache=True, parallel=True)
-def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
-              radius_mm, sure_free, ndim, start_cells, start_ranges, target_cells, target_ranges, rng_state, map_id,
-              position,
+def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape, spacing,
+              radius_mm, sure_free, ndim, kappa, device_params, start_cells, start_ranges, target_cells, target_ranges,
+              rng_state, map_id, position,
               heading, target, previous_action, steps, episode_return, finished, max_steps, params, auto_reset, reward_out,
               terminated_out, truncated_out, final_return, final_length, final_success, patch_out, vector_out,
               mask_out, key_out):
     """params: kw, k_progress, k2, k_bend, kobst, obstacle voxels, goal radius mm, clip mm, cone rad,
-    look-ahead steps (the arcs' curvature and length are in ``arc_table``)."""
+    look-ahead steps (the arcs' curvature and length are in each environment's ``arc_tables`` row;
+    ``device_params``: the curvature range drawn at reset, step mm, device features on, their scales)."""
     kw, k_progress, k2, k_bend, kobst = params[0], params[1], params[2], params[3], params[4]
     obstacle_voxels, goal_radius_mm, clip_mm = params[5], params[6], params[7]
     cone_rad, lookahead_steps = params[8], int(params[9])
@@ -347,7 +371,7 @@ def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, of
         a = actions[env]
         new_position, new_heading = np.empty(3), np.empty(3)
         admissible, new_position[0], new_position[1], new_position[2], new_heading[0], new_heading[1], \
-            new_heading[2] = _arc_admissible(a, fractions, axes, arc_table, 0, ndim, position[env, 0],
+            new_heading[2] = _arc_admissible(a, fractions, axes, arc_tables[env], 0, ndim, position[env, 0],
                                              position[env, 1], position[env, 2], heading[env, 0], heading[env, 1],
                                              heading[env, 2], spacing[m, 0], spacing[m, 1], spacing[m, 2], occupancy,
                                              clearance, offsets[m], ps0, ps1, ps2, pad, clip_mm, radius_mm[m],
@@ -399,33 +423,49 @@ def _step_all(actions, pad, fractions, axes, arc_table, occupancy, clearance, of
             if auto_reset:
                 _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
                            offsets, padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position,
-                           heading, target, previous_action, steps, episode_return)
+                           heading, target, previous_action, steps, episode_return, fractions, arc_tables, kappa,
+                           device_params)
             else:
                 finished[env] = True
-        _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape, spacing,
-                 clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target,
-                 previous_action, patch_out, vector_out, mask_out, key_out)
+        _observe(env, pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape, spacing,
+                 clip_mm, radius_mm, sure_free, ndim, lookahead_steps, kappa, device_params, map_id, position, heading,
+                 target, previous_action, patch_out, vector_out, mask_out, key_out)
 
 
 @numba.njit(cache=True, parallel=True)
-def _reset_selected(selected, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape,
-                    spacing, clip_mm, radius_mm, sure_free, ndim, lookahead_steps, cone_rad, goal_radius_mm, start_cells,
-                    start_ranges, target_cells, target_ranges, rng_state, map_id, position, heading, target,
-                    previous_action, steps, episode_return, finished, patch_out, vector_out, mask_out, key_out):
+def _reset_selected(selected, pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape,
+                    spacing, clip_mm, radius_mm, sure_free, ndim, lookahead_steps, kappa, device_params, cone_rad,
+                    goal_radius_mm, start_cells, start_ranges, target_cells, target_ranges, rng_state, map_id, position,
+                    heading, target, previous_action, steps, episode_return, finished, patch_out, vector_out, mask_out,
+                    key_out):
     for env in numba.prange(selected.shape[0]):
         if selected[env]:
             _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
                        offsets, padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position, heading,
-                       target, previous_action, steps, episode_return)
+                       target, previous_action, steps, episode_return, fractions, arc_tables, kappa, device_params)
             finished[env] = False
-            _observe(env, pad, fractions, axes, arc_table, occupancy, clearance, offsets, padded_shape,
-                     spacing, clip_mm, radius_mm, sure_free, ndim, lookahead_steps, map_id, position, heading, target,
-                     previous_action, patch_out, vector_out, mask_out, key_out)
+            _observe(env, pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape,
+                     spacing, clip_mm, radius_mm, sure_free, ndim, lookahead_steps, kappa, device_params, map_id,
+                     position, heading, target, previous_action, patch_out, vector_out, mask_out, key_out)
+
+
+def bend_directions(ndim: int, axes: np.ndarray, headings: np.ndarray) -> np.ndarray:
+    """(N, 3) unit bending directions of actions with bend ``axes`` (N, 3) from ``headings`` (N, 3),
+    as the kernels bend (zero for going straight): the vectorised ``_bend_direction``."""
+    axes = np.asarray(axes, float)
+    headings = np.asarray(headings, float)
+    if ndim == 2:
+        bends = np.stack([-axes[:, 0] * headings[:, 1], axes[:, 0] * headings[:, 0], np.zeros(len(axes))], axis=1)
+    else:
+        bends = axes - np.einsum("na,na->n", axes, headings)[:, None] * headings
+    norms = np.linalg.norm(bends, axis=1, keepdims=True)
+    return np.where(norms > 0, bends / np.where(norms > 0, norms, 1.0), 0.0)
 
 
 STATE_SPECS = {"map_id": ((), "int64"), "position": ((3,), "float64"), "heading": ((3,), "float64"),
                "target": ((3,), "float64"), "previous_action": ((), "int64"), "steps": ((), "int64"),
-               "episode_return": ((), "float64"), "finished": ((), "bool"), "rng_state": ((), "uint64")}
+               "episode_return": ((), "float64"), "finished": ((), "bool"), "rng_state": ((), "uint64"),
+               "kappa": ((), "float64")}
 
 
 class SteeringCatheterEnv(BatchedEnvironmentBase):
@@ -451,13 +491,17 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         self.action_count = len(self.fractions)
         voxel_mm = float(self.maps.spacing[:, :config.ndim].mean())
         self.step_mm = config.step_voxels * voxel_mm
-        self.arc_table = _arc_table(self.fractions, config.kappa_max_per_mm, self.step_mm, _ARC_SAMPLES)
         self.goal_radius_mm = max(config.goal_tolerance_mm, voxel_mm)
         self.max_steps = self._step_limit(1.5 / config.step_voxels)
         side = 2 * config.patch_radius + 1
         self.patch_shape = (3,) + (side,) * config.ndim
         self._allocate(self.patch_shape, config.vector_size)
         self._patch_key = np.zeros(self.n_envs, np.int64)
+        low, high = config.kappa_range_per_mm or (config.kappa_max_per_mm, config.kappa_max_per_mm)
+        self.device_params = np.array([low, high, self.step_mm, 2 if config.observe_device else 0,
+                                       DEVICE_TURN_SCALE, DEVICE_RADIUS_SCALE_MM], np.float64)
+        self.arc_tables = np.empty((self.n_envs, self.action_count, _ARC_SAMPLES, 4))
+        self.set_kappa(config.kappa_max_per_mm)
         self.cone_rad = math.radians(config.heading_cone_deg)
         self.params = np.array([config.kw, config.k_progress, config.k2, config.k_bend, config.kobst,
                                 config.obstacle_distance_voxels, self.goal_radius_mm, config.clearance_clip_mm,
@@ -467,9 +511,34 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
 
     def _kinematics(self):
         maps = self.maps
-        return (maps.pad, self.fractions, self.axes, self.arc_table, maps.occupancy,
+        return (maps.pad, self.fractions, self.axes, self.arc_tables, maps.occupancy,
                 maps.clearance, maps.offsets, maps.padded_shape, maps.spacing, self.config.clearance_clip_mm,
-                maps.catheter_radius_mm, maps.clearance_sure_free, self.ndim, self.config.lookahead_steps)
+                maps.catheter_radius_mm, maps.clearance_sure_free, self.ndim, self.config.lookahead_steps, self.kappa,
+                self.device_params)
+
+    def set_kappa(self, kappa_max_per_mm, envs=None) -> None:
+        """Set the curvature limit (mm^-1) the given environments (default all) bend at, until their
+        next reset draws one (when the config has a ``kappa_range_per_mm``). Observe afterwards."""
+        envs = np.arange(self.n_envs) if envs is None else np.asarray(envs, np.int64)
+        values = np.broadcast_to(np.asarray(kappa_max_per_mm, float), envs.shape)
+        if not np.all(values > 0):
+            raise PlannerInputError(f"the steering environment's curvature limit must be positive, got {kappa_max_per_mm}")
+        for env, value in zip(envs.tolist(), values.tolist()):
+            self.kappa[env] = value
+            _fill_arc_table(self.arc_tables[env], self.fractions, value, self.step_mm)
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> dict:
+        if "kappa" not in state:           # a checkpoint from before per-episode curvature limits
+            state = {**state, "kappa": np.full(self.n_envs, self.config.kappa_max_per_mm)}
+        for name, (shape, _) in self.STATE_SPECS.items():
+            values = np.asarray(state[name])
+            if values.shape != (self.n_envs,) + shape:
+                raise PlannerInputError(f"saved environment state '{name}' has shape {values.shape}, not "
+                                        f"{(self.n_envs,) + shape}")
+        kappa = np.asarray(state["kappa"], float)
+        for env in range(self.n_envs):
+            _fill_arc_table(self.arc_tables[env], self.fractions, kappa[env], self.step_mm)
+        return super().load_state_dict(state)
 
     def _observe_all(self) -> None:
         self._observe_envs(np.arange(self.n_envs))
@@ -493,9 +562,9 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = self._checked_actions(actions)
         maps = self.maps
-        _step_all(actions, maps.pad, self.fractions, self.axes, self.arc_table, maps.occupancy, maps.clearance,
+        _step_all(actions, maps.pad, self.fractions, self.axes, self.arc_tables, maps.occupancy, maps.clearance,
                   maps.offsets, maps.padded_shape, maps.spacing, maps.catheter_radius_mm, maps.clearance_sure_free,
-                  self.ndim, maps.start_cells,
+                  self.ndim, self.kappa, self.device_params, maps.start_cells,
                   maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
                   self.position, self.heading, self.target, self.previous_action, self.steps, self.episode_return,
                   self.finished, self.max_steps, self.params, self.auto_reset, self.reward, self.terminated,

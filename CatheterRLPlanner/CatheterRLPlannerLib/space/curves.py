@@ -101,6 +101,13 @@ def point_valid_mm(free, clearance, spacing, radius, x, y, z):
     # zero radius also needs the nearest cell free (a clearance of 0 is not inside an obstacle).
     if radius <= 0.0 and free[int(math.floor(i + 0.5)), int(math.floor(j + 0.5)), int(math.floor(k + 0.5))] == 0:
         return False
+    return _clearance_mm(clearance, i, j, k) >= radius
+
+
+@numba.njit(cache=True)
+def _clearance_mm(clearance, i, j, k):
+    """The clearance map interpolated linearly at a continuous index inside the grid."""
+    n0, n1, n2 = clearance.shape
     bi = min(int(math.floor(i)), n0 - 2) if n0 > 1 else 0
     bj = min(int(math.floor(j)), n1 - 2) if n1 > 1 else 0
     bk = min(int(math.floor(k)), n2 - 2) if n2 > 1 else 0
@@ -115,7 +122,7 @@ def point_valid_mm(free, clearance, spacing, radius, x, y, z):
                 w = fi * fj * fk
                 if w != 0.0:
                     value += w * clearance[bi + di, bj + dj, bk + dk]
-    return value >= radius
+    return value
 
 
 @numba.njit(cache=True)
@@ -138,6 +145,26 @@ def curve_valid(free, clearance, spacing, radius, pieces, count, step):
                 if not point_valid_mm(free, clearance, spacing, radius, point[0], point[1], point[2]):
                     return False
     return True
+
+
+@numba.njit(cache=True, parallel=True)
+def curves_valid(free, clearance, spacing, radius, pieces, counts, step):
+    """(N,) :func:`curve_valid` of N chains (N, C, PIECE_WIDTH) of ``counts`` pieces each."""
+    out = np.zeros(pieces.shape[0], np.bool_)
+    for n in numba.prange(pieces.shape[0]):
+        out[n] = curve_valid(free, clearance, spacing, radius, pieces[n], counts[n], step)
+    return out
+
+
+@numba.njit(cache=True)
+def min_clearance_mm(clearance, spacing, samples):
+    """The smallest interpolated clearance at mm-frame samples (N, 3) inside the grid."""
+    best = np.inf
+    for n in range(samples.shape[0]):
+        value = _clearance_mm(clearance, samples[n, 0] / spacing[0], samples[n, 1] / spacing[1],
+                              samples[n, 2] / spacing[2])
+        best = min(best, value)
+    return best
 
 
 @numba.njit(cache=True)
@@ -209,6 +236,18 @@ def advance(starts: np.ndarray, headings: np.ndarray, bends: np.ndarray, kappa: 
     return ends, end_headings
 
 
+def reverse_pieces(pieces: np.ndarray) -> np.ndarray:
+    """The same curve traced from its end back to its start: the pieces in reverse order, each
+    starting at its old end with the opposite heading and bending towards the same centre."""
+    pieces = np.asarray(pieces, float).reshape(-1, PIECE_WIDTH)
+    starts, headings, bends = pieces[:, 0:3], pieces[:, 3:6], pieces[:, 6:9]
+    kappa, length = pieces[:, 9], pieces[:, 10]
+    ends, end_headings = advance(starts, headings, bends, kappa, length)
+    turn = kappa * length
+    end_bends = -headings * np.sin(turn)[:, None] + bends * np.cos(turn)[:, None]
+    return pack_pieces(ends, -end_headings, end_bends, kappa, length)[::-1].copy()
+
+
 def pack_pieces(starts, headings, bends, kappa, length) -> np.ndarray:
     """(..., PIECE_WIDTH) rows of pieces from their fields."""
     shape = np.shape(kappa)
@@ -253,6 +292,18 @@ class CurveChecker:
         pieces = np.ascontiguousarray(pieces, float).reshape(-1, PIECE_WIDTH)
         return bool(curve_valid(self.free, self.clearance, self.spacing, self.radius_mm, pieces, len(pieces),
                                 self.step_mm))
+
+    def valid_each(self, pieces: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """(N,) validity of N chains (N, C, PIECE_WIDTH) of ``counts`` pieces each."""
+        pieces = np.ascontiguousarray(pieces, float)
+        if not len(pieces):
+            return np.zeros(0, bool)
+        return curves_valid(self.free, self.clearance, self.spacing, self.radius_mm, pieces,
+                            np.ascontiguousarray(counts, np.int64), self.step_mm)
+
+    def min_clearance_mm(self, pieces: np.ndarray) -> float:
+        """The smallest clearance along a chain, at its check samples (a valid chain's are inside)."""
+        return float(min_clearance_mm(self.clearance, self.spacing, self.samples_mm(pieces)))
 
     def first_valid(self, pieces: np.ndarray, counts: np.ndarray, order: np.ndarray) -> int:
         """The first candidate of ``order`` whose chain is valid; -1 when none is."""

@@ -8,10 +8,15 @@ from ..model.config import TrainConfig
 
 
 def training_maps(config: TrainConfig) -> list[OccupancyGrid]:
+    """The training maps, each at every diameter of ``catheter_diameters_mm`` when it is set."""
     if config.map_source == "synthetic":
-        return [synthetic_map(tuple(config.synthetic_shape), config.synthetic_seed + i)
+        maps = [synthetic_map(tuple(config.synthetic_shape), config.synthetic_seed + i)
                 for i in range(config.synthetic_maps)]
-    return _cohort_maps(config, config.train_patients)
+    else:
+        maps = _cohort_maps(config, config.train_patients)
+    if config.catheter_diameters_mm is None:
+        return maps
+    return [grid.with_catheter_radius(diameter / 2.0) for grid in maps for diameter in config.catheter_diameters_mm]
 
 
 def holdout_maps(config: TrainConfig) -> list[OccupancyGrid]:
@@ -32,8 +37,12 @@ def _cohort_maps(config: TrainConfig, patients) -> list[OccupancyGrid]:
 
 def describe_maps(config: TrainConfig) -> list[dict]:
     if config.map_source == "synthetic":
-        return [{"source": "synthetic", "seed": config.synthetic_seed + i, "shape": list(config.synthetic_shape)}
+        maps = [{"source": "synthetic", "seed": config.synthetic_seed + i, "shape": list(config.synthetic_shape)}
                 for i in range(config.synthetic_maps)]
-    return [{"source": "cohort", "patient": pid, "resolution": config.cohort_resolution,
-             "spacing_mm": config.grid_spacing_mm, "map": "3D grid" if config.env.ndim == 3 else
-             "coronal slice through the target"} for pid in config.train_patients]
+    else:
+        maps = [{"source": "cohort", "patient": pid, "resolution": config.cohort_resolution,
+                 "spacing_mm": config.grid_spacing_mm, "map": "3D grid" if config.env.ndim == 3 else
+                 "coronal slice through the target"} for pid in config.train_patients]
+    if config.catheter_diameters_mm is None:
+        return maps
+    return [{**row, "catheter_diameter_mm": diameter} for row in maps for diameter in config.catheter_diameters_mm]

@@ -1,0 +1,158 @@
+"""GA3C steering plans are feasible by construction: arcs at the device's limit, exact curves, checked whole.
+
+The mechanics are tested with a hand-set policy that always goes straight (conftest's
+``straight_steering_model``): whatever a policy does, a returned plan is a chain of arcs within
+the device's κ_max that keeps the clearance, measured so by the shared metrics.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from CatheterRLPlannerLib.cli import main
+from CatheterRLPlannerLib.device import Device
+from CatheterRLPlannerLib.errors import PlannerInputError
+from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+from CatheterRLPlannerLib.planning.measure import plan_and_measure
+from CatheterRLPlannerLib.space.curves import PIECE_WIDTH, advance, reverse_pieces
+
+from test_ga3c_planner import vessel_grid_2d
+
+RADIUS_MM = 1.0
+
+
+def _blocked_chord_grid():
+    """80 x 60 cells of 1 mm; a 3 x 3 vessel on the middle of the chord from (5, 30) to (75, 30)."""
+    vessels = np.zeros((80, 60), bool)
+    vessels[39:42, 29:32] = True
+    return vessel_grid_2d(vessels, RADIUS_MM), (5, 30), (75, 30)
+
+
+def _device(kappa):
+    return Device("test", kappa_max_per_mm=kappa, diameter_mm=2 * RADIUS_MM)
+
+
+def test_reversed_pieces_trace_the_same_curve_backwards():
+    rng = np.random.default_rng(0)
+    start, heading = np.zeros(3), np.array([1.0, 0.0, 0.0])
+    pieces = []
+    for kappa, length in ((0.0, 5.0), (0.03, 12.0), (0.01, 8.0)):
+        bend = rng.normal(size=3)
+        bend -= bend @ heading * heading
+        bend /= np.linalg.norm(bend)
+        pieces.append(np.concatenate([start, heading, bend if kappa else np.zeros(3), [kappa, length]]))
+        start, heading = (v[0] for v in advance(start[None], heading[None], pieces[-1][None, 6:9],
+                                                 np.array([kappa]), np.array([length])))
+    pieces = np.array(pieces)
+    back = reverse_pieces(pieces)
+    assert back.shape == (3, PIECE_WIDTH)
+    np.testing.assert_allclose(back[0, :3], start, atol=1e-9)              # starts at the old end
+    np.testing.assert_allclose(back[0, 3:6], -heading, atol=1e-9)          # heading the other way
+    np.testing.assert_allclose(reverse_pieces(back), pieces, atol=1e-9)    # twice is the same curve
+    ends, _ = advance(back[:, :3], back[:, 3:6], back[:, 6:9], back[:, 9], back[:, 10])
+    np.testing.assert_allclose(ends[-1], pieces[0, :3], atol=1e-9)         # and ends at the old start
+    np.testing.assert_allclose(ends[:-1], back[1:, :3], atol=1e-9)         # joined, piece to piece
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_an_open_chord_is_one_straight_piece(tmp_path, ndim, straight_steering_model):
+    from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
+
+    model = straight_steering_model(tmp_path, ndim)
+    grid = synthetic_map((40,) * ndim, seed=0, obstacle_fraction=0.0)
+    start = (4,) + (20,) * (ndim - 1)
+    goal = (33,) + (24,) + (20,) * (ndim - 2)
+    device = Device("point", kappa_max_per_mm=0.014, diameter_mm=0.0)
+    for mode, reversed_fraction in (("greedy", None), ("best_of_k", None), ("best_of_k", 1.0)):
+        result = make_planner("ga3c", model_path=model, mode=mode, k=6, reversed_fraction=reversed_fraction).solve(
+            PlanningProblem(grid, start, goal, seed=2, device=device))
+        assert result.success, result.reason
+        assert result.stats["piece_kappa_per_mm"] == [0.0]
+        np.testing.assert_allclose(result.waypoints_ijk, np.asarray([start, goal], float), atol=1e-9)
+        assert result.stats["rollouts"] == (1 if mode == "greedy" else 6)
+        if reversed_fraction == 1.0:
+            assert result.stats["reversed_rollouts"] == 6 and result.stats["chosen_reversed"]
+
+
+def test_a_blocked_chord_is_passed_by_an_arc_within_the_limit(tmp_path, straight_steering_model):
+    model = straight_steering_model(tmp_path, 2)
+    grid, start, goal = _blocked_chord_grid()
+    problem = PlanningProblem(grid, start, goal, seed=3, device=_device(0.03))
+    measured = plan_and_measure(make_planner("ga3c", model_path=model, k=16), problem)
+    result = measured.result
+    assert result.success, result.reason
+    # Never the straight line through the vessel: an arc from a rollout inserted at an angle.
+    assert max(result.stats["piece_kappa_per_mm"]) > 0
+    assert max(result.stats["piece_kappa_per_mm"]) <= 0.03 * (1 + 1e-9)
+    assert measured.metrics.feasible and measured.metrics.min_clearance_mm >= RADIUS_MM
+    assert measured.metrics.max_curvature_per_mm <= 0.03 * 1.01
+    trajectory = grid.ras_to_index_points(result.trajectory_ras)
+    np.testing.assert_allclose(trajectory[[0, -1]], np.asarray([start, goal], float), atol=1e-6)
+    assert np.linalg.norm(np.diff(result.trajectory_ras, axis=0), axis=1).max() <= 0.5 + 1e-9
+
+
+def test_the_device_limit_bounds_the_plans(tmp_path, straight_steering_model, capsys):
+    """The same pair at kappa_max 0.01 and 0.03: each plan bends within its own limit, and they differ."""
+    model = straight_steering_model(tmp_path, 2)
+    grid, start, goal = _blocked_chord_grid()
+    plans = {}
+    for kappa in (0.01, 0.03):
+        measured = plan_and_measure(make_planner("ga3c", model_path=model, k=16),
+                                    PlanningProblem(grid, start, goal, seed=3, device=_device(kappa)))
+        assert measured.result.success, (kappa, measured.result.reason)
+        assert max(measured.result.stats["piece_kappa_per_mm"]) <= kappa * (1 + 1e-9)
+        assert measured.metrics.feasible and measured.metrics.max_curvature_per_mm <= kappa * 1.01
+        plans[kappa] = measured.result.trajectory_ras
+    assert plans[0.01].shape != plans[0.03].shape or not np.allclose(plans[0.01], plans[0.03])
+    # From the CLI: --kappa-max reaches the rollouts.
+    from CatheterRLPlannerLib.anatomy.grid import save_grid
+    from conftest import ras_text
+
+    save_grid(grid, tmp_path / "grid")
+    for kappa in (0.01, 0.03):
+        code = main(["plan", "--grid", str(tmp_path / "grid"), "--planner", "ga3c", "--model", str(model),
+                     "--ga3c-k", "16", "--entry", ras_text(grid, start), "--target", ras_text(grid, goal),
+                     "--kappa-max", str(kappa), "--catheter-diameter", str(2 * RADIUS_MM), "--json"])
+        payload = json.loads(capsys.readouterr().out)
+        assert code == 0 and payload["success"], payload
+        assert max(payload["stats"]["piece_kappa_per_mm"]) <= kappa * (1 + 1e-9)
+
+
+def test_a_model_refuses_a_device_it_was_not_trained_for(tmp_path, straight_steering_model):
+    model = straight_steering_model(tmp_path, 2)
+    grid, start, goal = _blocked_chord_grid()
+    with pytest.raises(PlannerInputError, match="trained for kappa_max 0.005 to 0.05"):
+        make_planner("ga3c", model_path=model).solve(PlanningProblem(grid, start, goal, device=_device(0.1)))
+
+
+def test_failure_says_why_and_the_lattice_fallback_completes_it(tmp_path, straight_steering_model):
+    model = straight_steering_model(tmp_path, 2)
+    vessels = np.zeros((80, 60), bool)
+    vessels[9, 22:39] = True                    # a wall across the chord, just in front of the entry
+    grid = vessel_grid_2d(vessels, RADIUS_MM)
+    problem = PlanningProblem(grid, (5, 30), (75, 30), device=_device(0.05))
+    failed = make_planner("ga3c", model_path=model, mode="greedy").solve(problem)
+    assert not failed.success and failed.reason.startswith("collision: no admissible bend")
+    rescued = plan_and_measure(make_planner("ga3c", model_path=model, mode="greedy", fallback="lattice"), problem)
+    assert rescued.result.success, rescued.result.reason
+    assert rescued.result.stats["fallback"] == "lattice" and rescued.result.stats["ga3c_failure"] == failed.reason
+    assert rescued.metrics.feasible
+    with pytest.raises(PlannerInputError, match="fallback is 'lattice'"):
+        make_planner("ga3c", model_path=model, fallback="astar").solve(problem)
+
+
+def test_a_trail_no_single_arc_completes_gets_a_two_arc_connection(tmp_path, straight_steering_model):
+    """The straight policy runs into a wall across the chord; from a state of its trail, a first
+    arc and a closing arc (each within the limit) pass the wall's end."""
+    model = straight_steering_model(tmp_path, 2)
+    vessels = np.zeros((80, 60), bool)
+    vessels[40, 18:43] = True
+    grid = vessel_grid_2d(vessels, RADIUS_MM)
+    problem = PlanningProblem(grid, (5, 30), (75, 30), device=_device(0.05))
+    measured = plan_and_measure(make_planner("ga3c", model_path=model, mode="greedy"), problem)
+    assert measured.result.success, measured.result.reason
+    stats = measured.result.stats
+    assert stats["connection"] == "two arcs" and stats["fallback"] is None
+    assert len(stats["piece_kappa_per_mm"]) >= 3 and max(stats["piece_kappa_per_mm"]) <= 0.05 * (1 + 1e-9)
+    assert measured.metrics.feasible
