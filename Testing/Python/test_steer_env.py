@@ -364,3 +364,21 @@ def test_training_maps_at_several_diameters():
     assert TrainConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
     with pytest.raises(PlannerInputError, match="catheter_diameters_mm"):
         TrainConfig(map_source="synthetic", catheter_diameters_mm=(0.0,)).validate()
+
+
+def test_connect_goal_ends_an_episode_where_one_arc_within_the_limit_reaches_the_target():
+    grid = empty_map((48, 48))
+    vessels = np.zeros((48, 48), bool)
+    vessels[22:26, 18:22] = True                     # on the straight line from (5, 10) to (40, 30)
+    from test_ga3c_planner import vessel_grid_2d
+
+    blocked = vessel_grid_2d(vessels, 0.0)
+    results = {}
+    for name, map_, connect in (("open", grid, True), ("open, off", grid, False), ("blocked", blocked, True)):
+        config = steer_config(2, kappa_max_per_mm=0.05, heading_cone_deg=0.0, connect_goal=connect)
+        env = make_env([map_], 2, config, seed=0, auto_reset=False, regions=False)
+        env.set_states(range(2), 0, [[5, 10]] * 2, [[40, 30]] * 2)
+        _, reward, terminated, _, _ = env.step(np.zeros(2, np.int64))
+        results[name] = (bool(terminated[0]), float(reward[0]))
+    assert results["open"] == (True, config.kw)
+    assert not results["open, off"][0] and not results["blocked"][0]

@@ -62,6 +62,7 @@ class EnvConfig:
     # range (a planner sets the device's), and the observation carries it and the catheter radius.
     kappa_range_per_mm: tuple[float, float] | None = None
     observe_device: bool = False            # the vector carries the limit and the radius (steering)
+    connect_goal: bool = False              # steering: success once one arc within the limit reaches the target
 
     def resolved(self) -> "EnvConfig":
         config = EnvConfig(**asdict(self))

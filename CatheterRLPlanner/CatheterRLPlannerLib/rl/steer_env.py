@@ -22,6 +22,10 @@ when the step's chord passes within the goal radius
 (``goal_tolerance_mm``, at least one voxel) of the target's centre. Failures are reported as
 ``truncated``: the episode ended without reaching the target, and no value is bootstrapped past it.
 
+With ``connect_goal`` the episode also succeeds as soon as the one arc from the tip to the target
+is within the episode's limit and keeps the clearance: the GA3C planner's goal connection, so a
+policy is trained for the success its plans are judged by.
+
 Reward (eq. 11's terms, with the curvature in place of the cell turn and progress in place of the
 distance): ``+kw`` on reaching the target, ``-kw - (k2 e + k_bend + kobst) D`` on a failure, otherwise
 ``k_progress (D - D') - k2 exp(alpha / pi) - k_bend (kappa / kappa_max)^2 - kobst [clearance - radius
@@ -146,6 +150,46 @@ def _arc_admissible(a, fractions, axes, arc_table, first_sample, ndim, x0, x1, x
                         sure_free):
             return False, y0, y1, y2, g0, g1, g2
     return True, y0, y1, y2, g0, g1, g2
+
+
+@numba.njit(cache=True)
+def _connects(ndim, x0, x1, x2, h0, h1, h2, target, s0, s1, s2, kappa_max, occupancy, clearance, offset, ps0, ps1,
+              ps2, pad, clip_mm, radius_mm, sure_free):
+    """Whether the one arc from the tip (x, heading h) to the target is within ``kappa_max`` (and
+    less than a half circle) and keeps the clearance at samples a quarter voxel apart: the
+    planner's goal connection (planning.ga3c_planner)."""
+    d0, d1 = (target[0] - x0) * s0, (target[1] - x1) * s1
+    d2 = (target[2] - x2) * s2 if ndim == 3 else 0.0
+    distance = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if distance <= 0.0:
+        return True
+    cos_theta = min(1.0, max(-1.0, (h0 * d0 + h1 * d1 + h2 * d2) / distance))
+    if cos_theta <= 0.0:
+        return False
+    theta = math.acos(cos_theta)
+    kappa = 2.0 * math.sin(theta) / distance
+    if kappa > kappa_max * (1.0 + 1e-9):
+        return False
+    b0, b1, b2 = d0 - cos_theta * distance * h0, d1 - cos_theta * distance * h1, d2 - cos_theta * distance * h2
+    norm = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    if norm > 0.0:
+        b0, b1, b2 = b0 / norm, b1 / norm, b2 / norm
+    length = distance if theta < 1e-9 else theta * distance / math.sin(theta)
+    voxel = (s0 + s1 + (s2 if ndim == 3 else 0.0)) / ndim
+    samples = max(1, int(math.ceil(length / (0.25 * voxel))))
+    for n in range(1, samples + 1):
+        arc = length * n / samples
+        if kappa > 1e-12:
+            along, across = math.sin(kappa * arc) / kappa, (1.0 - math.cos(kappa * arc)) / kappa
+        else:
+            along, across = arc, 0.0
+        y0 = x0 + (along * h0 + across * b0) / s0
+        y1 = x1 + (along * h1 + across * b1) / s1
+        y2 = x2 + (along * h2 + across * b2) / s2 if ndim == 3 else 0.0
+        if not point_free(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, y0, y1, y2, clip_mm, radius_mm,
+                          sure_free):
+            return False
+    return True
 
 
 @numba.njit(cache=True)
@@ -355,6 +399,7 @@ def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, o
     kw, k_progress, k2, k_bend, kobst = params[0], params[1], params[2], params[3], params[4]
     obstacle_voxels, goal_radius_mm, clip_mm = params[5], params[6], params[7]
     cone_rad, lookahead_steps = params[8], int(params[9])
+    connect_goal = params[10] > 0.0
     for env in numba.prange(actions.shape[0]):
         if finished[env]:                      # without auto-reset an ended episode stays where it ended
             reward_out[env] = 0.0
@@ -393,7 +438,13 @@ def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, o
                 dot_goal += chord * to_goal
                 remaining_sq += remaining * remaining
             progress_voxels = (math.sqrt(to_goal_sq) - math.sqrt(remaining_sq)) / voxel
-            if passed <= goal_radius_mm:
+            connected = False
+            if connect_goal:
+                connected = _connects(ndim, new_position[0], new_position[1], new_position[2], new_heading[0],
+                                      new_heading[1], new_heading[2], target[env], spacing[m, 0], spacing[m, 1],
+                                      spacing[m, 2], kappa[env], occupancy, clearance, offsets[m], ps0, ps1, ps2,
+                                      pad, clip_mm, radius_mm[m], sure_free[m])
+            if passed <= goal_radius_mm or connected:
                 reward = kw
                 terminated = True
             else:
@@ -505,7 +556,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         self.cone_rad = math.radians(config.heading_cone_deg)
         self.params = np.array([config.kw, config.k_progress, config.k2, config.k_bend, config.kobst,
                                 config.obstacle_distance_voxels, self.goal_radius_mm, config.clearance_clip_mm,
-                                self.cone_rad, config.lookahead_steps],
+                                self.cone_rad, config.lookahead_steps, 1.0 if config.connect_goal else 0.0],
                                np.float64)
         self.reset(seed)
 
