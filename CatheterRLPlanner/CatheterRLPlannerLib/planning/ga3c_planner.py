@@ -356,13 +356,7 @@ class GA3CPlanner:
         stats["failure_reasons"] = sorted(set(reasons))
         if self.fallback == "astar":
             return self._fallback(problem, paths, reason, clock, stats)
-        if any(state.reached for state in status):
-            plan_status = PlanStatus.INFEASIBLE
-        elif all(state is Rollout.STEP_LIMIT for state in status):
-            plan_status = PlanStatus.TIMEOUT
-        else:
-            plan_status = PlanStatus.NO_SOLUTION
-        return PlanResult.failure(self.name, grid, plan_status, reason, clock.elapsed_s, stats)
+        return PlanResult.failure(self.name, grid, _plan_status(status), reason, clock.elapsed_s, stats)
 
     def _solve_steering(self, problem: PlanningProblem, network, card: dict, view: OccupancyGrid, factor: int,
                         clock: Stopwatch) -> PlanResult:
@@ -492,13 +486,7 @@ class GA3CPlanner:
             status[rollout] = Rollout.UNSAFE
         reasons = [state.reason(env.max_steps, self.loop_visits) for state in status]
         stats["failure_reasons"] = sorted(set(reasons))
-        if any(state.reached for state in status):
-            plan_status = PlanStatus.INFEASIBLE
-        elif all(state is Rollout.STEP_LIMIT for state in status):
-            plan_status = PlanStatus.TIMEOUT
-        else:
-            plan_status = PlanStatus.NO_SOLUTION
-        return PlanResult.failure(self.name, grid, plan_status, reasons[0], clock.elapsed_s, stats)
+        return PlanResult.failure(self.name, grid, _plan_status(status), reasons[0], clock.elapsed_s, stats)
 
     def _connect_trails(self, checker: CurveChecker, problem: PlanningProblem, pieces, counts, state_mm,
                         state_heading, goals_mm, is_reversed, kappa: float, step_mm: float):
@@ -737,6 +725,15 @@ def _signature(path: np.ndarray) -> bytes:
 def _past_drop(steps: int, first_success_step: int | None) -> bool:
     """Whether the rollouts still running are to be dropped (see ``DROP_AFTER_FIRST_SUCCESS``)."""
     return first_success_step is not None and steps >= DROP_AFTER_FIRST_SUCCESS * first_success_step
+
+
+def _plan_status(status: list[Rollout]) -> PlanStatus:
+    """A failed plan's status from its rollouts' ends: reached but unsafe, all out of steps, or none."""
+    if any(state.reached for state in status):
+        return PlanStatus.INFEASIBLE
+    if all(state is Rollout.STEP_LIMIT for state in status):
+        return PlanStatus.TIMEOUT
+    return PlanStatus.NO_SOLUTION
 
 
 def _running(status: list[Rollout]) -> np.ndarray:
