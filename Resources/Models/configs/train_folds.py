@@ -28,8 +28,9 @@ PATIENTS = tuple(range(1, 8))
 
 
 def fold_config(dim: int, fold: int, total_steps: int | None, seed: int | None = None,
-                action_space: str = "steer") -> dict:
-    config = json.loads((MODELS / "configs" / f"{model_stem(dim, action_space)}.json").read_text())
+                action_space: str = "steer", config_name: str | None = None) -> dict:
+    name = config_name or model_stem(dim, action_space)
+    config = json.loads((MODELS / "configs" / f"{name}.json").read_text())
     config["holdout_patient"] = fold
     config["train_patients"] = [p for p in PATIENTS if p != fold]
     config["seed"] = int(config.get("seed", 0)) * 100 + fold if seed is None else int(seed)
@@ -48,14 +49,18 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, help="override the fold's seed (<config seed> * 100 + fold), to retry "
                                                  "a run that did not generalise; delete its model and run folder first")
     parser.add_argument("--ship-default", action="store_true", help="also copy fold 7 over the default model")
+    parser.add_argument("--config", help="another config of Resources/Models/configs (its stem, e.g. "
+                                         "ga3c_steer_devices_2d) to train the folds from")
+    parser.add_argument("--models-out", help="where the fold models go (default Resources/Models/folds); "
+                                             "evaluate --model-dir reads them there")
     args = parser.parse_args(argv)
-    out = MODELS / "folds"
-    out.mkdir(exist_ok=True)
+    out = Path(args.models_out) if args.models_out else MODELS / "folds"
+    out.mkdir(parents=True, exist_ok=True)
     for fold in (int(f) for f in args.folds.split(",")):
         stem = model_stem(args.dim, args.action_space)
         name = f"{stem}_fold{fold}"
         target = out / f"{name}.safetensors"
-        config = fold_config(args.dim, fold, args.total_steps, args.seed, args.action_space)
+        config = fold_config(args.dim, fold, args.total_steps, args.seed, args.action_space, args.config)
         run = Path(args.runs) / name
         if target.exists():
             trained_steps = json.loads((out / f"{name}_card.json").read_text())["env_steps"]
