@@ -388,6 +388,13 @@ class GA3CPlanner:
         view_spacing[:ndim] = view.spacing_mm
         entry_mm, target_mm = checker.cell_to_mm(problem.start_cell), checker.cell_to_mm(problem.goal_cell)
         to_view = lambda point_mm: (point_mm - offset_mm)[:ndim] / view_spacing[:ndim]
+
+        def tips_mm(rollouts) -> np.ndarray:
+            """The rollouts' tips (the environment's view indices) in the user's grid's mm frame."""
+            tips = env.position[rollouts, :3] * view_spacing + offset_mm
+            tips[:, ndim:] = 0.0
+            return tips
+
         # Forward rollouts go from the entry to the target, reversed ones (the last of the batch)
         # from the target to the entry. The first of each kind starts straight at its goal, the
         # others at headings within the training cone: the heading is the planner's choice.
@@ -403,12 +410,6 @@ class GA3CPlanner:
         policy = self._policy(network, batch, int(problem.seed))
         pieces = np.zeros((env.max_steps + 1, batch, PIECE_WIDTH))
         counts = np.zeros(batch, np.int64)
-        # Every rollout's tip states (mm on the user's grid, heading) after 0, 1, ... of its steps.
-        state_mm = np.zeros((env.max_steps + 2, batch, 3))
-        state_heading = np.zeros((env.max_steps + 2, batch, 3))
-        state_mm[0] = env.position[:, :3] * view_spacing + offset_mm
-        state_mm[0, :, ndim:] = 0.0
-        state_heading[0] = env.heading[:, :3]
         status = [Rollout.RUNNING] * batch
         found: dict[int, np.ndarray] = {}            # rollout -> its path's pieces, from its own start
         alive = np.ones(batch, bool)
@@ -417,8 +418,7 @@ class GA3CPlanner:
 
         def connect(rollouts: np.ndarray) -> None:
             nonlocal first_success_step
-            tips = env.position[rollouts, :3] * view_spacing + offset_mm
-            tips[:, ndim:] = 0.0
+            tips = tips_mm(rollouts)
             heads = env.heading[rollouts, :3]
             arcs = arc_to_point(tips, heads, goals_mm[rollouts])
             within = arcs["ok"] & (arcs["kappa"] <= kappa * (1.0 + 1e-9))
@@ -430,6 +430,7 @@ class GA3CPlanner:
                 found[rollout] = np.vstack([pieces[:counts[rollout], rollout], closing[index][None, :]])
                 status[rollout] = Rollout.SUCCESS
                 alive[rollout] = False
+                env.finished[rollout] = True        # the environment steps it no more
                 if first_success_step is None:
                     first_success_step = steps
 
@@ -438,23 +439,18 @@ class GA3CPlanner:
             while steps < env.max_steps and alive.any() and not _past_drop(steps, first_success_step):
                 running = np.flatnonzero(alive)
                 before = env.position[running, :3].copy()
+                starts_mm = tips_mm(running)
                 headings = env.heading[running, :3].copy()
                 actions = policy.act(env, running)
                 _, _, terminated, truncated, _ = env.step(actions)
                 steps += 1
                 moved = np.any(env.position[running, :3] != before, axis=1)
                 chosen = actions[running]
-                starts_mm = before * view_spacing + offset_mm
-                starts_mm[:, ndim:] = 0.0
                 bends = bend_directions(ndim, env.axes[chosen], headings)
                 piece = pack_pieces(starts_mm, headings, bends, env.fractions[chosen] * kappa,
                                     np.full(len(running), env.step_mm))
                 pieces[counts[running[moved]], running[moved]] = piece[moved]
                 counts[running[moved]] += 1
-                tips = env.position[running[moved], :3] * view_spacing + offset_mm
-                tips[:, ndim:] = 0.0
-                state_mm[counts[running[moved]], running[moved]] = tips
-                state_heading[counts[running[moved]], running[moved]] = env.heading[running[moved], :3]
                 for index in np.flatnonzero(~moved).tolist():
                     rollout = int(running[index])
                     status[rollout] = Rollout.DEAD_END
@@ -467,8 +463,9 @@ class GA3CPlanner:
         _close_running(status, first_success_step)
         two_arc = None
         if not found:
-            two_arc = self._connect_trails(checker, problem, pieces, counts, state_mm, state_heading, goals_mm,
-                                           is_reversed, kappa, env.step_mm)
+            # Every rollout has ended or stopped being stepped: its tip is where its trail ends.
+            two_arc = self._connect_trails(checker, pieces, counts, tips_mm(np.arange(batch)), env.heading[:, :3],
+                                           goals_mm, is_reversed, kappa, env.step_mm)
             if two_arc is not None:
                 found[two_arc[0]] = two_arc[1]
                 status[two_arc[0]] = Rollout.SUCCESS
@@ -488,37 +485,39 @@ class GA3CPlanner:
         stats["failure_reasons"] = sorted(set(reasons))
         return PlanResult.failure(self.name, grid, _plan_status(status), reasons[0], clock.elapsed_s, stats)
 
-    def _connect_trails(self, checker: CurveChecker, problem: PlanningProblem, pieces, counts, state_mm,
-                        state_heading, goals_mm, is_reversed, kappa: float, step_mm: float):
+    def _connect_trails(self, checker: CurveChecker, pieces, counts, ends_mm, end_headings, goals_mm, is_reversed,
+                        kappa: float, step_mm: float):
         """Where no single arc connected, the shortest path made of a rollout's trail up to one of
         its states and a two- or three-piece connection from there (``arcs``' closed-form family
-        with the state's heading fixed) that is valid whole; (rollout, pieces) or None."""
+        with the state's heading fixed) that is valid whole; (rollout, pieces) or None.
+
+        A trail's states are its pieces' starts and its end (``ends_mm``, ``end_headings``)."""
         batch = len(counts)
         stride = max(1, int(np.ceil((counts + 1).sum() / MAX_CONNECTION_STATES)))
-        shapes = ArcsPlanner()
-        candidates = []
+        family = ArcsPlanner()
+        parts, rows, steps = [], [], []
         for reversed_group in (False, True):
-            rollouts = [r for r in range(batch) if bool(is_reversed[r]) == reversed_group]
-            states = [(r, t) for r in rollouts for t in range(0, int(counts[r]) + 1, stride)]
+            states = [(r, t) for r in range(batch) if bool(is_reversed[r]) == reversed_group
+                      for t in range(0, int(counts[r]) + 1, stride)]
             if not states:
                 continue
-            rows, steps = np.asarray([r for r, _ in states]), np.asarray([t for _, t in states])
-            found, per_state = connection_candidates(state_mm[steps, rows], state_heading[steps, rows],
-                                                     goals_mm[rows[0]], kappa, shapes.first_bends,
-                                                     shapes.first_fractions, shapes.straight_fractions,
-                                                     checker.ndim == 2)
-            candidates.append((found, rows[per_state], steps[per_state]))
-        if not candidates:
+            group_rows, group_steps = np.asarray(states).T
+            at_end = group_steps == counts[group_rows]
+            positions = np.where(at_end[:, None], ends_mm[group_rows], pieces[np.minimum(group_steps, len(pieces) - 1),
+                                                                          group_rows, :3])
+            headings = np.where(at_end[:, None], end_headings[group_rows],
+                                pieces[np.minimum(group_steps, len(pieces) - 1), group_rows, 3:6])
+            found, per_state = connection_candidates(positions, headings, goals_mm[group_rows[0]], kappa,
+                                                     family.first_bends, family.first_fractions,
+                                                     family.straight_fractions, checker.ndim == 2)
+            parts.append(found)
+            rows.append(group_rows[per_state])
+            steps.append(group_steps[per_state])
+        if not parts:
             return None
-        for found, rows, steps in candidates:
-            found.lengths = found.lengths + steps * step_mm
-        lengths = np.concatenate([found.lengths for found, _, _ in candidates])
-        if not len(lengths):
-            return None
-        merged = CurveCandidates.concatenate([found for found, _, _ in candidates])
-        rows = np.concatenate([r for _, r, _ in candidates])
-        steps = np.concatenate([t for _, _, t in candidates])
-        order = np.argsort(lengths, kind="stable")
+        merged = CurveCandidates.concatenate(parts)
+        rows, steps = np.concatenate(rows), np.concatenate(steps)
+        order = np.argsort(merged.lengths + steps * step_mm, kind="stable")
         for _ in range(MAX_CONNECTION_TRIES):
             index = checker.first_valid(merged.pieces, merged.counts, order) if len(order) else -1
             if index < 0:
