@@ -39,7 +39,8 @@ from numba.typed import Dict
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
-from ..space.curves import DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, curve_valid, piece_heading, piece_point
+from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, connection_piece, curve_valid,
+                            piece_heading, piece_point)
 from .arcs import ArcsPlanner, curve_result
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 from .heap import heap_pop, heap_push
@@ -103,40 +104,6 @@ def heading_bin(heading, bins, planar):
     ix = min(bins - 1, max(0, int(math.floor(x * bins))))
     iy = min(bins - 1, max(0, int(math.floor(y * bins))))
     return (face * bins + ix) * bins + iy
-
-
-@numba.njit(cache=True)
-def _connection(position, heading, goal, kappa_max, piece):
-    """The goal-connection arc from a state into ``piece``; False when it needs more than kappa_max
-    or more than a half circle."""
-    d0, d1, d2 = goal[0] - position[0], goal[1] - position[1], goal[2] - position[2]
-    distance = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-    if distance <= 0.0:
-        return False
-    cos_theta = (heading[0] * d0 + heading[1] * d1 + heading[2] * d2) / distance
-    cos_theta = min(1.0, max(-1.0, cos_theta))
-    if cos_theta <= 0.0:
-        return False
-    theta = math.acos(cos_theta)
-    for a in range(3):
-        piece[a] = position[a]
-        piece[3 + a] = heading[a]
-        piece[6 + a] = 0.0
-    if theta < 1e-9:
-        piece[9] = 0.0
-        piece[10] = distance
-        return True
-    kappa = 2.0 * math.sin(theta) / distance
-    if kappa > kappa_max * (1.0 + 1e-9):
-        return False
-    a0 = d0 - cos_theta * distance * heading[0]
-    a1 = d1 - cos_theta * distance * heading[1]
-    a2 = d2 - cos_theta * distance * heading[2]
-    norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-    piece[6], piece[7], piece[8] = a0 / norm, a1 / norm, a2 / norm
-    piece[9] = kappa
-    piece[10] = theta * distance / math.sin(theta)
-    return True
 
 
 @numba.njit(cache=True)
@@ -211,7 +178,7 @@ def lattice_search(free, clearance, spacing, radius, step, goal, start_positions
                 break
         expansions += 1
         # The goal connection: the one arc from this state to the target.
-        if _connection(position[node], heading[node], goal, kappa_max, candidate[0]):
+        if connection_piece(position[node], heading[node], goal, kappa_max, candidate[0]):
             total = g + candidate[0, 10]
             if total < best_cost - 1e-9 and total <= max_length and curve_valid(free, clearance, spacing, radius,
                                                                                  candidate, 1, step):

@@ -428,8 +428,12 @@ class BatchedEnvironmentBase:
                 raise PlannerInputError(f"saved environment state '{name}' has shape {values.shape}, not "
                                         f"{(self.n_envs,) + shape}")
             getattr(self, name)[:] = values.astype(getattr(self, name).dtype)
+        self._restore_derived()
         self._observe_all()
         return self.observation()
+
+    def _restore_derived(self) -> None:
+        """Rebuild what the environments derive from their loaded state (nothing by default)."""
 
     def _observe_all(self) -> None:
         raise NotImplementedError

@@ -62,6 +62,7 @@ import numpy as np
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
+from ..space.curves import PIECE_WIDTH, connection_piece, piece_point
 from ..space.validity import clearance_at_index, point_free
 from .env_base import (BatchedEnvironmentBase, EnvConfig, copy_patch, next_random, record_step, seed_state,
                        steering_actions, unflatten_padded, write_direction)
@@ -158,35 +159,21 @@ def _connects(ndim, x0, x1, x2, h0, h1, h2, target, s0, s1, s2, kappa_max, occup
     """Whether the one arc from the tip (x, heading h) to the target is within ``kappa_max`` (and
     less than a half circle) and keeps the clearance at samples a quarter voxel apart: the
     planner's goal connection (planning.ga3c_planner)."""
-    d0, d1 = (target[0] - x0) * s0, (target[1] - x1) * s1
-    d2 = (target[2] - x2) * s2 if ndim == 3 else 0.0
-    distance = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-    if distance <= 0.0:
-        return True
-    cos_theta = min(1.0, max(-1.0, (h0 * d0 + h1 * d1 + h2 * d2) / distance))
-    if cos_theta <= 0.0:
+    spacing = np.array([s0, s1, s2 if ndim == 3 else 1.0])
+    position = np.array([x0 * spacing[0], x1 * spacing[1], x2 * spacing[2] if ndim == 3 else 0.0])
+    goal = np.zeros(3)
+    for axis in range(ndim):
+        goal[axis] = target[axis] * spacing[axis]
+    piece = np.empty(PIECE_WIDTH)
+    if not connection_piece(position, np.array([h0, h1, h2]), goal, kappa_max, piece):
         return False
-    theta = math.acos(cos_theta)
-    kappa = 2.0 * math.sin(theta) / distance
-    if kappa > kappa_max * (1.0 + 1e-9):
-        return False
-    b0, b1, b2 = d0 - cos_theta * distance * h0, d1 - cos_theta * distance * h1, d2 - cos_theta * distance * h2
-    norm = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
-    if norm > 0.0:
-        b0, b1, b2 = b0 / norm, b1 / norm, b2 / norm
-    length = distance if theta < 1e-9 else theta * distance / math.sin(theta)
     voxel = (s0 + s1 + (s2 if ndim == 3 else 0.0)) / ndim
-    samples = max(1, int(math.ceil(length / (0.25 * voxel))))
+    samples = max(1, int(math.ceil(piece[10] / (0.25 * voxel))))
+    point = np.empty(3)
     for n in range(1, samples + 1):
-        arc = length * n / samples
-        if kappa > 1e-12:
-            along, across = math.sin(kappa * arc) / kappa, (1.0 - math.cos(kappa * arc)) / kappa
-        else:
-            along, across = arc, 0.0
-        y0 = x0 + (along * h0 + across * b0) / s0
-        y1 = x1 + (along * h1 + across * b1) / s1
-        y2 = x2 + (along * h2 + across * b2) / s2 if ndim == 3 else 0.0
-        if not point_free(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, y0, y1, y2, clip_mm, radius_mm,
+        piece_point(piece, piece[10] * n / samples, point)
+        if not point_free(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, point[0] / spacing[0],
+                          point[1] / spacing[1], point[2] / spacing[2] if ndim == 3 else 0.0, clip_mm, radius_mm,
                           sure_free):
             return False
     return True
@@ -581,15 +568,12 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
     def load_state_dict(self, state: dict[str, np.ndarray]) -> dict:
         if "kappa" not in state:           # a checkpoint from before per-episode curvature limits
             state = {**state, "kappa": np.full(self.n_envs, self.config.kappa_max_per_mm)}
-        for name, (shape, _) in self.STATE_SPECS.items():
-            values = np.asarray(state[name])
-            if values.shape != (self.n_envs,) + shape:
-                raise PlannerInputError(f"saved environment state '{name}' has shape {values.shape}, not "
-                                        f"{(self.n_envs,) + shape}")
-        kappa = np.asarray(state["kappa"], float)
-        for env in range(self.n_envs):
-            _fill_arc_table(self.arc_tables[env], self.fractions, kappa[env], self.step_mm)
         return super().load_state_dict(state)
+
+    def _restore_derived(self) -> None:
+        """Each environment's arcs follow from its loaded curvature limit."""
+        for env in range(self.n_envs):
+            _fill_arc_table(self.arc_tables[env], self.fractions, self.kappa[env], self.step_mm)
 
     def _observe_all(self) -> None:
         self._observe_envs(np.arange(self.n_envs))

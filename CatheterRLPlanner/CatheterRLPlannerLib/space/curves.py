@@ -57,6 +57,40 @@ def piece_heading(piece, s, out):
 
 
 @numba.njit(cache=True)
+def connection_piece(position, heading, goal, kappa_max, piece):
+    """The goal-connection arc from a state (mm frame) into ``piece``; False when it needs more than
+    kappa_max or more than a half circle (the compiled :func:`arc_to_point` of one state)."""
+    d0, d1, d2 = goal[0] - position[0], goal[1] - position[1], goal[2] - position[2]
+    distance = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if distance <= 0.0:
+        return False
+    cos_theta = (heading[0] * d0 + heading[1] * d1 + heading[2] * d2) / distance
+    cos_theta = min(1.0, max(-1.0, cos_theta))
+    if cos_theta <= 0.0:
+        return False
+    theta = math.acos(cos_theta)
+    for a in range(3):
+        piece[a] = position[a]
+        piece[3 + a] = heading[a]
+        piece[6 + a] = 0.0
+    if theta < 1e-9:
+        piece[9] = 0.0
+        piece[10] = distance
+        return True
+    kappa = 2.0 * math.sin(theta) / distance
+    if kappa > kappa_max * (1.0 + 1e-9):
+        return False
+    a0 = d0 - cos_theta * distance * heading[0]
+    a1 = d1 - cos_theta * distance * heading[1]
+    a2 = d2 - cos_theta * distance * heading[2]
+    norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    piece[6], piece[7], piece[8] = a0 / norm, a1 / norm, a2 / norm
+    piece[9] = kappa
+    piece[10] = theta * distance / math.sin(theta)
+    return True
+
+
+@numba.njit(cache=True)
 def _samples_of(length, step):
     return max(1, int(math.ceil(length / step - 1e-9)))
 
