@@ -91,16 +91,13 @@ class PipeReader:
     """Receives from the agents' pipes for one server thread, skipping the pipes of dead agents.
 
     A dead agent's pipe reads as end-of-file (or as a message cut short) for ever after; it is
-    remembered and left out, and the agent's restart brings a new pipe.
+    closed and left out from then on, and the agent's restart brings a new pipe.
     """
-
-    def __init__(self):
-        self.dead: list = []
 
     def receive(self, pipes, timeout_s: float) -> list:
         """The messages waiting on ``pipes`` (receiving ends, ``None`` for no agent), waiting at most
         ``timeout_s`` for the first."""
-        live = [pipe for pipe in pipes if pipe is not None and not any(pipe is d for d in self.dead)]
+        live = [pipe for pipe in pipes if pipe is not None and not pipe.closed]
         if not live:
             time.sleep(timeout_s)
             return []
@@ -114,7 +111,6 @@ class PipeReader:
                 while pipe.poll():
                     messages.append(pipe.recv())
             except (EOFError, OSError, pickle.UnpicklingError):
-                self.dead.append(pipe)
                 pipe.close()
         return messages
 
