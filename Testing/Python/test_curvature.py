@@ -165,6 +165,33 @@ def test_the_lattice_solves_a_maze_no_single_arc_can():
     assert 8 <= crossing_first[1] <= 24 and 56 <= crossing_second[1] <= 72
 
 
+def test_two_arc_curves_alone_give_the_whole_familys_plan_where_single_arcs_fail():
+    """The access map's last stage leaves out the single arcs the stage before found blocked."""
+    vessels = np.zeros((120, 60), bool)
+    vessels[38:42, :] = True                            # two walls with gaps on either side of the chord:
+    vessels[38:42, 34:44] = False                       # one arc keeps to one side, so it cannot pass both
+    vessels[78:82, :] = True
+    vessels[78:82, 16:26] = False
+    grid = _map(vessels, 1.0)
+    problem = PlanningProblem(grid, (10, 30), (110, 30), device=_device(0.03, grid))
+    assert make_planner("arcs", two_arcs=False).solve(problem).status is PlanStatus.NO_SOLUTION
+    whole = make_planner("arcs").solve(problem)
+    two_only = make_planner("arcs", single_arcs=False).solve(problem)
+    assert whole.success and two_only.success and whole.stats["shape"] in ("two_arcs", "arc_straight_arc")
+    np.testing.assert_array_equal(whole.trajectory_ras, two_only.trajectory_ras)
+    # On a free chord the two-piece family still holds the straight line (a straight first piece
+    # along the chord, then a closing arc of zero curvature); a rigid needle has no two-piece curve.
+    open_grid = _map(np.zeros((120, 60, 60), bool), 1.0)
+    open_problem = PlanningProblem(open_grid, (10, 30, 30), (110, 30, 30), device=_device(0.03, open_grid))
+    assert make_planner("arcs").solve(open_problem).stats["shape"] == "straight"
+    two_only = make_planner("arcs", single_arcs=False).solve(open_problem)
+    assert two_only.stats["shape"] == "two_arcs" and two_only.stats["length_mm"] == pytest.approx(100.0)
+    rigid = PlanningProblem(open_grid, (10, 30, 30), (110, 30, 30), device=_device(0.0, open_grid))
+    assert make_planner("arcs", single_arcs=False).solve(rigid).status is PlanStatus.NO_SOLUTION
+    with pytest.raises(PlannerInputError, match="no candidate"):
+        make_planner("arcs", single_arcs=False, two_arcs=False)
+
+
 def test_the_lattice_proves_a_sealed_target_and_a_hairpin_infeasible():
     vessels = np.zeros((100, 100), bool)
     ii, jj = np.indices(vessels.shape)

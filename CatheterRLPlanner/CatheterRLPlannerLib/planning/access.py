@@ -35,10 +35,13 @@ FALLBACKS = ("lattice", "ga3c")
 # The staged search: each entry takes the first stage that finds a feasible path, so it is reached
 # exactly when the whole arcs family reaches it. Measured on a fifth of patient 7's entry region
 # (2245 candidates, 2 mm): coarse single arcs (16 angles x 24 planes) took 1.0 s and reached 1929,
-# the default single arcs (48 x 72) 5.3 s and 1968, the whole family 10.0 s and 1976.
+# the default single arcs (48 x 72) 5.3 s and 1968, the whole family 10.0 s and 1976. The last stage
+# leaves out the single arcs the one before it has just found blocked: the whole family's shortest
+# valid curve is then one of its two-arc curves, so the result is the same, and an unreachable entry
+# (a third of the demo's) costs 6.9 ms instead of 10.3 (300 of its entries, one process).
 STAGES = (("arcs, coarse single", {"two_arcs": False, "heading_levels": 16, "bend_planes": 24}),
           ("arcs, single", {"two_arcs": False}),
-          ("arcs", {}))
+          ("arcs", {"single_arcs": False}))
 _CHUNK = 128
 # What a forked worker plans with: set in the parent before the pool starts, inherited by fork.
 _WORK: dict = {}

@@ -174,14 +174,16 @@ def connection_candidates(starts_mm: np.ndarray, headings: np.ndarray, target_mm
 class ArcsPlanner:
     """Closed-form bounded-curvature curves, shortest first (see the module docstring).
 
-    Options: ``heading_levels`` and ``bend_planes`` (the single arcs), ``two_arcs`` (also the two-arc
-    and arc-straight-arc curves), their ``two_arc_levels``, ``two_arc_planes``,
+    Options: ``heading_levels`` and ``bend_planes`` (the single arcs), ``single_arcs`` (False leaves
+    them out, for a caller that has already checked them), ``two_arcs`` (also the two-arc and
+    arc-straight-arc curves), their ``two_arc_levels``, ``two_arc_planes``,
     ``two_arc_max_angle_deg``, ``first_bends``, ``first_fractions`` and ``straight_fractions`` (of the
     chord's length), and ``step_mm`` (the check and output sampling).
     """
 
     heading_levels: int = 48
     bend_planes: int = 72
+    single_arcs: bool = True
     two_arcs: bool = True
     two_arc_levels: int = 4
     two_arc_planes: int = 12
@@ -198,6 +200,8 @@ class ArcsPlanner:
             value = getattr(self, option)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= 4096:
                 raise PlannerInputError(f"arcs: {option} must be an integer in [1, 4096], got {value!r}")
+        if not (self.single_arcs or self.two_arcs):
+            raise PlannerInputError("arcs: single_arcs and two_arcs are both off, which leaves no candidate curve")
         if not (np.isfinite(self.step_mm) and 0.01 <= self.step_mm <= 1.0):
             raise PlannerInputError(f"arcs: step_mm must be in [0.01, 1] mm, got {self.step_mm}")
         if not 0 < self.two_arc_max_angle_deg < 90:
@@ -221,11 +225,15 @@ class ArcsPlanner:
         target = checker.cell_to_mm(problem.goal_cell)
         planar = checker.ndim == 2
         kappa = device.kappa_max_per_mm
-        parts = [single_arc_candidates(entry, target, kappa, self.heading_levels, self.bend_planes, planar)]
+        parts = []
+        if self.single_arcs:
+            parts.append(single_arc_candidates(entry, target, kappa, self.heading_levels, self.bend_planes, planar))
         if self.two_arcs and kappa > 0:
             parts.append(two_arc_candidates(entry, target, kappa, self.two_arc_levels, self.two_arc_planes,
                                             np.radians(self.two_arc_max_angle_deg), self.first_bends,
                                             self.first_fractions, self.straight_fractions, planar))
+        if not parts:   # two-arc curves only, for a straight device: there are none
+            return CurveCandidates(np.zeros((0, 1, PIECE_WIDTH)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
         found = CurveCandidates.concatenate(parts)
         keep = np.ones(len(found.lengths), bool)
         if device.max_length_mm is not None:
