@@ -53,10 +53,12 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/steering.py
   CatheterRLPlannerLib/style.py
   CatheterRLPlannerLib/threads.py
+  CatheterRLPlannerLib/cluster.py
   CatheterRLPlannerLib/training/__init__.py
   CatheterRLPlannerLib/training/agent.py
   CatheterRLPlannerLib/training/ga3c.py
   CatheterRLPlannerLib/training/maps.py
+  CatheterRLPlannerLib/training/ray_agents.py
   CatheterRLPlannerLib/training/predictor.py
   CatheterRLPlannerLib/training/trainer.py
   CatheterRLPlannerLib/trajectory.py

@@ -432,7 +432,13 @@ def _add_train_parser(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this many minutes")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    _add_ray_argument(p, "run the agents as Ray actors: on a local Ray instance, or on the cluster at ADDRESS "
+                         "(auto, HOST:PORT or ray://HOST:PORT); the predictor and trainer stay in this process")
     p.set_defaults(func=_run_train)
+
+
+def _add_ray_argument(p, help_text: str) -> None:
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS", help=help_text)
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -445,7 +451,7 @@ def _run_train(args: argparse.Namespace) -> int:
         config = TrainConfig.load(config_path)
     else:
         config = TrainConfig.load(args.config) if args.config else TrainConfig().validate()
-    trainer = GA3C(config, run_dir, resume=args.resume, progress=not args.quiet)
+    trainer = GA3C(config, run_dir, resume=args.resume, progress=not args.quiet, ray_address=args.ray)
     summary = trainer.train(max_seconds=args.max_minutes * 60 if args.max_minutes else None)
     print(json.dumps({k: v for k, v in summary.items()}, indent=2, default=float))
     return 0
@@ -474,6 +480,8 @@ def _add_evaluate_parser(sub) -> None:
     _add_ga3c_arguments(p)
     p.add_argument("--out", required=True)
     p.add_argument("--json", action="store_true")
+    _add_ray_argument(p, "evaluate each held-out patient as a Ray task: on a local Ray instance, or on the "
+                         "cluster at ADDRESS (auto, HOST:PORT or ray://HOST:PORT)")
     p.set_defaults(func=_run_evaluate)
 
 
@@ -521,7 +529,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     out = check_output_folder(args.out)           # before the run, not after it
     total = len(config.folds) * config.pairs * len(config.planners)
     bar = ProgressLine(total, "evaluate")
-    result = run_evaluation(config, progress=lambda record: bar.advance(f"{record['planner']} fold {record['fold']}"))
+    result = run_evaluation(config, progress=lambda record: bar.advance(f"{record['planner']} fold {record['fold']}"),
+                            ray_address=args.ray)
     bar.close()
     with output_folder(out, {"command": "evaluate", "dim": config.dim, "folds": list(config.folds),
                              "pairs": config.pairs}) as work:

@@ -26,21 +26,23 @@ TARGETS = {2: 20_000, 3: 5_000}
 CONFIGS = Path(__file__).resolve().parents[2] / "Resources" / "Models" / "configs"
 
 
-def run(ndim: int, seconds: float, overrides: dict) -> dict:
+def run(ndim: int, seconds: float, overrides: dict, ray_address: str | None = None, stem: str = "ga3c") -> dict:
+    """One timed training run of the config ``<stem>_<ndim>d.json``, its agents as processes or
+    (``ray_address``) as Ray actors."""
     # The configuration the shipped models are trained with, run for a fixed time.
-    base = TrainConfig.load(CONFIGS / f"ga3c_{ndim}d.json").to_dict()
+    base = TrainConfig.load(CONFIGS / f"{stem}_{ndim}d.json").to_dict()
     base.update(dict(total_steps=10**10, log_seconds=5.0, eval_episodes=0, checkpoint_minutes=10**6))
     base.update(overrides)
     config = TrainConfig.from_dict(base)
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = GA3C(config, Path(tmp) / "run", progress=False)
+        trainer = GA3C(config, Path(tmp) / "run", progress=False, ray_address=ray_address)
         summary = trainer.train(max_seconds=seconds)
         rows = list(csv.DictReader(open(Path(tmp) / "run" / "progress.csv")))
     # Skip the first interval (agent start-up and compilation) and the final summary row.
     steady = [r for r in rows[1:-1]]
     steps = sum(float(r["steps_per_s"]) for r in steady) / max(len(steady), 1)
     updates_per_s = summary["updates"] / max(summary["wall_time_s"], 1e-9)
-    return {"dim": f"{ndim}D", "agents": config.agents, "envs_per_agent": config.envs_per_agent,
+    return {"dim": f"{ndim}D", "config": f"{stem}_{ndim}d", "agents_as": summary["agents_as"], "agents": config.agents, "envs_per_agent": config.envs_per_agent,
             "t_max": config.t_max, "network_parameters": trainer.network.parameter_count(),
             "env_steps_per_s": round(steps), "env_steps_total": summary["env_steps"],
             "wall_time_s": round(summary["wall_time_s"], 1), "predictor_batch_states": round(summary["predictor_batch"], 1),

@@ -112,7 +112,9 @@ def fold_grid(patient_id: int, config: EvaluationConfig):
     return grid if config.dim == 3 else cohort.map2d_through_target(grid)
 
 
-def _planner(name: str, config: EvaluationConfig, fold: int):
+def fold_planner(name: str, config: EvaluationConfig, fold: int):
+    """The planner ``name`` as the evaluation runs it on held-out patient ``fold``: GA3C with that
+    fold's model (one that never saw the patient) and the config's GA3C options."""
     if name == "ga3c":
         model = config.model_paths.get(fold)
         if model is None:
@@ -133,52 +135,85 @@ def _budget_s(name: str, config: EvaluationConfig) -> float | None:
     return {"rrtstar": config.rrtstar_budget_s, "lattice": config.oracle_budget_s}.get(name)
 
 
-def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None = None) -> dict:
+def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None = None,
+                   ray_address: str | None = None) -> dict:
     """Plan every pair with every planner and the oracle; returns per-path records, the oracle's
     verdict per pair and the summary.
 
     ``grids`` maps a fold to its map; by default the cohort's cached grid of that patient (re-margined
     for the device). The ``lattice`` planner's run is the oracle's when it is one of the planners.
+    With ``ray_address`` (``"local"`` or a cluster's address) each fold is a Ray task; the records
+    are those of the serial run, in the same order, and ``progress`` sees a fold's records when
+    it finishes.
     """
-    records, oracle = [], []
     grids = dict(grids or {})
-    device = config.resolved_device
-    for fold in config.folds:
-        planners = {name: _planner(name, config, fold) for name in config.planners}   # fail fast on a missing model
-        oracle_planner = planners.get("lattice") or make_planner("lattice")
-        grid = grids[fold] if fold in grids else fold_grid(fold, config)
-        if config.device is None:
-            device = default_device(diameter_mm=2 * grid.catheter_radius_mm)   # a given grid's own catheter
-        else:
-            grid = grid.with_catheter_radius(device.radius_mm)
+    for fold in config.folds:                 # fail fast on a missing model, before any task starts
+        for name in config.planners:
+            fold_planner(name, config, fold)
+    if ray_address is None:
+        folds = [evaluate_fold(config, fold, grids.get(fold), progress) for fold in config.folds]
+    else:
+        from .. import cluster
+
+        cluster.connect(ray_address)
+        task = cluster.remote(evaluate_fold, num_cpus=1, max_retries=0)
+        refs = [task.remote(config, fold, grids.get(fold)) for fold in config.folds]
+
+        def fold_done(_index, outcome):
+            for record in outcome[0] if progress is not None else ():
+                progress(record)
+
+        folds = cluster.gather_in_order(refs, fold_done)
+    records = [record for fold_records, _, _, _ in folds for record in fold_records]
+    oracle = [verdict for _, fold_oracle, _, _ in folds for verdict in fold_oracle]
+    for fold, (_, _, grid, _) in zip(config.folds, folds):
         grids[fold] = grid
-        pairs = draw_pairs(grid, config.pairs, config.seed + fold)
-        for index, (entry, target) in enumerate(pairs):
-            verdict = None
-            for name, planner in planners.items():
-                problem = PlanningProblem(grid, entry, target, budget_s=_budget_s(name, config), seed=index,
-                                          device=device)
-                measured = plan_and_measure(planner, problem, conversion=config.conversion)
-                record = {"fold": fold, "pair": index, "entry_cell": list(entry), "target_cell": list(target),
-                          **measured.record()}
-                if measured.reached:
-                    record["waypoints_ijk"] = np.asarray(measured.result.waypoints_ijk).tolist()
-                    # Kept exact (the JSON records leave it out): a rounded curve bends at the rounding.
-                    record["trajectory_ras"] = np.asarray(measured.trajectory_ras, float).tolist()
-                if name == "lattice":
-                    verdict = _verdict(measured)
-                records.append(record)
-                if progress is not None:
-                    progress(record)
-            if verdict is None:
-                problem = PlanningProblem(grid, entry, target, budget_s=config.oracle_budget_s, seed=index,
-                                          device=device)
-                verdict = _verdict(plan_and_measure(oracle_planner, problem, conversion=config.conversion))
-            oracle.append({"fold": fold, "pair": index, **verdict})
+    device = folds[-1][3] if folds else config.resolved_device
     return {"config": {k: (list(v) if isinstance(v, tuple) else (v.to_dict() if isinstance(v, Device) else v))
                        for k, v in config.__dict__.items() if k != "model_paths"},
             "device": device.to_dict(), "records": records, "oracle": oracle,
             "summary": summarise(records, config, oracle), "grids": grids}
+
+
+def evaluate_fold(config: EvaluationConfig, fold: int, grid=None, progress=None) -> tuple[list, list, object, Device]:
+    """One held-out patient's pairs, every planner and the oracle: (records, oracle verdicts, the
+    grid planned on, the device). ``grid`` defaults to the cohort's grid of the patient."""
+    from ..threads import apply_thread_policy
+
+    apply_thread_policy()                     # in a Ray worker, once per process (Ray sets OMP_NUM_THREADS)
+    records, oracle = [], []
+    planners = {name: fold_planner(name, config, fold) for name in config.planners}
+    oracle_planner = planners.get("lattice") or make_planner("lattice")
+    grid = grid if grid is not None else fold_grid(fold, config)
+    if config.device is None:
+        device = default_device(diameter_mm=2 * grid.catheter_radius_mm)   # a given grid's own catheter
+    else:
+        device = config.resolved_device
+        grid = grid.with_catheter_radius(device.radius_mm)
+    pairs = draw_pairs(grid, config.pairs, config.seed + fold)
+    for index, (entry, target) in enumerate(pairs):
+        verdict = None
+        for name, planner in planners.items():
+            problem = PlanningProblem(grid, entry, target, budget_s=_budget_s(name, config), seed=index,
+                                      device=device)
+            measured = plan_and_measure(planner, problem, conversion=config.conversion)
+            record = {"fold": fold, "pair": index, "entry_cell": list(entry), "target_cell": list(target),
+                      **measured.record()}
+            if measured.reached:
+                record["waypoints_ijk"] = np.asarray(measured.result.waypoints_ijk).tolist()
+                # Kept exact (the JSON records leave it out): a rounded curve bends at the rounding.
+                record["trajectory_ras"] = np.asarray(measured.trajectory_ras, float).tolist()
+            if name == "lattice":
+                verdict = _verdict(measured)
+            records.append(record)
+            if progress is not None:
+                progress(record)
+        if verdict is None:
+            problem = PlanningProblem(grid, entry, target, budget_s=config.oracle_budget_s, seed=index,
+                                      device=device)
+            verdict = _verdict(plan_and_measure(oracle_planner, problem, conversion=config.conversion))
+        oracle.append({"fold": fold, "pair": index, **verdict})
+    return records, oracle, grid, device
 
 
 def _verdict(measured) -> dict:

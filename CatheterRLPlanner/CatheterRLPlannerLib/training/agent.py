@@ -135,7 +135,7 @@ def die_with_parent(parent_pid: int) -> None:
 def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_envs: int, t_max: int, seed: int,
                shm_names: dict, request_pipe, reply_queue, segment_pipe, stop_flag, restore_env: bool,
                parent_pid: int | None = None) -> None:
-    """One agent process's loop (module docstring).
+    """One agent process (module docstring): its environment batch and :func:`run_agent`'s loop.
 
     ``request_pipe`` and ``segment_pipe`` are the sending ends of this agent's own pipes;
     ``stop_flag`` is a lock-free shared value (``multiprocessing.RawValue``). The loop ends when the
@@ -144,15 +144,37 @@ def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_e
     if parent_pid is not None:
         die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # the main process decides when to stop
-    # One agent's batch steps in microseconds: a thread pool per agent would only steal the cores
-    # the trainer and predictor need.
+    set_agent_threads()
+    buffers = SharedArrays(buffer_specs(env_config, n_envs, t_max), shm_names)
+    try:
+        env = make_env(grids, n_envs, env_config, seed=[seed + i for i in range(n_envs)])
+        if restore_env:
+            env.load_state_dict({name: buffers[f"env_{name}"] for name in env.STATE_SPECS})
+        run_agent(env, buffers, agent_id, generation, t_max, request_pipe, reply_queue, segment_pipe, stop_flag,
+                  parent_pid)
+    finally:
+        buffers.close()
+
+
+def set_agent_threads() -> None:
+    """One thread for numba and torch: an agent's batch steps in microseconds, and a thread pool per
+    agent would only steal the cores the trainer and predictor need."""
     import numba
     numba.set_num_threads(1)
     torch.set_num_threads(1)
-    buffers = SharedArrays(buffer_specs(env_config, n_envs, t_max), shm_names)
-    env = make_env(grids, n_envs, env_config, seed=[seed + i for i in range(n_envs)])
-    if restore_env:
-        env.load_state_dict({name: buffers[f"env_{name}"] for name in env.STATE_SPECS})
+
+
+def run_agent(env, buffers, agent_id: int, generation: int, t_max: int, request_pipe, reply_queue, segment_pipe,
+              stop_flag, parent_pid: int | None = None) -> None:
+    """The agent's loop over segments, for any environment batch with the batch API (``patch``,
+    ``vector``, ``action_mask``, ``step``, ``state_dict``): a local one in an agent process, or a
+    Ray actor's seen through :class:`.ray_agents.RemoteEnv`.
+
+    Per step it writes the observation to ``buffers``, asks for actions on ``request_pipe`` and waits
+    for "acted" on ``reply_queue``; after ``t_max`` steps it stores the environments' state, sends the
+    segment's episode statistics on ``segment_pipe`` and waits for "released". It returns when
+    ``stop_flag`` is set, the server closes its pipes, or the parent process is gone.
+    """
 
     def write_observation(slot: int) -> None:
         buffers["patch"][slot] = env.patch
@@ -201,7 +223,3 @@ def agent_main(agent_id: int, generation: int, grids, env_config: EnvConfig, n_e
             buffers["prev_done"][:] = buffers["done"][t_max - 1]
     except OSError:          # the server closed its ends of the pipes: it is stopping
         return
-    finally:
-        buffers.close()
-
-

@@ -103,8 +103,15 @@ class GA3C:
     """Runs training into ``run_dir``: checkpoints, logs, the model and its card."""
 
     def __init__(self, config: TrainConfig, run_dir: str | os.PathLike, resume: bool = False,
-                 progress: bool = True, grids=None):
+                 progress: bool = True, grids=None, ray_address: str | None = None):
+        """``ray_address``: run the agents as Ray actors (:mod:`.ray_agents`) on a local instance
+        (``"local"``) or on the cluster at that address; None runs them as processes of this machine."""
         self.config = config.validate()
+        self.ray_address = ray_address
+        if ray_address is not None:           # a bad address fails here, before anything is written
+            from .. import cluster
+
+            self.ray_info = cluster.connect(ray_address)
         self.run_dir = Path(run_dir)
         self.progress = progress
         self.env_config = config.env.resolved()
@@ -170,13 +177,20 @@ class GA3C:
         return {name: buffers[f"env_{name}"].copy() for name in state_specs(self.env_config)}
 
     def _start_agent(self, agent_id: int) -> None:
+        generation = self.generation[agent_id]
+        seed = (self.config.seed * 1_000_003 + agent_id * 10_007 + generation * 101 + self.counters["resumes"] * 7919
+                ) * self.n_envs
+        if self.ray_address is not None:
+            self._start_ray_agent(agent_id, generation, seed)
+        else:
+            self._start_agent_process(agent_id, generation, seed)
+        self.restore_env[agent_id] = False
+
+    def _start_agent_process(self, agent_id: int, generation: int, seed: int) -> None:
         context = mp.get_context("spawn")
         self.reply_queues[agent_id] = context.Queue()
         request_pipe, request_sender = context.Pipe(duplex=False)
         segment_pipe, segment_sender = context.Pipe(duplex=False)
-        generation = self.generation[agent_id]
-        seed = (self.config.seed * 1_000_003 + agent_id * 10_007 + generation * 101 + self.counters["resumes"] * 7919
-                ) * self.n_envs
         process = context.Process(
             target=agent_main, name=f"ga3c-agent-{agent_id}",
             args=(agent_id, generation, self.grids, self.env_config, self.n_envs, self.config.t_max, seed,
@@ -188,7 +202,19 @@ class GA3C:
         segment_sender.close()
         self.request_pipes[agent_id], self.segment_pipes[agent_id] = request_pipe, segment_pipe
         self.processes[agent_id] = process
-        self.restore_env[agent_id] = False
+
+    def _start_ray_agent(self, agent_id: int, generation: int, seed: int) -> None:
+        from .ray_agents import RayAgent, new_agent_channels
+
+        request_pipe, request_sender, segment_pipe, segment_sender, replies = new_agent_channels()
+        env_state = self.env_snapshot(self.buffers[agent_id]) if self.restore_env[agent_id] else None
+        agent = RayAgent(agent_id, generation, self._grids_ref, self.env_config, self.n_envs, self.config.t_max, seed,
+                         self.buffers[agent_id], request_sender, replies, segment_sender, self.agent_stop, env_state,
+                         self._cpus_per_agent)
+        self.reply_queues[agent_id] = replies
+        self.request_pipes[agent_id], self.segment_pipes[agent_id] = request_pipe, segment_pipe
+        self.processes[agent_id] = agent
+        agent.start()
 
     def _restart_dead_agents(self) -> None:
         for agent_id, process in enumerate(self.processes):
@@ -354,6 +380,12 @@ class GA3C:
         self.segment_pipes = [None] * config.agents
         self.reply_queues = [None] * config.agents
         self.processes = [None] * config.agents
+        if self.ray_address is not None:
+            from .. import cluster
+
+            self._grids_ref = cluster.ray_module().put(self.grids)
+            # One core per agent where the cluster has them; a smaller one shares its cores.
+            self._cpus_per_agent = max(0.01, min(1.0, self.ray_info["cpus"] / config.agents))
         writer = None
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -424,7 +456,8 @@ class GA3C:
             raise TrainingFailedError(f"training failed ({why}); no model was exported")
         row = self._log(writer, self.run_dir / "progress.csv", 0.0, 0, 1.0)
         self.save_checkpoint()
-        summary = {"stop_reason": stop_reason, **self.counters, **{k: row[k] for k in
+        summary = {"stop_reason": stop_reason, "agents_as": "ray actors" if self.ray_address is not None else "processes",
+                   **self.counters, **{k: row[k] for k in
                    ("success_rate", "mean_return", "mean_length", "policy_lag", "predictor_batch", "trainer_batch")}}
         self.export_model(summary)
         if writer is not None:
@@ -447,8 +480,11 @@ class GA3C:
             if process is not None and process.is_alive():
                 process.kill()
                 process.join(timeout=1.0)
+        for process in self.processes:
+            if process is not None and hasattr(process, "actor"):       # a Ray agent: end its actor too
+                process.kill()
         for q in self.reply_queues:
-            if q is not None:
+            if q is not None and hasattr(q, "cancel_join_thread"):       # a process's queue
                 q.cancel_join_thread()
                 q.close()
         for pipe in self.request_pipes + self.segment_pipes:
