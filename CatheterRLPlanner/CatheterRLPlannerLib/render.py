@@ -232,7 +232,7 @@ def render_access_map(surface_ras, out_png: str | os.PathLike, target_ras=None, 
     bar.SetNumberOfLabels(4)
     bar.GetTitleTextProperty().SetColor(0, 0, 0)
     bar.GetLabelTextProperty().SetColor(0, 0, 0)
-    renderer.AddActor2D(bar)
+    renderer.AddViewProp(bar)
     directions = {"axial": ((0, 0, 1), (0, 1, 0)), "sagittal": ((1, 0, 0), (0, 0, 1)), "coronal": ((0, 1, 0), (0, 0, 1))}
     if view not in directions:
         raise ValueError(f"view must be one of {tuple(directions)}, got {view!r}")
