@@ -7,6 +7,7 @@ turn), and every success of every planner against the metrics.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -74,6 +75,51 @@ def test_the_closing_arc_ends_on_the_goal_with_its_closed_form_curvature():
         np.testing.assert_allclose(points[-1], goal, atol=1e-8)
         curvature = menger_curvature(points)
         np.testing.assert_allclose(curvature, arc["kappa"][0], rtol=1e-6, atol=1e-9)
+
+
+def _every_sample_valid(grid, checker, pieces) -> bool:
+    """The point rule at every sample of a chain, looked up one by one with scipy (independent of
+    the compiled check's order and certification)."""
+    from scipy.ndimage import map_coordinates
+
+    samples = checker.samples_mm(pieces)[:, :grid.ndim] / checker.spacing[:grid.ndim]
+    shape = np.asarray(grid.shape) - 1
+    if np.any(samples < 0) or np.any(samples > shape):
+        return False
+    values = map_coordinates(np.asarray(grid.clearance_mm, float), samples.T, order=1, mode="nearest")
+    return bool(np.all(values >= grid.catheter_radius_mm))
+
+
+@pytest.mark.parametrize("ndim,distance_map", [(3, True), (2, True), (3, False)])
+def test_the_certified_curve_check_answers_as_every_sample_would(ndim, distance_map):
+    """Each lookup certifies the samples its clearance margin covers (the map's Lipschitz bound);
+    on random chains through random vessels, the answers are those of looking up every sample, on a
+    distance map and on a rough map whose bound is larger."""
+    from CatheterRLPlannerLib.space.curves import CurveChecker, pack_pieces, unit
+
+    rng = np.random.default_rng(ndim * 10 + distance_map)
+    shape = (60, 50, 40)[:ndim]
+    vessels = rng.random(shape) < 0.002
+    grid = _map(vessels, 1.0, spacing_mm=1.5)
+    if not distance_map:
+        rough = np.asarray(grid.clearance_mm, float) * rng.uniform(0.5, 1.5, shape)
+        grid = dataclasses.replace(grid, clearance_mm=rough.astype(np.float32))
+    checker = CurveChecker(grid)
+    assert checker.certify[0] > (1.0 if not distance_map else 0.0)
+    count = 400
+    starts = rng.uniform(0, 1, (count, 3)) * np.append(np.asarray(shape) - 1, [0] * (3 - ndim)) * 1.5
+    headings = unit(rng.normal(size=(count, 3)) * ([1, 1, 1] if ndim == 3 else [1, 1, 0]))
+    bends = unit(np.cross(headings, rng.normal(size=(count, 3)))) if ndim == 3 else \
+        np.stack([-headings[:, 1], headings[:, 0], np.zeros(count)], axis=1) * rng.choice([-1, 1], (count, 1))
+    first = pack_pieces(starts, headings, bends, rng.uniform(0, 0.05, count), rng.uniform(5, 60, count))
+    straight = pack_pieces(starts, headings, np.zeros((count, 3)), np.zeros(count), rng.uniform(5, 60, count))
+    chains = np.stack([first, straight], axis=1)[:, :1]
+    answers = checker.valid_each(chains, np.ones(count, np.int64))
+    expected = np.array([_every_sample_valid(grid, checker, chains[n, :1]) for n in range(count)])
+    assert 0.2 < expected.mean() < 0.95        # both answers are common
+    np.testing.assert_array_equal(answers, expected)
+    assert all(checker.valid(straight[n]) == _every_sample_valid(grid, checker, straight[n:n + 1])
+               for n in range(0, count, 7))
 
 
 def test_chained_pieces_keep_the_heading_and_the_largest_curvature():

@@ -114,7 +114,7 @@ def _grown(array, capacity):
 
 
 @numba.njit(cache=True)
-def lattice_search(free, clearance, spacing, radius, step, goal, start_positions, start_headings, start_costs,
+def lattice_search(free, clearance, spacing, radius, certify, step, goal, start_positions, start_headings, start_costs,
                    kappa_max, kappas, bends, primitive, planar, bins, max_length, max_expansions, max_nodes,
                    time_budget_s, incumbent_cost):
     """The search of the module docstring. Start node i is (start_positions[i], start_headings[i]) at
@@ -181,7 +181,7 @@ def lattice_search(free, clearance, spacing, radius, step, goal, start_positions
         if connection_piece(position[node], heading[node], goal, kappa_max, candidate[0]):
             total = g + candidate[0, 10]
             if total < best_cost - 1e-9 and total <= max_length and curve_valid(free, clearance, spacing, radius,
-                                                                                 candidate, 1, step):
+                                                                                 certify, candidate, 1, step):
                 best_cost = total
                 best_node = node
                 best_piece[:] = candidate[0]
@@ -231,7 +231,7 @@ def lattice_search(free, clearance, spacing, radius, step, goal, start_positions
                 known = best_at.get(key, np.inf)
                 if g_child >= known - 1e-9:
                     continue
-                if not curve_valid(free, clearance, spacing, radius, child, 1, step):
+                if not curve_valid(free, clearance, spacing, radius, certify, child, 1, step):
                     continue
                 best_at[key] = g_child
                 cost[nodes] = g_child
@@ -352,7 +352,8 @@ class LatticePlanner:
         kappas = np.asarray(self.kappa_levels, float) * kappa_max if kappa_max > 0 else np.zeros(0)
         remaining = max(1e-3, budget_s - clock.elapsed_s)
         outcome, best_cost, best_node, best_piece, parents, bend_of, kappa_of, positions, node_headings, expansions, \
-            nodes = lattice_search(checker.free, checker.clearance, checker.spacing, checker.radius_mm, checker.step_mm,
+            nodes = lattice_search(checker.free, checker.clearance, checker.spacing, checker.radius_mm, checker.certify,
+                                   checker.step_mm,
                                    goal, entry[None, :].repeat(len(headings), 0), headings, np.zeros(len(headings)),
                                    float(kappa_max), kappas, int(2 if planar else self.bends), float(self.primitive_mm),
                                    planar, bins, float(max_length), int(self.max_expansions),

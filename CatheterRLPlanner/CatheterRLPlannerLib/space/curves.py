@@ -126,16 +126,8 @@ def curve_samples(pieces, count, step):
 @numba.njit(cache=True)
 def point_valid_mm(free, clearance, spacing, radius, x, y, z):
     """The point rule at a mm-frame point of a grid (``free``/``clearance`` of shape (n0, n1, n2);
-    a 2D map has n2 = 1)."""
-    n0, n1, n2 = free.shape
-    i, j, k = x / spacing[0], y / spacing[1], z / spacing[2]
-    if i < 0.0 or i > n0 - 1 or j < 0.0 or j > n1 - 1 or k < 0.0 or k > n2 - 1:
-        return False
-    # With a catheter radius the clearance alone decides, exactly as the metrics judge a path; a
-    # zero radius also needs the nearest cell free (a clearance of 0 is not inside an obstacle).
-    if radius <= 0.0 and free[int(math.floor(i + 0.5)), int(math.floor(j + 0.5)), int(math.floor(k + 0.5))] == 0:
-        return False
-    return _clearance_mm(clearance, i, j, k) >= radius
+    a 2D map has n2 = 1): inside the grid, with the clearance at least the radius."""
+    return _point_clearance_mm(free, clearance, spacing, radius, x, y, z) >= radius
 
 
 @numba.njit(cache=True)
@@ -160,33 +152,84 @@ def _clearance_mm(clearance, i, j, k):
 
 
 @numba.njit(cache=True)
-def curve_valid(free, clearance, spacing, radius, pieces, count, step):
+def _point_clearance_mm(free, clearance, spacing, radius, x, y, z):
+    """The interpolated clearance at a mm-frame point under the point rule, or -1.0 where the rule
+    fails for another reason (outside the grid; a zero radius on an occupied nearest cell)."""
+    n0, n1, n2 = free.shape
+    i, j, k = x / spacing[0], y / spacing[1], z / spacing[2]
+    if i < 0.0 or i > n0 - 1 or j < 0.0 or j > n1 - 1 or k < 0.0 or k > n2 - 1:
+        return -1.0
+    # With a catheter radius the clearance alone decides, exactly as the metrics judge a path; a
+    # zero radius also needs the nearest cell free (a clearance of 0 is not inside an obstacle).
+    if radius <= 0.0 and free[int(math.floor(i + 0.5)), int(math.floor(j + 0.5)), int(math.floor(k + 0.5))] == 0:
+        return -1.0
+    return _clearance_mm(clearance, i, j, k)
+
+
+@numba.njit(cache=True)
+def _certified_mm(value, radius, certify, point):
+    """How far from ``point`` (clearance ``value`` >= radius) every point is sure to keep the rule:
+    the interpolated clearance falls by at most ``certify[0]`` (its Lipschitz bound, mm per mm) and
+    the grid's box is ``[0, certify[1 + a]]`` along each axis a of some extent."""
+    if radius <= 0.0:
+        return 0.0                # the nearest-cell rule is not Lipschitz: certify nothing
+    if value == np.inf or certify[0] <= 0.0:
+        reach = np.inf            # no obstacle anywhere: only the grid's box bounds the reach
+    else:
+        reach = (value - radius) / certify[0]       # 0 for an infinite bound
+    for a in range(3):
+        if certify[1 + a] > 0.0:
+            reach = min(reach, point[a], certify[1 + a] - point[a])
+    return max(0.0, reach) * (1.0 - 1e-9)
+
+
+@numba.njit(cache=True)
+def curve_valid(free, clearance, spacing, radius, certify, pieces, count, step):
     """Whether every sample of a chain (:func:`curve_samples`) keeps the point rule.
 
-    Samples are visited coarse to fine (every 16th, then every 4th, then the rest), so a blocked
-    curve is usually rejected after a few lookups wherever along it the obstacle lies.
+    Every 16th sample is looked up first, so a blocked curve is often rejected after a few lookups
+    wherever along it the obstacle lies. Then the samples are walked in order, and each lookup
+    certifies the samples within the distance its clearance margin allows (``certify``: the
+    clearance map's Lipschitz bound and the grid's box, :class:`CurveChecker`): along the curve they
+    are no further from it than that, so their clearance is at least the radius and they are not
+    looked up. The answer is the one of looking up every sample.
     """
     point = np.empty(3)
-    if not point_valid_mm(free, clearance, spacing, radius, pieces[0, 0], pieces[0, 1], pieces[0, 2]):
+    if _point_clearance_mm(free, clearance, spacing, radius, pieces[0, 0], pieces[0, 1], pieces[0, 2]) < radius:
         return False
-    for stride in (16, 4, 1):
-        for p in range(count):
-            n = _samples_of(pieces[p, 10], step)
-            for i in range(1, n + 1):
-                if i % stride != 0 or (stride < 16 and i % (stride * 4) == 0):
-                    continue
-                piece_point(pieces[p], pieces[p, 10] * i / n, point)
-                if not point_valid_mm(free, clearance, spacing, radius, point[0], point[1], point[2]):
-                    return False
+    for p in range(count):
+        n = _samples_of(pieces[p, 10], step)
+        for i in range(16, n + 1, 16):
+            piece_point(pieces[p], pieces[p, 10] * i / n, point)
+            if _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2]) < radius:
+                return False
+    for a in range(3):
+        point[a] = pieces[0, a]
+    value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
+    safe_until = _certified_mm(value, radius, certify, point)
+    base = 0.0
+    for p in range(count):
+        length = pieces[p, 10]
+        n = _samples_of(length, step)
+        for i in range(1, n + 1):
+            s = base + length * i / n
+            if s <= safe_until:
+                continue
+            piece_point(pieces[p], length * i / n, point)
+            value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
+            if value < radius:
+                return False
+            safe_until = s + _certified_mm(value, radius, certify, point)
+        base += length
     return True
 
 
 @numba.njit(cache=True, parallel=True)
-def curves_valid(free, clearance, spacing, radius, pieces, counts, step):
+def curves_valid(free, clearance, spacing, radius, certify, pieces, counts, step):
     """(N,) :func:`curve_valid` of N chains (N, C, PIECE_WIDTH) of ``counts`` pieces each."""
     out = np.zeros(pieces.shape[0], np.bool_)
     for n in numba.prange(pieces.shape[0]):
-        out[n] = curve_valid(free, clearance, spacing, radius, pieces[n], counts[n], step)
+        out[n] = curve_valid(free, clearance, spacing, radius, certify, pieces[n], counts[n], step)
     return out
 
 
@@ -202,11 +245,11 @@ def min_clearance_mm(clearance, spacing, samples):
 
 
 @numba.njit(cache=True)
-def first_valid_curve(free, clearance, spacing, radius, pieces, counts, order, step):
+def first_valid_curve(free, clearance, spacing, radius, certify, pieces, counts, order, step):
     """The first index of ``order`` whose chain ``pieces[index, :counts[index]]`` is valid; -1 if none."""
     for position in range(order.shape[0]):
         index = order[position]
-        if curve_valid(free, clearance, spacing, radius, pieces[index], counts[index], step):
+        if curve_valid(free, clearance, spacing, radius, certify, pieces[index], counts[index], step):
             return index
     return -1
 
@@ -290,6 +333,29 @@ def pack_pieces(starts, headings, bends, kappa, length) -> np.ndarray:
                            np.asarray(length, float)[..., None]], axis=-1)
 
 
+def certification(clearance: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """What :func:`curve_valid` certifies samples with: (4,) the Lipschitz bound of the interpolated
+    clearance map (mm per mm) and the grid's box extent in mm per axis (0 for an axis of one cell).
+
+    Within a cell, the trilinear interpolant's derivative along axis a is a mean of the cell's edge
+    differences along a over the spacing, so its gradient is at most sqrt(sum_a D_a^2), D_a the
+    largest edge difference along a over the spacing; the interpolant is continuous across cells, so
+    that bounds it everywhere. A Euclidean distance map gives D_a <= 1, but any map is measured.
+    """
+    out = np.zeros(4)
+    total = 0.0
+    for axis in range(clearance.ndim):
+        if clearance.shape[axis] > 1:
+            # A grid without obstacles has an infinite clearance everywhere (inf - inf is no change).
+            with np.errstate(invalid="ignore"):
+                steps = np.abs(np.diff(clearance, axis=axis))
+            largest = float(np.nanmax(steps)) / float(spacing[axis]) if not np.isnan(steps).all() else 0.0
+            total += largest * largest
+            out[1 + axis] = (clearance.shape[axis] - 1) * float(spacing[axis])
+    out[0] = math.sqrt(total)
+    return out
+
+
 class CurveChecker:
     """One grid's arrays for compiled curve checks, and the grid's mm frame.
 
@@ -312,6 +378,7 @@ class CurveChecker:
         spacing[:grid.ndim] = grid.spacing_mm
         self.spacing = spacing
         self.radius_mm = float(grid.catheter_radius_mm)
+        self.certify = certification(self.clearance, spacing)
 
     def cell_to_mm(self, cell) -> np.ndarray:
         point = np.zeros(3)
@@ -324,15 +391,15 @@ class CurveChecker:
 
     def valid(self, pieces: np.ndarray) -> bool:
         pieces = np.ascontiguousarray(pieces, float).reshape(-1, PIECE_WIDTH)
-        return bool(curve_valid(self.free, self.clearance, self.spacing, self.radius_mm, pieces, len(pieces),
-                                self.step_mm))
+        return bool(curve_valid(self.free, self.clearance, self.spacing, self.radius_mm, self.certify, pieces,
+                                len(pieces), self.step_mm))
 
     def valid_each(self, pieces: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """(N,) validity of N chains (N, C, PIECE_WIDTH) of ``counts`` pieces each."""
         pieces = np.ascontiguousarray(pieces, float)
         if not len(pieces):
             return np.zeros(0, bool)
-        return curves_valid(self.free, self.clearance, self.spacing, self.radius_mm, pieces,
+        return curves_valid(self.free, self.clearance, self.spacing, self.radius_mm, self.certify, pieces,
                             np.ascontiguousarray(counts, np.int64), self.step_mm)
 
     def min_clearance_mm(self, pieces: np.ndarray) -> float:
@@ -341,7 +408,7 @@ class CurveChecker:
 
     def first_valid(self, pieces: np.ndarray, counts: np.ndarray, order: np.ndarray) -> int:
         """The first candidate of ``order`` whose chain is valid; -1 when none is."""
-        return int(first_valid_curve(self.free, self.clearance, self.spacing, self.radius_mm,
+        return int(first_valid_curve(self.free, self.clearance, self.spacing, self.radius_mm, self.certify,
                                      np.ascontiguousarray(pieces, float), np.ascontiguousarray(counts, np.int64),
                                      np.ascontiguousarray(order, np.int64), self.step_mm))
 
