@@ -94,6 +94,37 @@ def small_training_config(**overrides):
     return TrainConfig(**values)
 
 
+def wait_for(condition, timeout_s: float, poll_s: float = 0.2) -> bool:
+    """Poll ``condition()`` until it holds or ``timeout_s`` passes; returns whether it held."""
+    import time
+
+    deadline = time.time() + timeout_s
+    while not condition() and time.time() < deadline:
+        time.sleep(poll_s)
+    return bool(condition())
+
+
+def run_through_an_agent_kill(trainer, kill_agent, start_timeout_s: float = 30.0) -> dict:
+    """Train ``trainer`` for 40 s in a thread, call ``kill_agent()`` once 20,000 steps are trained,
+    and check that the agent is restarted, that training goes on by 50,000 steps and that the run
+    then stops cleanly at its time limit. Returns the run's summary."""
+    import threading
+
+    result = {}
+    thread = threading.Thread(target=lambda: result.update(trainer.train(max_seconds=40)), daemon=True)
+    thread.start()
+    assert wait_for(lambda: trainer.counters["env_steps"] >= 20_000, start_timeout_s), "training did not start"
+    kill_agent()
+    steps_at_kill = trainer.counters["env_steps"]
+    assert wait_for(lambda: trainer.counters["agent_restarts"] >= 1, 30), "the agent was not restarted"
+    assert wait_for(lambda: trainer.counters["env_steps"] >= steps_at_kill + 50_000, 30), \
+        "training stalled after the kill"
+    thread.join(timeout=60)
+    assert not thread.is_alive(), "shutdown hung"
+    assert result["stop_reason"] == "time limit reached"
+    return result
+
+
 # The learning test's bar: success of the exported model on maps it never saw.
 SMALL_MODEL_HOLDOUT_SUCCESS = 0.8
 

@@ -6,10 +6,7 @@ The whole file runs in a few minutes on 2 CPU cores.
 import json
 import os
 import signal
-import threading
-import time
 
-import numpy as np
 import pytest
 import torch
 
@@ -22,7 +19,7 @@ from CatheterRLPlannerLib.training.ga3c import CHECKPOINT_NAME, GA3C, evaluate_p
 from CatheterRLPlannerLib.training.trainer import n_step_returns
 from CatheterRLPlannerLib.training.maps import holdout_maps
 
-from conftest import SMALL_MODEL_HOLDOUT_SUCCESS, small_training_config
+from conftest import SMALL_MODEL_HOLDOUT_SUCCESS, run_through_an_agent_kill, small_training_config
 
 
 def small_config(**overrides) -> TrainConfig:
@@ -88,28 +85,14 @@ def test_checkpoint_resume_continues_from_the_saved_step(tmp_path):
 
 def test_killed_worker_is_restarted_and_training_goes_on(tmp_path):
     trainer = GA3C(small_config(total_steps=10**9), tmp_path / "run", progress=False)
-    result = {}
-    thread = threading.Thread(target=lambda: result.update(trainer.train(max_seconds=40)), daemon=True)
-    thread.start()
-    deadline = time.time() + 30
-    while trainer.counters["env_steps"] < 20_000 and time.time() < deadline:
-        time.sleep(0.2)
-    assert trainer.counters["env_steps"] >= 20_000, "training did not start"
-    victim = trainer.processes[0]
-    os.kill(victim.pid, signal.SIGKILL)
-    steps_at_kill = trainer.counters["env_steps"]
-    deadline = time.time() + 30
-    while trainer.counters["agent_restarts"] < 1 and time.time() < deadline:
-        time.sleep(0.2)
-    assert trainer.counters["agent_restarts"] >= 1
-    deadline = time.time() + 30
-    while trainer.counters["env_steps"] < steps_at_kill + 50_000 and time.time() < deadline:
-        time.sleep(0.2)
-    assert trainer.counters["env_steps"] >= steps_at_kill + 50_000, "training stalled after the kill"
-    assert trainer.processes[0].pid != victim.pid and trainer.processes[0].is_alive()
-    thread.join(timeout=60)
-    assert not thread.is_alive(), "shutdown hung"
-    assert result["stop_reason"] == "time limit reached"
+    victims = []
+
+    def kill_first_agent():
+        victims.append(trainer.processes[0])
+        os.kill(victims[0].pid, signal.SIGKILL)
+
+    run_through_an_agent_kill(trainer, kill_first_agent)
+    assert trainer.processes[0].pid != victims[0].pid
     assert all(not p.is_alive() for p in trainer.processes)
 
 

@@ -10,8 +10,6 @@ import importlib.util
 import json
 import os
 import signal
-import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -26,7 +24,7 @@ from CatheterRLPlannerLib.model.model_io import MODEL_NAME, load_model
 from CatheterRLPlannerLib.training.ga3c import GA3C, evaluate_policy
 from CatheterRLPlannerLib.training.maps import holdout_maps
 
-from conftest import SMALL_MODEL_HOLDOUT_SUCCESS, small_training_config
+from conftest import SMALL_MODEL_HOLDOUT_SUCCESS, run_through_an_agent_kill, small_training_config
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -129,29 +127,16 @@ def test_ray_actor_agents_learn_to_reach_unseen_targets(local_ray, tmp_path):
 def test_a_killed_actor_is_replaced_and_a_ray_run_resumes(local_ray, tmp_path):
     run = tmp_path / "run"
     trainer = GA3C(small_training_config(total_steps=10**9), run, progress=False, ray_address="local")
-    result = {}
-    thread = threading.Thread(target=lambda: result.update(trainer.train(max_seconds=40)), daemon=True)
-    thread.start()
-    deadline = time.time() + 40
-    while trainer.counters["env_steps"] < 20_000 and time.time() < deadline:
-        time.sleep(0.2)
-    assert trainer.counters["env_steps"] >= 20_000, "training did not start"
-    victim = trainer.processes[0]
-    victim_pid = victim.actor_pid()
-    os.kill(victim_pid, signal.SIGKILL)
-    steps_at_kill = trainer.counters["env_steps"]
-    deadline = time.time() + 30
-    while trainer.counters["agent_restarts"] < 1 and time.time() < deadline:
-        time.sleep(0.2)
-    assert trainer.counters["agent_restarts"] >= 1 and "Actor" in (victim.error or ""), victim.error
-    deadline = time.time() + 30
-    while trainer.counters["env_steps"] < steps_at_kill + 50_000 and time.time() < deadline:
-        time.sleep(0.2)
-    assert trainer.counters["env_steps"] >= steps_at_kill + 50_000, "training stalled after the kill"
-    assert trainer.processes[0].actor_pid() != victim_pid
-    thread.join(timeout=60)
-    assert not thread.is_alive(), "shutdown hung"
-    assert result["stop_reason"] == "time limit reached"
+    victims = []
+
+    def kill_first_actor():
+        victims.append((trainer.processes[0], trainer.processes[0].actor_pid()))
+        os.kill(victims[0][1], signal.SIGKILL)
+
+    result = run_through_an_agent_kill(trainer, kill_first_actor, start_timeout_s=40)
+    victim, victim_pid = victims[0]
+    assert "Actor" in (victim.error or ""), victim.error
+    assert trainer.processes[0].actor is not victim.actor and not trainer.processes[0].is_alive()
     saved = result["env_steps"]
     # --resume continues the run with actors: the checkpointed environments go to the new actors.
     resumed = GA3C(small_training_config(total_steps=saved + 20_000), run, resume=True, progress=False,
