@@ -156,3 +156,34 @@ def test_a_trail_no_single_arc_completes_gets_a_two_arc_connection(tmp_path, str
     assert stats["connection"] == "two arcs" and stats["fallback"] is None
     assert len(stats["piece_kappa_per_mm"]) >= 3 and max(stats["piece_kappa_per_mm"]) <= 0.05 * (1 + 1e-9)
     assert measured.metrics.feasible
+
+
+@pytest.mark.parametrize("dim", [3, 2])
+def test_no_success_of_the_shipped_models_is_infeasible_on_random_pairs_of_a_cohort_map(cohort_root, dim):
+    """The shipped steering models on random free pairs of a cohort patient (2 mm, the default
+    device, and a curvier one): each success is re-measured independently of the planner, from its
+    points (Menger curvature, clearance interpolated every 0.5 mm), and is feasible."""
+    from CatheterRLPlannerLib.anatomy import cohort
+    from CatheterRLPlannerLib.device import default_device
+    from CatheterRLPlannerLib.trajectory import trajectory_metrics
+
+    grid3d = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root)
+    grid = grid3d if dim == 3 else cohort.map2d_through_target(grid3d)
+    rng = np.random.default_rng(2020 + dim)
+    free = np.argwhere(grid.free)
+    planner = make_planner("ga3c")
+    successes = 0
+    for kappa in (default_device().kappa_max_per_mm, 0.04):
+        device = Device("test", kappa_max_per_mm=kappa, diameter_mm=2 * grid.catheter_radius_mm)
+        for index in range(10):
+            entry, target = (tuple(int(v) for v in free[rng.integers(len(free))]) for _ in range(2))
+            measured = plan_and_measure(planner, PlanningProblem(grid, entry, target, device=device, seed=index))
+            if not measured.result.success:
+                assert measured.result.reason and not measured.reached     # a failure says why, returns no path
+                continue
+            successes += 1
+            independent = trajectory_metrics(measured.trajectory_ras, grid, kappa)
+            assert independent.feasible, (entry, target, kappa)
+            assert independent.max_curvature_per_mm <= kappa * (1 + 1e-6) + 1e-7
+            assert independent.min_clearance_mm >= grid.catheter_radius_mm - 1e-6
+    assert successes >= 4          # the property is exercised, not vacuous
