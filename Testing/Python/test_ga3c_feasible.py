@@ -187,3 +187,26 @@ def test_no_success_of_the_shipped_models_is_infeasible_on_random_pairs_of_a_coh
             assert independent.max_curvature_per_mm <= kappa * (1 + 1e-6) + 1e-7
             assert independent.min_clearance_mm >= grid.catheter_radius_mm - 1e-6
     assert successes >= 4          # the property is exercised, not vacuous
+
+
+def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path, straight_steering_model,
+                                                                        monkeypatch):
+    """A wall across the chord that only an arc inserted steeper than the policy's 30-degree training
+    cone clears: a 0.03 mm^-1 device may leave at up to asin(0.03 * 60 / 2) = 64 degrees, and a
+    quarter of the rollouts are inserted there, so the plan finds it; without them it does not."""
+    from CatheterRLPlannerLib.planning import ga3c_planner
+
+    vessels = np.zeros((90, 110), bool)
+    vessels[36:40, 39:71] = True
+    grid = vessel_grid_2d(vessels, RADIUS_MM)
+    problem = PlanningProblem(grid, (10, 55), (70, 55), device=_device(0.03), seed=0)
+    model = str(straight_steering_model(tmp_path, 2))
+    measured = plan_and_measure(make_planner("ga3c", model_path=model), problem)
+    assert measured.result.success and measured.metrics.feasible
+    assert measured.metrics.max_curvature_per_mm <= 0.03 * (1 + 1e-6)
+    points = measured.trajectory_ras
+    start_heading = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
+    chord = (points[-1] - points[0]) / np.linalg.norm(points[-1] - points[0])
+    assert np.degrees(np.arccos(np.clip(start_heading @ chord, -1, 1))) > 30.0
+    monkeypatch.setattr(ga3c_planner, "DEVICE_CONE_SHARE", {2: 0.0, 3: 0.0})
+    assert not make_planner("ga3c", model_path=model).solve(problem).success

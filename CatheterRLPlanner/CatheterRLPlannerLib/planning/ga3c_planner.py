@@ -35,7 +35,9 @@ Where no rollout finds one, the plan fails and says why; ``fallback="lattice"`` 
 lattice planner and says so in the stats.
 
 Rollout 0 is inserted straight at the target; the other forward rollouts at headings drawn within
-the training cone around it (the insertion direction is the planner's choice). With
+the training cone around it (the insertion direction is the planner's choice), except that where
+the device's own single-arc cone (asin(kappa_max D / 2) on a chord of D mm) is wider, a quarter
+of them are inserted between the two cones in 2D (measured: see ``DEVICE_CONE_SHARE``). With
 ``reversed_fraction`` (default one half), that share of the rollouts starts at the target and
 steers to the entry, and its path is read in reverse: curvature and clearance do not depend on
 the direction a curve is traced, and a rollout that starts in the crowded target region may leave
@@ -58,7 +60,7 @@ from ..model.model_io import ACTION_SPACES, default_model_path, load_model
 from ..rl.env_base import EnvConfig
 from ..rl.environments import make_env
 from ..rl.steer_env import bend_directions
-from ..space.curves import PIECE_WIDTH, CurveChecker, arc_to_point, pack_pieces, reverse_pieces
+from ..space.curves import PIECE_WIDTH, CurveChecker, arc_to_point, normal_frame, pack_pieces, reverse_pieces
 from ..space.validity import polylines_keep_clearance
 from ..threads import apply_thread_policy
 from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
@@ -79,6 +81,13 @@ DEFAULT_K = {("grid", 2): 8, ("grid", 3): 8, ("steer", 2): 64, ("steer", 3): 64}
 # docstring): the crowded end of a path is near the target, and a rollout that starts there may
 # leave it at any heading, where one that ends there must arrive at whatever heading it has.
 DEFAULT_REVERSED_FRACTION = 0.5
+# The share of each kind of steering rollout inserted between the training cone and the device's own
+# (wider) single-arc cone, on chords long enough for one (see GA3CPlanner._cover_device_cone), per
+# dimension. Measured on the 140 leave-one-out pairs with the shipped fold models: in 2D a quarter
+# raised the feasible paths from 123 to 130 of 133 solvable at 0.03 mm^-1 (arcs 129) and from 66 to
+# 67 of 68 at 0.014, the same at 0.01; in 3D, where 8 headings sample a whole ring, it found 113
+# instead of 114 at 0.014 and the same at 0.01 and 0.03, so 3D keeps its rollouts in the cone.
+DEVICE_CONE_SHARE = {2: 0.25, 3: 0.0}
 # Rollouts still running at this multiple of the first success's step count are dropped: they only
 # cost forward passes. The ranking never chose one that long: on 136 validation plans (10 pairs per
 # patient with seed 9000 + patient, the fold models, 2D and 3D), the chosen rollout was at most 1.12
@@ -407,6 +416,8 @@ class GA3CPlanner:
         env.set_states(range(batch), 0, np.where(is_reversed[:, None], to_view(target_mm), to_view(entry_mm)),
                        np.where(is_reversed[:, None], to_view(entry_mm), to_view(target_mm)))
         env.draw_headings([r for r in range(batch) if r not in (0, first_reversed)], int(problem.seed))
+        self._cover_device_cone(env, problem, network.env_config, kappa, first_reversed, batch,
+                                to_view(entry_mm), to_view(target_mm), target_mm - entry_mm, ndim)
         policy = self._policy(network, batch, int(problem.seed))
         pieces = np.zeros((env.max_steps + 1, batch, PIECE_WIDTH))
         counts = np.zeros(batch, np.int64)
@@ -484,6 +495,44 @@ class GA3CPlanner:
         reasons = [state.reason(env.max_steps, self.loop_visits) for state in status]
         stats["failure_reasons"] = sorted(set(reasons))
         return PlanResult.failure(self.name, grid, _plan_status(status), reasons[0], clock.elapsed_s, stats)
+
+    @staticmethod
+    def _cover_device_cone(env, problem: PlanningProblem, env_config: EnvConfig, kappa: float, first_reversed: int,
+                           batch: int, entry_view, target_view, chord_mm: np.ndarray, ndim: int) -> None:
+        """Re-aim the last ``DEVICE_CONE_SHARE[ndim]`` of each kind of rollout (forward, reversed) between the
+        training cone and the device's own single-arc cone, where that is wider.
+
+        A single arc within kappa_max that joins points D apart leaves them at up to asin(kappa D / 2)
+        from the chord: 64 degrees for a 0.03 mm^-1 device on a 60 mm chord, far beyond the 30-degree
+        cone the policy was trained in. Those insertions are the device's to make; the goal connection
+        tried before the first step takes the arc when it is clear, and the policy steers on otherwise.
+        """
+        distance_mm = float(np.linalg.norm(chord_mm))
+        cone = np.radians(env_config.heading_cone_deg)
+        device_cone = float(np.arcsin(min(1.0, kappa * distance_mm / 2.0)))
+        share = DEVICE_CONE_SHARE.get(ndim, 0.0)
+        if device_cone <= cone or batch < 4 or distance_mm <= 0 or share <= 0:
+            return
+        rng = np.random.default_rng(int(problem.seed) + 104_729)
+        groups = ((np.arange(1, first_reversed), chord_mm, entry_view, target_view),
+                  (np.arange(first_reversed + 1, batch), -chord_mm, target_view, entry_view))
+        for rollouts, axis, start, goal in groups:
+            chosen = rollouts[len(rollouts) - int(round(share * len(rollouts))):]
+            if not len(chosen):
+                continue
+            angles = rng.uniform(cone, device_cone, len(chosen))
+            axis = axis / distance_mm
+            if ndim == 2:
+                normal = np.array([-axis[1], axis[0], 0.0])
+                side = np.where(np.arange(len(chosen)) % 2 == 0, 1.0, -1.0)
+                headings = np.cos(angles)[:, None] * axis + (np.sin(angles) * side)[:, None] * normal
+            else:
+                u, v = normal_frame(axis[None, :])
+                azimuths = rng.uniform(0.0, 2.0 * np.pi, len(chosen))
+                normal = np.cos(azimuths)[:, None] * u + np.sin(azimuths)[:, None] * v
+                headings = np.cos(angles)[:, None] * axis + np.sin(angles)[:, None] * normal
+            env.set_states(chosen, 0, np.repeat(np.asarray(start)[None], len(chosen), 0),
+                           np.repeat(np.asarray(goal)[None], len(chosen), 0), headings[:, :ndim])
 
     def _connect_trails(self, checker: CurveChecker, pieces, counts, ends_mm, end_headings, goals_mm, is_reversed,
                         kappa: float, step_mm: float):
