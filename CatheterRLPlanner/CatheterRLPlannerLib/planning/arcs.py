@@ -56,21 +56,28 @@ class CurveCandidates:
         return CurveCandidates(self.pieces[mask], self.counts[mask], self.lengths[mask], self.shapes[mask])
 
 
-def _around(axis: np.ndarray, angles: np.ndarray, planes: np.ndarray, planar: bool) -> np.ndarray:
-    """Unit directions at ``angles`` from ``axis`` in ``planes`` around it (all combinations, flattened).
-    In 2D the planes are the two sides of the axis in the map's plane."""
+def directions_around(axis: np.ndarray, angles: np.ndarray, azimuths: np.ndarray, planar: bool) -> np.ndarray:
+    """(N, 3) unit directions, the n-th at ``angles[n]`` from ``axis`` towards azimuth ``azimuths[n]``
+    around it. In 2D (``planar``) the azimuth only picks the side of the axis in the map's plane:
+    its cosine's sign."""
     axis = unit(np.asarray(axis, float))
+    angles = np.asarray(angles, float)
+    azimuths = np.asarray(azimuths, float)
     if planar:
         u = np.array([-axis[1], axis[0], 0.0])
-        sides = np.array([1.0, -1.0])
-        directions = (np.cos(angles)[:, None, None] * axis
-                      + np.sin(angles)[:, None, None] * sides[None, :, None] * u)
-    else:
-        u, v = normal_frame(axis[None, :])
-        u, v = u[0], v[0]
-        normal = np.cos(planes)[:, None] * u + np.sin(planes)[:, None] * v
-        directions = np.cos(angles)[:, None, None] * axis + np.sin(angles)[:, None, None] * normal[None, :, :]
-    return directions.reshape(-1, 3)
+        sides = np.where(np.cos(azimuths) >= 0, 1.0, -1.0)
+        return np.cos(angles)[:, None] * axis + (np.sin(angles) * sides)[:, None] * u
+    u, v = normal_frame(axis[None, :])
+    normal = np.cos(azimuths)[:, None] * u[0] + np.sin(azimuths)[:, None] * v[0]
+    return np.cos(angles)[:, None] * axis + np.sin(angles)[:, None] * normal
+
+
+def _around(axis: np.ndarray, angles: np.ndarray, planes: np.ndarray, planar: bool) -> np.ndarray:
+    """Unit directions at ``angles`` from ``axis`` in ``planes`` around it (all combinations, angle
+    major, flattened). In 2D the planes are the two sides of the axis in the map's plane."""
+    angles = np.asarray(angles, float)
+    planes = np.array([0.0, np.pi]) if planar else np.asarray(planes, float)
+    return directions_around(axis, np.repeat(angles, len(planes)), np.tile(planes, len(angles)), planar)
 
 
 def _bends_normal_to(headings: np.ndarray, count: int, planar: bool) -> np.ndarray:

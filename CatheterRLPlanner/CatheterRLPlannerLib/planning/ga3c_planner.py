@@ -60,11 +60,11 @@ from ..model.model_io import ACTION_SPACES, default_model_path, load_model
 from ..rl.env_base import EnvConfig
 from ..rl.environments import make_env
 from ..rl.steer_env import bend_directions
-from ..space.curves import PIECE_WIDTH, CurveChecker, arc_to_point, normal_frame, pack_pieces, reverse_pieces
+from ..space.curves import PIECE_WIDTH, CurveChecker, arc_to_point, pack_pieces, reverse_pieces
 from ..space.validity import polylines_keep_clearance
 from ..threads import apply_thread_policy
 from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
-from .arcs import ArcsPlanner, CurveCandidates, connection_candidates, curve_result
+from .arcs import ArcsPlanner, CurveCandidates, connection_candidates, curve_result, directions_around
 from .astar import AStarPlanner
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 from .lattice import LatticePlanner
@@ -521,16 +521,10 @@ class GA3CPlanner:
             if not len(chosen):
                 continue
             angles = rng.uniform(cone, device_cone, len(chosen))
-            axis = axis / distance_mm
-            if ndim == 2:
-                normal = np.array([-axis[1], axis[0], 0.0])
-                side = np.where(np.arange(len(chosen)) % 2 == 0, 1.0, -1.0)
-                headings = np.cos(angles)[:, None] * axis + (np.sin(angles) * side)[:, None] * normal
-            else:
-                u, v = normal_frame(axis[None, :])
-                azimuths = rng.uniform(0.0, 2.0 * np.pi, len(chosen))
-                normal = np.cos(azimuths)[:, None] * u + np.sin(azimuths)[:, None] * v
-                headings = np.cos(angles)[:, None] * axis + np.sin(angles)[:, None] * normal
+            # 2D: alternate sides of the chord; 3D: anywhere round it.
+            azimuths = (np.where(np.arange(len(chosen)) % 2 == 0, 0.0, np.pi) if ndim == 2
+                        else rng.uniform(0.0, 2.0 * np.pi, len(chosen)))
+            headings = directions_around(axis, angles, azimuths, ndim == 2)
             env.set_states(chosen, 0, np.repeat(np.asarray(start)[None], len(chosen), 0),
                            np.repeat(np.asarray(goal)[None], len(chosen), 0), headings[:, :ndim])
 

@@ -572,8 +572,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
 
     def _restore_derived(self) -> None:
         """Each environment's arcs follow from its loaded curvature limit."""
-        for env in range(self.n_envs):
-            _fill_arc_table(self.arc_tables[env], self.fractions, self.kappa[env], self.step_mm)
+        self.set_kappa(self.kappa.copy())
 
     def _observe_all(self) -> None:
         self._observe_envs(np.arange(self.n_envs))

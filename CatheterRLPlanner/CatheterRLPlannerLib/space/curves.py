@@ -195,18 +195,18 @@ def curve_valid(free, clearance, spacing, radius, certify, pieces, count, step):
     looked up. The answer is the one of looking up every sample.
     """
     point = np.empty(3)
-    if _point_clearance_mm(free, clearance, spacing, radius, pieces[0, 0], pieces[0, 1], pieces[0, 2]) < radius:
+    for a in range(3):
+        point[a] = pieces[0, a]
+    value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
+    if value < radius:
         return False
+    safe_until = _certified_mm(value, radius, certify, point)          # what the start vouches for
     for p in range(count):
         n = _samples_of(pieces[p, 10], step)
         for i in range(16, n + 1, 16):
             piece_point(pieces[p], pieces[p, 10] * i / n, point)
             if _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2]) < radius:
                 return False
-    for a in range(3):
-        point[a] = pieces[0, a]
-    value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
-    safe_until = _certified_mm(value, radius, certify, point)
     base = 0.0
     for p in range(count):
         length = pieces[p, 10]
