@@ -402,9 +402,13 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         return segmentation
 
     def curveNode(self, pointsRas, name, color):
+        from vtk.util.numpy_support import numpy_to_vtk
+
         curve = self.scene.AddNewNodeByClass("vtkMRMLMarkupsCurveNode", name)
-        for point in np.asarray(pointsRas, float):
-            curve.AddControlPoint(vtk.vtkVector3d(*point))
+        # One call for all points: adding them one by one took a second for the demo's 25 curves.
+        points = vtk.vtkPoints()
+        points.SetData(numpy_to_vtk(np.ascontiguousarray(np.asarray(pointsRas, float).reshape(-1, 3)), deep=True))
+        curve.SetControlPointPositionsWorld(points)
         curve.CreateDefaultDisplayNodes()
         display = curve.GetDisplayNode()
         if display is not None:

@@ -20,6 +20,7 @@ from .device import Device, default_device
 from .evaluation.protocol import EvaluationConfig, json_summary, run_evaluation, write_outputs
 from .io_utils import check_output_folder, output_folder, write_json_atomic
 from .markups import curve_markup, write_markups
+from .planning.access import start_access_map
 from .style import PLANNER_LABELS, planner_color
 
 DEMO_PATIENT = 7
@@ -54,30 +55,27 @@ def _run_demo(out_dir: Path, pairs: int, progress, device: Device) -> dict:
     grid2d = cohort.map2d_through_target(grid3d)
     save_grid(grid3d, out_dir / "grid_3d")
     save_grid(grid2d, out_dir / "grid_2d")
-    results = {}
+    results, configs = {}, {}
     for dim, grid in ((2, grid2d), (3, grid3d)):
-        config = EvaluationConfig(dim=dim, pairs=pairs, folds=(DEMO_PATIENT,), planners=DEMO_PLANNERS,
-                                  rrtstar_budget_s=0.5 if dim == 2 else 1.0, device=device,
-                                  oracle_budget_s=DEMO_ORACLE_BUDGET_S)
-        result = run_evaluation(config, progress=progress, grids={DEMO_PATIENT: grid})
-        write_outputs(result, config, out_dir)
-        markups_dir = out_dir / "trajectories"
-        for record in result["records"]:
-            if record["reached"]:
-                name = f"{dim}d_pair{record['pair']}_{record['planner']}"
-                if not record["success"]:
-                    name += "_infeasible"
-                write_markups(markups_dir / f"{name}.mrk.json",
-                              [curve_markup(record["trajectory_ras"], name, planner_color(record["planner"]),
-                                            {"length": (record["length_mm"], "mm"),
-                                             "curvature max": (record["max_curvature_per_mm"], "mm-1"),
-                                             "clearance min": (record["min_clearance_mm"], "mm")})])
-        results[dim] = result
-    summary = {f"{dim}d": json_summary(result) for dim, result in results.items()}
-    summary["pictures"] = render_pictures(grid3d, results[3], out_dir)
-    access_surface, summary["access"] = write_access_map(grid3d, results[3], device, out_dir / "access")
+        configs[dim] = EvaluationConfig(dim=dim, pairs=pairs, folds=(DEMO_PATIENT,), planners=DEMO_PLANNERS,
+                                        rrtstar_budget_s=0.5 if dim == 2 else 1.0, device=device,
+                                        oracle_budget_s=DEMO_ORACLE_BUDGET_S)
+        results[dim] = run_evaluation(configs[dim], progress=progress, grids={DEMO_PATIENT: grid})
+    # The access map's workers run while this process writes and draws the plans: the plan times
+    # above were measured before they started, on a quiet machine.
+    pending_access = start_access_map(grid3d, _first_target_cell(results[3]), device=device)
+    try:
+        for dim, result in results.items():
+            write_outputs(result, configs[dim], out_dir)
+            write_trajectories(result, dim, out_dir / "trajectories")
+        summary = {f"{dim}d": json_summary(result) for dim, result in results.items()}
+        summary["pictures"] = render_pictures(grid3d, results[3], out_dir)
+        summary["steering"] = write_steering(results[3], device, out_dir)
+        access = pending_access.result()
+    finally:
+        pending_access.cancel()
+    access_surface, summary["access"] = write_access_map(grid3d, access, out_dir / "access")
     summary["pictures"] += [str(Path("access") / name) for name in summary["access"].get("pictures", [])]
-    summary["steering"] = write_steering(results[3], device, out_dir)
     summary["slicer_scene"] = write_slicer_scene(patient, grid3d, results[3], out_dir / "slicer_scene",
                                                  access_surface)
     summary["wall_time_s"] = round(time.perf_counter() - started, 1)
@@ -110,16 +108,31 @@ def render_pictures(grid, result: dict, out_dir: Path) -> list[str]:
     return pictures
 
 
-def write_access_map(grid, result: dict, device: Device, folder: Path):
-    """The accessibility map of pair 0's target: volumes, surface model, pictures. Returns (the
-    surface, its summary)."""
-    from .planning.access import access_map, write_access_outputs
+def _first_target_cell(result: dict) -> tuple:
+    return tuple(next(r for r in result["records"] if r["pair"] == 0)["target_cell"])
+
+
+def write_trajectories(result: dict, dim: int, folder: Path) -> None:
+    """Every reached path as a Markups curve (``<dim>d_pair<k>_<planner>[_infeasible].mrk.json``)."""
+    for record in result["records"]:
+        if record["reached"]:
+            name = f"{dim}d_pair{record['pair']}_{record['planner']}"
+            if not record["success"]:
+                name += "_infeasible"
+            write_markups(folder / f"{name}.mrk.json",
+                          [curve_markup(record["trajectory_ras"], name, planner_color(record["planner"]),
+                                        {"length": (record["length_mm"], "mm"),
+                                         "curvature max": (record["max_curvature_per_mm"], "mm-1"),
+                                         "clearance min": (record["min_clearance_mm"], "mm")})])
+
+
+def write_access_map(grid, access, folder: Path):
+    """The accessibility map ``access`` (of pair 0's target): volumes, surface model, pictures.
+    Returns (the surface, its summary)."""
+    from .planning.access import write_access_outputs
     from .render import render_access_map
 
-    first = next(r for r in result["records"] if r["pair"] == 0)
-    target_cell = tuple(first["target_cell"])
-    access = access_map(grid, target_cell, device=device)
-    target_ras = grid.index_to_ras_points(np.asarray(target_cell, float)[None])[0]
+    target_ras = grid.index_to_ras_points(np.asarray(access.target_cell, float)[None])[0]
     pictures = [f"access_{view}.png" for view in ("axial", "sagittal")]
     summary = {**access.summary(), "target_ras": target_ras.tolist(), "pictures": pictures}
     surface = write_access_outputs(grid, access, folder, summary)

@@ -57,6 +57,29 @@ def _mask_surface(mask: np.ndarray, ijk_to_ras: np.ndarray, smooth: bool = True)
     return normals.GetOutput()
 
 
+# The last grid's anatomy surfaces: the demo draws one grid five times. The grid itself is held,
+# so its id cannot be reused by another grid while it is the key.
+_LAST_ANATOMY: dict = {"grid": None, "surfaces": None}
+
+
+def _anatomy_surfaces(grid: OccupancyGrid) -> list:
+    """(polydata, colour, opacity) of the brain shell and the structures of ``grid``, in RAS."""
+    if _LAST_ANATOMY["grid"] is not grid:
+        matrix = np.asarray(grid.ijk_to_ras, float)
+        brain = ~grid.masks["outside_brain"]
+        # A coarse brain shell is enough for context and keeps rendering quick.
+        step = 2 if max(grid.shape) > 160 else 1
+        coarse = matrix.copy()
+        coarse[:3, :3] *= step
+        surfaces = [(_mask_surface(brain[::step, ::step, ::step], coarse), (0.85, 0.8, 0.75), 0.12)]
+        for structure, (color, opacity) in SURFACES.items():
+            mask = grid.masks.get(structure)
+            if mask is not None and mask.any():
+                surfaces.append((_mask_surface(mask, matrix, smooth=structure != "target"), color, opacity))
+        _LAST_ANATOMY.update(grid=grid, surfaces=surfaces)
+    return _LAST_ANATOMY["surfaces"]
+
+
 def _tube(points_ras: np.ndarray, radius_mm: float):
     import vtk
 
@@ -113,7 +136,6 @@ def render_scene(grid: OccupancyGrid, trajectories: dict[str, list[np.ndarray]],
         raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
     renderer = vtk.vtkRenderer()
     renderer.SetBackground(1.0, 1.0, 1.0)
-    matrix = np.asarray(grid.ijk_to_ras, float)
 
     def add(polydata, color, opacity):
         mapper = vtk.vtkPolyDataMapper()
@@ -127,15 +149,8 @@ def render_scene(grid: OccupancyGrid, trajectories: dict[str, list[np.ndarray]],
         return actor
 
     brain = ~grid.masks["outside_brain"]
-    # A coarse brain shell is enough for context and keeps rendering quick.
-    step = 2 if max(grid.shape) > 160 else 1
-    coarse = matrix.copy()
-    coarse[:3, :3] *= step
-    add(_mask_surface(brain[::step, ::step, ::step], coarse), (0.85, 0.8, 0.75), 0.12)
-    for structure, (color, opacity) in SURFACES.items():
-        mask = grid.masks.get(structure)
-        if mask is not None and mask.any():
-            add(_mask_surface(mask, matrix, smooth=structure != "target"), color, opacity)
+    for polydata, color, opacity in _anatomy_surfaces(grid):
+        add(polydata, color, opacity)
     all_points = []
     for planner, paths in trajectories.items():
         for points in paths:

@@ -61,6 +61,27 @@ def test_the_map_scores_every_entry_as_its_own_plan_would():
     assert above and result.reachable[above].any() and not result.reachable[above].all()
 
 
+def test_a_started_map_is_the_map_and_one_runs_at_a_time():
+    """start_access_map returns while its workers plan (the demo draws meanwhile); its result is
+    access_map's, and a second map cannot start while the first is pending."""
+    from CatheterRLPlannerLib.planning.access import _WORK, start_access_map
+
+    grid = _ball_grid()
+    target = (22, 22, 16)
+    pending = start_access_map(grid, target, workers=2)
+    with pytest.raises(RuntimeError, match="another access map"):
+        start_access_map(grid, target, workers=2)
+    started = pending.result()
+    assert not _WORK
+    direct = access_map(grid, target, workers=1)
+    np.testing.assert_array_equal(started.reachable, direct.reachable)
+    np.testing.assert_array_equal(started.min_clearance_mm, direct.min_clearance_mm)
+    cancelled = start_access_map(grid, target, workers=2)
+    cancelled.cancel()
+    assert not _WORK
+    assert start_access_map(grid, target, workers=1).result().reachable.sum() == direct.reachable.sum()
+
+
 def test_bad_access_input_is_refused():
     grid = _ball_grid()
     with pytest.raises(PlannerInputError, match="occupied|outside"):

@@ -122,6 +122,122 @@ def test_the_certified_curve_check_answers_as_every_sample_would(ndim, distance_
                for n in range(0, count, 7))
 
 
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_the_first_valid_candidate_is_found_as_every_sample_would_find_it(ndim):
+    """Chains checked in a row look first where the last one failed (a hint): whatever the hint
+    and the order, the answers are those of looking up every sample of every chain."""
+    from CatheterRLPlannerLib.space.curves import CurveChecker, hinted_curve_valid, pack_pieces, unit
+
+    rng = np.random.default_rng(5 + ndim)
+    shape = (60, 50, 40)[:ndim]
+    grid = _map(rng.random(shape) < 0.002, 1.0, spacing_mm=1.5)
+    checker = CurveChecker(grid)
+    count = 300
+    starts = rng.uniform(0, 1, (count, 3)) * np.append(np.asarray(shape) - 1, [0] * (3 - ndim)) * 1.5
+    headings = unit(rng.normal(size=(count, 3)) * ([1, 1, 1] if ndim == 3 else [1, 1, 0]))
+    bends = unit(np.cross(headings, rng.normal(size=(count, 3)))) if ndim == 3 else \
+        np.stack([-headings[:, 1], headings[:, 0], np.zeros(count)], axis=1)
+    first = pack_pieces(starts, headings, bends, rng.uniform(0, 0.05, count), rng.uniform(5, 40, count))
+    ends, end_headings = advance(first[:, :3], first[:, 3:6], first[:, 6:9], first[:, 9], first[:, 10])
+    second = pack_pieces(ends, end_headings, np.zeros((count, 3)), np.zeros(count), rng.uniform(5, 40, count))
+    chains = np.stack([first, second], axis=1)
+    counts = rng.integers(1, 3, count)
+    expected = np.array([_every_sample_valid(grid, checker, chains[n, :counts[n]]) for n in range(count)])
+    assert 0.2 < expected.mean() < 0.9
+    for n in range(count):
+        hint = np.array([rng.choice([-1.0, 0.0, 1.0, rng.uniform()])])
+        assert hinted_curve_valid(checker.free, checker.clearance, checker.spacing, checker.radius_mm,
+                                  checker.certify, chains[n], counts[n], checker.step_mm, hint) == expected[n]
+        assert 0.0 <= hint[0] <= 1.0 or (expected[n] and hint[0] < 0)
+    for _ in range(20):
+        order = rng.permutation(count)[:rng.integers(1, 40)]
+        valid = [int(i) for i in order if expected[i]]
+        assert checker.first_valid(chains, counts, order) == (valid[0] if valid else -1)
+
+
+def _reference_two_arc_chains(starts, headings, bends, kappas, fractions, straight_fractions, goal, kappa_max):
+    """The two- and three-piece chains built with the vectorised closed forms (arc_to_point,
+    advance), in the compiled kernel's order (run, state, bend, curvature, fraction)."""
+    rows = []
+    for run_fraction in straight_fractions:
+        for h in range(len(starts)):
+            distance = np.linalg.norm(goal - starts[h])
+            for b in range(bends.shape[1]):
+                for kappa in kappas:
+                    if kappa == 0 and b > 0:
+                        continue
+                    for fraction in fractions:
+                        s = fraction * distance
+                        first = pack_pieces(starts[h], headings[h], bends[h, b], kappa, s)
+                        mid, mid_heading = advance(starts[h][None], headings[h][None], bends[h, b][None],
+                                                   np.array([kappa]), np.array([s]))
+                        chain = [first]
+                        run_end = mid[0]
+                        if run_fraction > 0:
+                            run = run_fraction * distance
+                            chain.append(pack_pieces(mid[0], mid_heading[0], np.zeros(3), 0.0, run))
+                            run_end = mid[0] + mid_heading[0] * run
+                        arc = arc_to_point(run_end[None], mid_heading, goal)
+                        if not (arc["ok"][0] and arc["kappa"][0] <= kappa_max * (1 + 1e-9)):
+                            continue
+                        chain.append(pack_pieces(run_end, mid_heading[0], arc["bend"][0], arc["kappa"][0],
+                                                 arc["length"][0]))
+                        rows.append(np.array(chain))
+    return rows
+
+
+@pytest.mark.parametrize("planar", [False, True])
+def test_the_compiled_candidate_curves_are_the_closed_forms(planar):
+    """The compiled single arcs and two-arc chains are those of the vectorised closed forms, piece
+    by piece and in the same order; every one ends on the goal within the limit."""
+    from CatheterRLPlannerLib.planning.arcs import _bends_normal_to
+    from CatheterRLPlannerLib.space.curves import arcs_around_chord, connection_chains, normal_frame, unit
+
+    rng = np.random.default_rng(11 + planar)
+    flat = np.array([1.0, 1.0, 0.0 if planar else 1.0])
+    goal = rng.uniform(-40, 40, 3) * flat
+    for trial in range(6):
+        kappa_max = [0.005, 0.014, 0.03][trial % 3]
+        starts = goal + rng.uniform(-60, 60, (5, 3)) * flat
+        # Roughly towards the goal, so that many closing arcs exist within the limit.
+        headings = unit(unit(goal - starts) + 0.05 * rng.normal(size=(5, 3)) * flat)
+        bends = np.ascontiguousarray(_bends_normal_to(headings, 8, planar))
+        kappas = np.array([kappa_max, kappa_max / 2, 0.0])
+        fractions, runs = np.array([0.15, 0.3, 0.45, 0.6]), np.array([0.0, 0.25])
+        chains, counts, lengths, origins = connection_chains(starts, headings, bends, kappas, fractions, runs, goal,
+                                                             kappa_max)
+        expected = _reference_two_arc_chains(starts, headings, bends, kappas, fractions, runs, goal, kappa_max)
+        assert len(expected) == len(chains) > 0
+        for chain, count, length, reference in zip(chains, counts, lengths, expected):
+            assert count == len(reference)
+            np.testing.assert_allclose(chain[:count], reference, atol=1e-9)
+            assert not chain[count:].any()
+            assert length == pytest.approx(reference[:, 10].sum(), abs=1e-9)
+            end = curve_samples(chain, count, 0.5)[-1]
+            np.testing.assert_allclose(end, goal, atol=1e-7)
+            assert chain[:count, 9].max() <= kappa_max * (1 + 1e-9)
+        # Single arcs: the chord, then the arcs at each angle (outer) in each plane (inner).
+        start = starts[0]
+        chord = goal - start
+        u, v = normal_frame(unit(chord)[None])
+        arcs = arcs_around_chord(start, goal, kappa_max, 6, 10, planar, u[0], v[0])
+        theta_max = math.asin(min(1.0, kappa_max * np.linalg.norm(chord) / 2))
+        angles = np.repeat(theta_max * np.arange(1, 7) / 6, 2 if planar else 10)
+        if planar:
+            side = np.tile([1.0, -1.0], 6)
+            across = np.array([-chord[1], chord[0], 0.0]) / np.linalg.norm(chord)
+            heads = np.cos(angles)[:, None] * unit(chord) + (np.sin(angles) * side)[:, None] * across
+        else:
+            psi = np.tile(2 * np.pi * np.arange(10) / 10, 6)
+            normal = np.cos(psi)[:, None] * u + np.sin(psi)[:, None] * v
+            heads = np.cos(angles)[:, None] * unit(chord) + np.sin(angles)[:, None] * normal
+        heads = np.vstack([unit(chord)[None], heads])
+        arc = arc_to_point(np.broadcast_to(start, heads.shape), heads, goal)
+        keep = arc["ok"] & (arc["kappa"] <= kappa_max * (1 + 1e-9))
+        reference = pack_pieces(start, heads, arc["bend"], arc["kappa"], arc["length"])[keep]
+        np.testing.assert_allclose(arcs, reference, atol=1e-9)
+
+
 def test_chained_pieces_keep_the_heading_and_the_largest_curvature():
     start, heading = np.zeros(3), np.array([1.0, 0, 0])
     up, down = np.array([0, 1.0, 0]), np.array([0, -1.0, 0])

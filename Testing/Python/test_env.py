@@ -242,3 +242,22 @@ def test_gymnasium_check_env_and_registration(ndim):
     check_env(env.unwrapped, skip_render_check=True)
     observation, _ = env.reset(seed=3)
     assert env.observation_space.contains(observation)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_frame_pools_the_map_as_a_cell_by_cell_maximum_would(seed):
+    """The global frame is a max-pool into ``size`` bins per axis (cell c of n in bin c * size // n):
+    checked against a scatter of every cell, for maps larger and smaller than the frame."""
+    from CatheterRLPlannerLib.rl.env_base import _downsample_max
+
+    rng = np.random.default_rng(seed)
+    for _ in range(40):
+        shape = tuple(int(v) for v in rng.integers(1, 45, rng.integers(2, 4)))
+        size = int(rng.integers(1, 50))
+        occupancy = rng.random(shape) < rng.uniform(0.01, 0.5)
+        expected = np.zeros((size,) * len(shape), np.float32)
+        for cell in np.argwhere(occupancy):
+            expected[tuple(int(c) * size // n for c, n in zip(cell, shape))] = 1.0
+        pooled = _downsample_max(occupancy, size)
+        assert pooled.dtype == np.float32
+        np.testing.assert_array_equal(pooled, expected)

@@ -106,48 +106,85 @@ def access_map(grid: OccupancyGrid, target_cell, device: Device | None = None, f
     target outside the grid or occupied, and :class:`PlannerInputError` for an empty entry region
     or an unknown fallback.
     """
+    return start_access_map(grid, target_cell, device, fallback, workers).result(progress)
+
+
+class PendingAccessMap:
+    """An access map whose entries are being planned in worker processes (:func:`start_access_map`):
+    the caller can do other work meanwhile, then :meth:`result` waits for the map."""
+
+    def __init__(self, grid: OccupancyGrid, target_cell: tuple, device: Device | None, fallback: str | None,
+                 workers: int) -> None:
+        entries = np.argwhere(grid.masks.get("entry", np.zeros(grid.shape, bool)) & grid.free)
+        if not len(entries):
+            raise PlannerInputError("the grid has no free entry candidate (its entry region is empty); rebuild it "
+                                    "with a thinner catheter or check the brain mask")
+        # Checks the target (and the device against the grid) once, with the first entry.
+        PlanningProblem(grid, tuple(int(v) for v in entries[0]), target_cell, device=device).validate()
+        planners = [make_planner("arcs", **options) for _, options in STAGES] + ([make_planner(fallback)]
+                                                                                  if fallback else [])
+        for planner in planners:
+            planner.prepare(grid)
+        self.entries, self.target_cell, self.workers = entries, target_cell, workers
+        self._stages = [name for name, _ in STAGES] + ([fallback] if fallback else [])
+        self._clock = Stopwatch()
+        self._chunks = [np.arange(start, min(start + _CHUNK, len(entries))) for start in range(0, len(entries), _CHUNK)]
+        _WORK.update(grid=grid, target=target_cell, device=device, planners=planners, entries=entries,
+                     stages=self._stages)
+        self._pool = None
+        self._parts = None
+        if workers > 1 and len(self._chunks) > 1:
+            # Forked now, with _WORK set; the chunks are dispatched at once and collected by result().
+            try:
+                self._pool = multiprocessing.get_context("fork").Pool(workers)
+                self._parts = self._pool.imap_unordered(_plan_entries, self._chunks)
+            except BaseException:
+                _WORK.clear()
+                raise
+
+    def result(self, progress=None) -> AccessMap:
+        """The map, once every entry is planned (here, when there is one worker)."""
+        rows = []
+        try:
+            parts = self._parts if self._pool is not None else map(_plan_entries, self._chunks)
+            for part in parts:
+                rows.extend(part)
+                if progress is not None:
+                    progress(len(rows), len(self.entries))
+        finally:
+            self.cancel()
+        rows.sort()
+        return AccessMap(entry_cells=self.entries, reachable=np.array([r[1] for r in rows], bool),
+                         min_clearance_mm=np.array([r[2] for r in rows], float),
+                         length_mm=np.array([r[3] for r in rows], float), planner=[r[4] for r in rows],
+                         target_cell=self.target_cell, time_s=self._clock.elapsed_s, workers=self.workers,
+                         stats={"stages": self._stages})
+
+
+    def cancel(self) -> None:
+        """Stop the workers (nothing happens once the map is collected)."""
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+        _WORK.clear()
+
+
+def start_access_map(grid: OccupancyGrid, target_cell, device: Device | None = None, fallback: str | None = None,
+                     workers: int | None = None) -> PendingAccessMap:
+    """Start :func:`access_map` in worker processes and return at once (its errors are raised here).
+
+    One map at a time: the workers inherit what they plan with from this process when they fork.
+    """
     if fallback is not None and fallback not in FALLBACKS:
         raise PlannerInputError(f"the access map's fallback must be one of {', '.join(FALLBACKS)}, got {fallback!r}")
-    target_cell = tuple(int(v) for v in target_cell)
-    entries = np.argwhere(grid.masks.get("entry", np.zeros(grid.shape, bool)) & grid.free)
-    if not len(entries):
-        raise PlannerInputError("the grid has no free entry candidate (its entry region is empty); rebuild it with a "
-                                "thinner catheter or check the brain mask")
-    # Checks the target (and the device against the grid) once, with the first entry.
-    PlanningProblem(grid, tuple(int(v) for v in entries[0]), target_cell, device=device).validate()
+    if _WORK:
+        raise RuntimeError("another access map is being computed in this process")
     if workers is None:
         from ..threads import choose_threads
         workers = max(1, choose_threads()[0])
     workers = max(1, min(int(workers), os.cpu_count() or 1))
-    planners = [make_planner("arcs", **options) for _, options in STAGES] + ([make_planner(fallback)] if fallback
-                                                                              else [])
-    for planner in planners:
-        planner.prepare(grid)
-    clock = Stopwatch()
-    stages = [name for name, _ in STAGES] + ([fallback] if fallback else [])
-    _WORK.update(grid=grid, target=target_cell, device=device, planners=planners, entries=entries, stages=stages)
-    chunks = [np.arange(start, min(start + _CHUNK, len(entries))) for start in range(0, len(entries), _CHUNK)]
-    rows = []
-    try:
-        if workers == 1 or len(chunks) == 1:
-            for chunk in chunks:
-                rows.extend(_plan_entries(chunk))
-                if progress is not None:
-                    progress(len(rows), len(entries))
-        else:
-            with multiprocessing.get_context("fork").Pool(workers) as pool:
-                for part in pool.imap_unordered(_plan_entries, chunks):
-                    rows.extend(part)
-                    if progress is not None:
-                        progress(len(rows), len(entries))
-    finally:
-        _WORK.clear()
-    rows.sort()
-    reachable = np.array([r[1] for r in rows], bool)
-    return AccessMap(entry_cells=entries, reachable=reachable, min_clearance_mm=np.array([r[2] for r in rows], float),
-                     length_mm=np.array([r[3] for r in rows], float), planner=[r[4] for r in rows],
-                     target_cell=target_cell, time_s=clock.elapsed_s, workers=workers,
-                     stats={"stages": stages})
+    return PendingAccessMap(grid, tuple(int(v) for v in target_cell), device, fallback, workers)
 
 
 

@@ -28,8 +28,8 @@ import numpy as np
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
-from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, advance, arc_to_point, normal_frame,
-                            pack_pieces, unit)
+from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, arcs_around_chord, connection_chains,
+                            normal_frame, unit)
 from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
 
 SHAPES = ("straight", "arc", "two_arcs", "arc_straight_arc")
@@ -92,21 +92,15 @@ def _bends_normal_to(headings: np.ndarray, count: int, planar: bool) -> np.ndarr
 
 def single_arc_candidates(entry_mm, target_mm, kappa_max: float, heading_levels: int, bend_planes: int,
                           planar: bool) -> CurveCandidates:
-    """The straight line and the single arcs entry -> target with curvature <= ``kappa_max``."""
-    chord = target_mm - entry_mm
-    distance = float(np.linalg.norm(chord))
-    theta_max = float(np.arcsin(min(1.0, kappa_max * distance / 2.0)))
-    headings = [unit(chord)[None, :]]
-    if theta_max > 0 and heading_levels > 0:
-        angles = theta_max * np.arange(1, heading_levels + 1) / heading_levels
-        planes = 2 * np.pi * np.arange(bend_planes) / bend_planes
-        headings.append(_around(chord, angles, planes, planar))
-    headings = np.concatenate(headings)
-    arc = arc_to_point(np.broadcast_to(entry_mm, headings.shape), headings, target_mm)
-    ok = arc["ok"] & (arc["kappa"] <= kappa_max * (1 + 1e-9))
-    pieces = pack_pieces(entry_mm, headings, arc["bend"], arc["kappa"], arc["length"])[:, None, :]
-    shapes = np.where(arc["kappa"] > 0, SHAPES.index("arc"), SHAPES.index("straight"))
-    return CurveCandidates(pieces, np.ones(len(pieces), np.int64), arc["length"], shapes).keep(ok)
+    """The straight line and the single arcs entry -> target with curvature <= ``kappa_max``: the arc
+    leaving at each of ``heading_levels`` angles up to the limit's, in each of ``bend_planes``
+    planes around the chord (2D: both sides), compiled (:func:`..space.curves.arcs_around_chord`)."""
+    entry_mm, target_mm = np.asarray(entry_mm, float), np.asarray(target_mm, float)
+    u, v = normal_frame(unit(target_mm - entry_mm)[None, :])
+    pieces = arcs_around_chord(entry_mm, target_mm, float(kappa_max), int(heading_levels), int(bend_planes),
+                               bool(planar), u[0], v[0])
+    shapes = np.where(pieces[:, 9] > 0, SHAPES.index("arc"), SHAPES.index("straight"))
+    return CurveCandidates(pieces[:, None, :], np.ones(len(pieces), np.int64), pieces[:, 10], shapes)
 
 
 def two_arc_candidates(entry_mm, target_mm, kappa_max: float, start_levels: int, start_planes: int,
@@ -131,50 +125,15 @@ def connection_candidates(starts_mm: np.ndarray, headings: np.ndarray, target_mm
     run (``straight_fractions`` of that distance), then the one arc that reaches the target, kept
     when it is within the limit. Returns the candidates and the index of each one's state.
     """
-    starts_mm = np.asarray(starts_mm, float)
-    headings = np.asarray(headings, float)
-    distance = np.linalg.norm(np.asarray(target_mm, float) - starts_mm, axis=1)          # (H,)
-    bends = _bends_normal_to(headings, first_bends, planar)                                # (H, B, 3)
+    starts_mm = np.ascontiguousarray(starts_mm, float)
+    headings = np.ascontiguousarray(headings, float)
+    bends = np.ascontiguousarray(_bends_normal_to(headings, first_bends, planar))            # (H, B, 3)
     kappas = np.array([kappa_max, 0.5 * kappa_max, 0.0])
-    # Broadcast over (H, B, K, L): state, bend, first curvature, first length.
-    shape = (len(headings), bends.shape[1], len(kappas), len(fractions))
-    h = np.broadcast_to(headings[:, None, None, None, :], shape + (3,))
-    x = np.broadcast_to(starts_mm[:, None, None, None, :], shape + (3,))
-    b = np.broadcast_to(bends[:, :, None, None, :], shape + (3,))
-    k = np.broadcast_to(kappas[None, None, :, None], shape)
-    s = np.asarray(fractions, float)[None, None, None, :] * distance[:, None, None, None]
-    s = np.broadcast_to(s, shape)
-    d = np.broadcast_to(distance[:, None, None, None], shape)
-    # A straight first piece does not depend on the bend: keep one bend for it.
-    distinct = (k > 0) | (np.arange(shape[1])[None, :, None, None] == 0)
-    origin = np.broadcast_to(np.arange(shape[0])[:, None, None, None], shape)[distinct]
-    h, x, b, k, s, d = h[distinct], x[distinct], b[distinct], k[distinct], s[distinct], d[distinct]
-    mid, mid_heading = advance(x, h, b, k, s)
-    first = pack_pieces(x, h, b, k, s)
-    parts, origins = [], []
-    for run_fraction in np.asarray(straight_fractions, float):
-        run = run_fraction * d
-        if run_fraction > 0:
-            run_end = mid + mid_heading * run[:, None]
-            straight = pack_pieces(mid, mid_heading, np.zeros_like(mid), np.zeros(len(mid)), run)
-        else:
-            run_end = mid
-        closing = arc_to_point(run_end, mid_heading, target_mm)
-        last = pack_pieces(run_end, mid_heading, closing["bend"], closing["kappa"], closing["length"])
-        ok = closing["ok"] & (closing["kappa"] <= kappa_max * (1 + 1e-9))
-        if run_fraction > 0:
-            pieces = np.stack([first, straight, last], axis=1)
-            counts = np.full(len(first), 3, np.int64)
-            total = s + run + closing["length"]
-            code = SHAPES.index("arc_straight_arc")
-        else:
-            pieces = np.stack([first, last], axis=1)
-            counts = np.full(len(first), 2, np.int64)
-            total = s + closing["length"]
-            code = SHAPES.index("two_arcs")
-        parts.append(CurveCandidates(pieces, counts, total, np.full(len(first), code)).keep(ok))
-        origins.append(origin[ok])
-    return CurveCandidates.concatenate(parts), np.concatenate(origins)
+    chains, counts, lengths, origins = connection_chains(
+        starts_mm, headings, bends, kappas, np.asarray(fractions, float), np.asarray(straight_fractions, float),
+        np.asarray(target_mm, float), float(kappa_max))
+    shapes = np.where(counts == 3, SHAPES.index("arc_straight_arc"), SHAPES.index("two_arcs"))
+    return CurveCandidates(chains, counts, lengths, shapes), origins
 
 
 @dataclass

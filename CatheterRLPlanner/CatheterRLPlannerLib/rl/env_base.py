@@ -254,10 +254,21 @@ def _regions(grid: OccupancyGrid, free: np.ndarray, config: EnvConfig, index: in
 
 def _downsample_max(occupancy: np.ndarray, size: int) -> np.ndarray:
     """Max-pool a map to ``size`` per axis (an obstacle never disappears from the frame)."""
-    out = np.zeros((size,) * occupancy.ndim, dtype=np.float32)
-    index = np.indices(occupancy.shape).reshape(occupancy.ndim, -1)
-    scaled = tuple((index[axis] * size // occupancy.shape[axis]) for axis in range(occupancy.ndim))
-    np.maximum.at(out, scaled, occupancy.ravel().astype(np.float32))
+    # Cell c of an axis of n cells falls in bin c * size // n; the bins are pooled one axis at a
+    # time (a max of maxes), empty bins (size > n) staying 0.
+    out = np.asarray(occupancy, np.float32)
+    for axis in range(out.ndim):
+        n = out.shape[axis]
+        bins = np.arange(n) * size // n
+        present = np.unique(bins)
+        pooled = np.maximum.reduceat(out, np.searchsorted(bins, present), axis=axis)
+        shape = list(out.shape)
+        shape[axis] = size
+        full = np.zeros(shape, np.float32)
+        index = [slice(None)] * out.ndim
+        index[axis] = present
+        full[tuple(index)] = pooled
+        out = full
     return out
 
 

@@ -66,9 +66,9 @@ def connection_piece(position, heading, goal, kappa_max, piece):
         return False
     cos_theta = (heading[0] * d0 + heading[1] * d1 + heading[2] * d2) / distance
     cos_theta = min(1.0, max(-1.0, cos_theta))
-    if cos_theta <= 0.0:
-        return False
     theta = math.acos(cos_theta)
+    if not theta < 0.5 * math.pi:     # as arc_to_point: a heading at 90 degrees or more is refused
+        return False
     for a in range(3):
         piece[a] = position[a]
         piece[3 + a] = heading[a]
@@ -84,10 +84,137 @@ def connection_piece(position, heading, goal, kappa_max, piece):
     a1 = d1 - cos_theta * distance * heading[1]
     a2 = d2 - cos_theta * distance * heading[2]
     norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-    piece[6], piece[7], piece[8] = a0 / norm, a1 / norm, a2 / norm
+    if norm > 0.0:        # 0 only for a heading within rounding of the chord: then no bend at all
+        piece[6], piece[7], piece[8] = a0 / norm, a1 / norm, a2 / norm
     piece[9] = kappa
     piece[10] = theta * distance / math.sin(theta)
     return True
+
+
+@numba.njit(cache=True)
+def arcs_around_chord(start, goal, kappa_max, levels, planes, planar, u, v):
+    """The straight line and the single arcs start -> goal within ``kappa_max`` (mm frame).
+
+    Their start headings are the chord's direction, then, for each of ``levels`` angles up to the
+    limit's asin(kappa_max |chord| / 2) (outer loop), one per bending plane: ``planes`` azimuths
+    2 pi j / planes around the chord, in the frame ``u``, ``v`` normal to it (2D, ``planar``: the
+    two sides of the chord in the map's plane). Returns the arcs that exist, (N, PIECE_WIDTH), in
+    that order.
+    """
+    d0, d1, d2 = goal[0] - start[0], goal[1] - start[1], goal[2] - start[2]
+    distance = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    axis = np.zeros(3)
+    if distance > 0.0:
+        axis[0], axis[1], axis[2] = d0 / distance, d1 / distance, d2 / distance
+    theta_max = math.asin(min(1.0, kappa_max * distance / 2.0))
+    sides = 2 if planar else planes
+    rounds = levels if theta_max > 0.0 else 0
+    out = np.empty((1 + rounds * sides, PIECE_WIDTH))
+    heading = np.empty(3)
+    row = 0
+    if connection_piece(start, axis, goal, kappa_max, out[row]):
+        row += 1
+    for level in range(1, rounds + 1):
+        angle = theta_max * level / levels
+        c, n = math.cos(angle), math.sin(angle)
+        for j in range(sides):
+            if planar:
+                side = 1.0 if j == 0 else -1.0
+                heading[0] = c * axis[0] - n * side * axis[1]
+                heading[1] = c * axis[1] + n * side * axis[0]
+                heading[2] = c * axis[2]
+            else:
+                psi = 2.0 * math.pi * j / planes
+                for a in range(3):
+                    heading[a] = c * axis[a] + n * (math.cos(psi) * u[a] + math.sin(psi) * v[a])
+            if connection_piece(start, heading, goal, kappa_max, out[row]):
+                row += 1
+    return out[:row]
+
+
+@numba.njit(cache=True)
+def connection_chains(starts, headings, bends, kappas, fractions, straight_fractions, goal, kappa_max):
+    """Chains from states to ``goal``: a first piece, an optional straight run, then the arc that
+    reaches the goal, kept when that arc is within ``kappa_max``.
+
+    From each state h (``starts``/``headings`` (H, 3)), the first piece bends towards ``bends[h, b]``
+    ((H, B, 3), unit, normal to the heading) with curvature ``kappas[k]`` (a zero curvature is one
+    straight piece, made once with b = 0) for ``fractions[l]`` of the state's distance to the goal;
+    the run is ``straight_fractions[r]`` of that distance (none for 0). Rows come in the order
+    (r, h, b, k, l), each loop nested in the one before. Returns the chains (N, 3, PIECE_WIDTH, zero
+    padded), their piece counts, total lengths and each one's state h.
+    """
+    n_states, n_bends = bends.shape[0], bends.shape[1]
+    # The first pieces and where they end, once for every run length.
+    n_first = n_states * n_bends * kappas.shape[0] * fractions.shape[0]
+    firsts = np.empty((n_first, PIECE_WIDTH))
+    mids = np.empty((n_first, 6))
+    first_state = np.empty(n_first, np.int64)
+    distances = np.empty(n_states)
+    point = np.empty(3)
+    tangent = np.empty(3)
+    m = 0
+    for h in range(n_states):
+        d0, d1, d2 = goal[0] - starts[h, 0], goal[1] - starts[h, 1], goal[2] - starts[h, 2]
+        distances[h] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        for b in range(n_bends):
+            for k in range(kappas.shape[0]):
+                if not (kappas[k] > 0.0 or b == 0):
+                    continue
+                for l in range(fractions.shape[0]):
+                    first = firsts[m]
+                    for a in range(3):
+                        first[a] = starts[h, a]
+                        first[3 + a] = headings[h, a]
+                        first[6 + a] = bends[h, b, a]
+                    first[9] = kappas[k]
+                    first[10] = fractions[l] * distances[h]
+                    piece_point(first, first[10], point)
+                    piece_heading(first, first[10], tangent)
+                    for a in range(3):
+                        mids[m, a] = point[a]
+                        mids[m, 3 + a] = tangent[a]
+                    first_state[m] = h
+                    m += 1
+    most = straight_fractions.shape[0] * m
+    chains = np.empty((most, 3, PIECE_WIDTH))     # every kept row is written whole below
+    counts = np.zeros(most, np.int64)
+    lengths = np.zeros(most)
+    origins = np.zeros(most, np.int64)
+    run_end = np.empty(3)
+    mid_heading = np.empty(3)
+    row = 0
+    for r in range(straight_fractions.shape[0]):
+        for f in range(m):
+            for q in range(PIECE_WIDTH):
+                chains[row, 0, q] = firsts[f, q]
+            run = straight_fractions[r] * distances[first_state[f]]
+            last = 1
+            if straight_fractions[r] > 0.0:
+                for a in range(3):
+                    chains[row, 1, a] = mids[f, a]
+                    chains[row, 1, 3 + a] = mids[f, 3 + a]
+                    chains[row, 1, 6 + a] = 0.0
+                    run_end[a] = mids[f, a] + mids[f, 3 + a] * run
+                chains[row, 1, 9] = 0.0
+                chains[row, 1, 10] = run
+                last = 2
+            else:
+                for a in range(3):
+                    run_end[a] = mids[f, a]
+            for a in range(3):
+                mid_heading[a] = mids[f, 3 + a]
+            if not connection_piece(run_end, mid_heading, goal, kappa_max, chains[row, last]):
+                continue          # the row is written again by the next candidate
+            for q in range(last + 1, 3):
+                for w in range(PIECE_WIDTH):
+                    chains[row, q, w] = 0.0
+            counts[row] = last + 1
+            s = firsts[f, 10]
+            lengths[row] = s + run + chains[row, last, 10] if last == 2 else s + chains[row, last, 10]
+            origins[row] = first_state[f]
+            row += 1
+    return chains[:row], counts[:row], lengths[:row], origins[:row]
 
 
 @numba.njit(cache=True)
@@ -194,19 +321,55 @@ def curve_valid(free, clearance, spacing, radius, certify, pieces, count, step):
     are no further from it than that, so their clearance is at least the radius and they are not
     looked up. The answer is the one of looking up every sample.
     """
+    return hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count, step, np.full(1, -1.0))
+
+
+@numba.njit(cache=True)
+def _fails_at(free, clearance, spacing, radius, piece, s, point):
+    piece_point(piece, s, point)
+    return _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2]) < radius
+
+
+@numba.njit(cache=True)
+def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count, step, hint):
+    """:func:`curve_valid`, first looking up the sample nearest ``hint[0]``, a fraction of the chain's
+    length (none when negative); a rejected chain leaves in ``hint[0]`` the fraction where it failed.
+
+    Candidates checked one after another share their entry and target, so they tend to be blocked
+    at the same place: looking there first rejects most of them with one lookup. It only adds a
+    lookup of one of the chain's own samples, so the answer is unchanged.
+    """
     point = np.empty(3)
+    total = 0.0
+    for p in range(count):
+        total += pieces[p, 10]
+    if hint[0] >= 0.0 and total > 0.0:
+        wanted, base = hint[0] * total, 0.0
+        for p in range(count):
+            length = pieces[p, 10]
+            if wanted <= base + length or p == count - 1:
+                n = _samples_of(length, step)
+                i = min(n, max(1, int(round((wanted - base) / length * n)))) if length > 0.0 else n
+                if _fails_at(free, clearance, spacing, radius, pieces[p], length * i / n, point):
+                    return False
+                break
+            base += length
     for a in range(3):
         point[a] = pieces[0, a]
     value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
     if value < radius:
+        hint[0] = 0.0
         return False
     safe_until = _certified_mm(value, radius, certify, point)          # what the start vouches for
+    base = 0.0
     for p in range(count):
-        n = _samples_of(pieces[p, 10], step)
+        length = pieces[p, 10]
+        n = _samples_of(length, step)
         for i in range(16, n + 1, 16):
-            piece_point(pieces[p], pieces[p, 10] * i / n, point)
-            if _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2]) < radius:
+            if _fails_at(free, clearance, spacing, radius, pieces[p], length * i / n, point):
+                hint[0] = (base + length * i / n) / total
                 return False
+        base += length
     base = 0.0
     for p in range(count):
         length = pieces[p, 10]
@@ -218,6 +381,7 @@ def curve_valid(free, clearance, spacing, radius, certify, pieces, count, step):
             piece_point(pieces[p], length * i / n, point)
             value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
             if value < radius:
+                hint[0] = s / total
                 return False
             safe_until = s + _certified_mm(value, radius, certify, point)
         base += length
@@ -247,9 +411,10 @@ def min_clearance_mm(clearance, spacing, samples):
 @numba.njit(cache=True)
 def first_valid_curve(free, clearance, spacing, radius, certify, pieces, counts, order, step):
     """The first index of ``order`` whose chain ``pieces[index, :counts[index]]`` is valid; -1 if none."""
+    hint = np.full(1, -1.0)
     for position in range(order.shape[0]):
         index = order[position]
-        if curve_valid(free, clearance, spacing, radius, certify, pieces[index], counts[index], step):
+        if hinted_curve_valid(free, clearance, spacing, radius, certify, pieces[index], counts[index], step, hint):
             return index
     return -1
 
