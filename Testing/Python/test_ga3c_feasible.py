@@ -210,3 +210,58 @@ def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path
     assert np.degrees(np.arccos(np.clip(start_heading @ chord, -1, 1))) > 30.0
     monkeypatch.setattr(ga3c_planner, "DEVICE_CONE_SHARE", {2: 0.0, 3: 0.0})
     assert not make_planner("ga3c", model_path=model).solve(problem).success
+
+
+def _two_wall_maze(rng):
+    """A 220 x 120 mm map (2 mm cells) crossed by two walls whose gaps lie on opposite sides: the
+    catheter must bend one way through the first and back through the second (two bends)."""
+    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+
+    vessels = np.zeros((110, 60), bool)
+    sides = rng.permutation(2)
+    for wall, row in enumerate(np.array([20, 90]) + rng.integers(-4, 5, 2)):
+        width = int(rng.integers(7, 11))
+        column = int(rng.integers(4, 10)) if sides[wall] == 0 else int(rng.integers(50 - width, 56 - width))
+        vessels[row:row + 2, :] = True
+        vessels[row:row + 2, column:column + width] = False
+    matrix = np.zeros((4, 3))
+    matrix[0, 0] = matrix[1, 1] = 2.0
+    matrix[3, 2] = 1.0
+    empty = np.zeros_like(vessels)
+    return assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, matrix, RADIUS_MM, {},
+                         entry_min_height_mm=None)
+
+
+def test_the_trained_policy_beats_the_arcs_family_on_pairs_that_need_two_bends(tmp_path, straight_steering_model):
+    """On 16 mazes that no single arc passes, the shipped 2D model's plans are feasible on at least
+    80 % of the pairs, where the closed-form arcs family (single, two-arc and arc-straight-arc
+    curves) passes at most a quarter (measured: 16 and 2 of 16).
+
+    The control is a policy that never bends, given the same rollouts and connections. With the
+    default 64 rollouts it also passes all 16: there, the insertion headings and the connections
+    from the trails do the work. With 8 rollouts the policy's steering shows (measured: trained 9,
+    straight 7), and the trained policy must do at least as well."""
+    rng = np.random.default_rng(2020)
+    device = _device(0.03)
+    straight_model = straight_steering_model(tmp_path, 2)
+    planners = {"trained": make_planner("ga3c"), "straight": make_planner("ga3c", model_path=straight_model),
+                "trained_k8": make_planner("ga3c", k=8),
+                "straight_k8": make_planner("ga3c", k=8, model_path=straight_model),
+                "arcs": make_planner("arcs")}
+    single = make_planner("arcs", two_arcs=False)
+    wins = dict.fromkeys(planners, 0)
+    pairs = 16
+    for index in range(pairs):
+        grid = _two_wall_maze(rng)
+        problem = PlanningProblem(grid, (3, int(rng.integers(20, 40))), (106, int(rng.integers(20, 40))),
+                                  device=device, seed=index)
+        assert not plan_and_measure(single, problem).result.success          # no single arc: two bends needed
+        for name, planner in planners.items():
+            measured = plan_and_measure(planner, problem)
+            if measured.result.success:
+                assert measured.metrics.feasible
+                assert measured.metrics.max_curvature_per_mm <= 0.03 * (1 + 1e-6)
+            wins[name] += measured.result.success
+    assert wins["trained"] >= 0.8 * pairs, wins
+    assert wins["arcs"] <= 0.25 * pairs, wins
+    assert wins["trained_k8"] >= wins["straight_k8"], wins
