@@ -480,13 +480,15 @@ class GA3C:
             if process is not None and process.is_alive():
                 process.kill()
                 process.join(timeout=1.0)
-        for process in self.processes:
-            if process is not None and hasattr(process, "actor"):       # a Ray agent: end its actor too
+        # An agent is a process (its reply queue has a feeder thread to release) or a Ray agent
+        # (a thread whose actor outlives it, so the actor is ended too).
+        for process, replies in zip(self.processes, self.reply_queues):
+            if isinstance(process, mp.process.BaseProcess):
+                if replies is not None:
+                    replies.cancel_join_thread()
+                    replies.close()
+            elif process is not None:
                 process.kill()
-        for q in self.reply_queues:
-            if q is not None and hasattr(q, "cancel_join_thread"):       # a process's queue
-                q.cancel_join_thread()
-                q.close()
         for pipe in self.request_pipes + self.segment_pipes:
             if pipe is not None:
                 pipe.close()
