@@ -94,17 +94,22 @@ def _trajectories(result: dict, pair: int | None = None) -> dict:
 
 
 def render_pictures(grid, result: dict, out_dir: Path) -> list[str]:
-    """The paper's Fig. 7: a whole-brain sagittal view and a close-up of one pair's paths."""
+    """The paper's Fig. 7: whole-brain sagittal and coronal views of every pair's paths, and the
+    close-up of pair 0 that the evaluation's report has already drawn (``write_outputs``)."""
     from .render import render_scene
 
     pictures = []
     first = _trajectories(result, pair=0)
     entry = next(iter(first.values()))[0][0] if first else None
     target = next(iter(first.values()))[0][-1] if first else None
-    for view, paths in (("sagittal", _trajectories(result)), ("coronal", _trajectories(result)), ("closeup", first)):
+    for view in ("sagittal", "coronal"):
         path = out_dir / f"render_3d_{view}.png"
-        render_scene(grid, paths, path, view, entries_ras=None if entry is None else [entry], target_ras=target)
+        render_scene(grid, _trajectories(result), path, view, entries_ras=None if entry is None else [entry],
+                     target_ras=target)
         pictures.append(path.name)
+    closeup = out_dir / f"render_3d_patient{DEMO_PATIENT}_closeup.png"
+    if closeup.exists():
+        pictures.append(closeup.name)
     return pictures
 
 

@@ -2,11 +2,18 @@
 
     .venv/bin/python Testing/Benchmarks/bench_ga3c_planning.py [--dim 3] [--patients 7|all|1,2,...]
                                                                [--pairs 20] [--repeats 3] [--out FILE.json]
-                                                               [--competing N | --quiet-and-loaded]
+                                                               [--competing N | --quiet-and-loaded |
+                                                                --issue-targets]
                                                                [--spacing 2|1]
 
 ``--spacing 1`` plans on the patients' 1 mm grids (``grid``'s default) the pairs drawn on their 2 mm
 grids (mapped through RAS to the 1 mm cells), so that both spacings plan the same anatomy and pairs.
+
+``--issue-targets`` measures every target of the speed issue in one run, each part in a fresh process:
+GA3C against A* at 2 mm (quiet, then with one competing process) and at 1 mm; RRT*'s search share
+with a 1 s budget and every planner's ``prepare_s`` on patient 7's 256^3 1 mm grid, through the batch
+CLI; the demo from empty caches (``NUMBA_CACHE_DIR`` and ``CATHETER_RL_PLANNER_CACHE`` new folders)
+and warm. It prints each target beside its measurement, met or missed.
 
 ``--competing N`` runs N CPU-bound processes (busy loops) from before the benchmark starts to its end,
 as a user's plan meets a machine that is already busy. ``--quiet-and-loaded`` runs the benchmark
@@ -68,9 +75,13 @@ def main(argv=None) -> int:
     parser.add_argument("--spacing", type=float, default=2.0, help="grid spacing in mm (default 2, the cohort's)")
     parser.add_argument("--quiet-and-loaded", action="store_true",
                         help="run quiet and with one competing process, in fresh processes, side by side")
+    parser.add_argument("--issue-targets", action="store_true",
+                        help="measure every speed target (GA3C at 2 and 1 mm, loaded, RRT*, preparation, demo)")
     args = parser.parse_args(argv)
     if args.quiet_and_loaded:
         return _quiet_and_loaded(args)
+    if args.issue_targets:
+        return _issue_targets(args)
     competitors = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.competing)]
     try:
         return _run(args)
@@ -81,14 +92,7 @@ def main(argv=None) -> int:
 
 
 def _quiet_and_loaded(args) -> int:
-    results = {}
-    for competing in (0, 1):
-        with tempfile.NamedTemporaryFile(suffix=".json") as handle:
-            command = [sys.executable, __file__, "--dim", str(args.dim), "--patients", args.patients, "--pairs",
-                       str(args.pairs), "--repeats", str(args.repeats), "--competing", str(competing),
-                       "--spacing", str(args.spacing), "--out", handle.name]
-            subprocess.run(command, check=True)
-            results[competing] = json.loads(open(handle.name).read())
+    results = {competing: _fresh_run(args, competing, args.spacing) for competing in (0, 1)}
     print(f"\n{'planner':48s} {'quiet median':>13s} {'p90':>8s} {'loaded median':>14s} {'p90':>8s} "
           f"{'median x':>9s} {'p90 x':>7s}")
     rows = []
@@ -106,6 +110,121 @@ def _quiet_and_loaded(args) -> int:
                                      "repeats": args.repeats, "quiet": results[0], "loaded": results[1],
                                      "rows": rows})
     return 0
+
+
+def _fresh_run(args, competing: int, spacing_mm: float) -> dict:
+    """This benchmark in a fresh process (its own thread policy and caches), its JSON results."""
+    with tempfile.NamedTemporaryFile(suffix=".json") as handle:
+        command = [sys.executable, __file__, "--dim", str(args.dim), "--patients", args.patients, "--pairs",
+                   str(args.pairs), "--repeats", str(args.repeats), "--competing", str(competing),
+                   "--spacing", str(spacing_mm), "--out", handle.name]
+        subprocess.run(command, check=True)
+        return json.loads(open(handle.name).read())
+
+
+def _cli() -> list[str]:
+    """The installed command, as a user runs it."""
+    from pathlib import Path
+
+    script = Path(sys.executable).with_name("catheter-rl-planner")
+    if script.exists():
+        return [str(script)]
+    return [sys.executable, "-c", "import sys; from CatheterRLPlannerLib.cli import main; sys.exit(main())"]
+
+
+def _batch_on_fine_grid(folder) -> dict:
+    """RRT*'s search share (1 s budget) and each planner's preparation on patient 7's 1 mm grid,
+    5 pairs drawn on it, through ``plan --grid --pairs`` (a fresh process per planner)."""
+    from pathlib import Path
+
+    from CatheterRLPlannerLib.anatomy import cohort
+    from CatheterRLPlannerLib.anatomy.grid import save_grid
+
+    folder = Path(folder)
+    grid = cohort.get_grid(7, "reduced", spacing_mm=1.0)
+    save_grid(grid, folder / "grid_1mm")
+    pairs = protocol.draw_pairs(grid, 5, 2027)
+    pairs_file = folder / "pairs.json"
+    pairs_file.write_text(json.dumps([{"entry_ras": grid.index_to_ras_points(np.asarray(e, float)).tolist(),
+                                       "target_ras": grid.index_to_ras_points(np.asarray(t, float)).tolist()}
+                                      for e, t in pairs]))
+    out = {"shape": list(grid.shape)}
+    for planner in ("rrtstar", "ga3c", "arcs", "lattice", "astar"):
+        command = _cli() + ["plan", "--grid", str(folder / "grid_1mm"), "--pairs", str(pairs_file),
+                            "--planner", planner] + (["--budget-s", "1"] if planner == "rrtstar" else [])
+        done = subprocess.run(command, capture_output=True, text=True)
+        if done.returncode not in (0, 1):          # 1: some pair has no path, which is an answer
+            raise RuntimeError(f"{' '.join(command)} failed: {done.stderr.strip()[-500:]}")
+        batch = json.loads(done.stdout)
+        out[planner] = {"prepare_s": batch["prepare_s"]}
+        if planner == "rrtstar":
+            out[planner]["search_share"] = [r["stats"]["search_s"] / r["time_s"] for r in batch["results"]]
+    return out
+
+
+def _demo_times(folder) -> dict:
+    """Whole-process wall seconds of ``demo``: from new, empty caches, then warm (the second of two
+    runs on the caches the first filled)."""
+    import os
+    import time
+    from pathlib import Path
+
+    folder = Path(folder)
+    cold_env = {**os.environ, "NUMBA_CACHE_DIR": str(folder / "numba"),
+                "CATHETER_RL_PLANNER_CACHE": str(folder / "cache")}
+    times = {}
+    for label, env, runs in (("cold", cold_env, 1), ("warm", None, 2)):
+        for run in range(runs):
+            started = time.perf_counter()
+            subprocess.run(_cli() + ["demo", "--out", str(folder / f"demo_{label}_{run}")], check=True, env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            times[label] = time.perf_counter() - started
+    return times
+
+
+def _issue_targets(args) -> int:
+    quiet = _fresh_run(args, 0, 2.0)
+    loaded = _fresh_run(args, 1, 2.0)
+    fine = _fresh_run(args, 0, 1.0)
+    with tempfile.TemporaryDirectory() as folder:
+        batch = _batch_on_fine_grid(folder)
+        demo = _demo_times(folder)
+
+    def row(result, label):
+        return next(r for r in result["rows"] if r["planner"] == label)
+
+    default = next(label for label in configurations(args.dim) if label.startswith("steer") and "default" in label)
+    q2, l2, f1 = row(quiet, default), row(loaded, default), row(fine, default)
+    ms = 1e3
+    astar_2mm, astar_1mm = row(quiet, "A*")["time_s_median"] * ms, row(fine, "A*")["time_s_median"] * ms
+    checks = [
+        ("2 mm: GA3C median <= 50 ms", f"{q2['time_s_median'] * ms:.1f} ms", q2["time_s_median"] <= TARGET_S),
+        ("2 mm: GA3C p90 <= 150 ms", f"{q2['time_s_p90'] * ms:.1f} ms", q2["time_s_p90"] <= 0.150),
+        ("2 mm: GA3C median <= 2x A*", f"{q2['ratio_to_astar']:.2f}x (A* {astar_2mm:.1f} ms)",
+         q2["ratio_to_astar"] <= 2.0),
+        ("1 mm: GA3C median <= 50 ms", f"{f1['time_s_median'] * ms:.1f} ms", f1["time_s_median"] <= TARGET_S),
+        ("1 mm: GA3C p90 <= 150 ms", f"{f1['time_s_p90'] * ms:.1f} ms", f1["time_s_p90"] <= 0.150),
+        ("1 mm: GA3C median <= 1x A*", f"{f1['ratio_to_astar']:.2f}x (A* {astar_1mm:.1f} ms)",
+         f1["ratio_to_astar"] <= 1.0),
+        ("loaded median <= 2x quiet", f"{l2['time_s_median'] / q2['time_s_median']:.2f}x "
+         f"({l2['time_s_median'] * ms:.1f} against {q2['time_s_median'] * ms:.1f} ms)",
+         l2["time_s_median"] <= 2 * q2["time_s_median"]),
+        ("RRT* (1 s, 256^3 1 mm): >= 90 % search", f"{min(batch['rrtstar']['search_share']):.1%} (the least of 5)",
+         min(batch["rrtstar"]["search_share"]) >= 0.9),
+        ("preparation <= 3 s (256^3 1 mm)", ", ".join(f"{name} {batch[name]['prepare_s']:.2f} s"
+                                                      for name in ("ga3c", "arcs", "lattice", "rrtstar", "astar")),
+         max(batch[name]["prepare_s"] for name in ("ga3c", "arcs", "lattice", "rrtstar", "astar")) <= 3.0),
+        ("demo from empty caches <= 120 s", f"{demo['cold']:.1f} s", demo["cold"] <= 120.0),
+        ("warm demo <= 30 s", f"{demo['warm']:.1f} s", demo["warm"] <= 30.0),
+    ]
+    print(f"\n{'target':42s} {'measured':58s} verdict")
+    for target, measured, met in checks:
+        print(f"{target:42s} {measured:58s} {'met' if met else 'MISSED'}")
+    if args.out:
+        write_json_atomic(args.out, {"quiet_2mm": quiet, "loaded_2mm": loaded, "quiet_1mm": fine, "batch_1mm": batch,
+                                     "demo_wall_s": demo, "checks": [{"target": t, "measured": m, "met": bool(ok)}
+                                                                     for t, m, ok in checks]})
+    return 0 if all(ok for _, _, ok in checks) else 1
 
 
 def _same_pairs_on(patient: int, grid, pairs, spacing_mm: float, dim: int):
