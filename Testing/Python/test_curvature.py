@@ -145,10 +145,11 @@ def test_the_first_valid_candidate_is_found_as_every_sample_would_find_it(ndim):
     expected = np.array([_every_sample_valid(grid, checker, chains[n, :counts[n]]) for n in range(count)])
     assert 0.2 < expected.mean() < 0.9
     for n in range(count):
-        hint = np.array([rng.choice([-1.0, 0.0, 1.0, rng.uniform()])])
-        assert hinted_curve_valid(checker.free, checker.clearance, checker.spacing, checker.radius_mm,
-                                  checker.certify, chains[n], counts[n], checker.step_mm, hint) == expected[n]
-        assert 0.0 <= hint[0] <= 1.0 or (expected[n] and hint[0] < 0)
+        hint = float(rng.choice([-1.0, 0.0, 1.0, rng.uniform()]))
+        valid, hint = hinted_curve_valid(checker.free, checker.clearance, checker.spacing, checker.radius_mm,
+                                         checker.certify, chains[n], counts[n], checker.step_mm, hint)
+        assert valid == expected[n]
+        assert 0.0 <= hint <= 1.0 or (expected[n] and hint < 0)
     for _ in range(20):
         order = rng.permutation(count)[:rng.integers(1, 40)]
         valid = [int(i) for i in order if expected[i]]

@@ -162,7 +162,6 @@ class PendingAccessMap:
                          target_cell=self.target_cell, time_s=self._clock.elapsed_s, workers=self.workers,
                          stats={"stages": self._stages})
 
-
     def cancel(self) -> None:
         """Stop the workers (nothing happens once the map is collected)."""
         if self._pool is not None:

@@ -321,7 +321,7 @@ def curve_valid(free, clearance, spacing, radius, certify, pieces, count, step):
     are no further from it than that, so their clearance is at least the radius and they are not
     looked up. The answer is the one of looking up every sample.
     """
-    return hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count, step, np.full(1, -1.0))
+    return hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count, step, -1.0)[0]
 
 
 @numba.njit(cache=True)
@@ -332,8 +332,9 @@ def _fails_at(free, clearance, spacing, radius, piece, s, point):
 
 @numba.njit(cache=True)
 def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count, step, hint):
-    """:func:`curve_valid`, first looking up the sample nearest ``hint[0]``, a fraction of the chain's
-    length (none when negative); a rejected chain leaves in ``hint[0]`` the fraction where it failed.
+    """(:func:`curve_valid`, the next hint): the chain is checked first at the sample nearest
+    ``hint``, a fraction of its length (none when negative), and a rejected chain gives as the next
+    hint the fraction where it failed (a valid one gives ``hint`` back).
 
     Candidates checked one after another share their entry and target, so they tend to be blocked
     at the same place: looking there first rejects most of them with one lookup. It only adds a
@@ -343,23 +344,22 @@ def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count,
     total = 0.0
     for p in range(count):
         total += pieces[p, 10]
-    if hint[0] >= 0.0 and total > 0.0:
-        wanted, base = hint[0] * total, 0.0
+    if hint >= 0.0 and total > 0.0:
+        wanted, base = hint * total, 0.0
         for p in range(count):
             length = pieces[p, 10]
             if wanted <= base + length or p == count - 1:
                 n = _samples_of(length, step)
                 i = min(n, max(1, int(round((wanted - base) / length * n)))) if length > 0.0 else n
                 if _fails_at(free, clearance, spacing, radius, pieces[p], length * i / n, point):
-                    return False
+                    return False, hint
                 break
             base += length
     for a in range(3):
         point[a] = pieces[0, a]
     value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
     if value < radius:
-        hint[0] = 0.0
-        return False
+        return False, 0.0
     safe_until = _certified_mm(value, radius, certify, point)          # what the start vouches for
     base = 0.0
     for p in range(count):
@@ -367,8 +367,7 @@ def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count,
         n = _samples_of(length, step)
         for i in range(16, n + 1, 16):
             if _fails_at(free, clearance, spacing, radius, pieces[p], length * i / n, point):
-                hint[0] = (base + length * i / n) / total
-                return False
+                return False, (base + length * i / n) / total
         base += length
     base = 0.0
     for p in range(count):
@@ -381,11 +380,10 @@ def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count,
             piece_point(pieces[p], length * i / n, point)
             value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
             if value < radius:
-                hint[0] = s / total
-                return False
+                return False, s / total
             safe_until = s + _certified_mm(value, radius, certify, point)
         base += length
-    return True
+    return True, hint
 
 
 @numba.njit(cache=True, parallel=True)
@@ -411,10 +409,12 @@ def min_clearance_mm(clearance, spacing, samples):
 @numba.njit(cache=True)
 def first_valid_curve(free, clearance, spacing, radius, certify, pieces, counts, order, step):
     """The first index of ``order`` whose chain ``pieces[index, :counts[index]]`` is valid; -1 if none."""
-    hint = np.full(1, -1.0)
+    hint = -1.0
     for position in range(order.shape[0]):
         index = order[position]
-        if hinted_curve_valid(free, clearance, spacing, radius, certify, pieces[index], counts[index], step, hint):
+        valid, hint = hinted_curve_valid(free, clearance, spacing, radius, certify, pieces[index], counts[index],
+                                         step, hint)
+        if valid:
             return index
     return -1
 
