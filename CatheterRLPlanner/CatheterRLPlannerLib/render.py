@@ -14,7 +14,7 @@ import numpy as np
 
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
-from .anatomy.grid import OccupancyGrid  # noqa: E402
+from .anatomy.grid import OccupancyGrid, PreparedGrids  # noqa: E402
 from .io_utils import atomic_path  # noqa: E402
 from .style import ENTRY_POINT_COLOR, STRUCTURE_COLORS, TARGET_POINT_COLOR, planner_color  # noqa: E402
 
@@ -57,27 +57,28 @@ def _mask_surface(mask: np.ndarray, ijk_to_ras: np.ndarray, smooth: bool = True)
     return normals.GetOutput()
 
 
-# The last grid's anatomy surfaces: the demo draws one grid five times. The grid itself is held,
-# so its id cannot be reused by another grid while it is the key.
-_LAST_ANATOMY: dict = {"grid": None, "surfaces": None}
+# The anatomy surfaces of the last grid drawn: the demo draws one grid five times.
+_ANATOMY = PreparedGrids()
 
 
 def _anatomy_surfaces(grid: OccupancyGrid) -> list:
     """(polydata, colour, opacity) of the brain shell and the structures of ``grid``, in RAS."""
-    if _LAST_ANATOMY["grid"] is not grid:
-        matrix = np.asarray(grid.ijk_to_ras, float)
-        brain = ~grid.masks["outside_brain"]
-        # A coarse brain shell is enough for context and keeps rendering quick.
-        step = 2 if max(grid.shape) > 160 else 1
-        coarse = matrix.copy()
-        coarse[:3, :3] *= step
-        surfaces = [(_mask_surface(brain[::step, ::step, ::step], coarse), (0.85, 0.8, 0.75), 0.12)]
-        for structure, (color, opacity) in SURFACES.items():
-            mask = grid.masks.get(structure)
-            if mask is not None and mask.any():
-                surfaces.append((_mask_surface(mask, matrix, smooth=structure != "target"), color, opacity))
-        _LAST_ANATOMY.update(grid=grid, surfaces=surfaces)
-    return _LAST_ANATOMY["surfaces"]
+    return _ANATOMY.get(grid, _build_anatomy_surfaces)
+
+
+def _build_anatomy_surfaces(grid: OccupancyGrid) -> list:
+    matrix = np.asarray(grid.ijk_to_ras, float)
+    brain = ~grid.masks["outside_brain"]
+    # A coarse brain shell is enough for context and keeps rendering quick.
+    step = 2 if max(grid.shape) > 160 else 1
+    coarse = matrix.copy()
+    coarse[:3, :3] *= step
+    surfaces = [(_mask_surface(brain[::step, ::step, ::step], coarse), (0.85, 0.8, 0.75), 0.12)]
+    for structure, (color, opacity) in SURFACES.items():
+        mask = grid.masks.get(structure)
+        if mask is not None and mask.any():
+            surfaces.append((_mask_surface(mask, matrix, smooth=structure != "target"), color, opacity))
+    return surfaces
 
 
 def _tube(points_ras: np.ndarray, radius_mm: float):

@@ -835,5 +835,26 @@ def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
                          catheter_radius_mm=float(summary["catheter_radius_mm"]), metadata=metadata)
 
 
-__all__ = ["GridConfig", "LABELS", "OccupancyGrid", "TargetSpec", "assemble_grid", "build_grid", "load_grid",
+class PreparedGrids:
+    """A per-grid preparation (a planner's, the renderer's surfaces), kept for the grid it was made
+    for, one grid at a time.
+
+    ``get(grid, build)`` returns the prepared value of ``grid``, building it with ``build(grid)``
+    only when the grid is new; the grid object itself is the key (held, so its id is never reused).
+    """
+
+    def __init__(self) -> None:
+        self._grid = None
+        self._value = None
+        self.builds = 0
+
+    def get(self, grid: OccupancyGrid, build):
+        if self._grid is not grid:
+            self._value = build(grid)
+            self._grid = grid
+            self.builds += 1
+        return self._value
+
+
+__all__ = ["GridConfig", "LABELS", "OccupancyGrid", "PreparedGrids", "TargetSpec", "assemble_grid", "build_grid", "load_grid",
            "parse_target", "save_grid", "sphere_mask"]

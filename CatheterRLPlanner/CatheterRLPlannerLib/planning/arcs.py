@@ -26,11 +26,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..anatomy.grid import OccupancyGrid
+from ..anatomy.grid import OccupancyGrid, PreparedGrids
 from ..errors import PlannerInputError
 from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, arcs_around_chord, connection_chains,
                             normal_frame, unit)
-from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
+from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
 
 SHAPES = ("straight", "arc", "two_arcs", "arc_straight_arc")
 

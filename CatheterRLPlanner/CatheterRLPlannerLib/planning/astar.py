@@ -21,11 +21,11 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from ..anatomy.grid import OccupancyGrid
+from ..anatomy.grid import OccupancyGrid, PreparedGrids
 from ..errors import PlannerInputError
 from ..space.gridgraph import from_padded_flat, move_box_offsets, neighbour_offsets, to_padded_flat
 from ..space.validity import ValidityChecker
-from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
+from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
 from .heap import heap_pop, heap_push
 
 HEURISTIC_OCTILE = 0

@@ -165,25 +165,3 @@ class Stopwatch:
     @property
     def elapsed_s(self) -> float:
         return time.perf_counter() - self.started
-
-
-class PreparedGrids:
-    """A planner's per-grid preparation, kept for the grid it was made for (one grid at a time).
-
-    ``get(grid, build)`` returns the prepared value of ``grid``, building it with ``build(grid)``
-    only when the grid is new; the grid object itself is the key (held, so its id is never reused).
-    """
-
-    def __init__(self) -> None:
-        self._grid = None
-        self._value = None
-        self.builds = 0
-
-    def get(self, grid: OccupancyGrid, build):
-        if self._grid is not grid:
-            self._value = build(grid)
-            self._grid = grid
-            self.builds += 1
-        return self._value
-
-

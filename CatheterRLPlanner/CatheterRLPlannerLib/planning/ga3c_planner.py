@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..anatomy.grid import OccupancyGrid
+from ..anatomy.grid import OccupancyGrid, PreparedGrids
 from ..errors import InputReadError, PlannerInputError
 from ..model.model_io import ACTION_SPACES, default_model_path, load_model
 from ..rl.env_base import EnvConfig
@@ -66,7 +66,7 @@ from ..threads import apply_thread_policy
 from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
 from .arcs import ArcsPlanner, CurveCandidates, connection_candidates, curve_result, directions_around
 from .astar import AStarPlanner
-from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
+from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
 from .lattice import LatticePlanner
 
 MODES = ("greedy", "best_of_k")
@@ -416,8 +416,8 @@ class GA3CPlanner:
         env.set_states(range(batch), 0, np.where(is_reversed[:, None], to_view(target_mm), to_view(entry_mm)),
                        np.where(is_reversed[:, None], to_view(entry_mm), to_view(target_mm)))
         env.draw_headings([r for r in range(batch) if r not in (0, first_reversed)], int(problem.seed))
-        self._cover_device_cone(env, problem, network.env_config, kappa, first_reversed, batch,
-                                to_view(entry_mm), to_view(target_mm), target_mm - entry_mm, ndim)
+        self._cover_device_cone(env, int(problem.seed), kappa, first_reversed, to_view(entry_mm), to_view(target_mm),
+                                target_mm - entry_mm)
         policy = self._policy(network, batch, int(problem.seed))
         pieces = np.zeros((env.max_steps + 1, batch, PIECE_WIDTH))
         counts = np.zeros(batch, np.int64)
@@ -497,8 +497,8 @@ class GA3CPlanner:
         return PlanResult.failure(self.name, grid, _plan_status(status), reasons[0], clock.elapsed_s, stats)
 
     @staticmethod
-    def _cover_device_cone(env, problem: PlanningProblem, env_config: EnvConfig, kappa: float, first_reversed: int,
-                           batch: int, entry_view, target_view, chord_mm: np.ndarray, ndim: int) -> None:
+    def _cover_device_cone(env, seed: int, kappa: float, first_reversed: int, entry_view, target_view,
+                           chord_mm: np.ndarray) -> None:
         """Re-aim the last ``DEVICE_CONE_SHARE[ndim]`` of each kind of rollout (forward, reversed) between the
         training cone and the device's own single-arc cone, where that is wider.
 
@@ -507,13 +507,14 @@ class GA3CPlanner:
         cone the policy was trained in. Those insertions are the device's to make; the goal connection
         tried before the first step takes the arc when it is clear, and the policy steers on otherwise.
         """
+        batch, ndim = env.n_envs, env.ndim
         distance_mm = float(np.linalg.norm(chord_mm))
-        cone = np.radians(env_config.heading_cone_deg)
+        cone = np.radians(env.config.heading_cone_deg)
         device_cone = float(np.arcsin(min(1.0, kappa * distance_mm / 2.0)))
         share = DEVICE_CONE_SHARE.get(ndim, 0.0)
         if device_cone <= cone or batch < 4 or distance_mm <= 0 or share <= 0:
             return
-        rng = np.random.default_rng(int(problem.seed) + 104_729)
+        rng = np.random.default_rng(seed + 104_729)
         groups = ((np.arange(1, first_reversed), chord_mm, entry_view, target_view),
                   (np.arange(first_reversed + 1, batch), -chord_mm, target_view, entry_view))
         for rollouts, axis, start, goal in groups:

@@ -37,12 +37,12 @@ import numpy as np
 from numba import types
 from numba.typed import Dict
 
-from ..anatomy.grid import OccupancyGrid
+from ..anatomy.grid import OccupancyGrid, PreparedGrids
 from ..errors import PlannerInputError
 from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, connection_piece, curve_valid,
                             piece_heading, piece_point)
 from .arcs import ArcsPlanner, curve_result
-from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
+from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
 from .heap import heap_pop, heap_push
 
 # Heading bins per quarter turn. Measured on the 140 leave-one-out pairs (10 s budget): in 2D, 8

@@ -27,10 +27,10 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from ..anatomy.grid import OccupancyGrid
+from ..anatomy.grid import OccupancyGrid, PreparedGrids
 from ..errors import PlannerInputError
 from ..space.validity import ValidityChecker, motion_valid
-from .contract import PlanningProblem, PlanResult, PlanStatus, PreparedGrids, Stopwatch
+from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
 
 _CHUNK_ITERATIONS = 256
 _WARM: set[int] = set()               # dimensions whose compiled search this process has loaded
