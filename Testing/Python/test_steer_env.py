@@ -352,6 +352,60 @@ def test_each_episode_draws_its_curvature_limit_and_observes_the_device():
         steer_config(2, kappa_range_per_mm=(0.05, 0.01)).resolved()
 
 
+def _starts_that_connect(env, grid):
+    """Which environments' one arc from the start to the target is within the limit and clear, by
+    the planner's own check (space.curves), not the environment's kernel."""
+    from CatheterRLPlannerLib.space.curves import CurveChecker, arc_to_point, pack_pieces
+
+    checker = CurveChecker(grid)
+    spacing = np.ones(3)
+    spacing[:grid.ndim] = grid.spacing_mm
+    starts, targets = env.position * spacing, env.target * spacing
+    arcs = arc_to_point(starts, env.heading, targets)
+    within = arcs["ok"] & (arcs["kappa"] <= env.kappa * (1 + 1e-9))
+    pieces = pack_pieces(starts, env.heading, arcs["bend"], arcs["kappa"], arcs["length"])
+    connects = np.zeros(env.n_envs, bool)
+    connects[within] = checker.valid_each(pieces[within][:, None, :], np.ones(int(within.sum()), np.int64))
+    return connects
+
+
+def _kernel_connects(env):
+    """The environment's own goal-connection rule (its success test) at each start."""
+    from CatheterRLPlannerLib.rl.steer_env import _connects
+
+    maps = env.maps
+    return np.array([_connects(env.ndim, *env.position[e], *env.heading[e], env.target[e], *maps.spacing[m], env.kappa[e],
+                               maps.occupancy, maps.clearance, maps.offsets[m], *maps.padded_shape[m], maps.pad,
+                               env.config.clearance_clip_mm, maps.catheter_radius_mm[m], maps.clearance_sure_free[m])
+                     for e, m in enumerate(env.map_id.tolist())])
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_hard_starts_never_begin_where_the_goal_connection_already_succeeds(ndim):
+    """hard_starts: an episode whose one arc from the start already reaches the target (the arc the
+    planner tries before the policy's first step) is drawn again, at reset and at every auto-reset;
+    without it a fair share of episodes begin so."""
+    grid = synthetic_map((40,) * ndim, seed=5, obstacle_fraction=0.1).with_catheter_radius(0.5)
+    base = dict(kappa_range_per_mm=(0.005, 0.05), observe_device=True, connect_goal=True)
+    easy = make_env([grid], 256, steer_config(ndim, **base), seed=3)
+    assert _starts_that_connect(easy, grid).mean() > 0.05
+    hard = make_env([grid], 256, steer_config(ndim, hard_starts=True, **base), seed=3)
+    # None by the environment's own rule; by the planner's (samples every 0.5 mm, not every quarter
+    # voxel) an arc grazing the margin may differ (measured: 1 of 256 in 2D).
+    assert not _kernel_connects(hard).any()
+    assert _starts_that_connect(hard, grid).mean() <= 0.02
+    rng = np.random.default_rng(0)
+    restarted = 0
+    for _ in range(6):
+        _, _, terminated, truncated, _ = hard.step(rng.integers(0, hard.action_count, hard.n_envs))
+        ended = terminated | truncated
+        restarted += int(ended.sum())
+        assert not _kernel_connects(hard)[ended].any()
+    assert restarted > 0
+    with pytest.raises(PlannerInputError, match="needs connect_goal"):
+        steer_config(ndim, hard_starts=True).resolved()
+
+
 def test_training_maps_at_several_diameters():
     from CatheterRLPlannerLib.model.config import TrainConfig
     from CatheterRLPlannerLib.training.maps import describe_maps, training_maps

@@ -63,6 +63,9 @@ class EnvConfig:
     kappa_range_per_mm: tuple[float, float] | None = None
     observe_device: bool = False            # the vector carries the limit and the radius (steering)
     connect_goal: bool = False              # steering: success once one arc within the limit reaches the target
+    # Steering with connect_goal: an episode whose start already connects is drawn again (rl.steer_env),
+    # so that training is spent where the policy's steering is what the planner uses.
+    hard_starts: bool = False
 
     def resolved(self) -> "EnvConfig":
         config = EnvConfig(**asdict(self))
@@ -91,6 +94,8 @@ class EnvConfig:
                 raise PlannerInputError(f"lookahead_steps must be >= 1, got {config.lookahead_steps}")
             if not 0 <= config.heading_cone_deg < 90:
                 raise PlannerInputError(f"heading_cone_deg must be in [0, 90), got {config.heading_cone_deg}")
+            if config.hard_starts and not config.connect_goal:
+                raise PlannerInputError("hard_starts redraws episodes whose start already connects: it needs connect_goal")
             if config.kappa_range_per_mm is not None:
                 low, high = (float(v) for v in config.kappa_range_per_mm)
                 if not 0 < low <= high:

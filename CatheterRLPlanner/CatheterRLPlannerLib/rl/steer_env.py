@@ -73,6 +73,8 @@ _ARC_SAMPLES = 4
 # 2 mm radius read as 1.
 DEVICE_TURN_SCALE = 0.1
 DEVICE_RADIUS_SCALE_MM = 2.0
+# With ``hard_starts``, how many times an episode is drawn before one whose start already connects is kept.
+HARD_START_DRAWS = 16
 
 
 # --------------------------------------------------------------------------------------------
@@ -338,7 +340,8 @@ def _initial_heading(env, rng_state, position, target, spacing, ndim, cone_rad, 
 @numba.njit(cache=True)
 def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cells, target_ranges, offsets,
                padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position, heading, target,
-               previous_action, steps, episode_return, fractions, arc_tables, kappa, device_params):
+               previous_action, steps, episode_return, fractions, arc_tables, kappa, device_params, occupancy,
+               clearance, clip_mm, radius_mm, sure_free):
     m = int(next_random(rng_state, env) * map_count)
     kappa_low, kappa_high = device_params[0], device_params[1]
     if kappa_high > kappa_low:
@@ -351,22 +354,33 @@ def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cell
     for axis in range(ndim):
         lead[axis] = pad
     cell = np.empty(3, np.int64)
-    begin, end = target_ranges[m, 0], target_ranges[m, 1]
-    unflatten_padded(target_cells[begin + int(next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
-    for axis in range(3):
-        target[env, axis] = float(cell[axis] - lead[axis])
-    begin, end = start_ranges[m, 0], start_ranges[m, 1]
-    # A start already within the goal radius would end the episode before it begins: draw again.
-    for _ in range(64):
-        unflatten_padded(start_cells[begin + int(next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
-        distance_sq = 0.0
+    # With hard starts, an episode whose one arc from the start already reaches the target is drawn
+    # again (up to that many times): the planner tries that arc before its policy's first step, so
+    # such an episode teaches the policy nothing it will use.
+    draws = max(1, int(device_params[6]))
+    for _ in range(draws):
+        begin, end = target_ranges[m, 0], target_ranges[m, 1]
+        unflatten_padded(target_cells[begin + int(next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
         for axis in range(3):
-            position[env, axis] = float(cell[axis] - lead[axis])
-            if axis < ndim:
-                distance_sq += ((position[env, axis] - target[env, axis]) * spacing[m, axis]) ** 2
-        if math.sqrt(distance_sq) > goal_radius_mm:
+            target[env, axis] = float(cell[axis] - lead[axis])
+        begin, end = start_ranges[m, 0], start_ranges[m, 1]
+        # A start already within the goal radius would end the episode before it begins: draw again.
+        for _ in range(64):
+            unflatten_padded(start_cells[begin + int(next_random(rng_state, env) * (end - begin))], offsets[m], ps,
+                             cell)
+            distance_sq = 0.0
+            for axis in range(3):
+                position[env, axis] = float(cell[axis] - lead[axis])
+                if axis < ndim:
+                    distance_sq += ((position[env, axis] - target[env, axis]) * spacing[m, axis]) ** 2
+            if math.sqrt(distance_sq) > goal_radius_mm:
+                break
+        _initial_heading(env, rng_state, position[env], target[env], spacing[m], ndim, cone_rad, heading[env])
+        if draws == 1 or not _connects(ndim, position[env, 0], position[env, 1], position[env, 2], heading[env, 0],
+                                       heading[env, 1], heading[env, 2], target[env], spacing[m, 0], spacing[m, 1],
+                                       spacing[m, 2], kappa[env], occupancy, clearance, offsets[m], ps[0], ps[1],
+                                       ps[2], pad, clip_mm, radius_mm[m], sure_free[m]):
             break
-    _initial_heading(env, rng_state, position[env], target[env], spacing[m], ndim, cone_rad, heading[env])
     map_id[env] = m
     previous_action[env] = -1
     steps[env] = 0
@@ -462,7 +476,7 @@ def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, o
                 _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
                            offsets, padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position,
                            heading, target, previous_action, steps, episode_return, fractions, arc_tables, kappa,
-                           device_params)
+                           device_params, occupancy, clearance, clip_mm, radius_mm, sure_free)
             else:
                 finished[env] = True
         _observe(env, pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape, spacing,
@@ -480,7 +494,8 @@ def _reset_selected(selected, pad, fractions, axes, arc_tables, occupancy, clear
         if selected[env]:
             _reset_env(env, rng_state, offsets.shape[0], start_cells, start_ranges, target_cells, target_ranges,
                        offsets, padded_shape, spacing, pad, ndim, cone_rad, goal_radius_mm, map_id, position, heading,
-                       target, previous_action, steps, episode_return, fractions, arc_tables, kappa, device_params)
+                       target, previous_action, steps, episode_return, fractions, arc_tables, kappa, device_params,
+                       occupancy, clearance, clip_mm, radius_mm, sure_free)
             finished[env] = False
             _observe(env, pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape,
                      spacing, clip_mm, radius_mm, sure_free, ndim, lookahead_steps, kappa, device_params, map_id,
@@ -537,7 +552,8 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         self._patch_key = np.zeros(self.n_envs, np.int64)
         low, high = config.kappa_range_per_mm or (config.kappa_max_per_mm, config.kappa_max_per_mm)
         self.device_params = np.array([low, high, self.step_mm, 2 if config.observe_device else 0,
-                                       DEVICE_TURN_SCALE, DEVICE_RADIUS_SCALE_MM], np.float64)
+                                       DEVICE_TURN_SCALE, DEVICE_RADIUS_SCALE_MM,
+                                       HARD_START_DRAWS if config.hard_starts else 1], np.float64)
         self.arc_tables = np.empty((self.n_envs, self.action_count, _ARC_SAMPLES, 4))
         self.set_kappa(config.kappa_max_per_mm)
         self.cone_rad = math.radians(config.heading_cone_deg)
