@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from CatheterRLPlannerLib.cli import main
+from CatheterRLPlannerLib.anatomy.synthetic import two_wall_maze
 from CatheterRLPlannerLib.device import Device
 from CatheterRLPlannerLib.errors import PlannerInputError
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
@@ -189,6 +190,57 @@ def test_no_success_of_the_shipped_models_is_infeasible_on_random_pairs_of_a_coh
     assert successes >= 4          # the property is exercised, not vacuous
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_one_shipped_policy_serves_every_device_in_its_range(cohort_root, dim):
+    """The shipped steering model of each dimension is one policy for 0.005-0.05 mm^-1 and 1-3 mm
+    catheters (its card says so, and it sees the limit and the radius): on a cohort patient the same
+    pair planned at 0.01 and at 0.03 mm^-1 gives feasible curves bounded by each limit, the 0.03 one
+    bending beyond 0.01; thinner and thicker catheters in the range plan; a device outside it is
+    refused with the model's range."""
+    from CatheterRLPlannerLib.anatomy import cohort
+    from CatheterRLPlannerLib.model.model_io import default_model_path, load_model
+
+    network, card = load_model(default_model_path(dim, "steer"))
+    assert tuple(card["config"]["env"]["kappa_range_per_mm"]) == (0.005, 0.05)
+    assert card["config"]["env"]["observe_device"] and card["config"]["env"]["connect_goal"]
+    assert (min(card["config"]["catheter_diameters_mm"]), max(card["config"]["catheter_diameters_mm"])) == (1.0, 3.0)
+    grid3d = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root)
+    grid = grid3d if dim == 3 else cohort.map2d_through_target(grid3d)
+    planner = make_planner("ga3c")
+    rng = np.random.default_rng(17 + dim)
+    free = np.argwhere(grid.free)
+    bent = None
+    for index in range(40):
+        entry, target = (tuple(int(v) for v in free[rng.integers(len(free))]) for _ in range(2))
+        plans = {}
+        for kappa in (0.01, 0.03):
+            device = Device("test", kappa_max_per_mm=kappa, diameter_mm=2 * grid.catheter_radius_mm)
+            plans[kappa] = plan_and_measure(planner, PlanningProblem(grid, entry, target, device=device, seed=index))
+            if plans[kappa].result.success:
+                assert plans[kappa].metrics.feasible
+                assert max(plans[kappa].result.stats["piece_kappa_per_mm"]) <= kappa * (1 + 1e-9)
+                assert plans[kappa].metrics.max_curvature_per_mm <= kappa * (1 + 1e-6) + 1e-7
+        if all(plan.result.success for plan in plans.values()) and \
+                max(plans[0.03].result.stats["piece_kappa_per_mm"]) > 0.01:
+            bent = (entry, target)
+            break
+    assert bent is not None, "no pair planned at both limits with the 0.03 plan bending beyond 0.01"
+    # A thinner catheter has more room: the pair plans again, and feasibly for its own radius.
+    thin = grid.with_catheter_radius(0.5)
+    measured = plan_and_measure(planner, PlanningProblem(thin, *bent, device=Device("thin", 0.03, 1.0), seed=1))
+    assert measured.result.success and measured.metrics.feasible
+    assert measured.metrics.min_clearance_mm >= 0.5 - 1e-6
+    for kappa, diameter, message in ((0.06, 2 * grid.catheter_radius_mm, "trained for kappa_max 0.005 to 0.05"),
+                                     (0.004, 2 * grid.catheter_radius_mm, "trained for kappa_max 0.005 to 0.05"),
+                                     (0.014, 3.5, "trained for catheter diameters 1 to 3 mm")):
+        wide = grid.with_catheter_radius(diameter / 2)
+        cells = np.argwhere(wide.free)
+        problem = PlanningProblem(wide, tuple(int(v) for v in cells[0]), tuple(int(v) for v in cells[-1]),
+                                  device=Device("test", kappa_max_per_mm=kappa, diameter_mm=diameter))
+        with pytest.raises(PlannerInputError, match=message):
+            planner.solve(problem)
+
+
 def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path, straight_steering_model,
                                                                         monkeypatch):
     """A wall across the chord that only an arc inserted steeper than the policy's 30-degree training
@@ -212,26 +264,6 @@ def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path
     assert not make_planner("ga3c", model_path=model).solve(problem).success
 
 
-def _two_wall_maze(rng):
-    """A 220 x 120 mm map (2 mm cells) crossed by two walls whose gaps lie on opposite sides: the
-    catheter must bend one way through the first and back through the second (two bends)."""
-    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
-
-    vessels = np.zeros((110, 60), bool)
-    sides = rng.permutation(2)
-    for wall, row in enumerate(np.array([20, 90]) + rng.integers(-4, 5, 2)):
-        width = int(rng.integers(7, 11))
-        column = int(rng.integers(4, 10)) if sides[wall] == 0 else int(rng.integers(50 - width, 56 - width))
-        vessels[row:row + 2, :] = True
-        vessels[row:row + 2, column:column + width] = False
-    matrix = np.zeros((4, 3))
-    matrix[0, 0] = matrix[1, 1] = 2.0
-    matrix[3, 2] = 1.0
-    empty = np.zeros_like(vessels)
-    return assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, matrix, RADIUS_MM, {},
-                         entry_min_height_mm=None)
-
-
 def test_the_trained_policy_beats_the_arcs_family_on_pairs_that_need_two_bends(tmp_path, straight_steering_model):
     """On 16 mazes that no single arc passes, the shipped 2D model's plans are feasible on at least
     80 % of the pairs, where the closed-form arcs family (single, two-arc and arc-straight-arc
@@ -239,8 +271,9 @@ def test_the_trained_policy_beats_the_arcs_family_on_pairs_that_need_two_bends(t
 
     The control is a policy that never bends, given the same rollouts and connections. With the
     default 64 rollouts it also passes all 16: there, the insertion headings and the connections
-    from the trails do the work. With 8 rollouts the policy's steering shows (measured: trained 9,
-    straight 7), and the trained policy must do at least as well."""
+    from the trails do the work. With 8 rollouts the policy's own steering decides, and the trained
+    policy must pass at least 4 more mazes than the control (measured: trained 15, never bending 7;
+    the model trained without hard starts passed 8)."""
     rng = np.random.default_rng(2020)
     device = _device(0.03)
     straight_model = straight_steering_model(tmp_path, 2)
@@ -252,9 +285,8 @@ def test_the_trained_policy_beats_the_arcs_family_on_pairs_that_need_two_bends(t
     wins = dict.fromkeys(planners, 0)
     pairs = 16
     for index in range(pairs):
-        grid = _two_wall_maze(rng)
-        problem = PlanningProblem(grid, (3, int(rng.integers(20, 40))), (106, int(rng.integers(20, 40))),
-                                  device=device, seed=index)
+        grid, entry, target = two_wall_maze(rng, RADIUS_MM)
+        problem = PlanningProblem(grid, entry, target, device=device, seed=index)
         assert not plan_and_measure(single, problem).result.success          # no single arc: two bends needed
         for name, planner in planners.items():
             measured = plan_and_measure(planner, problem)
@@ -264,4 +296,4 @@ def test_the_trained_policy_beats_the_arcs_family_on_pairs_that_need_two_bends(t
             wins[name] += measured.result.success
     assert wins["trained"] >= 0.8 * pairs, wins
     assert wins["arcs"] <= 0.25 * pairs, wins
-    assert wins["trained_k8"] >= wins["straight_k8"], wins
+    assert wins["trained_k8"] >= wins["straight_k8"] + 4, wins

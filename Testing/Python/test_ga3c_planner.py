@@ -138,28 +138,52 @@ def test_evaluation_needs_a_model_per_fold():
         run_evaluation(EvaluationConfig(dim=2, pairs=2, folds=(9,)), grids={9: synthetic_map((16, 16), seed=1)})
 
 
-# Greedy success on 300 random pairs of the held-out patient that a shipped model must reach. A
-# random policy reaches about 0.05; steering episodes from random free cells include many a
-# bounded-curvature tip cannot make, so its bar is lower.
-SHIPPED_HOLDOUT_SUCCESS = {"grid": 0.8, "steer": 0.5}
+# Greedy success on 300 random pairs of the held-out patient that a shipped cell-move model must
+# reach; a random policy reaches about 0.05.
+SHIPPED_HOLDOUT_SUCCESS = 0.8
+# A shipped steering model (one policy for 0.005-0.05 mm^-1, hard starts) against a random policy
+# on the same held-out episodes: most random pairs at a randomly drawn limit cannot be made, and a
+# random policy still succeeds where the goal connection does the work after a few steps, so the bar
+# is relative (measured: 1.6 to 2.1 times on the 14 shipped steering models).
+SHIPPED_STEER_OVER_RANDOM = 1.4
+
+
+def _check_holdout_success(card: dict, network, cohort_root) -> None:
+    """The card's held-out greedy success clears the bar of its action space."""
+    from CatheterRLPlannerLib.anatomy import cohort
+    from CatheterRLPlannerLib.model.config import TrainConfig
+    from CatheterRLPlannerLib.training.ga3c import evaluate_policy
+
+    trained = card["holdout_evaluation"]["success_rate"]
+    if network.env_config.action_space == "grid":
+        assert trained >= SHIPPED_HOLDOUT_SUCCESS, card["holdout_evaluation"]
+        return
+    config = TrainConfig.from_dict(card["config"])
+    grid = cohort.get_grid(card["holdout_patient"], config.cohort_resolution, spacing_mm=config.grid_spacing_mm,
+                           root=cohort_root)
+    maps = [grid if network.env_config.ndim == 3 else cohort.map2d_through_target(grid)]
+    # The card's episodes: the same maps, count and seed (training.ga3c.export_model).
+    random = evaluate_policy(network, maps, network.env_config, card["holdout_evaluation"]["episodes"],
+                             seed=config.seed + 99, random_policy=True)["success_rate"]
+    assert trained >= SHIPPED_STEER_OVER_RANDOM * random, (card["holdout_patient"], trained, random)
 
 
 @pytest.mark.parametrize("dim,action_space", [(2, "grid"), (3, "grid"), (2, "steer"), (3, "steer")])
-def test_shipped_leave_one_out_models_never_saw_their_patient(dim, action_space):
-    """Each fold's model is found by the protocol, and its card says it was trained without that patient."""
+def test_shipped_leave_one_out_models_never_saw_their_patient(dim, action_space, cohort_root):
+    """Each fold's model is found by the protocol, and its card says it was trained without that
+    patient; on that patient's held-out episodes it beats its bar."""
     from CatheterRLPlannerLib.evaluation.protocol import fold_model_path
-    from CatheterRLPlannerLib.model.model_io import card_path_for
+    from CatheterRLPlannerLib.model.model_io import load_model
 
     for fold in range(1, 8):
         path = fold_model_path(dim, fold, action_space=action_space)
         assert path.exists(), f"missing {path}; train it with Resources/Models/configs/train_folds.py"
-        card = json.loads(card_path_for(path).read_text())
+        network, card = load_model(path)
         assert card["holdout_patient"] == fold
         assert card["config"]["env"].get("action_space", "grid") == action_space
         trained = {entry["patient"] for entry in card["training_maps"]}
         assert trained == set(range(1, 8)) - {fold}
-        assert card["holdout_evaluation"]["success_rate"] >= SHIPPED_HOLDOUT_SUCCESS[action_space], \
-            card["holdout_evaluation"]
+        _check_holdout_success(card, network, cohort_root)
 
 
 def test_landing_is_checked_between_its_points_not_only_at_them():
@@ -192,7 +216,7 @@ def test_ranking_never_chooses_a_trajectory_that_loses_clearance():
 
 
 @pytest.mark.parametrize("dim,action_space", [(2, "grid"), (3, "grid"), (2, "steer"), (3, "steer")])
-def test_shipped_default_models_hold_out_patient_7(dim, action_space):
+def test_shipped_default_models_hold_out_patient_7(dim, action_space, cohort_root):
     from CatheterRLPlannerLib.model.model_io import default_model_path
     from CatheterRLPlannerLib.model.model_io import load_model
 
@@ -201,7 +225,7 @@ def test_shipped_default_models_hold_out_patient_7(dim, action_space):
     assert network.env_config.ndim == dim and network.env_config.action_space == action_space
     assert card["holdout_patient"] == 7
     assert {entry["patient"] for entry in card["training_maps"]} == {1, 2, 3, 4, 5, 6}
-    assert card["holdout_evaluation"]["success_rate"] >= SHIPPED_HOLDOUT_SUCCESS[action_space]
+    _check_holdout_success(card, network, cohort_root)
 
 
 def _rollout_actions(model_path, grid, start, goal, batch, steps, drop=None):

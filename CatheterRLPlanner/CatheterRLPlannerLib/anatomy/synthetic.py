@@ -26,3 +26,28 @@ def synthetic_map(shape: tuple[int, ...], seed: int, obstacle_fraction: float = 
     empty = np.zeros(shape, dtype=bool)
     return assemble_grid({"outside_brain": empty, "vessels": occupied, "cst": empty}, target, matrix,
                          catheter_radius_mm, {"synthetic_seed": int(seed)}, entry_min_height_mm=None)
+
+
+def two_wall_maze(rng: np.random.Generator, catheter_radius_mm: float = 1.0
+                  ) -> tuple[OccupancyGrid, tuple[int, int], tuple[int, int]]:
+    """A 2D map of 220 x 120 mm (2 mm cells) crossed by two vessel walls whose gaps lie on opposite
+    sides, and an entry and a target cell on either side of both: no single arc passes, and the
+    catheter must bend one way through the first gap and back through the second (two bends).
+
+    Returns (grid, entry cell, target cell); every draw comes from ``rng``, in a fixed order.
+    """
+    vessels = np.zeros((110, 60), bool)
+    sides = rng.permutation(2)
+    for wall, row in enumerate(np.array([20, 90]) + rng.integers(-4, 5, 2)):
+        width = int(rng.integers(7, 11))
+        column = int(rng.integers(4, 10)) if sides[wall] == 0 else int(rng.integers(50 - width, 56 - width))
+        vessels[row:row + 2, :] = True
+        vessels[row:row + 2, column:column + width] = False
+    matrix = np.zeros((4, 3))
+    matrix[0, 0] = matrix[1, 1] = 2.0
+    matrix[3, 2] = 1.0
+    empty = np.zeros_like(vessels)
+    grid = assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, matrix,
+                         catheter_radius_mm, {}, entry_min_height_mm=None)
+    return grid, (3, int(rng.integers(20, 40))), (106, int(rng.integers(20, 40)))
+

@@ -87,6 +87,10 @@ DEFAULT_REVERSED_FRACTION = 0.5
 # raised the feasible paths from 123 to 130 of 133 solvable at 0.03 mm^-1 (arcs 129) and from 66 to
 # 67 of 68 at 0.014, the same at 0.01; in 3D, where 8 headings sample a whole ring, it found 113
 # instead of 114 at 0.014 and the same at 0.01 and 0.03, so 3D keeps its rollouts in the cone.
+# Measured again in 2D with one policy for 0.005-0.05 mm^-1 (without hard starts): at 0.03 a share of
+# 0 found 123 of 133, a quarter 131, a half 132, but a half lost a pair at 0.014 (67 of 68 against
+# 68), and a share growing with the device's cone ((cone - training cone) / cone) found 132 at 0.03
+# and 66 at 0.014: the quarter stays.
 DEVICE_CONE_SHARE = {2: 0.25, 3: 0.0}
 # Rollouts still running at this multiple of the first success's step count are dropped: they only
 # cost forward passes. The ranking never chose one that long: on 136 validation plans (10 pairs per

@@ -90,7 +90,7 @@ def main(argv=None) -> int:
                                                  "a run that did not generalise; delete its model and run folder first")
     parser.add_argument("--ship-default", action="store_true", help="also copy fold 7 over the default model")
     parser.add_argument("--config", help="another config of Resources/Models/configs (its stem, e.g. "
-                                         "ga3c_steer_devices_2d), or a config file (.json), to train the folds from")
+                                         "ga3c_steer_fixed_limit_2d), or a config file (.json), to train the folds from")
     parser.add_argument("--models-out", help="where the fold models go (default Resources/Models/folds); "
                                              "evaluate --model-dir reads them there")
     parser.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
