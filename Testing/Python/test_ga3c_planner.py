@@ -144,7 +144,7 @@ SHIPPED_HOLDOUT_SUCCESS = 0.8
 # A shipped steering model (one policy for 0.005-0.05 mm^-1, hard starts) against a random policy
 # on the same held-out episodes: most random pairs at a randomly drawn limit cannot be made, and a
 # random policy still succeeds where the goal connection does the work after a few steps, so the bar
-# is relative (measured: 1.6 to 2.1 times on the 14 shipped steering models).
+# is relative (measured: 1.6 to 3.7 times on the 14 shipped steering models).
 SHIPPED_STEER_OVER_RANDOM = 1.4
 
 
