@@ -155,13 +155,15 @@ def test_ga3c_prepares_its_environment_once_per_grid(monkeypatch):
     calls = []
     real = ga3c_planner.make_env
     monkeypatch.setattr(ga3c_planner, "make_env", lambda *a, **k: calls.append(1) or real(*a, **k))
-    grid = synthetic_map((32, 32), seed=2, obstacle_fraction=0.05)
+    # A 2 mm catheter: the shipped policy serves 1 to 3 mm.
+    grid = synthetic_map((32, 32), seed=2, obstacle_fraction=0.05).with_catheter_radius(1.0)
     planner = make_planner("ga3c", k=4)
     planner.prepare(grid)
     free = np.argwhere(grid.free)
     for seed in range(3):
         planner.solve(PlanningProblem(grid, tuple(free[0]), tuple(free[-1]), seed=seed))
     assert len(calls) == 1
-    planner.solve(PlanningProblem(synthetic_map((32, 32), seed=3, obstacle_fraction=0.05), tuple(free[0]),
-                                  tuple(free[-1])))
+    other = synthetic_map((32, 32), seed=3, obstacle_fraction=0.05).with_catheter_radius(1.0)
+    free = np.argwhere(other.free)
+    planner.solve(PlanningProblem(other, tuple(free[0]), tuple(free[-1])))
     assert len(calls) == 2
