@@ -396,7 +396,8 @@ def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, o
               mask_out, key_out):
     """params: kw, k_progress, k2, k_bend, kobst, obstacle voxels, goal radius mm, clip mm, cone rad,
     look-ahead steps (the arcs' curvature and length are in each environment's ``arc_tables`` row;
-    ``device_params``: the curvature range drawn at reset, step mm, device features on, their scales)."""
+    ``device_params``: the curvature range drawn at reset, step mm, device features on, their scales, and
+    how many times a reset may draw an episode (hard starts; 1 without))."""
     kw, k_progress, k2, k_bend, kobst = params[0], params[1], params[2], params[3], params[4]
     obstacle_voxels, goal_radius_mm, clip_mm = params[5], params[6], params[7]
     cone_rad, lookahead_steps = params[8], int(params[9])
