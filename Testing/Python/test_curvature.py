@@ -90,12 +90,57 @@ def _every_sample_valid(grid, checker, pieces) -> bool:
     return bool(np.all(values >= grid.catheter_radius_mm))
 
 
+def _random_pieces(rng, shape, spacing_mm: float, count: int):
+    """(arcs, straight runs), each (count, PIECE_WIDTH): random starts inside a grid of ``shape``
+    cells of ``spacing_mm``, random headings (in the plane in 2D), curvatures up to 0.05 mm^-1,
+    lengths 5-60 mm (so that many leave the grid)."""
+    from CatheterRLPlannerLib.space.curves import pack_pieces, unit
+
+    ndim = len(shape)
+    starts = rng.uniform(0, 1, (count, 3)) * np.append(np.asarray(shape) - 1, [0] * (3 - ndim)) * spacing_mm
+    headings = unit(rng.normal(size=(count, 3)) * ([1, 1, 1] if ndim == 3 else [1, 1, 0]))
+    bends = unit(np.cross(headings, rng.normal(size=(count, 3)))) if ndim == 3 else \
+        np.stack([-headings[:, 1], headings[:, 0], np.zeros(count)], axis=1) * rng.choice([-1, 1], (count, 1))
+    arcs = pack_pieces(starts, headings, bends, rng.uniform(0, 0.05, count), rng.uniform(5, 60, count))
+    straight = pack_pieces(starts, headings, np.zeros((count, 3)), np.zeros(count), rng.uniform(5, 60, count))
+    return arcs, straight
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_the_clearance_shortfall_is_what_every_sample_gives_and_zero_exactly_on_valid_curves(ndim):
+    """The search guide of GA3C's re-aimed insertions: on random arcs through random vessels, the
+    compiled shortfall equals the sum over the curve's samples of max(0, radius - clearance) times
+    the step, each sample looked up with scipy (a sample outside the grid counting as a clearance
+    of -1 mm); it is 0 exactly where the validity check says valid."""
+    from scipy.ndimage import map_coordinates
+    from CatheterRLPlannerLib.space.curves import CurveChecker
+
+    rng = np.random.default_rng(40 + ndim)
+    shape = (60, 50, 40)[:ndim]
+    grid = _map(rng.random(shape) < 0.002, 1.0, spacing_mm=1.5)
+    checker = CurveChecker(grid)
+    count = 300
+    arcs, _ = _random_pieces(rng, shape, 1.5, count)
+    shortfall = checker.shortfall_each(arcs[:, None, :], np.ones(count, np.int64))
+    expected = np.empty(count)
+    for n in range(count):
+        samples = checker.samples_mm(arcs[n:n + 1])[:, :ndim] / checker.spacing[:ndim]
+        inside = np.all((samples >= 0) & (samples <= np.asarray(shape) - 1), axis=1)
+        values = np.full(len(samples), -1.0)
+        values[inside] = map_coordinates(np.asarray(grid.clearance_mm, float), samples[inside].T, order=1)
+        expected[n] = np.maximum(0.0, grid.catheter_radius_mm - values).sum() * checker.step_mm
+    np.testing.assert_allclose(shortfall, expected, rtol=1e-9, atol=1e-9)
+    valid = checker.valid_each(arcs[:, None, :], np.ones(count, np.int64))
+    assert 0.2 < valid.mean() < 0.95                 # both kinds are common
+    np.testing.assert_array_equal(shortfall == 0.0, valid)
+
+
 @pytest.mark.parametrize("ndim,distance_map", [(3, True), (2, True), (3, False)])
 def test_the_certified_curve_check_answers_as_every_sample_would(ndim, distance_map):
     """Each lookup certifies the samples its clearance margin covers (the map's Lipschitz bound);
     on random chains through random vessels, the answers are those of looking up every sample, on a
     distance map and on a rough map whose bound is larger."""
-    from CatheterRLPlannerLib.space.curves import CurveChecker, pack_pieces, unit
+    from CatheterRLPlannerLib.space.curves import CurveChecker
 
     rng = np.random.default_rng(ndim * 10 + distance_map)
     shape = (60, 50, 40)[:ndim]
@@ -107,13 +152,8 @@ def test_the_certified_curve_check_answers_as_every_sample_would(ndim, distance_
     checker = CurveChecker(grid)
     assert checker.certify[0] > (1.0 if not distance_map else 0.0)
     count = 400
-    starts = rng.uniform(0, 1, (count, 3)) * np.append(np.asarray(shape) - 1, [0] * (3 - ndim)) * 1.5
-    headings = unit(rng.normal(size=(count, 3)) * ([1, 1, 1] if ndim == 3 else [1, 1, 0]))
-    bends = unit(np.cross(headings, rng.normal(size=(count, 3)))) if ndim == 3 else \
-        np.stack([-headings[:, 1], headings[:, 0], np.zeros(count)], axis=1) * rng.choice([-1, 1], (count, 1))
-    first = pack_pieces(starts, headings, bends, rng.uniform(0, 0.05, count), rng.uniform(5, 60, count))
-    straight = pack_pieces(starts, headings, np.zeros((count, 3)), np.zeros(count), rng.uniform(5, 60, count))
-    chains = np.stack([first, straight], axis=1)[:, :1]
+    first, straight = _random_pieces(rng, shape, 1.5, count)
+    chains = first[:, None, :]
     answers = checker.valid_each(chains, np.ones(count, np.int64))
     expected = np.array([_every_sample_valid(grid, checker, chains[n, :1]) for n in range(count)])
     assert 0.2 < expected.mean() < 0.95        # both answers are common

@@ -241,6 +241,32 @@ def test_one_shipped_policy_serves_every_device_in_its_range(cohort_root, dim):
             planner.solve(problem)
 
 
+@pytest.mark.parametrize("dim,entry,target,seed", [(2, (53, 51), (81, 93), 336), (3, (97, 46, 76), (78, 67, 61), 47)])
+def test_a_thin_set_of_clear_insertions_on_a_cohort_patient_is_found_by_re_aiming(cohort_root, dim, entry, target,
+                                                                                 seed):
+    """A pair of a cohort patient (2 mm, the default device) that only a thin set of insertion
+    headings passes with one arc: the shipped model's 64 rollouts and their trails' connections miss
+    it, and re-aiming the insertions by their arcs' clearance shortfall finds it. ``arcs``, which
+    tries every single arc over a fine grid of headings, agrees that it is solvable. (Found among
+    random pairs of the patient: in 2D the one of 400 where a re-aimed insertion was needed, in 3D
+    the first of four in 114.)"""
+    from CatheterRLPlannerLib.anatomy import cohort
+    from CatheterRLPlannerLib.device import default_device
+    from CatheterRLPlannerLib.trajectory import trajectory_metrics
+
+    grid3d = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root)
+    grid = (grid3d if dim == 3 else cohort.map2d_through_target(grid3d)).with_catheter_radius(
+        default_device().radius_mm)
+    problem = PlanningProblem(grid, entry, target, seed=seed)
+    assert plan_and_measure(make_planner("arcs"), problem).result.success
+    alone = make_planner("ga3c", reaim_insertions=False).solve(problem)
+    assert not alone.success, "the rollouts alone now find it: the test no longer exercises re-aiming"
+    measured = plan_and_measure(make_planner("ga3c"), problem)
+    assert measured.result.success and measured.result.stats["path_from"] == "re-aimed insertion"
+    independent = trajectory_metrics(measured.trajectory_ras, grid, default_device().kappa_max_per_mm)
+    assert independent.feasible and independent.min_clearance_mm >= grid.catheter_radius_mm - 1e-6
+
+
 def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path, straight_steering_model,
                                                                         monkeypatch):
     """A wall across the chord that only an arc inserted steeper than the policy's 30-degree training
@@ -261,7 +287,17 @@ def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path
     chord = (points[-1] - points[0]) / np.linalg.norm(points[-1] - points[0])
     assert np.degrees(np.arccos(np.clip(start_heading @ chord, -1, 1))) > 30.0
     monkeypatch.setattr(ga3c_planner, "DEVICE_CONE_SHARE", {2: 0.0, 3: 0.0})
-    assert not make_planner("ga3c", model_path=model).solve(problem).success
+    alone = make_planner("ga3c", model_path=model, reaim_insertions=False).solve(problem)
+    assert not alone.success and alone.stats["reaim_batches"] == 0
+    # Searching the insertions again by their arcs' clearance shortfall reaches beyond the training
+    # cone too, from the rollouts' own insertions: a policy that never bends cannot.
+    reaimed = plan_and_measure(make_planner("ga3c", model_path=model), problem)
+    assert reaimed.result.success and reaimed.metrics.feasible
+    assert reaimed.result.stats["path_from"] == "re-aimed insertion" and reaimed.result.stats["reaim_batches"] >= 1
+    assert reaimed.result.stats["insertion_shortfall_mm2"][0] > 0 == reaimed.result.stats["insertion_shortfall_mm2"][-1]
+    points = reaimed.trajectory_ras
+    start_heading = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
+    assert np.degrees(np.arccos(np.clip(start_heading @ chord, -1, 1))) > 30.0
 
 
 def test_the_trained_policy_beats_the_arcs_family_on_pairs_that_need_two_bends(tmp_path, straight_steering_model):

@@ -31,8 +31,13 @@ rolls out a continuous catheter tip instead, and its plans are **feasible by con
   ``LENGTH_SLACK`` of the shortest, the one that keeps the most clearance. The returned
   trajectory is that curve, as for ``arcs`` and ``lattice``.
 
-Where no rollout finds one, the plan fails and says why; ``fallback="lattice"`` then plans with the
-lattice planner and says so in the stats.
+Where no rollout finds one, nor a two-piece connection from a state of a trail, the insertions are
+searched again (``reaim_insertions``, on by default; see ``REAIM_ROUNDS``): batches of headings drawn
+around those whose own arc to the goal fell least short of the clearance, until one arc is clear;
+otherwise the policy rolls out once more from the least blocked insertions. The stats say what the
+path came from (``path_from``: the rollouts, a trail connection, a re-aimed insertion or the re-aimed
+rollouts). Where that finds nothing, the plan fails and says why; ``fallback="lattice"`` then plans
+with the lattice planner and says so in the stats.
 
 Rollout 0 is inserted straight at the target; the other forward rollouts at headings drawn within
 the training cone around it (the insertion direction is the planner's choice), except that where
@@ -60,7 +65,7 @@ from ..model.model_io import ACTION_SPACES, default_model_path, load_model
 from ..rl.env_base import EnvConfig
 from ..rl.environments import make_env
 from ..rl.steer_env import bend_directions
-from ..space.curves import PIECE_WIDTH, CurveChecker, arc_to_point, pack_pieces, reverse_pieces
+from ..space.curves import PIECE_WIDTH, CurveChecker, arc_to_point, pack_pieces, reverse_pieces, unit
 from ..space.validity import polylines_keep_clearance
 from ..threads import apply_thread_policy
 from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
@@ -106,6 +111,23 @@ LENGTH_SLACK = 0.03
 MAX_CONNECTION_STATES = 512
 MAX_CONNECTION_TRIES = 8
 
+# Where a plan's rollouts find no path (not even through _connect_trails), its insertions are searched
+# again (_reaim_insertions): batches of K headings, each drawn near the best 1 in REAIM_CHILDREN of
+# each kind (forward, reversed) kept so far, ranked by how far their own arc to the goal falls short
+# of the clearance (CurveChecker.shortfall_each), turned by a normal angle of REAIM_FIRST_SPREAD times
+# the wider of the training and the device's single-arc cones, shrinking by REAIM_SHRINK a batch;
+# at most REAIM_ROUNDS batches, and none after REAIM_PATIENCE batches that did not bring the best
+# shortfall below REAIM_PROGRESS times itself. A clear arc ends the search with that path; otherwise
+# the policy rolls out once more from the kept insertions. Where the clear insertions are a thin
+# set (a few of 4096 headings over the device's cone, README), 64 random headings seldom hit one,
+# but the shortfall falls smoothly towards them; a batch costs one batch of arc checks, not a rollout.
+REAIM_ROUNDS = 12
+REAIM_CHILDREN = 8
+REAIM_FIRST_SPREAD = 0.25
+REAIM_SHRINK = 0.7
+REAIM_PATIENCE = 3
+REAIM_PROGRESS = 0.9
+REAIM_STREAM = 1_000_003
 
 class Rollout(enum.Enum):
     """How one rollout of a plan stands or ended."""
@@ -145,7 +167,8 @@ class GA3CPlanner:
     ``action_space``), ``mode`` (``greedy`` or ``best_of_k``), ``k`` rollouts, sampling
     ``temperature`` and MC ``dropout``, ``max_steps``, ``loop_visits`` (cell moves),
     ``fallback`` (``"lattice"``, or ``"astar"`` for cell-move models), ``kappa_max_per_mm`` and
-    ``conversion`` for ranking cell-move rollouts, ``reversed_fraction`` (steering).
+    ``conversion`` for ranking cell-move rollouts, ``reversed_fraction`` and ``reaim_insertions``
+    (steering; see ``REAIM_ROUNDS``).
     """
 
     model_path: str | os.PathLike | None = None
@@ -160,6 +183,7 @@ class GA3CPlanner:
     conversion: str | None = None              # the trajectory conversion used to rank rollouts
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
     reversed_fraction: float | None = None     # steering: share run target -> entry (DEFAULT_REVERSED_FRACTION)
+    reaim_insertions: bool = True              # steering: search the insertions again where no rollout found a path
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
     prepared: PreparedGrids = field(default_factory=PreparedGrids, init=False, repr=False, compare=False)
@@ -416,30 +440,87 @@ class GA3CPlanner:
         first_reversed = batch - reversed_count
         is_reversed = np.arange(batch) >= first_reversed
         goals_mm = np.where(is_reversed[:, None], entry_mm, target_mm)
+        starts_view = np.where(is_reversed[:, None], to_view(target_mm), to_view(entry_mm))
+        goals_view = np.where(is_reversed[:, None], to_view(entry_mm), to_view(target_mm))
         env.set_kappa(kappa)
-        env.set_states(range(batch), 0, np.where(is_reversed[:, None], to_view(target_mm), to_view(entry_mm)),
-                       np.where(is_reversed[:, None], to_view(entry_mm), to_view(target_mm)))
+        env.set_states(range(batch), 0, starts_view, goals_view)
         env.draw_headings([r for r in range(batch) if r not in (0, first_reversed)], int(problem.seed))
         self._cover_device_cone(env, int(problem.seed), kappa, first_reversed, to_view(entry_mm), to_view(target_mm),
                                 target_mm - entry_mm)
+        found: dict[int, np.ndarray] = {}            # rollout -> its path's pieces, from its own start
+        insertions = env.heading[:, :3].copy()
         policy = self._policy(network, batch, int(problem.seed))
+        status, steps, pieces, counts, shortfall = self._roll_out_steering(env, policy, checker, kappa, goals_mm,
+                                                                           tips_mm, found)
+        path_from, two_arc, search = "rollouts", None, None
+        if not found:
+            # Every rollout has ended or stopped being stepped: its tip is where its trail ends.
+            two_arc = self._connect_trails(checker, pieces, counts, tips_mm(np.arange(batch)), env.heading[:, :3],
+                                           goals_mm, is_reversed, kappa, env.step_mm)
+            if two_arc is not None:
+                found[two_arc[0]] = two_arc[1]
+                status[two_arc[0]] = Rollout.SUCCESS
+                path_from = "trail connection"
+        if not found and batch > 1 and self.reaim_insertions:
+            chord_mm = float(np.linalg.norm(target_mm - entry_mm))
+            spread = REAIM_FIRST_SPREAD * max(np.radians(network.env_config.heading_cone_deg),
+                                              float(np.arcsin(min(1.0, kappa * chord_mm / 2.0))))
+            search = _reaim_insertions(checker, insertions, shortfall, (np.arange(first_reversed),
+                                       np.arange(first_reversed, batch)), np.where(is_reversed[:, None], target_mm,
+                                       entry_mm), goals_mm, kappa, spread, np.random.default_rng(
+                                       [int(problem.seed), REAIM_STREAM]), ndim == 2)
+            if search.found is not None:
+                found[search.found[0]] = search.found[1]
+                status[search.found[0]] = Rollout.SUCCESS
+                path_from = "re-aimed insertion"
+            else:
+                # The policy's turn from the least-blocked insertions the search kept.
+                env.set_states(range(batch), 0, starts_view, goals_view, search.headings[:, :ndim])
+                policy.restart(int(problem.seed) + REAIM_STREAM)
+                status, more_steps, pieces, counts, _ = self._roll_out_steering(env, policy, checker, kappa, goals_mm,
+                                                                                tips_mm, found)
+                steps += more_steps
+                path_from = "re-aimed rollouts"
+        stats = {"mode": self.mode, "action_space": "steer", "rollouts": batch, "steps": steps,
+                 "reversed_rollouts": reversed_count, "kappa_max_per_mm": kappa, "fallback": None,
+                 "model": str(self.model_path or default_model_path(ndim, self.action_space)),
+                 "planning_view": {"factor": factor, "spacing_mm": [float(v) for v in view.spacing_mm]}}
+        chosen_rollout, best = self._best_curve(checker, problem, found, is_reversed)
+        stats["successful_rollouts"] = len(found)
+        stats["connection"] = "one arc" if two_arc is None else "two arcs"
+        stats["reaim_batches"] = 0 if search is None else search.batches
+        stats["insertion_shortfall_mm2"] = [float(shortfall.min())] + ([] if search is None else search.best_mm2)
+        if found:
+            stats["path_from"] = path_from
+        if best is not None:
+            stats.update(chosen_rollout=chosen_rollout, chosen_reversed=bool(is_reversed[chosen_rollout]))
+            return curve_result(self.name, checker, best, clock, stats)
+        for rollout in found:
+            status[rollout] = Rollout.UNSAFE
+        reasons = [state.reason(env.max_steps, self.loop_visits) for state in status]
+        stats["failure_reasons"] = sorted(set(reasons))
+        return PlanResult.failure(self.name, grid, _plan_status(status), reasons[0], clock.elapsed_s, stats)
+
+    def _roll_out_steering(self, env, policy: "RolloutPolicy", checker: CurveChecker, kappa: float,
+                           goals_mm: np.ndarray, tips_mm, found: dict):
+        """One round of the batch's rollouts from the states set in ``env``, trying each tip's arc to
+        its goal after every step; a rollout whose arc is valid adds its path to ``found``.
+
+        Returns (status per rollout, steps, pieces (steps + 1, K, PIECE_WIDTH), pieces per rollout,
+        (K,) the clearance shortfall of each rollout's arc from its insertion, inf beyond κ_max).
+        """
+        batch, ndim = env.n_envs, env.ndim
         pieces = np.zeros((env.max_steps + 1, batch, PIECE_WIDTH))
         counts = np.zeros(batch, np.int64)
         status = [Rollout.RUNNING] * batch
-        found: dict[int, np.ndarray] = {}            # rollout -> its path's pieces, from its own start
         alive = np.ones(batch, bool)
         steps = 0
         first_success_step = None
 
-        def connect(rollouts: np.ndarray) -> None:
+        def connect(rollouts: np.ndarray):
             nonlocal first_success_step
-            tips = tips_mm(rollouts)
-            heads = env.heading[rollouts, :3]
-            arcs = arc_to_point(tips, heads, goals_mm[rollouts])
-            within = arcs["ok"] & (arcs["kappa"] <= kappa * (1.0 + 1e-9))
-            closing = pack_pieces(tips, heads, arcs["bend"], arcs["kappa"], arcs["length"])
-            valid = np.zeros(len(rollouts), bool)
-            valid[within] = checker.valid_each(closing[within][:, None, :], np.ones(int(within.sum()), np.int64))
+            within, valid, closing = _goal_arcs(checker, tips_mm(rollouts), env.heading[rollouts, :3],
+                                                goals_mm[rollouts], kappa)
             for index in np.flatnonzero(valid).tolist():
                 rollout = int(rollouts[index])
                 found[rollout] = np.vstack([pieces[:counts[rollout], rollout], closing[index][None, :]])
@@ -448,9 +529,10 @@ class GA3CPlanner:
                 env.finished[rollout] = True        # the environment steps it no more
                 if first_success_step is None:
                     first_success_step = steps
+            return within, valid, closing
 
         with torch.inference_mode():
-            connect(np.arange(batch))
+            shortfall = _arc_shortfalls(checker, *connect(np.arange(batch)))
             while steps < env.max_steps and alive.any() and not _past_drop(steps, first_success_step):
                 running = np.flatnonzero(alive)
                 before = env.position[running, :3].copy()
@@ -476,29 +558,7 @@ class GA3CPlanner:
                         alive[rollout] = False
                         status[rollout] = Rollout.NO_SAFE_LANDING if terminated[rollout] else Rollout.STEP_LIMIT
         _close_running(status, first_success_step)
-        two_arc = None
-        if not found:
-            # Every rollout has ended or stopped being stepped: its tip is where its trail ends.
-            two_arc = self._connect_trails(checker, pieces, counts, tips_mm(np.arange(batch)), env.heading[:, :3],
-                                           goals_mm, is_reversed, kappa, env.step_mm)
-            if two_arc is not None:
-                found[two_arc[0]] = two_arc[1]
-                status[two_arc[0]] = Rollout.SUCCESS
-        stats = {"mode": self.mode, "action_space": "steer", "rollouts": batch, "steps": steps,
-                 "reversed_rollouts": reversed_count, "kappa_max_per_mm": kappa, "fallback": None,
-                 "model": str(self.model_path or default_model_path(ndim, self.action_space)),
-                 "planning_view": {"factor": factor, "spacing_mm": [float(v) for v in view.spacing_mm]}}
-        chosen_rollout, best = self._best_curve(checker, problem, found, is_reversed)
-        stats["successful_rollouts"] = len(found)
-        stats["connection"] = "one arc" if two_arc is None else "two arcs"
-        if best is not None:
-            stats.update(chosen_rollout=chosen_rollout, chosen_reversed=bool(is_reversed[chosen_rollout]))
-            return curve_result(self.name, checker, best, clock, stats)
-        for rollout in found:
-            status[rollout] = Rollout.UNSAFE
-        reasons = [state.reason(env.max_steps, self.loop_visits) for state in status]
-        stats["failure_reasons"] = sorted(set(reasons))
-        return PlanResult.failure(self.name, grid, _plan_status(status), reasons[0], clock.elapsed_s, stats)
+        return status, steps, pieces, counts, shortfall
 
     @staticmethod
     def _cover_device_cone(env, seed: int, kappa: float, first_reversed: int, entry_view, target_view,
@@ -722,6 +782,12 @@ class RolloutPolicy:
         self.encoding_rows: dict[int, int] = {}
         self.encodings = np.empty((4 * batch, network.fc.out_features), np.float32)
 
+    def restart(self, seed: int) -> None:
+        """Start a new batch of rollouts: a fresh LSTM state and random stream (the encodings stay)."""
+        self.rng = np.random.default_rng(seed)
+        self.h[:] = 0.0
+        self.c[:] = 0.0
+
     def act(self, env, running: np.ndarray) -> np.ndarray:
         """(K,) actions; those of rollouts not in ``running`` are 0 (and unused)."""
         gumbel = self.rng.gumbel(size=(self.batch, env.action_count))
@@ -764,6 +830,86 @@ class RolloutPolicy:
                 torch.from_numpy(env.patch[running[fresh]])).numpy()
         return self.encodings[rows]
 
+
+
+def _goal_arcs(checker: CurveChecker, tips_mm: np.ndarray, headings: np.ndarray, goals_mm: np.ndarray,
+               kappa: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The one arc from each tip at its heading to its goal: (within κ_max, valid on the grid, the
+    arcs as pieces (N, PIECE_WIDTH))."""
+    arcs = arc_to_point(tips_mm, headings, goals_mm)
+    within = arcs["ok"] & (arcs["kappa"] <= kappa * (1.0 + 1e-9))
+    closing = pack_pieces(tips_mm, headings, arcs["bend"], arcs["kappa"], arcs["length"])
+    valid = np.zeros(len(tips_mm), bool)
+    valid[within] = checker.valid_each(closing[within][:, None, :], np.ones(int(within.sum()), np.int64))
+    return within, valid, closing
+
+
+def _arc_shortfalls(checker: CurveChecker, within: np.ndarray, valid: np.ndarray, closing: np.ndarray) -> np.ndarray:
+    """(N,) the clearance shortfall of each goal arc (:func:`_goal_arcs`): 0 when valid, inf beyond κ_max."""
+    out = np.full(len(closing), np.inf)
+    out[valid] = 0.0
+    blocked = within & ~valid
+    out[blocked] = checker.shortfall_each(closing[blocked][:, None, :], np.ones(int(blocked.sum()), np.int64))
+    return out
+
+
+@dataclass
+class InsertionSearch:
+    """What :func:`_reaim_insertions` found: a path ((rollout, pieces)) or None, the K headings it kept
+    (mm frame), how many batches it drew, and the best shortfall after each (mm^2)."""
+
+    found: tuple[int, np.ndarray] | None
+    headings: np.ndarray
+    batches: int
+    best_mm2: list[float]
+
+
+def _reaim_insertions(checker: CurveChecker, insertions: np.ndarray, shortfall: np.ndarray, kinds,
+                      starts_mm: np.ndarray, goals_mm: np.ndarray, kappa: float, spread_rad: float,
+                      rng: np.random.Generator, planar: bool) -> InsertionSearch:
+    """Search the insertion headings of a batch that found no path (see ``REAIM_ROUNDS``).
+
+    ``kinds`` are index arrays of rollouts sharing a start and a goal (forward, reversed). Within
+    each, the kept headings are the best of all drawn so far, as many as the kind has rollouts; the
+    best 1 in ``REAIM_CHILDREN`` of them are the parents of the next batch, each new heading a
+    parent's turned by a normal angle of the current spread (in the map's plane in 2D).
+    """
+    kept, kept_shortfall = insertions.copy(), shortfall.copy()
+    best_so_far, stale, history = float(shortfall.min()), 0, []
+    batch_index = 0
+    for batch_index in range(1, REAIM_ROUNDS + 1):
+        headings = kept.copy()
+        for slots in kinds:
+            candidates = slots[np.isfinite(kept_shortfall[slots])]
+            if not len(candidates):
+                continue            # no arc of this kind within κ_max: nothing to aim by
+            count = max(1, len(slots) // REAIM_CHILDREN)
+            parents = candidates[np.argsort(kept_shortfall[candidates], kind="stable")[:count]]
+            base = kept[np.resize(parents, len(slots))]
+            turn = rng.normal(size=base.shape) * spread_rad
+            if planar:
+                turn[:, 2] = 0.0
+            turn -= np.sum(turn * base, axis=1, keepdims=True) * base
+            headings[slots] = unit(base + turn)
+        spread_rad *= REAIM_SHRINK
+        within, valid, closing = _goal_arcs(checker, starts_mm, headings, goals_mm, kappa)
+        drawn = _arc_shortfalls(checker, within, valid, closing)
+        history.append(float(drawn.min()))
+        if valid.any():
+            rollout = int(np.flatnonzero(valid)[0])
+            return InsertionSearch((rollout, closing[rollout][None, :]), headings, batch_index, history)
+        for slots in kinds:
+            pool_h = np.concatenate([kept[slots], headings[slots]])
+            pool_s = np.concatenate([kept_shortfall[slots], drawn[slots]])
+            best = np.argsort(pool_s, kind="stable")[:len(slots)]
+            kept[slots], kept_shortfall[slots] = pool_h[best], pool_s[best]
+        if history[-1] < REAIM_PROGRESS * best_so_far:
+            best_so_far, stale = history[-1], 0
+        else:
+            stale += 1
+            if stale >= REAIM_PATIENCE:
+                break
+    return InsertionSearch(None, kept, batch_index, history)
 
 def _signature(path: np.ndarray) -> bytes:
     return np.ascontiguousarray(path, float).tobytes()

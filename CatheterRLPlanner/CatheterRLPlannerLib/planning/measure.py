@@ -42,7 +42,8 @@ class MeasuredPlan:
 
     def record(self) -> dict:
         """The plan's flat record: planner, success (feasible), reached, status, reason, time,
-        fallback, GA3C's rollout facts and, for a reached path, every metric
+        fallback, GA3C's rollout facts (for a steering model, also how many re-aimed insertion batches it
+        drew and what its path came from) and, for a reached path, every metric
         (``TrajectoryMetrics.to_dict``)."""
         result = self.result
         record = {"planner": result.planner, "success": result.success, "reached": self.reached,
@@ -52,6 +53,9 @@ class MeasuredPlan:
             record["action_space"] = result.stats.get("action_space")
             record["rollouts"] = result.stats.get("rollouts")
             record["reversed_rollouts"] = result.stats.get("reversed_rollouts", 0)
+            if "reaim_batches" in result.stats:
+                record["reaim_batches"] = result.stats["reaim_batches"]
+                record["path_from"] = result.stats.get("path_from")
         if self.metrics is not None:
             record.update(self.metrics.to_dict())
         return record

@@ -406,6 +406,27 @@ def min_clearance_mm(clearance, spacing, samples):
     return best
 
 
+@numba.njit(cache=True, parallel=True)
+def curves_shortfall_mm(free, clearance, spacing, radius, pieces, counts, step):
+    """(N,) how far N chains (N, C, PIECE_WIDTH) of ``counts`` pieces fall short of the clearance
+    rule, in mm^2: the sum over each chain's samples (:func:`curve_samples`) of
+    max(0, radius - clearance), times ``step``. A sample outside the rule for another reason (outside
+    the grid; a zero radius on an occupied cell) counts as a clearance of -1 mm. It is 0 exactly
+    when the chain keeps the rule at every sample, and it shrinks as a blocked chain nears a clear
+    one, which makes it a search's guide where validity alone only says no."""
+    out = np.zeros(pieces.shape[0])
+    for n in numba.prange(pieces.shape[0]):
+        samples = curve_samples(pieces[n], counts[n], step)
+        total = 0.0
+        for m in range(samples.shape[0]):
+            value = _point_clearance_mm(free, clearance, spacing, radius, samples[m, 0], samples[m, 1],
+                                        samples[m, 2])
+            if value < radius:
+                total += radius - value
+        out[n] = total * step
+    return out
+
+
 @numba.njit(cache=True)
 def first_valid_curve(free, clearance, spacing, radius, certify, pieces, counts, order, step):
     """The first index of ``order`` whose chain ``pieces[index, :counts[index]]`` is valid; -1 if none."""
@@ -570,6 +591,14 @@ class CurveChecker:
     def min_clearance_mm(self, pieces: np.ndarray) -> float:
         """The smallest clearance along a chain, at its check samples (a valid chain's are inside)."""
         return float(min_clearance_mm(self.clearance, self.spacing, self.samples_mm(pieces)))
+
+    def shortfall_each(self, pieces: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """(N,) :func:`curves_shortfall_mm` of N chains (N, C, PIECE_WIDTH): 0 for a valid chain."""
+        pieces = np.ascontiguousarray(pieces, float)
+        if not len(pieces):
+            return np.zeros(0)
+        return curves_shortfall_mm(self.free, self.clearance, self.spacing, self.radius_mm, pieces,
+                                   np.ascontiguousarray(counts, np.int64), self.step_mm)
 
     def first_valid(self, pieces: np.ndarray, counts: np.ndarray, order: np.ndarray) -> int:
         """The first candidate of ``order`` whose chain is valid; -1 when none is."""
