@@ -31,13 +31,12 @@ rolls out a continuous catheter tip instead, and its plans are **feasible by con
   ``LENGTH_SLACK`` of the shortest, the one that keeps the most clearance. The returned
   trajectory is that curve, as for ``arcs`` and ``lattice``.
 
-Where no rollout finds one, nor a two-piece connection from a state of a trail, the insertions are
-searched again (``reaim_insertions``, on by default; see ``REAIM_ROUNDS``): batches of headings drawn
-around those whose own arc to the goal fell least short of the clearance, until one arc is clear;
-otherwise the policy rolls out once more from the least blocked insertions. The stats say what the
-path came from (``path_from``: the rollouts, a trail connection, a re-aimed insertion or the re-aimed
-rollouts). Where that finds nothing, the plan fails and says why; ``fallback="lattice"`` then plans
-with the lattice planner and says so in the stats.
+Where no rollout finds one, nor a two-piece connection from a state of a trail, the insertions
+are searched again (``reaim_insertions``, on by default; see ``REAIM_MAX_BATCHES``): batches of
+headings drawn around those whose own arc to the goal fell least short of the clearance, until one
+arc is clear. The stats say what the path came from (``path_from``: the rollouts, a trail
+connection or a re-aimed insertion). Where that finds nothing, the plan fails and says why;
+``fallback="lattice"`` then plans with the lattice planner and says so in the stats.
 
 Rollout 0 is inserted straight at the target; the other forward rollouts at headings drawn within
 the training cone around it (the insertion direction is the planner's choice), except that where
@@ -116,12 +115,14 @@ MAX_CONNECTION_TRIES = 8
 # each kind (forward, reversed) kept so far, ranked by how far their own arc to the goal falls short
 # of the clearance (CurveChecker.shortfall_each), turned by a normal angle of REAIM_FIRST_SPREAD times
 # the wider of the training and the device's single-arc cones, shrinking by REAIM_SHRINK a batch;
-# at most REAIM_ROUNDS batches, and none after REAIM_PATIENCE batches that did not bring the best
-# shortfall below REAIM_PROGRESS times itself. A clear arc ends the search with that path; otherwise
-# the policy rolls out once more from the kept insertions. Where the clear insertions are a thin
-# set (a few of 4096 headings over the device's cone, README), 64 random headings seldom hit one,
-# but the shortfall falls smoothly towards them; a batch costs one batch of arc checks, not a rollout.
-REAIM_ROUNDS = 12
+# at most REAIM_MAX_BATCHES batches, and none after REAIM_PATIENCE batches that did not bring the best
+# shortfall below REAIM_PROGRESS times itself. A clear arc ends the search with that path. Where the
+# clear insertions are a thin set (a few of 4096 headings over the device's cone, README), 64 random
+# headings seldom hit one, but the shortfall falls smoothly towards them; a batch costs one batch of
+# arc checks, not a rollout. Rolling the policy out once more from the least blocked insertions found
+# none of the leave-one-out pairs' paths (0 of 21 failed plans in 3D, 0 of 72 in 2D) and raised the
+# 3D p90 plan time from 124 to 181 ms, so a failed search ends the plan.
+REAIM_MAX_BATCHES = 12
 REAIM_CHILDREN = 8
 REAIM_FIRST_SPREAD = 0.25
 REAIM_SHRINK = 0.7
@@ -168,7 +169,7 @@ class GA3CPlanner:
     ``temperature`` and MC ``dropout``, ``max_steps``, ``loop_visits`` (cell moves),
     ``fallback`` (``"lattice"``, or ``"astar"`` for cell-move models), ``kappa_max_per_mm`` and
     ``conversion`` for ranking cell-move rollouts, ``reversed_fraction`` and ``reaim_insertions``
-    (steering; see ``REAIM_ROUNDS``).
+    (steering; see ``REAIM_MAX_BATCHES``).
     """
 
     model_path: str | os.PathLike | None = None
@@ -465,22 +466,15 @@ class GA3CPlanner:
             chord_mm = float(np.linalg.norm(target_mm - entry_mm))
             spread = REAIM_FIRST_SPREAD * max(np.radians(network.env_config.heading_cone_deg),
                                               float(np.arcsin(min(1.0, kappa * chord_mm / 2.0))))
-            search = _reaim_insertions(checker, insertions, shortfall, (np.arange(first_reversed),
-                                       np.arange(first_reversed, batch)), np.where(is_reversed[:, None], target_mm,
-                                       entry_mm), goals_mm, kappa, spread, np.random.default_rng(
-                                       [int(problem.seed), REAIM_STREAM]), ndim == 2)
-            if search.found is not None:
-                found[search.found[0]] = search.found[1]
-                status[search.found[0]] = Rollout.SUCCESS
+            kinds = (np.arange(first_reversed), np.arange(first_reversed, batch))
+            starts_mm = np.where(is_reversed[:, None], target_mm, entry_mm)
+            rng = np.random.default_rng([int(problem.seed), REAIM_STREAM])
+            search = _reaim_insertions(checker, insertions, shortfall, kinds, starts_mm, goals_mm, kappa, spread, rng,
+                                       planar=ndim == 2)
+            found.update(search.found)
+            for rollout in search.found:
+                status[rollout] = Rollout.SUCCESS
                 path_from = "re-aimed insertion"
-            else:
-                # The policy's turn from the least-blocked insertions the search kept.
-                env.set_states(range(batch), 0, starts_view, goals_view, search.headings[:, :ndim])
-                policy.restart(int(problem.seed) + REAIM_STREAM)
-                status, more_steps, pieces, counts, _ = self._roll_out_steering(env, policy, checker, kappa, goals_mm,
-                                                                                tips_mm, found)
-                steps += more_steps
-                path_from = "re-aimed rollouts"
         stats = {"mode": self.mode, "action_space": "steer", "rollouts": batch, "steps": steps,
                  "reversed_rollouts": reversed_count, "kappa_max_per_mm": kappa, "fallback": None,
                  "model": str(self.model_path or default_model_path(ndim, self.action_space)),
@@ -782,12 +776,6 @@ class RolloutPolicy:
         self.encoding_rows: dict[int, int] = {}
         self.encodings = np.empty((4 * batch, network.fc.out_features), np.float32)
 
-    def restart(self, seed: int) -> None:
-        """Start a new batch of rollouts: a fresh LSTM state and random stream (the encodings stay)."""
-        self.rng = np.random.default_rng(seed)
-        self.h[:] = 0.0
-        self.c[:] = 0.0
-
     def act(self, env, running: np.ndarray) -> np.ndarray:
         """(K,) actions; those of rollouts not in ``running`` are 0 (and unused)."""
         gumbel = self.rng.gumbel(size=(self.batch, env.action_count))
@@ -855,11 +843,10 @@ def _arc_shortfalls(checker: CurveChecker, within: np.ndarray, valid: np.ndarray
 
 @dataclass
 class InsertionSearch:
-    """What :func:`_reaim_insertions` found: a path ((rollout, pieces)) or None, the K headings it kept
-    (mm frame), how many batches it drew, and the best shortfall after each (mm^2)."""
+    """What :func:`_reaim_insertions` found: the clear arcs of its last batch (rollout -> pieces,
+    empty when none was), how many batches it drew, and the best shortfall of each (mm^2)."""
 
-    found: tuple[int, np.ndarray] | None
-    headings: np.ndarray
+    found: dict[int, np.ndarray]
     batches: int
     best_mm2: list[float]
 
@@ -867,17 +854,18 @@ class InsertionSearch:
 def _reaim_insertions(checker: CurveChecker, insertions: np.ndarray, shortfall: np.ndarray, kinds,
                       starts_mm: np.ndarray, goals_mm: np.ndarray, kappa: float, spread_rad: float,
                       rng: np.random.Generator, planar: bool) -> InsertionSearch:
-    """Search the insertion headings of a batch that found no path (see ``REAIM_ROUNDS``).
+    """Search the insertion headings of a batch that found no path (see ``REAIM_MAX_BATCHES``).
 
     ``kinds`` are index arrays of rollouts sharing a start and a goal (forward, reversed). Within
     each, the kept headings are the best of all drawn so far, as many as the kind has rollouts; the
     best 1 in ``REAIM_CHILDREN`` of them are the parents of the next batch, each new heading a
-    parent's turned by a normal angle of the current spread (in the map's plane in 2D).
+    parent's turned by a normal angle of the current spread (in the map's plane in 2D). The first
+    batch with a clear arc ends the search.
     """
     kept, kept_shortfall = insertions.copy(), shortfall.copy()
     best_so_far, stale, history = float(shortfall.min()), 0, []
     batch_index = 0
-    for batch_index in range(1, REAIM_ROUNDS + 1):
+    for batch_index in range(1, REAIM_MAX_BATCHES + 1):
         headings = kept.copy()
         for slots in kinds:
             candidates = slots[np.isfinite(kept_shortfall[slots])]
@@ -896,8 +884,8 @@ def _reaim_insertions(checker: CurveChecker, insertions: np.ndarray, shortfall: 
         drawn = _arc_shortfalls(checker, within, valid, closing)
         history.append(float(drawn.min()))
         if valid.any():
-            rollout = int(np.flatnonzero(valid)[0])
-            return InsertionSearch((rollout, closing[rollout][None, :]), headings, batch_index, history)
+            paths = {int(rollout): closing[rollout][None, :] for rollout in np.flatnonzero(valid)}
+            return InsertionSearch(paths, batch_index, history)
         for slots in kinds:
             pool_h = np.concatenate([kept[slots], headings[slots]])
             pool_s = np.concatenate([kept_shortfall[slots], drawn[slots]])
@@ -909,7 +897,8 @@ def _reaim_insertions(checker: CurveChecker, insertions: np.ndarray, shortfall: 
             stale += 1
             if stale >= REAIM_PATIENCE:
                 break
-    return InsertionSearch(None, kept, batch_index, history)
+    return InsertionSearch({}, batch_index, history)
+
 
 def _signature(path: np.ndarray) -> bytes:
     return np.ascontiguousarray(path, float).tobytes()
