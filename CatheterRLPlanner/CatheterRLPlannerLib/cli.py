@@ -158,6 +158,9 @@ def _add_ga3c_arguments(p) -> None:
     p.add_argument("--ga3c-k", type=int, help="GA3C rollouts per plan (default: 64 steering, 8 grid)")
     p.add_argument("--ga3c-reversed", type=float,
                    help="fraction of the steering rollouts planned from the target back to the entry (default 0.5)")
+    p.add_argument("--ga3c-no-reaim", action="store_true", default=None,
+                   help="steering GA3C: where no rollout finds a path, do not search the insertions again "
+                        "(the re-aimed insertions, see the README; for ablations)")
     p.add_argument("--ga3c-fallback", choices=("lattice", "astar"),
                    help="where GA3C's rollouts find no feasible path: plan with the lattice planner (or complete "
                         "cell-move rollouts with A*); the result says so")
@@ -295,10 +298,12 @@ def _planner_from_args(args: argparse.Namespace):
     options = {"clearance_weight": args.clearance_weight} if args.planner == "astar" else {}
     if args.planner == "ga3c":
         options = {"action_space": args.ga3c_action_space, "k": args.ga3c_k, "reversed_fraction": args.ga3c_reversed,
-                   "fallback": args.ga3c_fallback, "model_path": args.model, "conversion": args.conversion}
+                   "fallback": args.ga3c_fallback, "model_path": args.model, "conversion": args.conversion,
+                   "reaim_insertions": not args.ga3c_no_reaim}
     else:
         for flag, value in (("--model", args.model), ("--ga3c-k", args.ga3c_k), ("--ga3c-reversed", args.ga3c_reversed),
-                            ("--ga3c-fallback", args.ga3c_fallback), ("--ga3c-action-space", args.ga3c_action_space)):
+                            ("--ga3c-fallback", args.ga3c_fallback), ("--ga3c-action-space", args.ga3c_action_space),
+                            ("--ga3c-no-reaim", args.ga3c_no_reaim)):
             if value is not None:
                 raise PlannerInputError(f"{flag} is for the ga3c planner, not {args.planner}")
     return make_planner(args.planner, **options)
@@ -518,7 +523,8 @@ def _evaluation_config(args: argparse.Namespace):
     return EvaluationConfig(device=device_from_args(args), oracle_budget_s=args.oracle_budget_s, dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
                             rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.ga3c_fallback,
                             conversion=args.conversion, ga3c_action_space=args.ga3c_action_space,
-                            ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed)
+                            ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed,
+                            ga3c_reaim_insertions=not args.ga3c_no_reaim)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

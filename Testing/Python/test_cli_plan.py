@@ -112,6 +112,8 @@ def test_plan_with_a_ga3c_model_file(grid_dir, tmp_path, capsys, straight_steeri
     assert "reversed rollouts must be in [0, 1]" in error and "Traceback" not in error
     assert main(arguments + ["--planner", "rrtstar", "--ga3c-k", "4"]) == 2
     assert "--ga3c-k is for the ga3c planner" in capsys.readouterr().err
+    assert main(arguments + ["--planner", "arcs", "--ga3c-no-reaim"]) == 2
+    assert "--ga3c-no-reaim is for the ga3c planner" in capsys.readouterr().err
 
 
 def _pairs_file(tmp_path, grid, cell_pairs):

@@ -268,7 +268,7 @@ def test_a_thin_set_of_clear_insertions_on_a_cohort_patient_is_found_by_re_aimin
 
 
 def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path, straight_steering_model,
-                                                                        monkeypatch):
+                                                                        monkeypatch, capsys):
     """A wall across the chord that only an arc inserted steeper than the policy's 30-degree training
     cone clears: a 0.03 mm^-1 device may leave at up to asin(0.03 * 60 / 2) = 64 degrees, and a
     quarter of the rollouts are inserted there, so the plan finds it; without them it does not."""
@@ -298,6 +298,20 @@ def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path
     points = reaimed.trajectory_ras
     start_heading = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
     assert np.degrees(np.arccos(np.clip(start_heading @ chord, -1, 1))) > 30.0
+    # From the CLI: --ga3c-no-reaim reaches the planner.
+    from CatheterRLPlannerLib.anatomy.grid import save_grid
+    from conftest import ras_text
+
+    save_grid(grid, tmp_path / "grid")
+    arguments = ["plan", "--grid", str(tmp_path / "grid"), "--planner", "ga3c", "--model", model, "--entry",
+                 ras_text(grid, (10, 55)), "--target", ras_text(grid, (70, 55)), "--kappa-max", "0.03",
+                 "--catheter-diameter", str(2 * RADIUS_MM), "--seed", "0", "--json"]
+    main(arguments + ["--ga3c-no-reaim"])
+    payload = json.loads(capsys.readouterr().out)
+    assert not payload["success"] and payload["stats"]["reaim_batches"] == 0
+    assert main(arguments) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["success"] and payload["stats"]["path_from"] == "re-aimed insertion"
 
 
 def test_the_trained_policy_beats_the_arcs_family_on_pairs_that_need_two_bends(tmp_path, straight_steering_model):

@@ -67,6 +67,7 @@ class EvaluationConfig:
     ga3c_k: int | None = None                         # default: the planner's, per action space
     ga3c_action_space: str | None = None              # default per dimension (planning.ga3c_planner)
     ga3c_reversed_fraction: float | None = None       # steering rollouts run target -> entry (default the planner's)
+    ga3c_reaim_insertions: bool = True                # steering: search the insertions again where rollouts fail
     fallback: str | None = None
     cohort_resolution: str = "reduced"
     grid_spacing_mm: float = 2.0
@@ -126,7 +127,7 @@ def fold_planner(name: str, config: EvaluationConfig, fold: int):
                                      "Resources/Models/configs/train_folds.py or pass --model-dir")
         return make_planner("ga3c", model_path=model, mode=config.ga3c_mode, k=config.ga3c_k,
                             action_space=config.ga3c_action_space, reversed_fraction=config.ga3c_reversed_fraction,
-                            fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm,
+                            reaim_insertions=config.ga3c_reaim_insertions, fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm,
                             conversion=config.conversion)
     return make_planner(name)
 
@@ -470,7 +471,8 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
              f"{config.pairs} entry/target pairs per test patient, the same for every planner; each test patient "
              f"is planned by the GA3C model trained without it; RRT* budget "
              f"{config.rrtstar_budget_s:g} s; GA3C {_action_space_label(result['records'])}, mode "
-             f"{config.ga3c_mode} (K={_k_label(result['records'])}), fallback "
+             f"{config.ga3c_mode} (K={_k_label(result['records'])}), re-aimed insertions "
+             f"{'on' if config.ga3c_reaim_insertions else 'off'}, fallback "
              f"{config.fallback or 'none'}; trajectory conversion '{config.conversion}' (arcs and lattice are "
              f"measured on their exact curves). Device '{device.name}': kappa_max {device.kappa_max_per_mm:g} "
              f"mm^-1, diameter {device.diameter_mm:g} mm; smoothness index = max curvature / kappa_max. A path is "

@@ -1,0 +1,43 @@
+"""The untrained control of the leave-one-out evaluation: per-fold networks with fresh weights.
+
+    python Testing/Benchmarks/untrained_folds.py --dim 3 --out /tmp/untrained3d
+    catheter-rl-planner evaluate --dim 3 --folds all --pairs 20 --model-dir /tmp/untrained3d
+
+For every fold model shipped in Resources/Models/folds (the steering ones by default) it writes a
+network of the same architecture and card, with weights drawn afresh (seed = the fold number), under
+the same file name, so ``evaluate --model-dir`` plans with it exactly as with the shipped models: the
+same rollouts, insertions, connections and re-aimed insertions, only the policy differs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from bench_two_bends import untrained_copy
+
+from CatheterRLPlannerLib.model.config import COHORT_PATIENT_IDS
+from CatheterRLPlannerLib.model.model_io import card_path_for, fold_model_path
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dim", type=int, choices=(2, 3), required=True)
+    parser.add_argument("--action-space", choices=("steer", "grid"), default="steer")
+    parser.add_argument("--out", required=True, help="folder to write the untrained fold models into")
+    args = parser.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for fold in COHORT_PATIENT_IDS:
+        shipped = fold_model_path(args.dim, fold, action_space=args.action_space)
+        target = fold_model_path(args.dim, fold, out, args.action_space)
+        written = untrained_copy(shipped, out, seed=fold)
+        written.replace(target)
+        card_path_for(written).replace(card_path_for(target))
+        print(f"fold {fold}: {target}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
