@@ -150,18 +150,17 @@ SHIPPED_STEER_OVER_RANDOM = 1.4
 
 def _check_holdout_success(card: dict, network, cohort_root) -> None:
     """The card's held-out greedy success clears the bar of its action space."""
-    from CatheterRLPlannerLib.anatomy import cohort
     from CatheterRLPlannerLib.model.config import TrainConfig
     from CatheterRLPlannerLib.training.ga3c import evaluate_policy
+    from CatheterRLPlannerLib.training.maps import holdout_maps
 
     trained = card["holdout_evaluation"]["success_rate"]
     if network.env_config.action_space == "grid":
         assert trained >= SHIPPED_HOLDOUT_SUCCESS, card["holdout_evaluation"]
         return
     config = TrainConfig.from_dict(card["config"])
-    grid = cohort.get_grid(card["holdout_patient"], config.cohort_resolution, spacing_mm=config.grid_spacing_mm,
-                           root=cohort_root)
-    maps = [grid if network.env_config.ndim == 3 else cohort.map2d_through_target(grid)]
+    assert config.holdout_patient == card["holdout_patient"]
+    maps = holdout_maps(config, root=cohort_root)
     # The card's episodes: the same maps, count and seed (training.ga3c.export_model).
     random = evaluate_policy(network, maps, network.env_config, card["holdout_evaluation"]["episodes"],
                              seed=config.seed + 99, random_policy=True)["success_rate"]

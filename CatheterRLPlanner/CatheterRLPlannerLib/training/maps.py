@@ -19,19 +19,21 @@ def training_maps(config: TrainConfig) -> list[OccupancyGrid]:
     return [grid.with_catheter_radius(diameter / 2.0) for grid in maps for diameter in config.catheter_diameters_mm]
 
 
-def holdout_maps(config: TrainConfig) -> list[OccupancyGrid]:
-    """Maps never trained on: the held-out patient, or fresh synthetic maps."""
+def holdout_maps(config: TrainConfig, root=None) -> list[OccupancyGrid]:
+    """Maps never trained on: the held-out patient, or fresh synthetic maps. ``root``: the cohort's
+    folder (default the cached cohort, ``anatomy.cohort``)."""
     if config.map_source == "synthetic":
         return [synthetic_map(tuple(config.synthetic_shape), config.synthetic_seed + 10_000 + i) for i in range(3)]
     if config.holdout_patient is None:
         return []
-    return _cohort_maps(config, (config.holdout_patient,))
+    return _cohort_maps(config, (config.holdout_patient,), root)
 
 
-def _cohort_maps(config: TrainConfig, patients) -> list[OccupancyGrid]:
+def _cohort_maps(config: TrainConfig, patients, root=None) -> list[OccupancyGrid]:
     from ..anatomy import cohort
 
-    grids = [cohort.get_grid(pid, config.cohort_resolution, spacing_mm=config.grid_spacing_mm) for pid in patients]
+    grids = [cohort.get_grid(pid, config.cohort_resolution, spacing_mm=config.grid_spacing_mm, root=root)
+             for pid in patients]
     return grids if config.env.ndim == 3 else [cohort.map2d_through_target(g) for g in grids]
 
 
