@@ -75,6 +75,11 @@ DEVICE_TURN_SCALE = 0.1
 DEVICE_RADIUS_SCALE_MM = 2.0
 # With ``hard_starts``, how many times an episode is drawn before one whose start already connects is kept.
 HARD_START_DRAWS = 16
+# The slots of ``device_params``, the one float array the compiled kernels get for the device and the
+# reset: the curvature range drawn at reset (mm^-1), the step (mm), how many device features the
+# observation carries (0 or 2), the features' scales, and how many times a reset may draw an episode.
+(DP_KAPPA_LOW, DP_KAPPA_HIGH, DP_STEP_MM, DP_DEVICE_FEATURES, DP_TURN_SCALE, DP_RADIUS_SCALE_MM,
+ DP_RESET_DRAWS) = range(7)
 
 
 # --------------------------------------------------------------------------------------------
@@ -216,7 +221,7 @@ def _observe(env, pad, fractions, axes, arc_tables, occupancy, clearance, offset
     end_sample = arc_table.shape[1] - 1
     action_count = fractions.shape[0]
     any_admissible = False
-    device_features = int(device_params[3])
+    device_features = int(device_params[DP_DEVICE_FEATURES])
     base_index = 3 * ndim + 1 + action_count + device_features
     for a in range(action_count):
         ok, y0, y1, y2, g0, g1, g2 = _arc_admissible(a, fractions, axes, arc_table, 0, ndim, x0, x1, x2, h0, h1, h2,
@@ -268,8 +273,9 @@ def _observe(env, pad, fractions, axes, arc_tables, occupancy, clearance, offset
         vector_out[env, 3 * ndim + 1 + previous_action[env]] = 1.0
     if device_features:
         # The device: its full bend per step (radians) and its radius, both scaled to about [0, 1].
-        vector_out[env, 3 * ndim + 1 + action_count] = kappa[env] * device_params[2] / device_params[4]
-        vector_out[env, 3 * ndim + 2 + action_count] = radius / device_params[5]
+        turn = kappa[env] * device_params[DP_STEP_MM]
+        vector_out[env, 3 * ndim + 1 + action_count] = turn / device_params[DP_TURN_SCALE]
+        vector_out[env, 3 * ndim + 2 + action_count] = radius / device_params[DP_RADIUS_SCALE_MM]
     # The patch around the nearest cell (clamped into the padded map).
     ps = padded_shape[m]
     goal_offset = np.empty(3, np.int64)
@@ -343,12 +349,12 @@ def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cell
                previous_action, steps, episode_return, fractions, arc_tables, kappa, device_params, occupancy,
                clearance, clip_mm, radius_mm, sure_free):
     m = int(next_random(rng_state, env) * map_count)
-    kappa_low, kappa_high = device_params[0], device_params[1]
+    kappa_low, kappa_high = device_params[DP_KAPPA_LOW], device_params[DP_KAPPA_HIGH]
     if kappa_high > kappa_low:
         # Log-uniform: a policy for limits from 0.005 to 0.05 mm^-1 sees every decade alike.
         u = next_random(rng_state, env)
         kappa[env] = math.exp(math.log(kappa_low) + u * (math.log(kappa_high) - math.log(kappa_low)))
-        _fill_arc_table(arc_tables[env], fractions, kappa[env], device_params[2])
+        _fill_arc_table(arc_tables[env], fractions, kappa[env], device_params[DP_STEP_MM])
     ps = padded_shape[m]
     lead = np.zeros(3, np.int64)
     for axis in range(ndim):
@@ -357,7 +363,7 @@ def _reset_env(env, rng_state, map_count, start_cells, start_ranges, target_cell
     # With hard starts, an episode whose one arc from the start already reaches the target is drawn
     # again (up to that many times): the planner tries that arc before its policy's first step, so
     # such an episode teaches the policy nothing it will use.
-    draws = max(1, int(device_params[6]))
+    draws = max(1, int(device_params[DP_RESET_DRAWS]))
     for _ in range(draws):
         begin, end = target_ranges[m, 0], target_ranges[m, 1]
         unflatten_padded(target_cells[begin + int(next_random(rng_state, env) * (end - begin))], offsets[m], ps, cell)
@@ -396,7 +402,7 @@ def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, o
               mask_out, key_out):
     """params: kw, k_progress, k2, k_bend, kobst, obstacle voxels, goal radius mm, clip mm, cone rad,
     look-ahead steps (the arcs' curvature and length are in each environment's ``arc_tables`` row;
-    ``device_params``: the curvature range drawn at reset, step mm, device features on, their scales, and
+    ``device_params``: the device and reset slots named ``DP_*`` above; its last, ``DP_RESET_DRAWS``, is
     how many times a reset may draw an episode (hard starts; 1 without))."""
     kw, k_progress, k2, k_bend, kobst = params[0], params[1], params[2], params[3], params[4]
     obstacle_voxels, goal_radius_mm, clip_mm = params[5], params[6], params[7]
@@ -552,9 +558,11 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         self._allocate(self.patch_shape, config.vector_size)
         self._patch_key = np.zeros(self.n_envs, np.int64)
         low, high = config.kappa_range_per_mm or (config.kappa_max_per_mm, config.kappa_max_per_mm)
-        self.device_params = np.array([low, high, self.step_mm, 2 if config.observe_device else 0,
-                                       DEVICE_TURN_SCALE, DEVICE_RADIUS_SCALE_MM,
-                                       HARD_START_DRAWS if config.hard_starts else 1], np.float64)
+        self.device_params = np.empty(DP_RESET_DRAWS + 1, np.float64)
+        self.device_params[[DP_KAPPA_LOW, DP_KAPPA_HIGH, DP_STEP_MM]] = low, high, self.step_mm
+        self.device_params[DP_DEVICE_FEATURES] = 2 if config.observe_device else 0
+        self.device_params[[DP_TURN_SCALE, DP_RADIUS_SCALE_MM]] = DEVICE_TURN_SCALE, DEVICE_RADIUS_SCALE_MM
+        self.device_params[DP_RESET_DRAWS] = HARD_START_DRAWS if config.hard_starts else 1
         self.arc_tables = np.empty((self.n_envs, self.action_count, _ARC_SAMPLES, 4))
         self.set_kappa(config.kappa_max_per_mm)
         self.cone_rad = math.radians(config.heading_cone_deg)
