@@ -263,6 +263,7 @@ def test_a_thin_set_of_clear_insertions_on_a_cohort_patient_is_found_by_re_aimin
     assert not alone.success, "the rollouts alone now find it: the test no longer exercises re-aiming"
     measured = plan_and_measure(make_planner("ga3c"), problem)
     assert measured.result.success and measured.result.stats["path_from"] == "re-aimed insertion"
+    assert measured.result.stats["chosen_pieces"] == 1 == measured.record()["chosen_pieces"]   # one arc
     independent = trajectory_metrics(measured.trajectory_ras, grid, default_device().kappa_max_per_mm)
     assert independent.feasible and independent.min_clearance_mm >= grid.catheter_radius_mm - 1e-6
 
@@ -343,6 +344,8 @@ def test_the_trained_policy_beats_the_arcs_family_on_pairs_that_need_two_bends(t
             if measured.result.success:
                 assert measured.metrics.feasible
                 assert measured.metrics.max_curvature_per_mm <= 0.03 * (1 + 1e-6)
+                if name != "arcs":                   # no single arc passes: the path has policy steps
+                    assert measured.result.stats["chosen_pieces"] >= 2, measured.result.stats
             wins[name] += measured.result.success
     assert wins["trained"] >= 0.8 * pairs, wins
     assert wins["arcs"] <= 0.25 * pairs, wins

@@ -487,7 +487,9 @@ class GA3CPlanner:
         if found:
             stats["path_from"] = path_from
         if best is not None:
-            stats.update(chosen_rollout=chosen_rollout, chosen_reversed=bool(is_reversed[chosen_rollout]))
+            # 1 is a single arc from the insertion, planned before the policy's first step.
+            stats.update(chosen_rollout=chosen_rollout, chosen_reversed=bool(is_reversed[chosen_rollout]),
+                         chosen_pieces=len(found[chosen_rollout]))
             return curve_result(self.name, checker, best, clock, stats)
         for rollout in found:
             status[rollout] = Rollout.UNSAFE

@@ -56,6 +56,7 @@ class MeasuredPlan:
             if "reaim_batches" in result.stats:
                 record["reaim_batches"] = result.stats["reaim_batches"]
                 record["path_from"] = result.stats.get("path_from")
+                record["chosen_pieces"] = result.stats.get("chosen_pieces")
         if self.metrics is not None:
             record.update(self.metrics.to_dict())
         return record
