@@ -350,3 +350,33 @@ def test_the_trained_policy_beats_the_arcs_family_on_pairs_that_need_two_bends(t
     assert wins["trained"] >= 0.8 * pairs, wins
     assert wins["arcs"] <= 0.25 * pairs, wins
     assert wins["trained_k8"] >= wins["straight_k8"] + 4, wins
+
+
+def test_the_untrained_control_has_the_shipped_architecture_and_fresh_weights(tmp_path):
+    """``Testing/Benchmarks/untrained_folds.py`` (the control the README's 'what the learned policy
+    adds' compares with) writes, for every fold, a network that ``evaluate --model-dir`` finds under
+    the shipped name, with the shipped model's shapes and card, and weights that are not its."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    from CatheterRLPlannerLib.model.config import COHORT_PATIENT_IDS
+    from CatheterRLPlannerLib.model.model_io import fold_model_path, load_model
+
+    script = Path(__file__).resolve().parents[1] / "Benchmarks" / "untrained_folds.py"
+    done = subprocess.run([sys.executable, str(script), "--dim", "2", "--out", str(tmp_path)], capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    for fold in COHORT_PATIENT_IDS:
+        shipped, shipped_card = load_model(fold_model_path(2, fold, action_space="steer"))
+        fresh, card = load_model(fold_model_path(2, fold, tmp_path, "steer"))
+        assert card["weights"] == f"untrained (seed {fold})" and card["config"] == shipped_card["config"]
+        ours, theirs = fresh.state_dict(), shipped.state_dict()
+        assert {k: v.shape for k, v in ours.items()} == {k: v.shape for k, v in theirs.items()}
+        assert not any(torch.equal(ours[k], theirs[k]) for k in ours if ours[k].dtype.is_floating_point
+                       and ours[k].numel() > 1 and theirs[k].abs().sum() > 0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        name for fold in COHORT_PATIENT_IDS for name in (f"ga3c_steer_2d_fold{fold}.safetensors",
+                                                         f"ga3c_steer_2d_fold{fold}_card.json"))
