@@ -35,12 +35,11 @@ from CatheterRLPlannerLib.planning.measure import plan_and_measure
 RADIUS_MM = 1.0
 
 
-def untrained_copy(model_path: Path, folder: Path, seed: int = 0) -> Path:
-    """A model with ``model_path``'s architecture and card but freshly drawn weights."""
+def untrained_copy(model_path: Path, path: Path, seed: int = 0) -> Path:
+    """A model with ``model_path``'s architecture and card but freshly drawn weights, written to ``path``."""
     trained, card = load_model(model_path)
     torch.manual_seed(seed)
     network = ActorCritic(trained.env_config, TrainConfig.from_dict(card["config"]).network)
-    path = folder / "untrained.safetensors"
     save_file({name: tensor.contiguous() for name, tensor in network.state_dict().items()}, str(path))
     card_path_for(path).write_text(json.dumps({**card, "weights": f"untrained (seed {seed})"}))
     return path
@@ -63,7 +62,7 @@ def main() -> None:
         problems.append(PlanningProblem(grid, entry, target, device=device, seed=index))
     with tempfile.TemporaryDirectory() as folder:
         shipped = default_model_path(2, "steer")
-        models = {"shipped": shipped, "untrained": untrained_copy(shipped, Path(folder))}
+        models = {"shipped": shipped, "untrained": untrained_copy(shipped, Path(folder) / "untrained.safetensors")}
         for item in args.model:
             name, _, path = item.partition("=")
             models[name] = Path(path)

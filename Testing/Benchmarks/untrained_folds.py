@@ -18,7 +18,7 @@ from pathlib import Path
 from bench_two_bends import untrained_copy
 
 from CatheterRLPlannerLib.model.config import COHORT_PATIENT_IDS
-from CatheterRLPlannerLib.model.model_io import card_path_for, fold_model_path
+from CatheterRLPlannerLib.model.model_io import fold_model_path
 
 
 def main() -> int:
@@ -31,11 +31,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     for fold in COHORT_PATIENT_IDS:
         shipped = fold_model_path(args.dim, fold, action_space=args.action_space)
-        target = fold_model_path(args.dim, fold, out, args.action_space)
-        written = untrained_copy(shipped, out, seed=fold)
-        written.replace(target)
-        card_path_for(written).replace(card_path_for(target))
-        print(f"fold {fold}: {target}")
+        print(f"fold {fold}: {untrained_copy(shipped, fold_model_path(args.dim, fold, out, args.action_space), fold)}")
     return 0
 
 

@@ -307,7 +307,7 @@ def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path
     arguments = ["plan", "--grid", str(tmp_path / "grid"), "--planner", "ga3c", "--model", model, "--entry",
                  ras_text(grid, (10, 55)), "--target", ras_text(grid, (70, 55)), "--kappa-max", "0.03",
                  "--catheter-diameter", str(2 * RADIUS_MM), "--seed", "0", "--json"]
-    main(arguments + ["--ga3c-no-reaim"])
+    assert main(arguments + ["--ga3c-no-reaim"]) == 1
     payload = json.loads(capsys.readouterr().out)
     assert not payload["success"] and payload["stats"]["reaim_batches"] == 0
     assert main(arguments) == 0

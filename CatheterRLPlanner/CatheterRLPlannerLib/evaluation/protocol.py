@@ -127,7 +127,8 @@ def fold_planner(name: str, config: EvaluationConfig, fold: int):
                                      "Resources/Models/configs/train_folds.py or pass --model-dir")
         return make_planner("ga3c", model_path=model, mode=config.ga3c_mode, k=config.ga3c_k,
                             action_space=config.ga3c_action_space, reversed_fraction=config.ga3c_reversed_fraction,
-                            reaim_insertions=config.ga3c_reaim_insertions, fallback=config.fallback, kappa_max_per_mm=config.kappa_max_per_mm,
+                            reaim_insertions=config.ga3c_reaim_insertions, fallback=config.fallback,
+                            kappa_max_per_mm=config.kappa_max_per_mm,
                             conversion=config.conversion)
     return make_planner(name)
 
