@@ -109,7 +109,7 @@ def test_save_load_round_trip_with_geometry(phantom, tmp_path):
     grid = phantom_grid(phantom)
     summary = save_grid(grid, tmp_path / "g")
     assert {p.name for p in (tmp_path / "g").iterdir()} == {"occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd",
-                                                            "grid.json"}
+                                                            "nogo_clearance_mm.nrrd", "grid.json"}
     data, header = nrrd.read(str(tmp_path / "g" / "occupancy.nrrd"))
     assert data.dtype == np.uint8 and set(np.unique(data)) <= {0, 1}
     assert header["space"] == "left-posterior-superior"
@@ -118,6 +118,8 @@ def test_save_load_round_trip_with_geometry(phantom, tmp_path):
     loaded = load_grid(tmp_path / "g")
     np.testing.assert_array_equal(loaded.occupancy, grid.occupancy)
     np.testing.assert_allclose(loaded.clearance_mm, grid.clearance_mm)
+    np.testing.assert_allclose(loaded.nogo_clearance_mm, grid.nogo_clearance_mm)
+    assert loaded.margins_mm == grid.margins_mm and grid.margins_mm["vessels"] == 1.0
     np.testing.assert_allclose(loaded.index_to_ras, grid.index_to_ras)
     for name in ("margin", "entry", "target"):
         np.testing.assert_array_equal(loaded.masks[name], grid.masks[name])

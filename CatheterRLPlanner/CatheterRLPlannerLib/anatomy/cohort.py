@@ -13,7 +13,12 @@ No public angiography ships offline, so each patient combines:
   cortical branches that follow the brain surface and dip into sulci, radii ~0.5-2.5 mm), rendered
   into an oblique, anisotropic ToF-like volume with partial-volume blur, noise and isolated
   flow-artefact speckles;
-* **targets**: deep structures (thalami, putamina, subthalamic nuclei) as a label volume with names.
+* **targets**: deep structures (thalami, putamina, subthalamic nuclei) as a label volume with names;
+* **reference CSF**: the template's lateral ventricles and other CSF, from its own grey- and
+  white-matter maps (shipped), carried into the patient by the same deformation
+  (``csf_reference.nii.gz``: 1 ventricles, 2 sulci and cisterns), and the reference midline, the
+  template's plane R = 0 carried into the patient and fitted by a plane (``patient.json``). They are
+  the truth the T1 segmentation and the plans are checked against, never an input of the grid.
 
 Patient 1 is the undeformed template. Every patient comes from its id alone, at full resolution
 (T1 1 mm, ToF 0.8x0.8x1.0 mm) or reduced for tests (T1 2 mm, ToF 1.6x1.6x2.0 mm).
@@ -39,7 +44,7 @@ from ..resources import sample_data_path
 from .geometry import ImageGeometry, geometry_covering, rotation_matrix, sitk_from_array
 from .rasterize import rasterize_tubes
 
-COHORT_VERSION = 1
+COHORT_VERSION = 2     # 2: reference CSF and midline
 DEFAULT_PATIENT_IDS = (1, 2, 3, 4, 5, 6, 7)
 RESOLUTIONS = {
     # t1 spacing, ToF spacing, CST label spacing (mm)
@@ -48,6 +53,8 @@ RESOLUTIONS = {
 }
 TEMPLATE_T1 = "mni152_2009a_t1_1mm.nii.gz"
 TEMPLATE_CST_RIGHT = "cst_right_sub1.tck"
+TEMPLATE_CSF = "mni152_2009a_csf_1mm.nii.gz"
+CSF_REFERENCE_LABELS = {"ventricles": 1, "sulci": 2}
 TEMPLATE_BRAIN_LEVEL = 30.0          # template T1 value separating brain from background
 TEMPLATE_CENTRE_RAS = np.array([0.0, -18.0, 12.0])
 
@@ -92,6 +99,10 @@ class PatientFiles:
         return self.directory / "targets.nii.gz"
 
     @property
+    def csf_reference(self) -> Path:
+        return self.directory / "csf_reference.nii.gz"
+
+    @property
     def structures(self) -> Path:
         return self.directory / "structures.json"
 
@@ -115,6 +126,7 @@ class _Template:
     depth_gradient: np.ndarray  # (3, ...) gradient of depth_mm (per mm), points inward
     depth_origin_ras: np.ndarray
     cst_right: tuple
+    csf_labels: np.ndarray      # [i, j, k] uint8 on the T1's grid (CSF_REFERENCE_LABELS)
 
 
 @lru_cache(maxsize=1)
@@ -130,8 +142,13 @@ def _template() -> _Template:
     gradient = np.stack(np.gradient(ndimage.gaussian_filter(depth, 1.0), 2.0)).astype(np.float32)
     import nibabel as nib
     streamlines = nib.streamlines.load(str(sample_data_path(TEMPLATE_CST_RIGHT))).streamlines
+    csf = np.ascontiguousarray(sitk.GetArrayFromImage(sitk.ReadImage(str(sample_data_path(TEMPLATE_CSF))))
+                               .transpose(2, 1, 0)).astype(np.uint8)
+    if csf.shape != t1.shape:
+        raise PlannerInputError("the shipped template CSF must share the template T1's grid")
     return _Template(t1=t1, origin_ras=geometry.origin_ras, depth_mm=depth, depth_gradient=gradient,
-                     depth_origin_ras=geometry.origin_ras, cst_right=tuple(np.asarray(s, float) for s in streamlines))
+                     depth_origin_ras=geometry.origin_ras, cst_right=tuple(np.asarray(s, float) for s in streamlines),
+                     csf_labels=csf)
 
 
 def _sample(volume: np.ndarray, origin_ras: np.ndarray, spacing_mm: float, points_ras: np.ndarray,
@@ -356,6 +373,16 @@ def generate_patient(patient_id: int, out_dir: str | os.PathLike, resolution: st
     cst_patient = [deformation.to_patient(s) for s in cst_template]
     cst_mask = rasterize_tubes(cst_patient, 2.0, cst_geometry)
 
+    # Reference CSF (nearest label) and midline: the truth, pulled back through the deformation.
+    ijk = np.indices(t1_geometry.shape, dtype=np.float32).reshape(3, -1).T
+    template_points = deformation.to_template(t1_geometry.ijk_to_ras_points(ijk))
+    csf_reference = _sample(template.csf_labels.astype(np.float32), template.origin_ras, 1.0, template_points,
+                            order=0).reshape(t1_geometry.shape).astype(np.uint8)
+    a_grid, s_grid = np.meshgrid(np.linspace(-70, 40, 23), np.linspace(-20, 70, 19))
+    midline_points = deformation.to_patient(np.stack([np.zeros(a_grid.size), a_grid.ravel(), s_grid.ravel()], 1))
+    from .midline import plane_through_points
+    midline_reference = plane_through_points(midline_points)
+
     # Targets.
     targets = np.zeros(t1_geometry.shape, dtype=np.uint8)
     structures = {}
@@ -374,6 +401,7 @@ def generate_patient(patient_id: int, out_dir: str | os.PathLike, resolution: st
         _write_image(tof_array, tof_geometry, staging / "tof.nii.gz")
         _write_image(cst_mask.astype(np.uint8), cst_geometry, staging / "cst.nii.gz")
         _write_image(targets, t1_geometry, staging / "targets.nii.gz")
+        _write_image(csf_reference, t1_geometry, staging / "csf_reference.nii.gz")
         import nibabel as nib
         nib.streamlines.save(nib.streamlines.Tractogram(cst_patient, affine_to_rasmm=np.eye(4)),
                              str(staging / "cst.tck"))
@@ -385,6 +413,8 @@ def generate_patient(patient_id: int, out_dir: str | os.PathLike, resolution: st
             "vessel_count": len(vessel_lines),
             "vessel_length_mm": float(sum(np.linalg.norm(np.diff(v, axis=0), axis=1).sum() for v in vessel_lines)),
             "tof_vessel_brightness": VESSEL_BRIGHTNESS,
+            "csf_reference_labels": CSF_REFERENCE_LABELS,
+            "midline_reference": midline_reference.to_dict(),
             "sources": {"t1": "MNI ICBM152 2009a symmetric T1 (see Resources/SampleData/LICENSE.md)",
                         "cst": "DIPY minimal_bundles sub_1 CST_R and its mirror (see Resources/SampleData/LICENSE.md)",
                         "vessels": "synthetic"},

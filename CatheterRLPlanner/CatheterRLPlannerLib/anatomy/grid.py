@@ -7,10 +7,14 @@ Pipeline (:func:`build_grid`):
 3. CST = a label map / ``.seg.nrrd`` or streamlines rasterised as tubes;
 4. all masks carried onto one reference grid in physical space (1 mm, 256 mm cube centred on the
    brain's centroid by default);
-5. raw obstacles = vessels | CST | outside the brain; ``clearance_mm`` = Euclidean distance from each
-   voxel centre to the nearest raw-obstacle voxel centre;
-6. configuration space: a voxel is occupied when it is a raw obstacle or closer than the catheter's
-   radius to one, so a planner may treat the catheter as a point.
+5. the no-go anatomy a neurosurgeon avoids besides vessels and the CST: the ventricles and sulcal
+   CSF segmented from the T1 (:func:`.segmentation.csf_from_t1`), the midline (a slab on the
+   brain's mid-sagittal plane, :mod:`.midline`), and any structure the user names (``avoid``);
+6. ``clearance_mm`` = the smallest, over the structures, of the Euclidean distance from each voxel
+   centre to the structure's nearest voxel centre less the structure's safety margin
+   (:func:`.structures.clearance_maps`; the brain boundary has none);
+7. configuration space: a voxel is occupied when it is a raw obstacle or its clearance is under the
+   catheter's radius, so a planner may treat the catheter as a point.
 """
 
 from __future__ import annotations
@@ -31,11 +35,15 @@ from .geometry import LPS_TO_RAS, ImageGeometry, array_from_sitk
 from .rasterize import rasterize_tubes
 from .readers import CstInput, boxes_overlap, image_bounds_ras, read_image, read_label_image
 from .segmentation import brain_mask_from_t1, distance_to_mask_mm, resample_mask, vessel_mask_from_tof
+from .structures import (BOUNDARY, DEFAULT_MARGIN_MM, NOGO_STRUCTURES, RAW_STRUCTURES, AvoidSpec, check_margin,
+                         clearance_maps, margins_for)
 
 # Label values of labels.nrrd. A voxel belonging to several structures shows the first in this order.
-LABELS = {"free": 0, "vessels": 1, "cst": 2, "outside_brain": 3, "margin": 4, "target": 5, "entry": 6}
-LABEL_PRIORITY = ("vessels", "cst", "outside_brain", "margin", "target", "entry")
-GRID_FORMAT_VERSION = 2     # 2: grid.json holds a manifest of the files
+LABELS = {"free": 0, "vessels": 1, "cst": 2, "outside_brain": 3, "margin": 4, "target": 5, "entry": 6,
+          "ventricles": 7, "sulci": 8, "midline": 9, "avoid": 10}
+LABEL_PRIORITY = ("vessels", "cst", "ventricles", "avoid", "midline", "sulci", "outside_brain", "margin", "target",
+                  "entry")
+GRID_FORMAT_VERSION = 3     # 2: grid.json holds a manifest of the files; 3: no-go anatomy and margins
 
 
 # Peak memory of building a grid, per voxel of the cube: measured here with /usr/bin/time on patient
@@ -78,6 +86,15 @@ class GridConfig:
     # the brain's centroid. None allows the whole outer surface.
     entry_min_height_mm: float | None = 0.0
     centre_ras: tuple[float, float, float] | None = None  # None: the brain's centroid
+    # The no-go anatomy beyond vessels and the CST, each on by default.
+    ventricles: bool = True
+    sulci: bool = True
+    midline: bool = True
+    # Safety margin beyond the catheter radius (mm) for every no-go structure, and per structure.
+    margin_mm: float = DEFAULT_MARGIN_MM
+    margins_mm: dict = field(default_factory=dict)
+    avoid: tuple = ()                      # AvoidSpec of the user's own no-go structures
+    midline_plane: object = None           # a MidlinePlane; None: estimated from the brain's symmetry
 
     @property
     def catheter_radius_mm(self) -> float:
@@ -111,6 +128,15 @@ class GridConfig:
             value = getattr(self, name)
             if value is not None and not np.isfinite(value):
                 raise PlannerInputError(f"{name} must be a finite number, got {value}")
+        check_margin(self.margin_mm)
+        for name, value in self.margins_mm.items():
+            if name not in NOGO_STRUCTURES:
+                raise PlannerInputError(f"no structure '{name}' takes a margin; the structures are "
+                                        f"{', '.join(NOGO_STRUCTURES)}")
+            check_margin(value, f"margin for {name}")
+        for spec in self.avoid:
+            if not isinstance(spec, AvoidSpec):
+                raise PlannerInputError(f"avoid holds AvoidSpec values, got {spec!r}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -238,6 +264,9 @@ class OccupancyGrid:
     index_to_ras: np.ndarray
     catheter_radius_mm: float
     metadata: dict = field(default_factory=dict)
+    # The clearance to the no-go structures alone (beyond their margins; the brain boundary left
+    # out): what a planner raises to keep more than the margin (None: not known, use clearance_mm).
+    nogo_clearance_mm: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         # The compiled kernels index every array with the occupancy's strides: a clearance map or a
@@ -247,6 +276,9 @@ class OccupancyGrid:
             raise PlannerInputError(f"a grid is 2D or 3D, got an occupancy of shape {shape}")
         if np.shape(self.clearance_mm) != shape:
             raise PlannerInputError(f"the clearance map has shape {np.shape(self.clearance_mm)}, the occupancy {shape}")
+        if self.nogo_clearance_mm is not None and np.shape(self.nogo_clearance_mm) != shape:
+            raise PlannerInputError(f"the no-go clearance map has shape {np.shape(self.nogo_clearance_mm)}, the "
+                                    f"occupancy {shape}")
         for name, mask in self.masks.items():
             if np.shape(mask) != shape:
                 raise PlannerInputError(f"the {name} mask has shape {np.shape(mask)}, the occupancy {shape}")
@@ -398,6 +430,8 @@ class OccupancyGrid:
 
         occupancy = reduce(self.occupancy, True, np.any)
         clearance = reduce(self.clearance_mm.astype(np.float32), 0.0, np.min)
+        nogo = None if self.nogo_clearance_mm is None else reduce(self.nogo_clearance_mm.astype(np.float32), 0.0,
+                                                                   np.min)
         masks = {name: reduce(mask, False, np.any) for name, mask in self.masks.items()}
         matrix = np.array(self.index_to_ras, dtype=float)
         axes_matrix = matrix[:3, :self.ndim]
@@ -406,7 +440,7 @@ class OccupancyGrid:
         metadata = {**self.metadata, "coarsened_from_spacing_mm": [float(v) for v in self.spacing_mm],
                     "coarsening_factor": factor}
         return OccupancyGrid(occupancy=occupancy, clearance_mm=clearance, masks=masks, index_to_ras=matrix,
-                             catheter_radius_mm=self.catheter_radius_mm, metadata=metadata)
+                             catheter_radius_mm=self.catheter_radius_mm, metadata=metadata, nogo_clearance_mm=nogo)
 
     def with_catheter_radius(self, radius_mm: float) -> "OccupancyGrid":
         """This grid's configuration space for another catheter radius (the same anatomy).
@@ -423,10 +457,7 @@ class OccupancyGrid:
             return self
         if self.metadata.get("coarsening_factor"):
             raise PlannerInputError("a coarsened view has no exact clearance map to re-margin; re-margin the full grid")
-        obstacle = np.zeros(self.shape, dtype=bool)
-        for name in ("vessels", "cst", "outside_brain"):
-            if name in self.masks:
-                obstacle |= self.masks[name]
+        obstacle = self.raw_obstacle()
         occupancy = obstacle | (self.clearance_mm < radius_mm)
         free = ~occupancy
         if not free.any():
@@ -437,11 +468,38 @@ class OccupancyGrid:
         centre = self.metadata.get("brain_centroid_ras")
         masks["entry"] = _entry_mask(brain, free, self.spacing_mm, self.index_to_ras, radius_mm,
                                      self.metadata.get("entry_min_height_mm", 0.0),
-                                     np.asarray(centre) if centre is not None else None)
+                                     np.asarray(centre) if centre is not None else None,
+                                     hemisphere=self.metadata.get("entry_hemisphere"))
         masks["target"] = self.masks["target"] & free if "target" in self.masks else np.zeros(self.shape, bool)
         metadata = {**self.metadata, "remargined_from_radius_mm": float(self.catheter_radius_mm)}
         return OccupancyGrid(occupancy=occupancy, clearance_mm=self.clearance_mm, masks=masks,
-                             index_to_ras=self.index_to_ras, catheter_radius_mm=radius_mm, metadata=metadata)
+                             index_to_ras=self.index_to_ras, catheter_radius_mm=radius_mm, metadata=metadata,
+                             nogo_clearance_mm=self.nogo_clearance_mm)
+
+    def raw_obstacle(self) -> np.ndarray:
+        """The voxels inside any structure (before margins)."""
+        obstacle = np.zeros(self.shape, dtype=bool)
+        for name in RAW_STRUCTURES:
+            if name in self.masks:
+                obstacle |= self.masks[name]
+        return obstacle
+
+    def nogo_clearance(self) -> np.ndarray:
+        """The clearance to the no-go structures beyond their margins, the brain boundary left out
+        (computed from the masks when the grid does not hold it)."""
+        if self.nogo_clearance_mm is None:
+            if self.metadata.get("coarsening_factor"):
+                return self.clearance_mm
+            raw = {name: self.masks[name] for name in RAW_STRUCTURES if name in self.masks}
+            margins = {name: float(self.margins_mm.get(name, 0.0)) for name in raw}
+            self.nogo_clearance_mm = clearance_maps(raw, margins, self.spacing_mm)[1] if raw else \
+                np.full(self.shape, np.inf, np.float32)
+        return self.nogo_clearance_mm
+
+    @property
+    def margins_mm(self) -> dict[str, float]:
+        """Each structure's safety margin beyond the catheter radius (mm), as the grid was built."""
+        return {name: float(value) for name, value in self.metadata.get("margins_mm", {}).items()}
 
     def slice2d(self, axis: str | int = "coronal", index: int | None = None) -> "OccupancyGrid":
         """A 2D map: one slice of this 3D grid, with its in-plane geometry kept.
@@ -470,7 +528,7 @@ class OccupancyGrid:
         index_to_ras[:, 0] = self.index_to_ras[:, in_plane[0]]
         index_to_ras[:, 1] = self.index_to_ras[:, in_plane[1]]
         index_to_ras[:, 2] = self.index_to_ras[:, 3] + index * self.index_to_ras[:, axis_index]
-        raw = {name: self.masks[name][take] for name in ("vessels", "cst", "outside_brain") if name in self.masks}
+        raw = {name: self.masks[name][take] for name in RAW_STRUCTURES if name in self.masks}
         target = self.masks["target"][take] if "target" in self.masks else None
         metadata = {k: v for k, v in self.metadata.items() if k not in ("entry_rule",)}
         metadata.update({"slice_axis": axis_index, "slice_index": int(index),
@@ -480,14 +538,17 @@ class OccupancyGrid:
         centre = self.metadata.get("brain_centroid_ras")
         return assemble_grid(raw, target, index_to_ras, self.catheter_radius_mm, metadata,
                              entry_min_height_mm=entry_min_height,
-                             centroid_ras=np.asarray(centre) if centre is not None else None)
+                             centroid_ras=np.asarray(centre) if centre is not None else None,
+                             margins_mm=self.margins_mm)
 
 
 def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_to_ras: np.ndarray,
-                catheter_radius_mm: float, min_height_mm: float | None, centroid_ras: np.ndarray | None
-                ) -> np.ndarray:
-    """Free voxels in the outermost free shell under the brain's outer surface (the skull side)."""
-    depth_mm = distance_to_mask_mm(~brain, spacing)
+                catheter_radius_mm: float, min_height_mm: float | None, centroid_ras: np.ndarray | None,
+                depth_mm: np.ndarray | None = None, hemisphere: dict | None = None) -> np.ndarray:
+    """Free voxels in the outermost free shell under the brain's outer surface (the skull side);
+    ``depth_mm``, the distance to the outside of the brain, when it is already known."""
+    if depth_mm is None:
+        depth_mm = distance_to_mask_mm(~brain, spacing)
     shell = free & (depth_mm <= catheter_radius_mm + float(spacing.max()) + 1e-6)
     if min_height_mm is not None and centroid_ras is not None and shell.any():
         cells = np.argwhere(shell)
@@ -495,6 +556,13 @@ def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_
         s_coordinate = cells @ index_to_ras[2, :ndim] + index_to_ras[2, ndim]
         low = s_coordinate < centroid_ras[2] + min_height_mm
         shell[tuple(cells[low].T)] = False
+    if hemisphere is not None and shell.any():
+        # Entries on the target's side of the midline only (a path may not cross it).
+        cells = np.argwhere(shell)
+        ndim = brain.ndim
+        ras = cells @ index_to_ras[:3, :ndim].T + index_to_ras[:3, ndim]
+        side = ras @ np.asarray(hemisphere["normal_ras"], float) - float(hemisphere["offset_mm"])
+        shell[tuple(cells[side * float(hemisphere["sign"]) <= 0].T)] = False
     return shell
 
 
@@ -505,8 +573,15 @@ def _no_free_voxel(catheter_radius_mm: float) -> EmptyMaskError:
 
 def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_to_ras: np.ndarray,
                   catheter_radius_mm: float, metadata: dict, entry_min_height_mm: float | None = 0.0,
-                  centroid_ras: np.ndarray | None = None) -> OccupancyGrid:
-    """Clearance, configuration space, entry and target regions from raw structure masks."""
+                  centroid_ras: np.ndarray | None = None, margins_mm: dict[str, float] | None = None) -> OccupancyGrid:
+    """Clearance, configuration space, entry and target regions from raw structure masks.
+
+    ``margins_mm`` gives each structure's safety margin beyond the catheter radius (none: 0); the
+    clearance map is the distance to the structures less their margins (:func:`.structures.clearance_maps`).
+    """
+    unknown = sorted(set(raw) - set(RAW_STRUCTURES))
+    if unknown:
+        raise PlannerInputError(f"unknown structures {unknown}; the structures are {', '.join(RAW_STRUCTURES)}")
     shape = next(iter(raw.values())).shape
     ndim = len(shape)
     spacing = np.linalg.norm(index_to_ras[:3, :ndim], axis=0)
@@ -515,7 +590,16 @@ def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_t
         obstacle |= mask
     if obstacle.all():
         raise EmptyMaskError("every voxel of the grid is an obstacle; check the thresholds and inputs")
-    clearance = distance_to_mask_mm(obstacle, spacing)
+    margins = {name: float((margins_mm or {}).get(name, 0.0)) for name in raw}
+    margins[BOUNDARY] = 0.0 if BOUNDARY in margins else margins.get(BOUNDARY, 0.0)
+    depth = None
+    if any(margins[name] for name in raw):
+        clearance, nogo, depth = clearance_maps(raw, margins, spacing)
+        depth = depth if BOUNDARY in raw else None
+    else:   # no margins: one distance transform of every obstacle; the no-go map when asked for
+        clearance = distance_to_mask_mm(obstacle, spacing)
+        nogo = None
+    metadata = {**metadata, "margins_mm": {name: margins[name] for name in raw}}
     occupancy = obstacle | (clearance < catheter_radius_mm)
     masks = dict(raw)
     masks["margin"] = occupancy & ~obstacle
@@ -524,14 +608,14 @@ def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_t
         raise _no_free_voxel(catheter_radius_mm)
     brain = ~raw["outside_brain"] if "outside_brain" in raw else np.ones(shape, dtype=bool)
     masks["entry"] = _entry_mask(brain, free, spacing, index_to_ras, catheter_radius_mm,
-                                 entry_min_height_mm, centroid_ras)
+                                 entry_min_height_mm, centroid_ras, depth, metadata.get("entry_hemisphere"))
     masks["target"] = (target & free) if target is not None else np.zeros(shape, dtype=bool)
     metadata = dict(metadata)
     metadata["entry_min_height_mm"] = entry_min_height_mm
     if target is not None and target.any() and not masks["target"].any():
         metadata["warning"] = "the target region lies entirely inside obstacles or the safety margin"
     return OccupancyGrid(occupancy=occupancy, clearance_mm=clearance, masks=masks, index_to_ras=index_to_ras,
-                         catheter_radius_mm=float(catheter_radius_mm), metadata=metadata)
+                         catheter_radius_mm=float(catheter_radius_mm), metadata=metadata, nogo_clearance_mm=nogo)
 
 
 # --------------------------------------------------------------------------------------------
@@ -576,10 +660,26 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
     centre = np.asarray(config.centre_ras, dtype=float) if config.centre_ras is not None else centroid_ras
     reference = ImageGeometry.centred_cube(centre, config.extent_mm, config.spacing_mm)
 
+    brain_on_grid = resample_mask(brain.mask, brain.geometry, reference, mode="majority")
     raw = {
-        "outside_brain": ~resample_mask(brain.mask, brain.geometry, reference, mode="majority"),
+        "outside_brain": ~brain_on_grid,
         "vessels": resample_mask(vessels.mask, vessels.geometry, reference, mode="conservative"),
     }
+    anatomy: dict = {}
+    if config.ventricles or config.sulci:
+        from .segmentation import csf_from_t1
+        csf = csf_from_t1(t1_image, brain)
+        anatomy["csf"] = csf.stats()
+        if config.ventricles:
+            raw["ventricles"] = resample_mask(csf.ventricles, csf.geometry, reference, mode="majority") & brain_on_grid
+        if config.sulci:
+            raw["sulci"] = resample_mask(csf.sulci, csf.geometry, reference, mode="majority") & brain_on_grid
+    if config.avoid:
+        from .structures import avoid_mask_on
+        raw["avoid"] = np.zeros(reference.shape, dtype=bool)
+        for spec in config.avoid:
+            raw["avoid"] |= avoid_mask_on(reference, spec)
+        anatomy["avoid"] = [spec.describe() for spec in config.avoid]
     if cst is None:
         raw["cst"] = np.zeros(reference.shape, dtype=bool)
     elif cst.mask_image is not None:
@@ -590,16 +690,57 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
         raw["cst"] = rasterize_tubes(cst.streamlines_ras, cst.tube_radius_mm, reference)
 
     target_mask = target_mask_on(reference, target, structures_file) if target is not None else None
+    margins = margins_for(list(raw) + (["midline"] if config.midline else []), config.margin_mm,
+                          {**config.margins_mm, **{"avoid": spec.margin_mm for spec in config.avoid
+                                                   if spec.margin_mm is not None}})
+    if len({spec.margin_mm for spec in config.avoid}) > 1:
+        raise PlannerInputError("the --avoid structures are one class: give them one margin (or none)")
+    if config.midline:
+        anatomy["midline"] = _midline(raw, brain, t1_image, brain_on_grid, reference, target_mask, margins["midline"],
+                                      config)
+        if anatomy["midline"].get("excepted"):
+            margins.pop("midline")
+    hemisphere = anatomy.get("midline", {}).get("entry_hemisphere")
     metadata = {
         "inputs": {"t1": t1_source, "tof": tof_source, "cst": cst.source if cst is not None else None,
                    "target": target.describe() if target is not None else None},
         "thresholds": {"t1": brain.threshold, "t1_automatic": brain.automatic,
                        "tof": vessels.threshold, "tof_automatic": vessels.automatic},
-        "config": asdict(config),
+        "config": {**asdict(config), "avoid": [spec.describe() for spec in config.avoid],
+                   "midline_plane": config.midline_plane.to_dict() if config.midline_plane is not None else None},
         "brain_centroid_ras": [float(c) for c in centroid_ras],
+        "anatomy": anatomy,
+        **({"entry_hemisphere": hemisphere} if hemisphere else {}),
     }
     return assemble_grid(raw, target_mask, reference.ijk_to_ras, config.catheter_radius_mm, metadata,
-                         entry_min_height_mm=config.entry_min_height_mm, centroid_ras=centroid_ras)
+                         entry_min_height_mm=config.entry_min_height_mm, centroid_ras=centroid_ras,
+                         margins_mm=margins)
+
+
+def _midline(raw: dict, brain, t1_image: sitk.Image, brain_on_grid: np.ndarray, reference: ImageGeometry,
+             target_mask, margin_mm: float, config: GridConfig) -> dict:
+    """Add the midline slab to ``raw`` (unless the target lies at the midline) and describe it."""
+    from .midline import midsagittal_plane
+    from .structures import MIDLINE_TARGET_EXCEPTION_MM, midline_slab
+
+    plane = config.midline_plane
+    if plane is None:
+        plane = midsagittal_plane(brain.mask, brain.geometry, array_from_sitk(t1_image))
+    info = {"plane": plane.to_dict(), "source": "given" if config.midline_plane is not None else "estimated"}
+    if target_mask is not None and target_mask.any():
+        centre = reference.ijk_to_ras_points(np.argwhere(target_mask).mean(axis=0))
+        off_mm = float(abs(plane.signed_distance_mm(centre)))
+        info["target_offset_mm"] = round(off_mm, 2)
+        if off_mm < config.catheter_radius_mm + margin_mm + MIDLINE_TARGET_EXCEPTION_MM:
+            info["excepted"] = (f"the target lies {off_mm:.1f} mm from the midline, within radius + margin + "
+                                f"{MIDLINE_TARGET_EXCEPTION_MM:g} mm: paths may cross it")
+            return info
+    raw["midline"] = midline_slab(plane, reference.ijk_to_ras, reference.shape, brain_on_grid)
+    if target_mask is not None and target_mask.any():
+        side = 1.0 if plane.signed_distance_mm(centre) > 0 else -1.0
+        info["entry_hemisphere"] = {**plane.to_dict(), "sign": side}
+        info["target_side"] = "right" if side > 0 else "left"
+    return info
 
 
 # --------------------------------------------------------------------------------------------
@@ -673,6 +814,7 @@ def brain_surface_ras(grid: OccupancyGrid):
 
 
 GRID_FILES = ("occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd")
+NOGO_FILE = "nogo_clearance_mm.nrrd"      # written when the grid has margins
 
 
 def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
@@ -695,6 +837,8 @@ def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
     volumes = {"occupancy.nrrd": grid.occupancy.astype(np.uint8),
                "clearance_mm.nrrd": grid.clearance_mm.astype(np.float32),
                "labels.nrrd": grid.labels}
+    if grid.nogo_clearance_mm is not None:
+        volumes[NOGO_FILE] = grid.nogo_clearance_mm.astype(np.float32)
     summary = grid.summary()
     summary["files"] = sorted(volumes)
     with atomic_folder(out_dir) as tmp_dir:
@@ -793,7 +937,8 @@ def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
                                  "match); build the grid again")
         manifest = summary.get("manifest")
         volumes = {}
-        for name in GRID_FILES:
+        optional = (NOGO_FILE,) if isinstance(manifest, dict) and NOGO_FILE in manifest else ()
+        for name in GRID_FILES + optional:
             data = _read_regular(name, dir_fd, grid_dir)
             if manifest is not None:
                 entry = manifest.get(name) if isinstance(manifest, dict) else None
@@ -808,21 +953,24 @@ def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
                 raise InputReadError(f"cannot read '{grid_dir / name}' ({str(error).splitlines()[0][:200]})") from None
     finally:
         os.close(dir_fd)
-    occupancy, clearance, labels = (volumes[name] for name in GRID_FILES)
     ndim = int(summary["ndim"])
     if ndim == 2:
         axis = summary.get("slice_axis", 1)
         try:
-            occupancy, clearance, labels = (np.squeeze(a, axis=axis) for a in (occupancy, clearance, labels))
+            volumes = {name: np.squeeze(array, axis=axis) for name, array in volumes.items()}
         except ValueError:
             raise InputReadError(f"grid folder '{grid_dir}': the volumes are not one-voxel-thick slices") from None
     shape = tuple(int(n) for n in summary["shape"])
-    for name, array in zip(GRID_FILES, (occupancy, clearance, labels)):
+    for name, array in volumes.items():
         if array.shape != shape:
             raise InputReadError(f"grid folder '{grid_dir}': {name} has shape {array.shape}, the grid {shape}; "
                                  "the folder mixes grids, build it again")
-    if not np.all(np.isfinite(clearance) | np.isposinf(clearance)) or np.any(clearance < 0):
-        raise InputReadError(f"grid folder '{grid_dir}': clearance_mm.nrrd holds NaN or negative values")
+    for name in ("clearance_mm.nrrd",) + optional:
+        values = volumes[name]
+        if not np.all(np.isfinite(values) | np.isposinf(values)) or np.any(values < 0):
+            raise InputReadError(f"grid folder '{grid_dir}': {name} holds NaN or negative values")
+    occupancy, clearance, labels = (volumes[name] for name in GRID_FILES)
+    nogo = volumes[NOGO_FILE].astype(np.float32) if optional else None
     masks = {name: labels == value for name, value in LABELS.items() if name != "free"}
     occupancy = occupancy.astype(bool)
     # The label map shows one structure per voxel; margin and entry are exact, others may be hidden
@@ -832,7 +980,8 @@ def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
                              "voxel_counts", "labels", "files", "manifest", "checksum")}
     return OccupancyGrid(occupancy=occupancy, clearance_mm=clearance.astype(np.float32), masks=masks,
                          index_to_ras=np.asarray(summary["ijk_to_ras"], dtype=float),
-                         catheter_radius_mm=float(summary["catheter_radius_mm"]), metadata=metadata)
+                         catheter_radius_mm=float(summary["catheter_radius_mm"]), metadata=metadata,
+                         nogo_clearance_mm=nogo)
 
 
 class PreparedGrids:

@@ -165,3 +165,104 @@ def distance_to_mask_mm(mask: np.ndarray, spacing_mm: np.ndarray) -> np.ndarray:
     distance = sitk.SignedMaurerDistanceMap(image, insideIsPositive=False, squaredDistance=False,
                                             useImageSpacing=True, backgroundValue=0)
     return np.maximum(sitk.GetArrayFromImage(distance), 0.0).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Cerebrospinal fluid: ventricles and sulci from the T1
+# --------------------------------------------------------------------------------------------
+# CSF is the T1's darkest tissue. Its threshold is a fraction of the grey-matter intensity, so a
+# global gain does not move it; the fraction and the rules below were chosen on the template
+# against the CSF of its own grey/white-matter maps (docs/anatomy.md).
+CSF_FRACTION_OF_GREY = 0.70
+# Ventricles are CSF cavities walled by white matter; sulcal CSF lies between grey-matter banks.
+# Candidates are the CSF components below this depth, of at least this volume, whose shell is at
+# least this fraction white matter.
+VENTRICLE_MIN_DEPTH_MM = 6.0
+VENTRICLE_MIN_VOLUME_MM3 = 500.0
+VENTRICLE_MIN_WHITE_SHARE = 0.15
+VENTRICLE_REGROW_MM = 4.0
+
+
+def three_class_otsu(values: np.ndarray, bins: int = 128) -> tuple[float, float]:
+    """Two thresholds splitting intensities into three classes of maximum between-class variance."""
+    values = np.asarray(values, dtype=float).ravel()
+    lo, hi = float(values.min()), float(values.max())
+    if hi <= lo:
+        return lo, lo
+    counts, edges = np.histogram(values, bins=bins, range=(lo, hi))
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    weight = np.cumsum(counts).astype(float)
+    moment = np.cumsum(counts * centres)
+    total_w, total_m = weight[-1], moment[-1]
+    i, j = np.triu_indices(bins - 1, k=1)
+    w0, w1, w2 = weight[i], weight[j] - weight[i], total_w - weight[j]
+    m0, m1, m2 = moment[i], moment[j] - moment[i], total_m - moment[j]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        score = np.where((w0 > 0) & (w1 > 0) & (w2 > 0),
+                         m0 * m0 / w0 + m1 * m1 / np.maximum(w1, 1) + m2 * m2 / np.maximum(w2, 1), -np.inf)
+    best = int(np.argmax(score))
+    return float(edges[i[best] + 1]), float(edges[j[best] + 1])
+
+
+@dataclass
+class CsfResult:
+    ventricles: np.ndarray    # bool on the T1's grid
+    sulci: np.ndarray         # bool on the T1's grid: CSF inside the brain that is not ventricular
+    geometry: ImageGeometry
+    threshold: float          # T1 below this is CSF
+    white_threshold: float    # T1 above this is white matter
+
+    def stats(self) -> dict:
+        voxel_ml = self.geometry.voxel_volume_mm3 / 1000.0
+        return {"csf_threshold": self.threshold, "white_matter_threshold": self.white_threshold,
+                "ventricles_ml": round(float(self.ventricles.sum()) * voxel_ml, 3),
+                "sulci_ml": round(float(self.sulci.sum()) * voxel_ml, 3)}
+
+
+def csf_from_t1(t1: sitk.Image, brain: ThresholdResult) -> CsfResult:
+    """Ventricles and sulcal CSF inside the brain mask of a T1 (on the T1's own grid).
+
+    1. Three-class Otsu on the brain's intensities gives the grey- and white-matter classes; CSF is
+       darker than :data:`CSF_FRACTION_OF_GREY` times the grey class's mean.
+    2. The CSF deeper than :data:`VENTRICLE_MIN_DEPTH_MM` below the brain surface splits into
+       components (6-connected); a component of at least :data:`VENTRICLE_MIN_VOLUME_MM3` whose
+       two-voxel shell of non-CSF brain is at least :data:`VENTRICLE_MIN_WHITE_SHARE` white matter
+       is a ventricle (sulcal CSF is walled by grey matter). The ventricles are then regrown into
+       the CSF within :data:`VENTRICLE_REGROW_MM`, the part the depth cut took off.
+    3. Every other CSF voxel inside the brain is sulcal.
+    """
+    values = array_from_sitk(t1).astype(np.float32)
+    geometry = brain.geometry
+    inside = values[brain.mask]
+    low, high = three_class_otsu(inside)
+    grey = inside[(inside > low) & (inside <= high)]
+    grey_mean = float(grey.mean()) if grey.size else low
+    threshold = CSF_FRACTION_OF_GREY * grey_mean
+    csf = brain.mask & (values < threshold)
+    # The depth only has to tell 6 mm from less: a distance map at half the resolution, read at
+    # each voxel's coarse cell, is within a voxel of the exact one.
+    depth = distance_to_mask_mm(~brain.mask[::2, ::2, ::2], 2.0 * geometry.spacing_mm)
+    depth = depth[np.ix_(*[np.arange(n) // 2 for n in csf.shape])]
+    core = csf & (depth >= VENTRICLE_MIN_DEPTH_MM)
+    labels, count = ndimage.label(core)
+    ventricles = np.zeros(csf.shape, dtype=bool)
+    if count:
+        sizes = np.bincount(labels.ravel())
+        min_voxels = VENTRICLE_MIN_VOLUME_MM3 / geometry.voxel_volume_mm3
+        white = values > high
+        tissue = brain.mask & ~csf
+        boxes = ndimage.find_objects(labels)
+        for index in np.flatnonzero(sizes >= min_voxels):
+            if index == 0:
+                continue
+            # The component's box grown by the shell's two voxels (the cut keeps the array's bounds).
+            box = tuple(slice(max(0, b.start - 2), b.stop + 2) for b in boxes[index - 1])
+            component = labels[box] == index
+            shell = ndimage.binary_dilation(component, iterations=2) & tissue[box]
+            if shell.any() and white[box][shell].mean() >= VENTRICLE_MIN_WHITE_SHARE:
+                ventricles[box] |= component
+        if ventricles.any():
+            steps = max(1, int(round(VENTRICLE_REGROW_MM / float(geometry.spacing_mm.min()))))
+            ventricles = ndimage.binary_dilation(ventricles, iterations=steps, mask=csf)
+    return CsfResult(ventricles=ventricles, sulci=csf & ~ventricles, geometry=geometry, threshold=float(threshold),
+                     white_threshold=float(high))
