@@ -56,6 +56,22 @@ def _add_grid_parser(sub) -> None:
     p.add_argument("--extent", type=float, default=256.0, help="grid cube edge in mm (default 256)")
     p.add_argument("--catheter-diameter", type=float, default=2.5, help="catheter outer diameter in mm (default 2.5)")
     p.add_argument("--cst-radius", type=float, default=2.0, help="tube radius for CST streamlines, mm (default 2)")
+    nogo = p.add_argument_group("no-go anatomy and safety margins")
+    nogo.add_argument("--no-ventricles", action="store_true", help="do not segment the ventricles from the T1 as a "
+                      "no-go structure")
+    nogo.add_argument("--no-sulci", action="store_true", help="do not segment sulcal CSF from the T1 as a no-go "
+                      "structure")
+    nogo.add_argument("--allow-midline", action="store_true", help="let paths cross the brain's mid-sagittal plane "
+                      "(by default a no-go slab, and entries lie on the target's side)")
+    nogo.add_argument("--avoid", action="append", default=[], metavar="FILE[:LABELS][@MARGIN_MM]",
+                      help="a no-go structure of your own: the voxels of LABELS (values of a label map such as "
+                      "FreeSurfer's aseg, e.g. aseg.nii.gz:4,43, or segment names of a Slicer .seg.nrrd) or every "
+                      "non-zero voxel; repeatable")
+    nogo.add_argument("--margin", type=float, default=None, metavar="MM",
+                      help="safety margin beyond the catheter radius for every no-go structure (default 1 mm; the "
+                      "brain boundary, which the catheter enters through, has none)")
+    nogo.add_argument("--structure-margin", action="append", default=[], metavar="NAME=MM",
+                      help="margin of one structure (vessels, cst, ventricles, sulci, midline, avoid); repeatable")
     p.add_argument("--map2d", action="store_true", help="also write the central coronal 2D map to OUT/map2d")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--json", action="store_true", help="print the grid summary as JSON")
@@ -82,9 +98,22 @@ def _run_grid(args: argparse.Namespace) -> int:
         candidate = Path(args.t1).parent / "structures.json"
         structures_file = candidate if candidate.exists() else None
     target = parse_target(target_text, structures_file) if target_text else None
+    from .anatomy.structures import DEFAULT_MARGIN_MM, parse_avoid
+
+    margins = {}
+    for item in args.structure_margin:
+        name, _, value = item.partition("=")
+        try:
+            margins[name.strip()] = float(value)
+        except ValueError:
+            raise PlannerInputError(f"--structure-margin '{item}' is not NAME=MM") from None
     config = GridConfig(spacing_mm=args.spacing, extent_mm=args.extent, catheter_diameter_mm=args.catheter_diameter,
                         t1_threshold=args.t1_threshold, tof_threshold=args.tof_threshold,
-                        cst_tube_radius_mm=args.cst_radius)
+                        cst_tube_radius_mm=args.cst_radius, ventricles=not args.no_ventricles, sulci=not args.no_sulci,
+                        midline=not args.allow_midline,
+                        margin_mm=DEFAULT_MARGIN_MM if args.margin is None else args.margin, margins_mm=margins,
+                        avoid=tuple(parse_avoid(text) for text in args.avoid))
+    config.validate()
     started = time.perf_counter()
     grid = build_grid(t1, tof, cst, target, config, structures_file=structures_file)
     build_s = time.perf_counter() - started
@@ -98,9 +127,11 @@ def _run_grid(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         counts = summary["voxel_counts"]
+        structures = ", ".join(f"{name} {counts[name]}" for name in ("vessels", "cst", "ventricles", "sulci", "midline",
+                                                                      "avoid") if name in counts)
         print(f"grid {tuple(summary['shape'])} at {summary['spacing_mm'][0]:g} mm written to {args.out} "
-              f"in {build_s:.1f} s: {counts['free']} free voxels, vessels {counts['vessels']}, CST {counts['cst']}, "
-              f"entry {counts['entry']}, target {counts['target']}")
+              f"in {build_s:.1f} s: {counts['free']} free voxels; {structures}; entry {counts['entry']}, "
+              f"target {counts['target']}")
     return 0
 
 

@@ -77,17 +77,40 @@ def test_the_closing_arc_ends_on_the_goal_with_its_closed_form_curvature():
         np.testing.assert_allclose(curvature, arc["kappa"][0], rtol=1e-6, atol=1e-9)
 
 
-def _every_sample_valid(grid, checker, pieces) -> bool:
-    """The point rule at every sample of a chain, looked up one by one with scipy (independent of
-    the compiled check's order and certification)."""
+def _every_sample_valid(grid, checker, pieces):
+    """The rule along the whole chain, looked up with scipy every 0.01 mm (independent of the compiled
+    check's order and certification): True when every point keeps the radius, False when one is
+    clearly under it, None inside the band where the compiled check may refuse a curve it cannot
+    certify (within its smallest step times the Lipschitz bound of the radius, or of the grid's box)."""
     from scipy.ndimage import map_coordinates
 
-    samples = checker.samples_mm(pieces)[:, :grid.ndim] / checker.spacing[:grid.ndim]
+    from CatheterRLPlannerLib.space.curves import MIN_ADVANCE_MM, CurveChecker
+
+    dense_step = 0.01
+    dense = CurveChecker(grid, step_mm=dense_step)
+    samples = np.vstack([pieces[0, :3][None], dense.samples_mm(pieces)])[:, :grid.ndim] / checker.spacing[:grid.ndim]
     shape = np.asarray(grid.shape) - 1
-    if np.any(samples < 0) or np.any(samples > shape):
+    outside = np.any(samples < 0, axis=1) | np.any(samples > shape, axis=1)
+    if outside.any():
         return False
     values = map_coordinates(np.asarray(grid.clearance_mm, float), samples.T, order=1, mode="nearest")
-    return bool(np.all(values >= grid.catheter_radius_mm))
+    bound = float(checker.certify[0])
+    band = bound * (MIN_ADVANCE_MM + dense_step)
+    edge = float(np.min(np.minimum(samples, shape - samples) * checker.spacing[:grid.ndim]))
+    radius = grid.catheter_radius_mm
+    if values.min() < radius - band:
+        return False
+    if values.min() >= radius + band and edge > MIN_ADVANCE_MM + dense_step:
+        return True
+    return None
+
+
+def _agree(answers, expected) -> None:
+    """The compiled answers match the dense reference wherever it is sure, and it is sure of most."""
+    expected = list(expected)
+    sure = np.array([value is not None for value in expected])
+    assert sure.mean() > 0.9
+    np.testing.assert_array_equal(np.asarray(answers)[sure], np.array([bool(v) for v in expected])[sure])
 
 
 def _random_pieces(rng, shape, spacing_mm: float, count: int):
@@ -132,7 +155,12 @@ def test_the_clearance_shortfall_is_what_every_sample_gives_and_zero_exactly_on_
     np.testing.assert_allclose(shortfall, expected, rtol=1e-9, atol=1e-9)
     valid = checker.valid_each(arcs[:, None, :], np.ones(count, np.int64))
     assert 0.2 < valid.mean() < 0.95                 # both kinds are common
-    np.testing.assert_array_equal(shortfall == 0.0, valid)
+    # A valid curve has no shortfall at its samples; the whole-curve check refuses a few more, each
+    # one under the radius (or within the check's tolerance of it) between two samples.
+    assert np.all(shortfall[valid] == 0.0)
+    refused = np.flatnonzero((shortfall == 0.0) & ~valid)
+    assert len(refused) <= 0.02 * count
+    assert all(_every_sample_valid(grid, checker, arcs[n:n + 1]) is not True for n in refused)
 
 
 @pytest.mark.parametrize("ndim,distance_map", [(3, True), (2, True), (3, False)])
@@ -155,11 +183,12 @@ def test_the_certified_curve_check_answers_as_every_sample_would(ndim, distance_
     first, straight = _random_pieces(rng, shape, 1.5, count)
     chains = first[:, None, :]
     answers = checker.valid_each(chains, np.ones(count, np.int64))
-    expected = np.array([_every_sample_valid(grid, checker, chains[n, :1]) for n in range(count)])
-    assert 0.2 < expected.mean() < 0.95        # both answers are common
-    np.testing.assert_array_equal(answers, expected)
-    assert all(checker.valid(straight[n]) == _every_sample_valid(grid, checker, straight[n:n + 1])
-               for n in range(0, count, 7))
+    expected = [_every_sample_valid(grid, checker, chains[n, :1]) for n in range(count)]
+    assert 0.2 < np.mean([bool(v) for v in expected]) < 0.95        # both answers are common
+    _agree(answers, expected)
+    picks = range(0, count, 7)
+    _agree([checker.valid(straight[n]) for n in picks], [_every_sample_valid(grid, checker, straight[n:n + 1])
+                                                        for n in picks])
 
 
 @pytest.mark.parametrize("ndim", [2, 3])
@@ -182,7 +211,10 @@ def test_the_first_valid_candidate_is_found_as_every_sample_would_find_it(ndim):
     second = pack_pieces(ends, end_headings, np.zeros((count, 3)), np.zeros(count), rng.uniform(5, 40, count))
     chains = np.stack([first, second], axis=1)
     counts = rng.integers(1, 3, count)
-    expected = np.array([_every_sample_valid(grid, checker, chains[n, :counts[n]]) for n in range(count)])
+    verdicts = [_every_sample_valid(grid, checker, chains[n, :counts[n]]) for n in range(count)]
+    assert np.mean([v is None for v in verdicts]) < 0.1
+    expected = np.array([bool(checker.valid(chains[n, :counts[n]])) for n in range(count)])
+    _agree(expected, verdicts)
     assert 0.2 < expected.mean() < 0.9
     for n in range(count):
         hint = float(rng.choice([-1.0, 0.0, 1.0, rng.uniform()]))
@@ -632,8 +664,10 @@ def test_evaluate_and_demo_refuse_a_bad_device_before_writing(tmp_path, capsys, 
     assert not out.exists()
 
 
-def _brute_force_single_arc(grid, entry, target, kappa, levels=400):
-    """Any straight line or single arc entry -> target within kappa keeping the clearance (2D, numpy only)."""
+def _brute_force_single_arc(grid, entry, target, kappa, levels=200):
+    """Any straight line or single arc entry -> target within kappa keeping the clearance with 0.1 mm to
+    spare, looked up every 0.05 mm (2D, numpy only): the spare covers what the whole-curve check may
+    refuse between lookups."""
     a = grid.index_to_ras_points(np.asarray(entry, float)[None])[0]
     b = grid.index_to_ras_points(np.asarray(target, float)[None])[0]
     chord = b - a
@@ -641,18 +675,18 @@ def _brute_force_single_arc(grid, entry, target, kappa, levels=400):
     c = chord / distance
     normal_2d = np.array([-c[1], c[0], 0.0])
     radius = grid.catheter_radius_mm
-    line = a + np.linspace(0, 1, int(distance / 0.5) + 2)[:, None] * chord
-    if clearance_along(grid, line).min() >= radius:
+    line = a + np.linspace(0, 1, int(distance / 0.05) + 2)[:, None] * chord
+    if clearance_along(grid, line).min() >= radius + 0.1:
         return True
     theta_max = math.asin(min(1.0, kappa * distance / 2))
     for theta in theta_max * np.arange(1, levels + 1) / levels:
         r = distance / (2 * math.sin(theta))
-        s = np.linspace(0, 2 * theta * r, int(2 * theta * r / 0.5) + 2)
+        s = np.linspace(0, 2 * theta * r, int(2 * theta * r / 0.05) + 2)
         for n in (normal_2d, -normal_2d):
             t = math.cos(theta) * c - math.sin(theta) * n
             bend = math.sin(theta) * c + math.cos(theta) * n
             points = a + np.outer(r * np.sin(s / r), t) + np.outer(r * (1 - np.cos(s / r)), bend)
-            if clearance_along(grid, points).min() >= radius:
+            if clearance_along(grid, points).min() >= radius + 0.1:
                 return True
     return False
 

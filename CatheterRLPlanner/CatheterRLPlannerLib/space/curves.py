@@ -30,6 +30,9 @@ PIECE_WIDTH = 11
 # Samples of a checked curve are this far apart at most: the spacing of the issue's brute-force
 # reference, and a quarter of a 2 mm voxel.
 DEFAULT_CHECK_STEP_MM = 0.5
+# The smallest step of the whole-curve certification (mm): a curve that comes within this step
+# times the clearance map's Lipschitz bound (about 0.01 mm) of the radius is refused.
+MIN_ADVANCE_MM = 0.005
 _STRAIGHT_KAPPA = 1e-12
 
 
@@ -294,32 +297,17 @@ def _point_clearance_mm(free, clearance, spacing, radius, x, y, z):
 
 
 @numba.njit(cache=True)
-def _certified_mm(value, radius, certify, point):
-    """How far from ``point`` (clearance ``value`` >= radius) every point is sure to keep the rule:
-    the interpolated clearance falls by at most ``certify[0]`` (its Lipschitz bound, mm per mm) and
-    the grid's box is ``[0, certify[1 + a]]`` along each axis a of some extent."""
-    if radius <= 0.0:
-        return 0.0                # the nearest-cell rule is not Lipschitz: certify nothing
-    if value == np.inf or certify[0] <= 0.0:
-        reach = np.inf            # no obstacle anywhere: only the grid's box bounds the reach
-    else:
-        reach = (value - radius) / certify[0]       # 0 for an infinite bound
-    for a in range(3):
-        if certify[1 + a] > 0.0:
-            reach = min(reach, point[a], certify[1 + a] - point[a])
-    return max(0.0, reach) * (1.0 - 1e-9)
-
-
-@numba.njit(cache=True)
 def curve_valid(free, clearance, spacing, radius, certify, pieces, count, step):
     """Whether every sample of a chain (:func:`curve_samples`) keeps the point rule.
 
     Every 16th sample is looked up first, so a blocked curve is often rejected after a few lookups
     wherever along it the obstacle lies. Then the samples are walked in order, and each lookup
-    certifies the samples within the distance its clearance margin allows (``certify``: the
-    clearance map's Lipschitz bound and the grid's box, :class:`CurveChecker`): along the curve they
-    are no further from it than that, so their clearance is at least the radius and they are not
-    looked up. The answer is the one of looking up every sample.
+    certifies the stretch of curve within the arc length its clearance margin allows (``certify``:
+    the clearance map's Lipschitz bound and the grid's box, :class:`CurveChecker`): no point of it
+    is further from the looked-up point than that, so its clearance is at least the radius. The
+    next lookup is where that stretch ends, so **every point of the curve is certified**, not only
+    its samples; a curve that comes within :data:`MIN_ADVANCE_MM` times the bound of the radius is
+    refused. A curve valid here has every sample valid.
     """
     return hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count, step, -1.0)[0]
 
@@ -360,7 +348,7 @@ def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count,
     value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
     if value < radius:
         return False, 0.0
-    safe_until = _certified_mm(value, radius, certify, point)          # what the start vouches for
+    safe_until = _clearance_reach_mm(value, radius, certify[0]) if radius > 0.0 else 0.0   # what the start vouches for
     base = 0.0
     for p in range(count):
         length = pieces[p, 10]
@@ -369,21 +357,58 @@ def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count,
             if _fails_at(free, clearance, spacing, radius, pieces[p], length * i / n, point):
                 return False, (base + length * i / n) / total
         base += length
+    if radius <= 0.0:
+        # The nearest-cell rule of a zero radius is not Lipschitz: its samples are all it has.
+        base = 0.0
+        for p in range(count):
+            length = pieces[p, 10]
+            n = _samples_of(length, step)
+            for i in range(1, n + 1):
+                if _fails_at(free, clearance, spacing, radius, pieces[p], length * i / n, point):
+                    return False, (base + length * i / n) / total
+            base += length
+        return True, hint
+    # The whole curve, not only its samples: march from the start, each lookup certifying the arc
+    # length its clearance margin covers (the Lipschitz bound), the next lookup where that ends.
     base = 0.0
     for p in range(count):
         length = pieces[p, 10]
-        n = _samples_of(length, step)
-        for i in range(1, n + 1):
-            s = base + length * i / n
-            if s <= safe_until:
-                continue
-            piece_point(pieces[p], length * i / n, point)
+        s_local = max(0.0, safe_until - base)
+        while s_local < length:
+            piece_point(pieces[p], s_local, point)
             value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
             if value < radius:
-                return False, s / total
-            safe_until = s + _certified_mm(value, radius, certify, point)
+                return False, (base + s_local) / total
+            reach = _clearance_reach_mm(value, radius, certify[0])
+            if reach < MIN_ADVANCE_MM:
+                # Within MIN_ADVANCE_MM x the bound of the radius: refused rather than certified.
+                return False, (base + s_local) / total
+            s_local += reach
+        piece_point(pieces[p], length, point)
+        value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
+        if value < radius:
+            return False, min(1.0, (base + length) / total)
+        # The grid's box, at every sample (the clearance reach is not clipped by it, so that a
+        # curve may start on the box's face): an arc between two samples bulges out of their chord
+        # by under kappa step^2 / 8, 1e-3 mm at 0.05 mm^-1.
+        n = _samples_of(length, step)
+        for i in range(1, n):
+            piece_point(pieces[p], length * i / n, point)
+            for a in range(3):
+                if certify[1 + a] > 0.0 and (point[a] < 0.0 or point[a] > certify[1 + a]):
+                    return False, (base + length * i / n) / total
+        safe_until = base + length + _clearance_reach_mm(value, radius, certify[0])
         base += length
     return True, hint
+
+
+@numba.njit(cache=True)
+def _clearance_reach_mm(value, radius, bound):
+    """The arc length from a point of clearance ``value`` >= radius over which the clearance stays
+    at least the radius, by the map's Lipschitz ``bound``."""
+    if value == np.inf or bound <= 0.0:
+        return np.inf
+    return (value - radius) / bound * (1.0 - 1e-9)
 
 
 @numba.njit(cache=True, parallel=True)
