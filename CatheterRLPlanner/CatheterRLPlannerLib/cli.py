@@ -226,7 +226,10 @@ def _add_plan_parser(sub) -> None:
                                    "prints a JSON list of results and the one preparation's prepare_s")
     p.add_argument("--budget-s", type=float, help="time budget in s (sampling planners; default 1)")
     p.add_argument("--iterations", type=int, help="iteration budget (sampling planners; deterministic with --seed)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the sampling planners and GA3C's rollouts (default 0)")
+    p.add_argument("--objective", choices=("safest", "shortest"), default="safest",
+                   help="curvature planners (lattice, arcs, ga3c): the path keeping the most clearance from the "
+                   "no-go structures within 1.2 x the shortest length (safest, the default), or the shortest")
     p.add_argument("--clearance-weight", type=float, default=0.0, help="A*: weight of the clearance cost (default 0)")
     _add_device_arguments(p, "override the catheter's outer diameter, mm (default: the grid's; the grid's margin "
                              "is redone for another)")
@@ -265,7 +268,7 @@ def _run_plan(args: argparse.Namespace) -> int:
     device = device_from_args(args, 2 * grid.catheter_radius_mm)
     grid = grid.with_catheter_radius(device.radius_mm)
     problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
-                                       seed=args.seed, device=device)
+                                       seed=args.seed, device=device, objective=args.objective)
     step_mm = args.step_mm if args.step_mm is not None else DEFAULT_STEP_MM
     measured = plan_and_measure(planner, problem, args.conversion, step_mm)
     result = measured.result
@@ -384,7 +387,7 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
     grid = grid.with_catheter_radius(device.radius_mm)
     # Every point is checked before anything is planned: a bad pair refuses the whole batch.
     problems = [PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
-                                         seed=args.seed + index, device=device)
+                                         seed=args.seed + index, device=device, objective=args.objective)
                 for index, (entry, target) in enumerate(pairs)]
     for problem in problems:
         problem.validate()
@@ -509,6 +512,8 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--planners", default="ga3c,astar,rrtstar,arcs,lattice",
                    help="planners to compare (default ga3c,astar,rrtstar,arcs,lattice); the lattice oracle always runs")
     _add_device_arguments(p, "override the device's outer diameter, mm (the cohort grids' margins are redone)")
+    p.add_argument("--objective", choices=("safest", "shortest"), default="safest",
+                   help="the curvature planners' objective (default safest); the oracle always finds the shortest")
     p.add_argument("--oracle-budget-s", type=float, default=10.0,
                    help="time budget of the lattice oracle per pair (default 10 s)")
     p.add_argument("--rrtstar-budget-s", type=float, default=1.0)
@@ -527,6 +532,9 @@ def _evaluation_config(args: argparse.Namespace):
     from .model.model_io import fold_model_path
 
     folds = tuple(range(1, 8)) if args.folds == "all" else tuple(parse_id_list(args.folds))
+    repeated = sorted({fold for fold in folds if folds.count(fold) > 1})
+    if repeated:
+        raise PlannerInputError(f"--folds names fold {repeated[0]} more than once; each fold is evaluated once")
     unknown = [fold for fold in folds if fold not in COHORT_PATIENT_IDS]
     if unknown:
         raise PlannerInputError(f"fold {unknown[0]} is no patient of the cohort; the folds are "
@@ -541,6 +549,9 @@ def _evaluation_config(args: argparse.Namespace):
             raise InputReadError(f"--model-dir '{args.model_dir}' is not a folder")
         for fold in folds:
             candidate = fold_model_path(args.dim, fold, args.model_dir, args.ga3c_action_space)
+            if not candidate.exists() and "ga3c" in args.planners:
+                raise InputReadError(f"--model-dir '{args.model_dir}' has no model for fold {fold} ({candidate.name}); "
+                                     "every fold needs its own model")
             if candidate.exists():
                 model_paths[fold] = str(candidate)
     planners = tuple(p.strip() for p in args.planners.split(",") if p.strip())
@@ -555,7 +566,7 @@ def _evaluation_config(args: argparse.Namespace):
                             rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.ga3c_fallback,
                             conversion=args.conversion, ga3c_action_space=args.ga3c_action_space,
                             ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed,
-                            ga3c_reaim_insertions=not args.ga3c_no_reaim)
+                            ga3c_reaim_insertions=not args.ga3c_no_reaim, objective=args.objective)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:

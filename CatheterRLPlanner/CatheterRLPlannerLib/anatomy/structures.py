@@ -177,26 +177,28 @@ def clearance_maps(raw: dict[str, np.ndarray], margins_mm: dict[str, float], spa
     return clearance, nogo, boundary
 
 
-def structure_distances_mm(masks: dict[str, np.ndarray], index_to_ras: np.ndarray, points_ras: np.ndarray,
-                           names=RAW_STRUCTURES) -> dict[str, float]:
-    """The smallest distance (mm) from RAS points to each structure's voxel centres (a k-d tree of each
-    structure's surface voxels; None for an empty structure)."""
+def structure_distances_mm(grid, points_ras: np.ndarray, names=RAW_STRUCTURES) -> dict[str, float | None]:
+    """The smallest distance (mm) from RAS points to each structure's voxel centres (None for a
+    structure the grid does not have). A k-d tree of each structure's surface voxels is built once
+    per grid and kept on it."""
     from scipy import ndimage
     from scipy.spatial import cKDTree
 
+    trees = grid.__dict__.setdefault("_structure_trees", {})
     points = np.asarray(points_ras, float).reshape(-1, 3)
-    ndim = index_to_ras.shape[1] - 1
+    ndim = grid.ndim
     out = {}
     for name in names:
-        mask = masks.get(name)
-        if mask is None or not mask.any():
-            out[name] = None
-            continue
-        surface = mask & ~ndimage.binary_erosion(mask, border_value=1)
-        cells = np.argwhere(surface if surface.any() else mask).astype(float)
-        ras = cells @ index_to_ras[:3, :ndim].T + index_to_ras[:3, ndim]
-        distance, _ = cKDTree(ras).query(points, k=1)
-        out[name] = float(distance.min())
+        if name not in trees:
+            mask = grid.masks.get(name)
+            if mask is None or not mask.any():
+                trees[name] = None
+            else:
+                surface = mask & ~ndimage.binary_erosion(mask, border_value=1)
+                cells = np.argwhere(surface if surface.any() else mask).astype(float)
+                trees[name] = cKDTree(cells @ grid.index_to_ras[:3, :ndim].T + grid.index_to_ras[:3, ndim])
+        tree = trees[name]
+        out[name] = None if tree is None else float(tree.query(points, k=1)[0].min())
     return out
 
 

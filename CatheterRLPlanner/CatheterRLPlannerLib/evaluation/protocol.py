@@ -75,6 +75,7 @@ class EvaluationConfig:
     oracle_budget_s: float = 10.0                     # the lattice oracle's time budget per pair
     conversion: str = DEFAULT_CONVERSION
     seed: int = 2020
+    objective: str = "safest"                         # the curvature planners' objective; the oracle's is shortest
 
     @property
     def resolved_device(self) -> Device:
@@ -197,7 +198,7 @@ def evaluate_fold(config: EvaluationConfig, fold: int, grid=None, progress=None)
         verdict = None
         for name, planner in planners.items():
             problem = PlanningProblem(grid, entry, target, budget_s=_budget_s(name, config), seed=index,
-                                      device=device)
+                                      device=device, objective=config.objective)
             measured = plan_and_measure(planner, problem, conversion=config.conversion)
             record = {"fold": fold, "pair": index, "entry_cell": list(entry), "target_cell": list(target),
                       **measured.record()}
@@ -205,14 +206,14 @@ def evaluate_fold(config: EvaluationConfig, fold: int, grid=None, progress=None)
                 record["waypoints_ijk"] = np.asarray(measured.result.waypoints_ijk).tolist()
                 # Kept exact (the JSON records leave it out): a rounded curve bends at the rounding.
                 record["trajectory_ras"] = np.asarray(measured.trajectory_ras, float).tolist()
-            if name == "lattice":
+            if name == "lattice" and config.objective == "shortest":
                 verdict = _verdict(measured)
             records.append(record)
             if progress is not None:
                 progress(record)
         if verdict is None:
             problem = PlanningProblem(grid, entry, target, budget_s=config.oracle_budget_s, seed=index,
-                                      device=device)
+                                      device=device, objective="shortest")
             verdict = _verdict(plan_and_measure(oracle_planner, problem, conversion=config.conversion))
         oracle.append({"fold": fold, "pair": index, **verdict})
     return records, oracle, grid, device

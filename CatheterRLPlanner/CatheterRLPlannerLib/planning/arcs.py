@@ -15,7 +15,9 @@ The candidates, all with curvature <= the device's kappa_max and a continuous he
 
 Every candidate's length is known in closed form, so they are sorted shortest first and checked in
 that order with the compiled feasibility rule (:mod:`..space.curves`) until one keeps the clearance: the
-result is the shortest valid candidate. The entry heading may be limited to the device's cone
+result is the shortest valid candidate. Under the ``safest`` objective (the default) the result is
+the valid candidate at most ``SAFEST_LENGTH_RATIO`` times as long as that one whose smallest
+clearance to the no-go structures is largest (to 0.1 mm; then its mean clearance). The entry heading may be limited to the device's cone
 around the brain surface's inward normal, and the length to its insertion limit. The returned
 curve is the exact chain of pieces, sampled every ``step_mm`` (``PlanResult.trajectory_ras``).
 """
@@ -30,7 +32,25 @@ from ..anatomy.grid import OccupancyGrid, PreparedGrids
 from ..errors import PlannerInputError
 from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, arcs_around_chord, connection_chains,
                             normal_frame, unit)
-from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
+from .contract import SAFEST_LENGTH_RATIO, PlanningProblem, PlanResult, PlanStatus, Stopwatch
+
+# Minimum clearances closer than this (mm) are ties, broken by the mean clearance.
+SAFEST_CLEARANCE_RESOLUTION_MM = 0.1
+
+
+def safest_order(checker: CurveChecker, pieces: np.ndarray, counts: np.ndarray, lengths: np.ndarray,
+                 shortest_mm: float) -> np.ndarray:
+    """Indices of the candidates at most SAFEST_LENGTH_RATIO x ``shortest_mm`` long whose samples keep
+    the clearance, safest first (largest smallest no-go clearance to 0.1 mm, then largest mean)."""
+    within = np.flatnonzero(lengths <= shortest_mm * SAFEST_LENGTH_RATIO * (1 + 1e-12))
+    if not len(within):
+        return within
+    nogo = checker.nogo_min_mean_each(pieces[within], counts[within])
+    keep = nogo[:, 0] >= 0.0
+    within, nogo = within[keep], nogo[keep]
+    key_min = np.floor(np.minimum(nogo[:, 0], 1e6) / SAFEST_CLEARANCE_RESOLUTION_MM)
+    order = np.lexsort((-np.minimum(nogo[:, 1], 1e6), -key_min))
+    return within[order]
 
 SHAPES = ("straight", "arc", "two_arcs", "arc_straight_arc")
 
@@ -222,13 +242,28 @@ class ArcsPlanner:
         facts.update(shape=SHAPES[int(found.shapes[index])], rank=int(index))
         return found.pieces[index, :found.counts[index]], facts
 
+    def best(self, problem: PlanningProblem, checker: CurveChecker) -> tuple[np.ndarray | None, dict]:
+        """The candidate of the problem's objective (see the module docstring) and facts about the search."""
+        found = self.candidates(problem, checker)
+        facts = {"candidates": int(len(found.lengths)), "objective": problem.objective}
+        index = checker.first_valid(found.pieces, found.counts, np.arange(len(found.lengths))) if len(found.lengths) else -1
+        if index < 0:
+            return None, facts
+        facts["shortest_length_mm"] = float(found.lengths[index])
+        if problem.safest:
+            order = safest_order(checker, found.pieces, found.counts, found.lengths, float(found.lengths[index]))
+            safest = checker.first_valid(found.pieces, found.counts, order) if len(order) else -1
+            index = safest if safest >= 0 else index
+        facts.update(shape=SHAPES[int(found.shapes[index])], rank=int(index))
+        return found.pieces[index, :found.counts[index]], facts
+
     def solve(self, problem: PlanningProblem) -> PlanResult:
         """The shortest candidate curve that keeps the clearance, or NO_SOLUTION when none does."""
         problem.validate()
         grid = problem.grid
         checker = self.prepared.get(grid, self._build)
         clock = Stopwatch()
-        pieces, facts = self.shortest(problem, checker)
+        pieces, facts = self.best(problem, checker)
         stats = {"kappa_max_per_mm": problem.resolved_device.kappa_max_per_mm, **facts}
         if pieces is None:
             return PlanResult.failure(self.name, grid, PlanStatus.NO_SOLUTION,

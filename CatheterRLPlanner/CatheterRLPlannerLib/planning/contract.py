@@ -37,6 +37,14 @@ class PlanStatus(str, enum.Enum):
     NO_SOLUTION = "no_solution"         # the planner stopped without a path, and without a proof
 
 
+# What a curvature-constrained planner optimises. "safest": the path keeping the most clearance from
+# the no-go structures (beyond their margins) among those at most SAFEST_LENGTH_RATIO times as long
+# as the shortest; "shortest": the shortest feasible path. A* and RRT* keep their own costs.
+OBJECTIVES = ("safest", "shortest")
+DEFAULT_OBJECTIVE = "safest"
+SAFEST_LENGTH_RATIO = 1.2
+
+
 class InvalidProblemError(PlannerInputError):
     """A problem that cannot be planned: its entry or target is outside the grid or occupied."""
 
@@ -63,15 +71,21 @@ class PlanningProblem:
     max_iterations: int | None = None      # iteration budget (sampling planners); wins over time when set
     seed: int = 0
     device: Device | None = None
+    objective: str = DEFAULT_OBJECTIVE
 
     @classmethod
     def from_ras(cls, grid: OccupancyGrid, entry_ras, target_ras, budget_s: float | None = None,
-                 max_iterations: int | None = None, seed: int = 0, device: Device | None = None) -> "PlanningProblem":
+                 max_iterations: int | None = None, seed: int = 0, device: Device | None = None,
+                 objective: str = DEFAULT_OBJECTIVE) -> "PlanningProblem":
         """Checks both points: inside the grid (on the plane for a 2D map) and in free space."""
         start = grid.ras_to_cell(entry_ras, "entry")
         goal = grid.ras_to_cell(target_ras, "target")
         return cls(grid=grid, start_cell=start, goal_cell=goal, budget_s=budget_s, max_iterations=max_iterations,
-                   seed=seed, device=device)
+                   seed=seed, device=device, objective=objective)
+
+    @property
+    def safest(self) -> bool:
+        return self.objective == "safest"
 
     @property
     def resolved_device(self) -> Device:
@@ -92,6 +106,12 @@ class PlanningProblem:
                 raise InvalidProblemError(f"{role} cell {cell} lies outside the grid {grid.shape}", role)
             if grid.occupancy[tuple(cell)]:
                 raise InvalidProblemError(f"{role} cell {cell} is occupied ({grid.structure_at(tuple(cell))})", role)
+        if self.objective not in OBJECTIVES:
+            raise InvalidProblemError(f"the objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}",
+                                      "objective")
+        if tuple(self.start_cell) == tuple(self.goal_cell):
+            raise InvalidProblemError(f"the entry and the target are the same cell {tuple(self.start_cell)}; a path "
+                                      "needs two points at least a voxel apart", "target")
         if self.budget_s is not None and not self.budget_s > 0:
             raise InvalidProblemError(f"the time budget must be positive, got {self.budget_s} s", "budget")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2 ** 32:

@@ -68,9 +68,10 @@ from ..space.curves import PIECE_WIDTH, CurveChecker, arc_to_point, pack_pieces,
 from ..space.validity import polylines_keep_clearance
 from ..threads import apply_thread_policy
 from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
-from .arcs import ArcsPlanner, CurveCandidates, connection_candidates, curve_result, directions_around
+from .arcs import (SAFEST_CLEARANCE_RESOLUTION_MM, ArcsPlanner, CurveCandidates, connection_candidates, curve_result,
+                   directions_around)
 from .astar import AStarPlanner
-from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
+from .contract import SAFEST_LENGTH_RATIO, PlanningProblem, PlanResult, PlanStatus, Stopwatch
 from .lattice import LatticePlanner
 
 MODES = ("greedy", "best_of_k")
@@ -662,6 +663,14 @@ class GA3CPlanner:
         if not valid.any():
             return None, None
         shortest = lengths[valid].min()
+        if problem.safest:
+            # The safest objective: the most clearance from the no-go structures within its length budget.
+            close = np.flatnonzero(valid & (lengths <= shortest * SAFEST_LENGTH_RATIO * (1 + 1e-12)))
+            counts = np.asarray([len(chains[index]) for index in close], np.int64)
+            nogo = checker.nogo_min_mean_each(packed[close], counts)
+            key = np.floor(np.minimum(nogo[:, 0], 1e6) / SAFEST_CLEARANCE_RESOLUTION_MM)
+            best = int(close[np.lexsort((-np.minimum(nogo[:, 1], 1e6), -key))[0]])
+            return rollouts[best], chains[best]
         close = np.flatnonzero(valid & (lengths <= shortest * (1.0 + LENGTH_SLACK)))
         clearances = [checker.min_clearance_mm(chains[index]) for index in close]
         best = int(close[int(np.argmax(clearances))])

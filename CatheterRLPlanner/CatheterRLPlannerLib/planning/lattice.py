@@ -40,9 +40,9 @@ from numba.typed import Dict
 from ..anatomy.grid import OccupancyGrid, PreparedGrids
 from ..errors import PlannerInputError
 from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, connection_piece, curve_valid,
-                            piece_heading, piece_point)
+                            piece_heading, piece_point, point_valid_mm)
 from .arcs import ArcsPlanner, curve_result
-from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
+from .contract import SAFEST_LENGTH_RATIO, PlanningProblem, PlanResult, PlanStatus, Stopwatch
 from .heap import heap_pop, heap_push
 
 # Heading bins per quarter turn. Measured on the 140 leave-one-out pairs (10 s budget): in 2D, 8
@@ -50,6 +50,9 @@ from .heap import heap_pop, heap_push
 # and proved 72; in 3D, 8 bins solved 119 and proved 9 infeasible, 12 and 16 solved the same 119 but
 # proved only 1 (the larger state space spends the expansion budget first).
 DEFAULT_HEADING_BINS = {2: 32, 3: 8}
+# The safest objective's rungs: extra clearance from the no-go structures (mm) tried largest first.
+SAFEST_RUNGS_MM = (2.0, 1.0, 0.5)
+SAFEST_MIN_EXTRA_S = 0.02
 
 # Search outcomes of the kernel.
 FOUND_OPTIMAL, EXHAUSTED, OUT_OF_BUDGET = 0, 1, 2
@@ -319,14 +322,14 @@ class LatticePlanner:
         return CurveChecker(grid, self.step_mm)
 
     def solve(self, problem: PlanningProblem) -> PlanResult:
-        """The lattice's shortest feasible path; UNREACHABLE when the search proves there is none at
-        its resolution; TIMEOUT when the budget ran out first."""
+        """The lattice's shortest feasible path (under the ``safest`` objective, then the safest rung's,
+        see :meth:`_safest`); UNREACHABLE when the search proves there is none at its resolution;
+        TIMEOUT when the budget ran out first."""
         problem.validate()
         grid = problem.grid
         checker = self.prepared.get(grid, self._build)
         clock = Stopwatch()
         device = problem.resolved_device
-        kappa_max = device.kappa_max_per_mm
         planar = grid.ndim == 2
         bins = int(self.heading_bins if self.heading_bins is not None else DEFAULT_HEADING_BINS[grid.ndim])
         entry = checker.cell_to_mm(problem.start_cell)
@@ -335,16 +338,46 @@ class LatticePlanner:
         max_length = device.max_length_mm if device.max_length_mm is not None else np.inf
         if self.max_length_ratio is not None:
             max_length = min(max_length, self.max_length_ratio * float(np.linalg.norm(goal - entry)))
-        stats: dict = {"kappa_max_per_mm": kappa_max, "primitive_mm": self.primitive_mm,
-                       "heading_bins": bins, "bends": 2 if planar else self.bends}
+        stats: dict = {"kappa_max_per_mm": device.kappa_max_per_mm, "primitive_mm": self.primitive_mm,
+                       "heading_bins": bins, "bends": 2 if planar else self.bends, "objective": problem.objective}
+        outcome, pieces, improved, expansions = self._search(problem, checker, max_length, budget_s, clock, stats)
+        stats.update(expansions=int(expansions), search_s=clock.elapsed_s, proven_shortest=bool(outcome == FOUND_OPTIMAL))
+        if pieces is not None:
+            if problem.safest:
+                pieces = self._safest(problem, checker, pieces, max_length, budget_s, clock, stats)
+            return curve_result(self.name, checker, pieces, clock, stats, {"improved_on_arcs": improved})
+        if outcome == OUT_OF_BUDGET:
+            return PlanResult.failure(self.name, grid, PlanStatus.TIMEOUT,
+                                      f"the lattice search ran out of its budget ({expansions} expansions, "
+                                      f"{clock.elapsed_s:.2f} s) before finding a path or proving there is none",
+                                      clock.elapsed_s, stats)
+        stats["proven"] = True
+        length_rule = ("paths of any length" if self.max_length_ratio is None
+                       else f"paths up to {self.max_length_ratio:g} times the straight distance")
+        return PlanResult.failure(self.name, grid, PlanStatus.UNREACHABLE,
+                                  "no curve within the device's curvature limit keeps the clearance from the entry to "
+                                  f"the target (proven at the lattice's resolution: {self.primitive_mm:g} mm arcs, "
+                                  f"{bins} heading bins per quarter turn, {length_rule})", clock.elapsed_s, stats)
+
+    def _search(self, problem: PlanningProblem, checker: CurveChecker, max_length: float, budget_s: float,
+                clock: Stopwatch, stats: dict, record: bool = True):
+        """One lattice search on ``checker``'s map: (outcome, pieces or None, improved on arcs, expansions)."""
+        device = problem.resolved_device
+        kappa_max = device.kappa_max_per_mm
+        planar = checker.ndim == 2
+        bins = int(self.heading_bins if self.heading_bins is not None else DEFAULT_HEADING_BINS[checker.ndim])
+        entry = checker.cell_to_mm(problem.start_cell)
+        goal = checker.cell_to_mm(problem.goal_cell)
         # The arcs planner's curve is an upper bound the search must beat (and the path if it cannot).
         seed = None
         if self.seed_with_arcs:
             seed, facts = self._arcs.shortest(problem, checker)
-            stats["arcs"] = facts
+            if record:
+                stats["arcs"] = facts
         incumbent = float(seed[:, 10].sum()) if seed is not None else np.inf
-        stats["seed_length_mm"] = incumbent if seed is not None else None
-        headings = start_headings(grid.ndim, bins)
+        if record:
+            stats["seed_length_mm"] = incumbent if seed is not None else None
+        headings = start_headings(checker.ndim, bins)
         if device.max_entry_angle_deg is not None:
             normal = checker.inward_normal_mm(problem.start_cell)
             if normal is not None:
@@ -358,26 +391,36 @@ class LatticePlanner:
                                    float(kappa_max), kappas, int(2 if planar else self.bends), float(self.primitive_mm),
                                    planar, bins, float(max_length), int(self.max_expansions),
                                    int(self.max_nodes), float(remaining), incumbent)
-        stats.update(expansions=int(expansions), nodes=int(nodes), search_s=clock.elapsed_s,
-                     proven_shortest=bool(outcome == FOUND_OPTIMAL))
+        if record:
+            stats["nodes"] = int(nodes)
         if best_node >= 0:
-            pieces = self._chain(best_node, best_piece, parents, bend_of, kappa_of, positions, node_headings, kappas,
-                                 planar)
-            return curve_result(self.name, checker, pieces, clock, stats, {"improved_on_arcs": seed is not None})
-        if seed is not None:
-            return curve_result(self.name, checker, seed, clock, stats, {"improved_on_arcs": False})
-        if outcome == OUT_OF_BUDGET:
-            return PlanResult.failure(self.name, grid, PlanStatus.TIMEOUT,
-                                      f"the lattice search ran out of its budget ({expansions} expansions, "
-                                      f"{clock.elapsed_s:.2f} s) before finding a path or proving there is none",
-                                      clock.elapsed_s, stats)
-        stats["proven"] = True
-        length_rule = ("paths of any length" if self.max_length_ratio is None
-                       else f"paths up to {self.max_length_ratio:g} times the straight distance")
-        return PlanResult.failure(self.name, grid, PlanStatus.UNREACHABLE,
-                                  "no curve within the device's curvature limit keeps the clearance from the entry to "
-                                  f"the target (proven at the lattice's resolution: {self.primitive_mm:g} mm arcs, "
-                                  f"{bins} heading bins per quarter turn, {length_rule})", clock.elapsed_s, stats)
+            return outcome, self._chain(best_node, best_piece, parents, bend_of, kappa_of, positions, node_headings,
+                                        kappas, planar), seed is not None, expansions
+        return outcome, seed, False, expansions
+
+    def _safest(self, problem: PlanningProblem, checker: CurveChecker, shortest: np.ndarray, max_length: float,
+                budget_s: float, clock: Stopwatch, stats: dict) -> np.ndarray:
+        """The safest objective on the lattice: the shortest path that keeps the largest rung of
+        :data:`SAFEST_RUNGS_MM` more clearance from the no-go structures, among paths at most
+        SAFEST_LENGTH_RATIO times as long as the shortest; the shortest when no rung has one."""
+        budget = min(max_length, SAFEST_LENGTH_RATIO * float(shortest[:, 10].sum()) * (1 + 1e-9))
+        stats["safest_extra_mm"] = 0.0
+        # The rungs may take twice what the shortest search took (at least SAFEST_MIN_EXTRA_S): an
+        # anytime improvement, never more than about three times the shortest objective's time.
+        budget_s = min(budget_s, clock.elapsed_s + max(2.0 * clock.elapsed_s, SAFEST_MIN_EXTRA_S))
+        for extra in SAFEST_RUNGS_MM:
+            raised = checker.raised(extra)
+            ends = [raised.cell_to_mm(cell) for cell in (problem.start_cell, problem.goal_cell)]
+            if not all(point_valid_mm(raised.free, raised.clearance, raised.spacing, raised.radius_mm, *point)
+                       for point in ends):
+                continue
+            if clock.elapsed_s >= budget_s:
+                break
+            _, pieces, _, _ = self._search(problem, raised, budget, budget_s, clock, stats, record=False)
+            if pieces is not None and checker.valid(pieces):
+                stats["safest_extra_mm"] = extra
+                return pieces
+        return shortest
 
     def _chain(self, node, last_piece, parents, bend_of, kappa_of, positions, headings, kappas, planar) -> np.ndarray:
         """The pieces from the entry to ``node``, then its goal connection."""

@@ -39,6 +39,8 @@ class MeasuredPlan:
     trajectory_ras: np.ndarray | None
     metrics: TrajectoryMetrics | None
     reached: bool = False
+    # The smallest distance (mm) from the curve's axis to each structure's voxel centres.
+    structure_distance_mm: dict | None = None
 
     def record(self) -> dict:
         """The plan's flat record: planner, success (feasible), reached, status, reason, time,
@@ -59,6 +61,11 @@ class MeasuredPlan:
                 record["chosen_pieces"] = result.stats.get("chosen_pieces")
         if self.metrics is not None:
             record.update(self.metrics.to_dict())
+        if self.structure_distance_mm is not None:
+            record["structure_distance_mm"] = self.structure_distance_mm
+            near = {name: value for name, value in self.structure_distance_mm.items()
+                    if value is not None and name != "outside_brain"}
+            record["nearest_structure"] = min(near, key=near.get) if near else None
         return record
 
 
@@ -88,7 +95,13 @@ def measure_result(result: PlanResult, problem: PlanningProblem, conversion: str
     if failure:
         result = dataclasses.replace(result, status=PlanStatus.INFEASIBLE,
                                      reason=f"reached the target only by an infeasible path: {failure}")
-    return MeasuredPlan(result, points, metrics, reached=True)
+    distances = None
+    if grid.ndim == 3 or "slice_axis" in grid.metadata:
+        from ..anatomy.structures import structure_distances_mm
+
+        distances = {name: (None if value is None else round(value, 3))
+                     for name, value in structure_distances_mm(grid, points).items()}
+    return MeasuredPlan(result, points, metrics, reached=True, structure_distance_mm=distances)
 
 
 def plan_and_measure(planner: Planner, problem: PlanningProblem, conversion: str = DEFAULT_CONVERSION,

@@ -420,6 +420,38 @@ def curves_valid(free, clearance, spacing, radius, certify, pieces, counts, step
     return out
 
 
+@numba.njit(cache=True, parallel=True)
+def curves_min_mean(values, clearance, radius, spacing, pieces, counts, step):
+    """(N, 2) the smallest and the mean linearly interpolated value of a map at the check samples of
+    N chains (N, C, PIECE_WIDTH), the start included; -1 for a chain leaving the grid or with a
+    sample whose ``clearance`` is under ``radius`` (looked up as it goes, so such a chain stops early)."""
+    out = np.empty((pieces.shape[0], 2))
+    n0, n1, n2 = values.shape
+    for n in numba.prange(pieces.shape[0]):
+        point = np.empty(3)
+        low, total, samples = np.inf, 0.0, 0
+        failed = False
+        for p in range(counts[n]):
+            length = pieces[n, p, 10]
+            m = _samples_of(length, step)
+            for i in range(0 if p == 0 else 1, m + 1):
+                piece_point(pieces[n, p], length * i / m, point)
+                x, y, z = point[0] / spacing[0], point[1] / spacing[1], point[2] / spacing[2]
+                if x < 0.0 or x > n0 - 1 or y < 0.0 or y > n1 - 1 or z < 0.0 or z > n2 - 1 or \
+                        _clearance_mm(clearance, x, y, z) < radius:
+                    failed = True
+                    break
+                value = _clearance_mm(values, x, y, z)
+                low = min(low, value)
+                total += value
+                samples += 1
+            if failed:
+                break
+        out[n, 0] = -1.0 if failed else low
+        out[n, 1] = -1.0 if failed else total / max(samples, 1)
+    return out
+
+
 @numba.njit(cache=True)
 def min_clearance_mm(clearance, spacing, samples):
     """The smallest interpolated clearance at mm-frame samples (N, 3) inside the grid."""
@@ -590,6 +622,41 @@ class CurveChecker:
         self.spacing = spacing
         self.radius_mm = float(grid.catheter_radius_mm)
         self.certify = certification(self.clearance, spacing)
+        self._nogo = None
+        self._raised: dict[float, "CurveChecker"] = {}
+
+    @property
+    def nogo(self) -> np.ndarray:
+        """The grid's clearance to the no-go structures beyond their margins (float64, as ``clearance``)."""
+        if self._nogo is None:
+            to3 = (lambda a: a[..., None]) if self.ndim == 2 else (lambda a: a)
+            self._nogo = np.ascontiguousarray(to3(np.asarray(self.grid.nogo_clearance(), np.float64)))
+        return self._nogo
+
+    def raised(self, extra_mm: float) -> "CurveChecker":
+        """A checker that asks ``extra_mm`` more clearance from the no-go structures (not from the
+        brain boundary): its map is min(clearance, no-go clearance - extra), exactly the clearance of
+        margins raised by ``extra_mm``. Kept per value."""
+        extra_mm = float(extra_mm)
+        if extra_mm not in self._raised:
+            other = object.__new__(CurveChecker)
+            other.__dict__.update(self.__dict__)
+            other.clearance = np.ascontiguousarray(np.minimum(self.clearance, self.nogo - extra_mm))
+            other.free = np.ascontiguousarray((self.free.astype(bool) & (other.clearance >= self.radius_mm))
+                                              .astype(np.uint8))
+            other.certify = certification(other.clearance, self.spacing)
+            other._raised = {}
+            self._raised[extra_mm] = other
+        return self._raised[extra_mm]
+
+    def nogo_min_mean_each(self, pieces: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """(N, 2) the smallest and mean no-go clearance at the samples of N chains, -1 for a chain
+        whose samples do not all keep the clearance (:func:`curves_min_mean`)."""
+        pieces = np.ascontiguousarray(pieces, float)
+        if not len(pieces):
+            return np.zeros((0, 2))
+        return curves_min_mean(self.nogo, self.clearance, self.radius_mm, self.spacing, pieces,
+                               np.ascontiguousarray(counts, np.int64), self.step_mm)
 
     def cell_to_mm(self, cell) -> np.ndarray:
         point = np.zeros(3)
