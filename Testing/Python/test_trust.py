@@ -96,7 +96,7 @@ def two_grids(phantom, tmp_path):
 def test_a_saved_grid_carries_a_manifest_and_loads(two_grids):
     folder = two_grids[4.0]
     manifest = json.loads((folder / "grid.json").read_text())["manifest"]
-    assert set(manifest) == {"occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd"}
+    assert set(manifest) == {"occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd", "nogo_clearance_mm.nrrd"}
     for name, entry in manifest.items():
         assert entry["sha256"] == hashlib.sha256((folder / name).read_bytes()).hexdigest()
     assert load_grid(folder).shape == (30, 30, 30)
@@ -295,14 +295,16 @@ def test_plan_arguments_out_of_range(small_grid_dir, tmp_path, capsys, extra, me
     assert not out.exists()
 
 
-def test_rrtstar_with_the_entry_on_the_target_returns_a_zero_length_path(small_grid_dir):
-    from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+def test_an_entry_on_the_target_is_one_clear_answer_for_every_planner(small_grid_dir):
+    """Entry and target in one cell: every planner refuses the problem alike (it used to be a proof of
+    infeasibility for one, no path for another and a 0 mm success for two)."""
+    from CatheterRLPlannerLib.planning import InvalidProblemError, PlanningProblem, make_planner
 
     grid = load_grid(small_grid_dir)
     cell = tuple(int(v) for v in np.argwhere(grid.free)[0])
-    for name in ("astar", "rrtstar"):
-        result = make_planner(name).solve(PlanningProblem(grid, cell, cell, max_iterations=200))
-        assert result.success and len(result.waypoints_ijk) == 1
+    for name in ("astar", "rrtstar", "arcs", "lattice"):
+        with pytest.raises(InvalidProblemError, match="same cell"):
+            make_planner(name).solve(PlanningProblem(grid, cell, cell, max_iterations=200))
 
 
 # --------------------------------------------------------------------------------------------

@@ -932,6 +932,9 @@ def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
         except (UnicodeDecodeError, json.JSONDecodeError) as error:
             raise InputReadError(f"cannot read '{grid_dir / 'grid.json'}' ({error})") from None
         _check_summary(summary, grid_dir)
+        if "manifest" in summary and "checksum" not in summary:
+            raise InputReadError(f"'{grid_dir / 'grid.json'}' has a manifest but no checksum; it was changed after "
+                                 "it was saved, build the grid again")
         if "checksum" in summary and summary["checksum"] != _summary_checksum(summary):
             raise InputReadError(f"'{grid_dir / 'grid.json'}' was changed after it was saved (its checksum does not "
                                  "match); build the grid again")
