@@ -113,7 +113,6 @@ def _run_grid(args: argparse.Namespace) -> int:
                         midline=not args.allow_midline,
                         margin_mm=DEFAULT_MARGIN_MM if args.margin is None else args.margin, margins_mm=margins,
                         avoid=tuple(parse_avoid(text) for text in args.avoid))
-    config.validate()
     started = time.perf_counter()
     grid = build_grid(t1, tof, cst, target, config, structures_file=structures_file)
     build_s = time.perf_counter() - started

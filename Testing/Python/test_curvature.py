@@ -77,7 +77,7 @@ def test_the_closing_arc_ends_on_the_goal_with_its_closed_form_curvature():
         np.testing.assert_allclose(curvature, arc["kappa"][0], rtol=1e-6, atol=1e-9)
 
 
-def _every_sample_valid(grid, checker, pieces):
+def _whole_curve_verdict(grid, checker, pieces):
     """The rule along the whole chain, looked up with scipy every 0.01 mm (independent of the compiled
     check's order and certification): True when every point keeps the radius, False when one is
     clearly under it, None inside the band where the compiled check may refuse a curve it cannot
@@ -160,7 +160,7 @@ def test_the_clearance_shortfall_is_what_every_sample_gives_and_zero_exactly_on_
     assert np.all(shortfall[valid] == 0.0)
     refused = np.flatnonzero((shortfall == 0.0) & ~valid)
     assert len(refused) <= 0.02 * count
-    assert all(_every_sample_valid(grid, checker, arcs[n:n + 1]) is not True for n in refused)
+    assert all(_whole_curve_verdict(grid, checker, arcs[n:n + 1]) is not True for n in refused)
 
 
 @pytest.mark.parametrize("ndim,distance_map", [(3, True), (2, True), (3, False)])
@@ -183,11 +183,11 @@ def test_the_certified_curve_check_answers_as_every_sample_would(ndim, distance_
     first, straight = _random_pieces(rng, shape, 1.5, count)
     chains = first[:, None, :]
     answers = checker.valid_each(chains, np.ones(count, np.int64))
-    expected = [_every_sample_valid(grid, checker, chains[n, :1]) for n in range(count)]
+    expected = [_whole_curve_verdict(grid, checker, chains[n, :1]) for n in range(count)]
     assert 0.2 < np.mean([bool(v) for v in expected]) < 0.95        # both answers are common
     _agree(answers, expected)
     picks = range(0, count, 7)
-    _agree([checker.valid(straight[n]) for n in picks], [_every_sample_valid(grid, checker, straight[n:n + 1])
+    _agree([checker.valid(straight[n]) for n in picks], [_whole_curve_verdict(grid, checker, straight[n:n + 1])
                                                         for n in picks])
 
 
@@ -211,7 +211,7 @@ def test_the_first_valid_candidate_is_found_as_every_sample_would_find_it(ndim):
     second = pack_pieces(ends, end_headings, np.zeros((count, 3)), np.zeros(count), rng.uniform(5, 40, count))
     chains = np.stack([first, second], axis=1)
     counts = rng.integers(1, 3, count)
-    verdicts = [_every_sample_valid(grid, checker, chains[n, :counts[n]]) for n in range(count)]
+    verdicts = [_whole_curve_verdict(grid, checker, chains[n, :counts[n]]) for n in range(count)]
     assert np.mean([v is None for v in verdicts]) < 0.1
     expected = np.array([bool(checker.valid(chains[n, :counts[n]])) for n in range(count)])
     _agree(expected, verdicts)

@@ -590,8 +590,8 @@ def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_t
         obstacle |= mask
     if obstacle.all():
         raise EmptyMaskError("every voxel of the grid is an obstacle; check the thresholds and inputs")
-    margins = {name: float((margins_mm or {}).get(name, 0.0)) for name in raw}
-    margins[BOUNDARY] = 0.0 if BOUNDARY in margins else margins.get(BOUNDARY, 0.0)
+    # The boundary never has a margin: the catheter enters through it.
+    margins = {name: 0.0 if name == BOUNDARY else float((margins_mm or {}).get(name, 0.0)) for name in raw}
     depth = None
     if any(margins[name] for name in raw):
         clearance, nogo, depth = clearance_maps(raw, margins, spacing)
@@ -690,11 +690,11 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
         raw["cst"] = rasterize_tubes(cst.streamlines_ras, cst.tube_radius_mm, reference)
 
     target_mask = target_mask_on(reference, target, structures_file) if target is not None else None
+    if len({spec.margin_mm for spec in config.avoid}) > 1:
+        raise PlannerInputError("the --avoid structures are one class: give them one margin (or none)")
     margins = margins_for(list(raw) + (["midline"] if config.midline else []), config.margin_mm,
                           {**config.margins_mm, **{"avoid": spec.margin_mm for spec in config.avoid
                                                    if spec.margin_mm is not None}})
-    if len({spec.margin_mm for spec in config.avoid}) > 1:
-        raise PlannerInputError("the --avoid structures are one class: give them one margin (or none)")
     if config.midline:
         anatomy["midline"] = _midline(raw, brain, t1_image, brain_on_grid, reference, target_mask, margins["midline"],
                                       config)
@@ -727,19 +727,19 @@ def _midline(raw: dict, brain, t1_image: sitk.Image, brain_on_grid: np.ndarray, 
     if plane is None:
         plane = midsagittal_plane(brain.mask, brain.geometry, array_from_sitk(t1_image))
     info = {"plane": plane.to_dict(), "source": "given" if config.midline_plane is not None else "estimated"}
-    if target_mask is not None and target_mask.any():
-        centre = reference.ijk_to_ras_points(np.argwhere(target_mask).mean(axis=0))
-        off_mm = float(abs(plane.signed_distance_mm(centre)))
-        info["target_offset_mm"] = round(off_mm, 2)
-        if off_mm < config.catheter_radius_mm + margin_mm + MIDLINE_TARGET_EXCEPTION_MM:
-            info["excepted"] = (f"the target lies {off_mm:.1f} mm from the midline, within radius + margin + "
-                                f"{MIDLINE_TARGET_EXCEPTION_MM:g} mm: paths may cross it")
-            return info
+    if target_mask is None or not target_mask.any():
+        raw["midline"] = midline_slab(plane, reference.ijk_to_ras, reference.shape, brain_on_grid)
+        return info
+    offset_mm = float(plane.signed_distance_mm(reference.ijk_to_ras_points(np.argwhere(target_mask).mean(axis=0))))
+    info["target_offset_mm"] = round(abs(offset_mm), 2)
+    if abs(offset_mm) < config.catheter_radius_mm + margin_mm + MIDLINE_TARGET_EXCEPTION_MM:
+        info["excepted"] = (f"the target lies {abs(offset_mm):.1f} mm from the midline, within radius + margin + "
+                            f"{MIDLINE_TARGET_EXCEPTION_MM:g} mm: paths may cross it")
+        return info
     raw["midline"] = midline_slab(plane, reference.ijk_to_ras, reference.shape, brain_on_grid)
-    if target_mask is not None and target_mask.any():
-        side = 1.0 if plane.signed_distance_mm(centre) > 0 else -1.0
-        info["entry_hemisphere"] = {**plane.to_dict(), "sign": side}
-        info["target_side"] = "right" if side > 0 else "left"
+    side = 1.0 if offset_mm > 0 else -1.0
+    info["entry_hemisphere"] = {**plane.to_dict(), "sign": side}
+    info["target_side"] = "right" if side > 0 else "left"
     return info
 
 

@@ -1,7 +1,8 @@
 """The mid-sagittal plane of a brain: where a path would cross from one hemisphere to the other.
 
-The plane is found as the brain mask's plane of best mirror symmetry (:func:`midsagittal_plane`). The planner treats a slab around the plane as a no-go structure (the falx and the
-interhemispheric fissure), so that no path crosses the midline unless the user allows it.
+The plane is found as the brain mask's plane of best mirror symmetry (:func:`midsagittal_plane`).
+The planner treats a slab around the plane as a no-go structure (the falx and the interhemispheric
+fissure), so that no path crosses the midline unless the user allows it.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ class MidlinePlane:
         return np.asarray(points_ras, float) @ np.asarray(self.normal_ras) - self.offset_mm
 
     def to_dict(self) -> dict:
-        return {"normal_ras": [round(float(v), 6) for v in self.normal_ras], "offset_mm": round(float(self.offset_mm), 4),
+        return {"normal_ras": [round(float(v), 6) for v in self.normal_ras],
+                "offset_mm": round(float(self.offset_mm), 4),
                 "asymmetry_mm": round(float(self.asymmetry_mm), 4)}
 
     @classmethod

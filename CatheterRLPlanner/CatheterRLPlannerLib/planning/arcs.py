@@ -14,12 +14,13 @@ The candidates, all with curvature <= the device's kappa_max and a continuous he
   back), kept when that arc's curvature is within the limit.
 
 Every candidate's length is known in closed form, so they are sorted shortest first and checked in
-that order with the compiled feasibility rule (:mod:`..space.curves`) until one keeps the clearance: the
-result is the shortest valid candidate. Under the ``safest`` objective (the default) the result is
-the valid candidate at most ``SAFEST_LENGTH_RATIO`` times as long as that one whose smallest
-clearance to the no-go structures is largest (to 0.1 mm; then its mean clearance). The entry heading may be limited to the device's cone
-around the brain surface's inward normal, and the length to its insertion limit. The returned
-curve is the exact chain of pieces, sampled every ``step_mm`` (``PlanResult.trajectory_ras``).
+that order with the compiled feasibility rule (:mod:`..space.curves`) until one keeps the clearance:
+the result is the shortest valid candidate. Under the ``safest`` objective (the default) the result
+is the valid candidate at most ``SAFEST_LENGTH_RATIO`` times as long as that one whose smallest
+clearance to the no-go structures is largest (to 0.1 mm; then its mean clearance). The entry heading
+may be limited to the device's cone around the brain surface's inward normal, and the length to its
+insertion limit. The returned curve is the exact chain of pieces, sampled every ``step_mm``
+(``PlanResult.trajectory_ras``).
 """
 
 from __future__ import annotations
@@ -234,26 +235,23 @@ class ArcsPlanner:
 
     def shortest(self, problem: PlanningProblem, checker: CurveChecker) -> tuple[np.ndarray | None, dict]:
         """The shortest valid candidate's pieces (None when no candidate is valid) and facts about the search."""
+        return self.best(problem, checker, safest=False)
+
+    def best(self, problem: PlanningProblem, checker: CurveChecker, safest: bool | None = None
+             ) -> tuple[np.ndarray | None, dict]:
+        """The candidate of the problem's objective (``safest`` overrides it; see the module docstring)
+        and facts about the search."""
+        safest = problem.safest if safest is None else safest
         found = self.candidates(problem, checker)
         facts = {"candidates": int(len(found.lengths))}
         index = checker.first_valid(found.pieces, found.counts, np.arange(len(found.lengths))) if len(found.lengths) else -1
         if index < 0:
             return None, facts
-        facts.update(shape=SHAPES[int(found.shapes[index])], rank=int(index))
-        return found.pieces[index, :found.counts[index]], facts
-
-    def best(self, problem: PlanningProblem, checker: CurveChecker) -> tuple[np.ndarray | None, dict]:
-        """The candidate of the problem's objective (see the module docstring) and facts about the search."""
-        found = self.candidates(problem, checker)
-        facts = {"candidates": int(len(found.lengths)), "objective": problem.objective}
-        index = checker.first_valid(found.pieces, found.counts, np.arange(len(found.lengths))) if len(found.lengths) else -1
-        if index < 0:
-            return None, facts
-        facts["shortest_length_mm"] = float(found.lengths[index])
-        if problem.safest:
+        if safest:
+            facts["shortest_length_mm"] = float(found.lengths[index])
             order = safest_order(checker, found.pieces, found.counts, found.lengths, float(found.lengths[index]))
-            safest = checker.first_valid(found.pieces, found.counts, order) if len(order) else -1
-            index = safest if safest >= 0 else index
+            chosen = checker.first_valid(found.pieces, found.counts, order) if len(order) else -1
+            index = chosen if chosen >= 0 else index
         facts.update(shape=SHAPES[int(found.shapes[index])], rank=int(index))
         return found.pieces[index, :found.counts[index]], facts
 
@@ -264,7 +262,8 @@ class ArcsPlanner:
         checker = self.prepared.get(grid, self._build)
         clock = Stopwatch()
         pieces, facts = self.best(problem, checker)
-        stats = {"kappa_max_per_mm": problem.resolved_device.kappa_max_per_mm, **facts}
+        stats = {"kappa_max_per_mm": problem.resolved_device.kappa_max_per_mm, "objective": problem.objective,
+                 **facts}
         if pieces is None:
             return PlanResult.failure(self.name, grid, PlanStatus.NO_SOLUTION,
                                       "no straight, single-arc or two-arc curve within the device's curvature limit "

@@ -341,7 +341,8 @@ class LatticePlanner:
         stats: dict = {"kappa_max_per_mm": device.kappa_max_per_mm, "primitive_mm": self.primitive_mm,
                        "heading_bins": bins, "bends": 2 if planar else self.bends, "objective": problem.objective}
         outcome, pieces, improved, expansions = self._search(problem, checker, max_length, budget_s, clock, stats)
-        stats.update(expansions=int(expansions), search_s=clock.elapsed_s, proven_shortest=bool(outcome == FOUND_OPTIMAL))
+        stats.update(expansions=int(expansions), search_s=clock.elapsed_s,
+                     proven_shortest=bool(outcome == FOUND_OPTIMAL))
         if pieces is not None:
             if problem.safest:
                 pieces = self._safest(problem, checker, pieces, max_length, budget_s, clock, stats)

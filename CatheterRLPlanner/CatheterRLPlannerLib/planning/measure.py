@@ -95,12 +95,10 @@ def measure_result(result: PlanResult, problem: PlanningProblem, conversion: str
     if failure:
         result = dataclasses.replace(result, status=PlanStatus.INFEASIBLE,
                                      reason=f"reached the target only by an infeasible path: {failure}")
-    distances = None
-    if grid.ndim == 3 or "slice_axis" in grid.metadata:
-        from ..anatomy.structures import structure_distances_mm
+    from ..anatomy.structures import structure_distances_mm
 
-        distances = {name: (None if value is None else round(value, 3))
-                     for name, value in structure_distances_mm(grid, points).items()}
+    distances = {name: (None if value is None else round(value, 3))
+                 for name, value in structure_distances_mm(grid, points).items()}
     return MeasuredPlan(result, points, metrics, reached=True, structure_distance_mm=distances)
 
 
