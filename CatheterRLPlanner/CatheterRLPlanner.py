@@ -383,7 +383,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
     def obstacleSegmentation(self, grid, name="CatheterRLPlanner anatomy"):
         """Vessels red, CST blue, target yellow (the paper's Fig. 1 colours)."""
         labels = np.zeros(grid.shape, np.uint8)
-        names = ["vessels", "cst", "target"]
+        names = [name for name in ("vessels", "cst", "ventricles", "avoid", "midline", "target") if name in grid.masks]
         for value, structure in enumerate(names, start=1):
             labels[grid.masks[structure] & (labels == 0)] = value
         labelmap = self.addVolumeFromArray(labels, grid.ijk_to_ras, "__anatomy_labels", "vtkMRMLLabelMapVolumeNode")

@@ -19,7 +19,9 @@ from .io_utils import atomic_path  # noqa: E402
 from .style import ENTRY_POINT_COLOR, STRUCTURE_COLORS, TARGET_POINT_COLOR, planner_color  # noqa: E402
 
 VIEWS = ("sagittal", "coronal", "axial", "closeup")
-SURFACES = {structure: (STRUCTURE_COLORS[structure], 1.0) for structure in ("vessels", "cst", "target")}
+# Ventricles half transparent: the deep targets lie beside them.
+SURFACES = {structure: (STRUCTURE_COLORS[structure], 0.45 if structure == "ventricles" else 1.0)
+            for structure in ("vessels", "cst", "ventricles", "avoid", "target")}
 
 
 def _mask_surface(mask: np.ndarray, ijk_to_ras: np.ndarray, smooth: bool = True):

@@ -47,7 +47,7 @@ def test_the_map_scores_every_entry_as_its_own_plan_would():
     arcs = make_planner("arcs")
     stages = {name: make_planner("arcs", **options) for name, options in STAGES}
     for index in rng.choice(len(result.reachable), 16, replace=False):
-        problem = PlanningProblem(grid, tuple(int(v) for v in result.entry_cells[index]), target)
+        problem = PlanningProblem(grid, tuple(int(v) for v in result.entry_cells[index]), target, objective="shortest")
         # Reached exactly when the whole arcs family reaches it ...
         assert plan_and_measure(arcs, problem).result.success == result.reachable[index]
         if result.reachable[index]:
@@ -138,3 +138,28 @@ def test_access_cli_refuses_a_grid_without_entry_candidates(tmp_path, capsys):
     captured = capsys.readouterr()
     assert "no free entry candidate" in captured.err and len(captured.err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+_REAL_PLAN_ENTRIES = []
+
+
+def _die_on_first_chunk(indices):
+    import os
+
+    if indices[0] == 0:
+        os._exit(3)
+    return _REAL_PLAN_ENTRIES[0](indices)
+
+
+def test_a_worker_that_dies_fails_the_map_instead_of_hanging(monkeypatch):
+    """A process pool waits forever for the chunk of a worker that died; the map says so instead."""
+    from CatheterRLPlannerLib.planning import access
+
+    _REAL_PLAN_ENTRIES[:] = [access._plan_entries]
+    monkeypatch.setattr(access, "_plan_entries", _die_on_first_chunk)
+    monkeypatch.setattr(access, "_CHUNK", 8)
+    grid = _ball_grid()
+    pending = access.start_access_map(grid, (22, 22, 16), workers=2)
+    with pytest.raises(RuntimeError, match="worker process died"):
+        pending.result()
+    assert not access._WORK

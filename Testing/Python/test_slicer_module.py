@@ -73,7 +73,7 @@ def test_curves_segments_and_table(scenario):
         assert row["collision_free"] == (clearance >= grid.catheter_radius_mm - 1e-6)
     segmentation = outcome["segmentation"].GetSegmentation()
     names = [segmentation.GetNthSegment(i).GetName() for i in range(segmentation.GetNumberOfSegments())]
-    assert names == ["vessels", "cst", "target"]
+    assert names == ["vessels", "cst", "ventricles", "midline", "target"]   # the no-go anatomy shows too
     red = segmentation.GetSegment(segmentation.GetSegmentIdBySegmentName("vessels")).GetColor()
     assert red[0] > 0.8 and red[1] < 0.2
     table = outcome["table"].GetTable()
@@ -106,7 +106,7 @@ def test_scene_saves_and_reloads(module, scenario, tmp_path):
                                        curve.GetNthControlPointPositionWorld(i), atol=1e-3)
     segmentation = fresh.GetFirstNodeByClass("vtkMRMLSegmentationNode").GetSegmentation()
     assert sorted(segmentation.GetNthSegment(i).GetName() for i in range(segmentation.GetNumberOfSegments())) == [
-        "cst", "target", "vessels"]
+        "cst", "midline", "target", "ventricles", "vessels"]
 
 
 def test_bad_inputs_raise_clear_errors(module, scenario):

@@ -92,7 +92,9 @@ def _plan_entries(indices: np.ndarray) -> list:
         entry = tuple(int(v) for v in _WORK["entries"][index])
         found = (False, np.nan, np.nan, "")
         for stage, planner in zip(_WORK["stages"], planners):
-            measured = plan_and_measure(planner, PlanningProblem(grid, entry, target, device=device, seed=int(index)))
+            # An entry's score is its shortest path's (the objective only changes which path is drawn).
+            measured = plan_and_measure(planner, PlanningProblem(grid, entry, target, device=device, seed=int(index),
+                                                                 objective="shortest"))
             if measured.result.success:
                 found = (True, measured.metrics.min_clearance_mm, measured.metrics.length_mm, stage)
                 break
@@ -135,10 +137,13 @@ class PendingAccessMap:
                      stages=self._stages)
         self._pool = None
         self._parts = None
+        self._workers: list = []
         if workers > 1 and len(self._chunks) > 1:
             # Forked now, with _WORK set; the chunks are dispatched at once and collected by result().
             try:
+                before = set(multiprocessing.active_children())
                 self._pool = multiprocessing.get_context("fork").Pool(workers)
+                self._workers = [p for p in multiprocessing.active_children() if p not in before]
                 self._parts = self._pool.imap_unordered(_plan_entries, self._chunks)
             except BaseException:
                 _WORK.clear()
@@ -148,7 +153,7 @@ class PendingAccessMap:
         """The map, once every entry is planned (here, when there is one worker)."""
         rows = []
         try:
-            parts = self._parts if self._pool is not None else map(_plan_entries, self._chunks)
+            parts = self._parts_alive() if self._pool is not None else map(_plan_entries, self._chunks)
             for part in parts:
                 rows.extend(part)
                 if progress is not None:
@@ -161,6 +166,20 @@ class PendingAccessMap:
                          length_mm=np.array([r[3] for r in rows], float), planner=[r[4] for r in rows],
                          target_cell=self.target_cell, time_s=self._clock.elapsed_s, workers=self.workers,
                          stats={"stages": self._stages})
+
+    def _parts_alive(self):
+        """The workers' chunks as they finish; a worker that dies takes its chunk with it, and a
+        process pool would wait for it forever, so the wait checks the workers every second."""
+        while True:
+            try:
+                yield self._parts.next(timeout=1.0)
+            except StopIteration:
+                return
+            except multiprocessing.TimeoutError:
+                dead = [p.exitcode for p in self._workers if p.exitcode not in (None, 0)]
+                if dead:
+                    raise RuntimeError(f"an access-map worker process died (exit code {dead[0]}); the map is "
+                                       "incomplete") from None
 
     def cancel(self) -> None:
         """Stop the workers (nothing happens once the map is collected)."""

@@ -39,8 +39,18 @@ class MeasuredPlan:
     trajectory_ras: np.ndarray | None
     metrics: TrajectoryMetrics | None
     reached: bool = False
-    # The smallest distance (mm) from the curve's axis to each structure's voxel centres.
-    structure_distance_mm: dict | None = None
+    grid: object = dataclasses.field(default=None, repr=False)     # the grid it was measured on
+
+    @property
+    def structure_distance_mm(self) -> dict | None:
+        """The smallest distance (mm) from the measured curve's axis to each structure's voxel centres
+        (None for a plan that reached nothing); computed when asked for, not in every plan."""
+        if self.trajectory_ras is None or self.grid is None:
+            return None
+        from ..anatomy.structures import structure_distances_mm
+
+        return {name: (None if value is None else round(value, 3))
+                for name, value in structure_distances_mm(self.grid, self.trajectory_ras).items()}
 
     def record(self) -> dict:
         """The plan's flat record: planner, success (feasible), reached, status, reason, time,
@@ -61,10 +71,10 @@ class MeasuredPlan:
                 record["chosen_pieces"] = result.stats.get("chosen_pieces")
         if self.metrics is not None:
             record.update(self.metrics.to_dict())
-        if self.structure_distance_mm is not None:
-            record["structure_distance_mm"] = self.structure_distance_mm
-            near = {name: value for name, value in self.structure_distance_mm.items()
-                    if value is not None and name != "outside_brain"}
+        distances = self.structure_distance_mm
+        if distances is not None:
+            record["structure_distance_mm"] = distances
+            near = {name: value for name, value in distances.items() if value is not None and name != "outside_brain"}
             record["nearest_structure"] = min(near, key=near.get) if near else None
         return record
 
@@ -95,11 +105,7 @@ def measure_result(result: PlanResult, problem: PlanningProblem, conversion: str
     if failure:
         result = dataclasses.replace(result, status=PlanStatus.INFEASIBLE,
                                      reason=f"reached the target only by an infeasible path: {failure}")
-    from ..anatomy.structures import structure_distances_mm
-
-    distances = {name: (None if value is None else round(value, 3))
-                 for name, value in structure_distances_mm(grid, points).items()}
-    return MeasuredPlan(result, points, metrics, reached=True, structure_distance_mm=distances)
+    return MeasuredPlan(result, points, metrics, reached=True, grid=grid)
 
 
 def plan_and_measure(planner: Planner, problem: PlanningProblem, conversion: str = DEFAULT_CONVERSION,
