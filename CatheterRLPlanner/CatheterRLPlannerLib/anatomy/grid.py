@@ -137,6 +137,8 @@ class GridConfig:
         for spec in self.avoid:
             if not isinstance(spec, AvoidSpec):
                 raise PlannerInputError(f"avoid holds AvoidSpec values, got {spec!r}")
+        if len({spec.margin_mm for spec in self.avoid}) > 1:
+            raise PlannerInputError("the --avoid structures are one class: give them one margin (or none)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -690,17 +692,15 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
         raw["cst"] = rasterize_tubes(cst.streamlines_ras, cst.tube_radius_mm, reference)
 
     target_mask = target_mask_on(reference, target, structures_file) if target is not None else None
-    if len({spec.margin_mm for spec in config.avoid}) > 1:
-        raise PlannerInputError("the --avoid structures are one class: give them one margin (or none)")
     margins = margins_for(list(raw) + (["midline"] if config.midline else []), config.margin_mm,
                           {**config.margins_mm, **{"avoid": spec.margin_mm for spec in config.avoid
                                                    if spec.margin_mm is not None}})
+    hemisphere = None
     if config.midline:
-        anatomy["midline"] = _midline(raw, brain, t1_image, brain_on_grid, reference, target_mask, margins["midline"],
-                                      config)
+        anatomy["midline"], hemisphere = _midline(raw, brain, t1_image, brain_on_grid, reference, target_mask,
+                                                  margins["midline"], config)
         if anatomy["midline"].get("excepted"):
             margins.pop("midline")
-    hemisphere = anatomy.get("midline", {}).get("entry_hemisphere")
     metadata = {
         "inputs": {"t1": t1_source, "tof": tof_source, "cst": cst.source if cst is not None else None,
                    "target": target.describe() if target is not None else None},
@@ -718,8 +718,9 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
 
 
 def _midline(raw: dict, brain, t1_image: sitk.Image, brain_on_grid: np.ndarray, reference: ImageGeometry,
-             target_mask, margin_mm: float, config: GridConfig) -> dict:
-    """Add the midline slab to ``raw`` (unless the target lies at the midline) and describe it."""
+             target_mask, margin_mm: float, config: GridConfig) -> tuple[dict, dict | None]:
+    """Add the midline slab to ``raw`` (unless the target lies at the midline); its description, and
+    the hemisphere entries must lie in (the plane and the target's side; None without a target)."""
     from .midline import midsagittal_plane
     from .structures import MIDLINE_TARGET_EXCEPTION_MM, midline_slab
 
@@ -729,18 +730,17 @@ def _midline(raw: dict, brain, t1_image: sitk.Image, brain_on_grid: np.ndarray, 
     info = {"plane": plane.to_dict(), "source": "given" if config.midline_plane is not None else "estimated"}
     if target_mask is None or not target_mask.any():
         raw["midline"] = midline_slab(plane, reference.ijk_to_ras, reference.shape, brain_on_grid)
-        return info
+        return info, None
     offset_mm = float(plane.signed_distance_mm(reference.ijk_to_ras_points(np.argwhere(target_mask).mean(axis=0))))
     info["target_offset_mm"] = round(abs(offset_mm), 2)
     if abs(offset_mm) < config.catheter_radius_mm + margin_mm + MIDLINE_TARGET_EXCEPTION_MM:
         info["excepted"] = (f"the target lies {abs(offset_mm):.1f} mm from the midline, within radius + margin + "
                             f"{MIDLINE_TARGET_EXCEPTION_MM:g} mm: paths may cross it")
-        return info
+        return info, None
     raw["midline"] = midline_slab(plane, reference.ijk_to_ras, reference.shape, brain_on_grid)
     side = 1.0 if offset_mm > 0 else -1.0
-    info["entry_hemisphere"] = {**plane.to_dict(), "sign": side}
     info["target_side"] = "right" if side > 0 else "left"
-    return info
+    return info, {**plane.to_dict(), "sign": side}
 
 
 # --------------------------------------------------------------------------------------------

@@ -298,10 +298,11 @@ def _point_clearance_mm(free, clearance, spacing, radius, x, y, z):
 
 @numba.njit(cache=True)
 def curve_valid(free, clearance, spacing, radius, certify, pieces, count, step):
-    """Whether every sample of a chain (:func:`curve_samples`) keeps the point rule.
+    """Whether every point of a chain keeps the point rule (and every sample, :func:`curve_samples`,
+    lies in the grid's box).
 
     Every 16th sample is looked up first, so a blocked curve is often rejected after a few lookups
-    wherever along it the obstacle lies. Then the samples are walked in order, and each lookup
+    wherever along it the obstacle lies. Then the curve is marched from its start, and each lookup
     certifies the stretch of curve within the arc length its clearance margin allows (``certify``:
     the clearance map's Lipschitz bound and the grid's box, :class:`CurveChecker`): no point of it
     is further from the looked-up point than that, so its clearance is at least the radius. The
@@ -348,7 +349,8 @@ def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count,
     value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
     if value < radius:
         return False, 0.0
-    safe_until = _clearance_reach_mm(value, radius, certify[0]) if radius > 0.0 else 0.0   # what the start vouches for
+    # What the start vouches for.
+    safe_until = _clearance_reach_mm(value, radius, certify[0]) if radius > 0.0 else 0.0
     base = 0.0
     for p in range(count):
         length = pieces[p, 10]
