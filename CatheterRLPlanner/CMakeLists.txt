@@ -10,9 +10,11 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/anatomy/cohort.py
   CatheterRLPlannerLib/anatomy/geometry.py
   CatheterRLPlannerLib/anatomy/grid.py
+  CatheterRLPlannerLib/anatomy/midline.py
   CatheterRLPlannerLib/anatomy/rasterize.py
   CatheterRLPlannerLib/anatomy/readers.py
   CatheterRLPlannerLib/anatomy/segmentation.py
+  CatheterRLPlannerLib/anatomy/structures.py
   CatheterRLPlannerLib/anatomy/synthetic.py
   CatheterRLPlannerLib/cli.py
   CatheterRLPlannerLib/demo.py

@@ -254,10 +254,11 @@ def test_a_thin_set_of_clear_insertions_on_a_cohort_patient_is_found_by_re_aimin
     from CatheterRLPlannerLib.device import default_device
     from CatheterRLPlannerLib.trajectory import trajectory_metrics
 
-    grid3d = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root)
+    # The pair was found on the grid of vessels, CST and brain boundary alone, without margins.
+    grid3d = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root, nogo_anatomy=False)
     grid = (grid3d if dim == 3 else cohort.map2d_through_target(grid3d)).with_catheter_radius(
         default_device().radius_mm)
-    problem = PlanningProblem(grid, entry, target, seed=seed)
+    problem = PlanningProblem(grid, entry, target, seed=seed, objective="shortest")
     assert plan_and_measure(make_planner("arcs"), problem).result.success
     alone = make_planner("ga3c", reaim_insertions=False).solve(problem)
     assert not alone.success, "the rollouts alone now find it: the test no longer exercises re-aiming"

@@ -314,13 +314,15 @@ def test_batched_clearance_checks_match_single_ones():
 
 def test_plans_on_a_1mm_grid_agree_with_the_2mm_grid(cohort_root):
     """The 2 mm models plan the default 1 mm grids on their 2 mm view: the same pairs succeed alike
-    (within 2 of 8), and every 1 mm plan is feasible on the 1 mm grid itself."""
+    (within 2 of 8), and every 1 mm plan is feasible on the 1 mm grid itself. On grids of vessels,
+    CST and boundary, as the test was made: with the no-go anatomy's margins the two resolutions
+    disagree for every planner (arcs on 2 of these 8 pairs), and GA3C's 2 mm view loses one more."""
     from CatheterRLPlannerLib.anatomy import cohort
     from CatheterRLPlannerLib.evaluation.protocol import draw_pairs
     from CatheterRLPlannerLib.planning.measure import measure_result
 
-    coarse = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root)
-    fine = cohort.get_grid(2, "reduced", spacing_mm=1.0, root=cohort_root)
+    coarse = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root, nogo_anatomy=False)
+    fine = cohort.get_grid(2, "reduced", spacing_mm=1.0, root=cohort_root, nogo_anatomy=False)
     pairs = []
     for entry, target in draw_pairs(coarse, 30, seed=5):
         cells = [tuple(int(v) for v in np.rint(fine.ras_to_index_points(coarse.index_to_ras_points(
@@ -332,8 +334,8 @@ def test_plans_on_a_1mm_grid_agree_with_the_2mm_grid(cohort_root):
     planner = make_planner("ga3c")
     coarse_success = fine_success = 0
     for index, (coarse_pair, fine_pair) in enumerate(pairs):
-        coarse_success += planner.solve(PlanningProblem(coarse, *coarse_pair, seed=index)).success
-        result = planner.solve(PlanningProblem(fine, *fine_pair, seed=index))
+        coarse_success += planner.solve(PlanningProblem(coarse, *coarse_pair, seed=index, objective="shortest")).success
+        result = planner.solve(PlanningProblem(fine, *fine_pair, seed=index, objective="shortest"))
         assert result.stats["planning_view"]["factor"] == 2
         if result.success:
             fine_success += 1

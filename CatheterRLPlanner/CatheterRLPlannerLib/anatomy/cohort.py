@@ -307,8 +307,13 @@ def vessel_tree_template(rng: np.random.Generator) -> list[tuple[np.ndarray, np.
 # --------------------------------------------------------------------------------------------
 # Patient generation
 # --------------------------------------------------------------------------------------------
+# The random stream of version 1's patients: later versions add files (the reference CSF and
+# midline) to the same patients, on which the shipped models were trained and evaluated.
+_RANDOM_STREAM = 1
+
+
 def _patient_rng(patient_id: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([COHORT_VERSION, 20200, int(patient_id)]))
+    return np.random.default_rng(np.random.SeedSequence([_RANDOM_STREAM, 20200, int(patient_id)]))
 
 
 def _write_image(array_ijk: np.ndarray, geometry: ImageGeometry, path: Path) -> None:
@@ -457,16 +462,20 @@ def default_cohort(resolution: str = "full", root: str | os.PathLike | None = No
 
 
 def get_grid(patient_id: int, resolution: str = "full", spacing_mm: float = 1.0, extent_mm: float = 256.0,
-             catheter_diameter_mm: float = 2.5, root: str | os.PathLike | None = None):
-    """A cohort patient's occupancy grid (default target, CST streamlines), built once and cached."""
+             catheter_diameter_mm: float = 2.5, root: str | os.PathLike | None = None, nogo_anatomy: bool = True):
+    """A cohort patient's occupancy grid (default target, CST streamlines), built once and cached.
+
+    ``nogo_anatomy=False`` builds it from vessels, CST and the brain boundary alone, without margins
+    (for ablations and for tests of pairs found on such grids)."""
     from .grid import GridConfig, TargetSpec, build_grid, load_grid, save_grid
 
     patient = get_patient(patient_id, resolution, root)
-    key = f"s{spacing_mm:g}_e{extent_mm:g}_d{catheter_diameter_mm:g}"
+    key = f"s{spacing_mm:g}_e{extent_mm:g}_d{catheter_diameter_mm:g}" + ("" if nogo_anatomy else "_plain")
     directory = patient.directory / "grids" / key
     if (directory / "grid.json").exists():
         return load_grid(directory)
-    config = GridConfig(spacing_mm=spacing_mm, extent_mm=extent_mm, catheter_diameter_mm=catheter_diameter_mm)
+    plain = {} if nogo_anatomy else {"ventricles": False, "sulci": False, "midline": False, "margin_mm": 0.0}
+    config = GridConfig(spacing_mm=spacing_mm, extent_mm=extent_mm, catheter_diameter_mm=catheter_diameter_mm, **plain)
     grid = build_grid(patient.t1, patient.tof, str(patient.cst_streamlines), TargetSpec(name=patient.default_target),
                       config, structures_file=patient.structures)
     directory.parent.mkdir(parents=True, exist_ok=True)
