@@ -11,8 +11,10 @@ grid of points of the reference midline.
 
 import argparse
 import json
+import subprocess
 import sys
 import time
+from datetime import date
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +67,9 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row))
     if args.out:
-        Path(args.out).write_text(json.dumps({"command": " ".join(sys.argv), "resolution": args.resolution,
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+        Path(args.out).write_text(json.dumps({"command": " ".join(["python"] + sys.argv), "commit": commit,
+                                              "date": date.today().isoformat(), "resolution": args.resolution,
                                               "patients": rows}, indent=2) + "\n")
 
 

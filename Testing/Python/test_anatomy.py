@@ -25,7 +25,7 @@ def _dice(a, b) -> float:
 @pytest.mark.parametrize("patient_id", [1, 6])
 def test_the_t1_csf_matches_the_cohorts_reference(patient_id):
     """The reference is the template's own grey/white-matter CSF carried by the patient's deformation,
-    never an input of the segmentation (measured: ventricles 0.90-0.98, sulci 0.76-0.83 on the
+    never an input of the segmentation (measured: ventricles 0.899-0.968, sulci 0.752-0.822 on the
     reduced cohort)."""
     patient = cohort.get_patient(patient_id, "reduced")
     image = sitk.ReadImage(str(patient.t1))
