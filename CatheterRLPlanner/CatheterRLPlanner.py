@@ -742,17 +742,28 @@ def runSampleScenario(scene, folder, patientId=2, planners=("astar", "rrtstar", 
     target = json.loads(structures.read_text())["structures"][patient.default_target]
     grid = build_grid(patient.t1, patient.tof, str(patient.cst_label), TargetSpec(name=patient.default_target),
                       GridConfig(spacing_mm=2.0), structures_file=structures)
+    targetCell = np.argwhere(grid.masks["target"])
+    centre = np.asarray(target["centre_ras"])
+    targetIndex = targetCell[np.argmin(np.linalg.norm(grid.index_to_ras_points(targetCell) - centre, axis=1))]
+    targetRas = grid.index_to_ras_points(targetIndex)
+    # Entries a user would pick: in a seeded random order, the first that a feasible curve reaches
+    # (with the no-go anatomy and its margins most random entries have none; the access map shows which).
+    from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
+    arcs = make_planner("arcs")
     entryCells = np.argwhere(grid.masks["entry"])
-    rng = np.random.default_rng(patientId)
-    entryRas = grid.index_to_ras_points(entryCells[rng.choice(len(entryCells), entryCount, replace=False)])
+    order = np.random.default_rng(patientId).permutation(len(entryCells))
+    chosen = []
+    for index in order:
+        cell = tuple(int(v) for v in entryCells[index])
+        if arcs.solve(PlanningProblem(grid, cell, tuple(int(v) for v in targetIndex))).success:
+            chosen.append(entryCells[index])
+            if len(chosen) == entryCount:
+                break
+    entryRas = grid.index_to_ras_points(np.asarray(chosen, float))
     entryNode = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "Entry points")
     for point in entryRas:
         entryNode.AddControlPoint(vtk.vtkVector3d(*point))
     targetNode = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "Targets")
-    targetCell = np.argwhere(grid.masks["target"])
-    centre = np.asarray(target["centre_ras"])
-    targetRas = grid.index_to_ras_points(targetCell)[np.argmin(np.linalg.norm(
-        grid.index_to_ras_points(targetCell) - centre, axis=1))]
     targetNode.AddControlPoint(vtk.vtkVector3d(*targetRas))
     if "ga3c" in planners and not default_model_path(3).exists():
         planners = tuple(p for p in planners if p != "ga3c")
