@@ -72,6 +72,8 @@ def _add_grid_parser(sub) -> None:
                       "brain boundary, which the catheter enters through, has none)")
     nogo.add_argument("--structure-margin", action="append", default=[], metavar="NAME=MM",
                       help="margin of one structure (vessels, cst, ventricles, sulci, midline, avoid); repeatable")
+    p.add_argument("--entry-zone", metavar="R,A,S,RADIUS_MM", help="entries only within this sphere, for example a "
+                   "planned burr-hole site (default: the whole convexity on the target's side)")
     p.add_argument("--map2d", action="store_true", help="also write the central coronal 2D map to OUT/map2d")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--json", action="store_true", help="print the grid summary as JSON")
@@ -112,7 +114,8 @@ def _run_grid(args: argparse.Namespace) -> int:
                         cst_tube_radius_mm=args.cst_radius, ventricles=not args.no_ventricles, sulci=not args.no_sulci,
                         midline=not args.allow_midline,
                         margin_mm=DEFAULT_MARGIN_MM if args.margin is None else args.margin, margins_mm=margins,
-                        avoid=tuple(parse_avoid(text) for text in args.avoid))
+                        avoid=tuple(parse_avoid(text) for text in args.avoid),
+                        entry_zone=_float_list(args.entry_zone, 4, "--entry-zone") if args.entry_zone else None)
     started = time.perf_counter()
     grid = build_grid(t1, tof, cst, target, config, structures_file=structures_file)
     build_s = time.perf_counter() - started
@@ -200,6 +203,8 @@ def _add_device_arguments(p, diameter_help: str) -> None:
     p.add_argument("--device", help="the catheter: a preset (eden2020, the default; unc100; rigid) or a device "
                                     ".json file (see Resources/Devices)")
     p.add_argument("--kappa-max", type=float, help="override the device's curvature limit, 1/mm (eden2020: 0.014)")
+    p.add_argument("--max-entry-angle", type=float, metavar="DEG", help="override the device's largest angle between "
+                   "the insertion direction and the brain surface's inward normal (eden2020: none)")
     p.add_argument("--catheter-diameter", type=float, help=diameter_help)
 
 
@@ -209,7 +214,8 @@ def device_from_args(args: argparse.Namespace, grid_diameter_mm: float | None = 
     from .device import default_device, load_device
 
     device = load_device(args.device) if args.device else default_device(diameter_mm=grid_diameter_mm)
-    return device.with_overrides(kappa_max_per_mm=args.kappa_max, diameter_mm=args.catheter_diameter)
+    return device.with_overrides(kappa_max_per_mm=args.kappa_max, diameter_mm=args.catheter_diameter,
+                                 max_entry_angle_deg=getattr(args, "max_entry_angle", None))
 
 
 def _add_plan_parser(sub) -> None:
@@ -220,7 +226,11 @@ def _add_plan_parser(sub) -> None:
                    help="lattice (the default: curvature-constrained, complete at its resolution), arcs, ga3c, astar "
                         "or rrtstar")
     p.add_argument("--entry", help="entry point R,A,S in mm")
-    p.add_argument("--target", help="target point R,A,S in mm")
+    p.add_argument("--target", help="target point R,A,S in mm (default: the grid's target region, its free voxel "
+                                    "nearest the centroid)")
+    p.add_argument("--entry-anywhere", action="store_true",
+                   help="take the entry anywhere in free space, not only in the grid's entry region (the convexity "
+                        "on the target's side): for research on phantoms and 2D maps")
     p.add_argument("--pairs", help="batch: a JSON list of {\"entry_ras\": [R, A, S], \"target_ras\": [R, A, S]}; "
                                    "prints a JSON list of results and the one preparation's prepare_s")
     p.add_argument("--budget-s", type=float, help="time budget in s (sampling planners; default 1)")
@@ -247,27 +257,31 @@ def _run_plan(args: argparse.Namespace) -> int:
     from .anatomy.grid import load_grid
     from .markups import curve_markup, write_markups
     from .planning import PlanningProblem
-    from .planning.measure import plan_and_measure
+    from .planning.measure import end_moves, plan_and_measure
     from .space.gridgraph import cells_connected
     from .style import planner_color
     from .trajectory import DEFAULT_STEP_MM
 
     if args.pairs is not None:
         return _run_plan_batch(args)
-    if args.entry is None or args.target is None:
-        raise PlannerInputError("give --entry and --target, or --pairs FILE for a batch")
+    if args.entry is None:
+        raise PlannerInputError("give --entry (and --target, unless the grid has a target region), or --pairs FILE "
+                                "for a batch; 'catheter-rl-planner info --grid DIR' lists valid entries")
     if args.out and not args.out.endswith(".mrk.json"):
         raise PlannerInputError(f"--out must end with .mrk.json, got '{args.out}'")
     if args.out_steering and not args.out_steering.endswith(".json"):
         raise PlannerInputError(f"--out-steering must end with .json, got '{args.out_steering}'")
     entry = _float_list(args.entry, 3, "--entry")
-    target = _float_list(args.target, 3, "--target")
+    target = _float_list(args.target, 3, "--target") if args.target is not None else None
     planner = _planner_from_args(args)
     grid = load_grid(args.grid)
+    if target is None:
+        target = _grid_target(grid)
     device = device_from_args(args, 2 * grid.catheter_radius_mm)
     grid = grid.with_catheter_radius(device.radius_mm)
     problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
-                                       seed=args.seed, device=device, objective=args.objective)
+                                       seed=args.seed, device=device, objective=args.objective,
+                                       entry_region=not args.entry_anywhere)
     step_mm = args.step_mm if args.step_mm is not None else DEFAULT_STEP_MM
     measured = plan_and_measure(planner, problem, args.conversion, step_mm)
     result = measured.result
@@ -275,14 +289,20 @@ def _run_plan(args: argparse.Namespace) -> int:
         raise PlannerInputError("unreachable: no admissible path connects the entry to the target through free "
                                 "space; move the entry or the target, or reduce the catheter diameter")
     payload = _plan_payload(measured, device, grid)
+    payload["ends"] = ends = end_moves(problem, entry, target)
+    moved = ", ".join(f"{role} {ends[role + '_moved_mm']:.2f} mm" for role in ("entry", "target")
+                      if ends[role + "_moved_mm"] > 0.005)
     if result.success:
         points, metrics = measured.trajectory_ras, measured.metrics
         if args.out:
             measurements = {"length": (metrics.length_mm, "mm"),
                             "curvature max": (metrics.max_curvature_per_mm, "mm-1"),
-                            "clearance min": (metrics.min_clearance_mm, "mm")}
+                            "clearance min": (metrics.min_clearance_mm, "mm"),
+                            "entry moved": (ends["entry_moved_mm"], "mm"),
+                            "target moved": (ends["target_moved_mm"], "mm")}
+            description = f"ends moved onto voxel centres: {moved}" if moved else ""
             write_markups(args.out, [curve_markup(points, f"{result.planner}-trajectory",
-                                                  planner_color(result.planner), measurements)])
+                                                  planner_color(result.planner), measurements, description)])
         if args.out_steering:
             from .io_utils import write_json_atomic
             from .steering import steering_plan
@@ -294,10 +314,20 @@ def _run_plan(args: argparse.Namespace) -> int:
         print(f"{result.planner}: a feasible path for {device.name}, {payload['length_mm']:.1f} mm in "
               f"{result.time_s * 1000:.1f} ms, max curvature {payload['max_curvature_per_mm']:.4f}/mm (limit "
               f"{device.kappa_max_per_mm:g}), min clearance {payload['min_clearance_mm']:.2f} mm (radius "
-              f"{device.radius_mm:g})")
+              f"{device.radius_mm:g})" + (f"; ends moved onto voxel centres: {moved}" if moved else ""))
     else:
         print(f"{result.planner}: no feasible path ({result.reason})")
     return 0 if result.success else 1
+
+
+def _grid_target(grid) -> tuple[float, ...]:
+    """The grid's own target point, for ``plan`` and ``access`` without ``--target``."""
+    from .anatomy.regions import target_point_ras
+
+    point = target_point_ras(grid)
+    if point is None:
+        raise PlannerInputError("the grid has no target region: give --target R,A,S (or build the grid with --target)")
+    return tuple(float(v) for v in point)
 
 
 def _plan_payload(measured, device, grid) -> dict:
@@ -374,7 +404,7 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
     from .anatomy.grid import load_grid
     from .planning import PlanningProblem
     from .planning.contract import Stopwatch
-    from .planning.measure import plan_and_measure
+    from .planning.measure import end_moves, plan_and_measure
     from .trajectory import DEFAULT_STEP_MM
 
     if args.entry is not None or args.target is not None or args.out or args.out_steering:
@@ -384,23 +414,116 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
     grid = load_grid(args.grid)
     device = device_from_args(args, 2 * grid.catheter_radius_mm)
     grid = grid.with_catheter_radius(device.radius_mm)
-    # Every point is checked before anything is planned: a bad pair refuses the whole batch.
-    problems = [PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
-                                         seed=args.seed + index, device=device, objective=args.objective)
-                for index, (entry, target) in enumerate(pairs)]
-    for problem in problems:
-        problem.validate()
+    # Every point is checked before anything is planned; a bad pair gets its own status (OMPL's
+    # INVALID_START / INVALID_GOAL) and reason, and the others are planned.
+    problems = []
+    for index, (entry, target) in enumerate(pairs):
+        try:
+            problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s,
+                                               max_iterations=args.iterations, seed=args.seed + index, device=device,
+                                               objective=args.objective, entry_region=not args.entry_anywhere)
+            problem.validate()
+            problems.append((problem, None))
+        except PlannerInputError as error:
+            role = getattr(error, "role", None)
+            if role not in ("entry", "target"):
+                raise
+            problems.append((None, {"status": "invalid_start" if role == "entry" else "invalid_goal",
+                                    "reason": str(error)}))
     clock = Stopwatch()
     planner.prepare(grid)
     prepare_s = clock.elapsed_s
     step_mm = args.step_mm if args.step_mm is not None else DEFAULT_STEP_MM
     results = []
-    for index, problem in enumerate(problems):
+    for index, ((problem, invalid), (entry, target)) in enumerate(zip(problems, pairs)):
+        if invalid is not None:
+            results.append({"pair": index, "planner": planner.name, "success": False, "reached": False, **invalid,
+                            "entry_ras": list(entry), "target_ras": list(target)})
+            continue
         measured = plan_and_measure(planner, problem, args.conversion, step_mm)
-        results.append({"pair": index, **_plan_payload(measured, device, grid)})
+        results.append({"pair": index, **_plan_payload(measured, device, grid), "ends": end_moves(problem, entry, target)})
     print(json.dumps({"planner": planner.name, "grid": str(args.grid), "prepare_s": prepare_s, "results": results},
                      indent=2))
     return 0 if all(r["success"] for r in results) else 1
+
+
+# --------------------------------------------------------------------------------------------
+# info
+# --------------------------------------------------------------------------------------------
+def _add_info_parser(sub) -> None:
+    p = sub.add_parser("info", help="list a grid's target and valid entries, or a cohort patient's named targets",
+                       description="Where a plan may start and end: a grid's target point, its entry region (size, "
+                                   "extent, rules) and spread-out entry points ready for 'plan --entry'; or the "
+                                   "named targets of a cohort patient, ready for 'grid --target'.",
+                       epilog="examples:\n  catheter-rl-planner info --grid grid7\n"
+                              "  catheter-rl-planner info --patient 7",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--grid", help="grid folder written by 'catheter-rl-planner grid'")
+    source.add_argument("--patient", type=int, help="a cohort patient (1-7): its named target structures")
+    p.add_argument("--resolution", choices=("full", "reduced"), default="full",
+                   help="the cohort's resolution, with --patient (default full)")
+    p.add_argument("--entries", type=int, default=8, help="how many spread-out entry points to list (default 8)")
+    p.add_argument("--json", action="store_true", help="print the listing as JSON")
+    p.set_defaults(func=_run_info)
+
+
+def _run_info(args: argparse.Namespace) -> int:
+    if not 1 <= args.entries <= 1000:
+        raise PlannerInputError(f"--entries must be in [1, 1000], got {args.entries}")
+    if args.patient is not None:
+        from .anatomy import cohort
+        from .anatomy.grid import load_structures
+
+        patient = cohort.get_patient(args.patient, args.resolution)
+        structures = load_structures(patient.structures)
+        listing = {"patient": args.patient, "default_target": patient.default_target,
+                   "targets": {name: {"centre_ras": [round(float(v), 2) for v in item["centre_ras"]],
+                                      "radius_mm": round(float(item["radius_mm"]), 2)}
+                               for name, item in structures.items()}}
+        if args.json:
+            print(json.dumps(listing, indent=2))
+            return 0
+        print(f"patient {args.patient}: named targets for 'grid --patient {args.patient} --target NAME' "
+              f"(default {patient.default_target})")
+        for name, item in listing["targets"].items():
+            print(f"  {name:<16} centre RAS {','.join(f'{v:.1f}' for v in item['centre_ras'])}  "
+                  f"radius {item['radius_mm']:.1f} mm")
+        return 0
+    from .anatomy.grid import load_grid
+    from .anatomy.regions import region_summary
+
+    grid = load_grid(args.grid)
+    listing = {"grid": str(args.grid), "shape": list(grid.shape), "spacing_mm": [float(v) for v in grid.spacing_mm],
+               "catheter_radius_mm": grid.catheter_radius_mm, "margins_mm": grid.margins_mm,
+               **region_summary(grid, args.entries)}
+    if args.json:
+        print(json.dumps(listing, indent=2))
+        return 0
+    point = listing["target_ras"]
+    print(f"grid {tuple(grid.shape)} at {grid.spacing_mm[0]:g} mm; catheter radius {grid.catheter_radius_mm:g} mm; "
+          "margins " + ", ".join(f"{name} {value:g}" for name, value in grid.margins_mm.items()) + " mm")
+    print("target: " + (f"RAS {','.join(f'{v:.1f}' for v in point)} ({listing['target_voxels']} voxels; "
+                        f"{listing['target_description']}); plan and access use it without --target" if point
+                        else "none (give plan --target R,A,S)"))
+    rules = listing["entry_rules"]
+    where = [f"above the brain centroid + {rules['min_height_above_centroid_mm']:g} mm"
+             if rules.get("min_height_above_centroid_mm") is not None else "the whole outer surface"]
+    if rules.get("hemisphere"):
+        where.append(f"the {rules['hemisphere']} hemisphere")
+    if rules.get("zone"):
+        zone = rules["zone"]
+        where.append(f"within {zone['radius_mm']:g} mm of RAS {','.join(f'{v:.1f}' for v in zone['centre_ras'])}")
+    print(f"entry region: {listing['entry_voxels']} voxels on the convexity, " + ", ".join(where))
+    if listing["entry_voxels"]:
+        low, high = listing["entry_bounds_ras"]
+        print(f"  RAS extent {','.join(f'{v:.1f}' for v in low)} to {','.join(f'{v:.1f}' for v in high)}")
+        print("  spread-out entries (paste into plan --entry):")
+        for item in listing["entry_examples"]:
+            distance = item.get("distance_to_target_mm")
+            print(f"    {','.join(f'{v:.1f}' for v in item['entry_ras'])}" +
+                  (f"   {distance:.1f} mm straight to the target" if distance is not None else ""))
+    return 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,7 +534,7 @@ def _add_access_parser(sub) -> None:
                        description="Where to enter: plan from every entry candidate of the grid's entry region to "
                                    "one target with the arcs planner and write the accessibility map.")
     p.add_argument("--grid", required=True, help="grid folder written by 'catheter-rl-planner grid'")
-    p.add_argument("--target", required=True, help="target point R,A,S in mm")
+    p.add_argument("--target", help="target point R,A,S in mm (default: the grid's target region)")
     _add_device_arguments(p, "override the catheter's outer diameter, mm (default: the grid's)")
     p.add_argument("--fallback", choices=("lattice", "ga3c"), help="also try this planner where arcs finds no "
                                                                     "feasible path (default: none; see the README)")
@@ -427,11 +550,13 @@ def _run_access(args: argparse.Namespace) -> int:
     from .io_utils import check_output_folder, output_folder
     from .planning.access import access_map, write_access_outputs
 
-    target = _float_list(args.target, 3, "--target")
+    target = _float_list(args.target, 3, "--target") if args.target is not None else None
     if args.workers is not None and not 1 <= args.workers <= 64:
         raise PlannerInputError(f"--workers must be in [1, 64], got {args.workers}")
     out = check_output_folder(args.out)
     grid = load_grid(args.grid)
+    if target is None:
+        target = _grid_target(grid)
     if grid.ndim != 3:
         raise PlannerInputError("the accessibility map needs a 3D grid")
     device = device_from_args(args, 2 * grid.catheter_radius_mm)
@@ -456,6 +581,11 @@ def _run_access(args: argparse.Namespace) -> int:
     else:
         print(f"{summary['reachable']} of {summary['entries']} entry candidates reach the target with a feasible path "
               f"({result.time_s:.1f} s, {result.workers} workers); written to {out}")
+        if summary["best_entries"]:
+            print("safest entries (largest minimum clearance beyond the margins first; paste into plan --entry):")
+            for item in summary["best_entries"]:
+                print(f"  {','.join(f'{v:.1f}' for v in item['entry_ras'])}   clearance {item['min_clearance_mm']:.2f} "
+                      f"mm, length {item['length_mm']:.1f} mm")
     return 0
 
 
@@ -637,7 +767,7 @@ class ProgressLine:
             print(file=sys.stderr)
 
 
-COMMANDS: list[Callable] = [_add_grid_parser, _add_cohort_parser, _add_plan_parser, _add_access_parser,
+COMMANDS: list[Callable] = [_add_grid_parser, _add_cohort_parser, _add_info_parser, _add_plan_parser, _add_access_parser,
                             _add_train_parser, _add_evaluate_parser, _add_demo_parser]
 
 
@@ -651,7 +781,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-POINT_FLAGS = ("--entry", "--target")       # access's --target too
+POINT_FLAGS = ("--entry", "--target", "--entry-zone")
 
 
 def _attach_negative_points(argv: list[str]) -> list[str]:

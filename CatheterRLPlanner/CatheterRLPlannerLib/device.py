@@ -82,10 +82,13 @@ class Device:
             raise PlannerInputError(f"the maximum entry angle must be in (0, 180] degrees, got "
                                     f"{self.max_entry_angle_deg}")
 
-    def with_overrides(self, kappa_max_per_mm: float | None = None, diameter_mm: float | None = None) -> "Device":
-        """This device with the given limit or diameter replaced (the CLI's ``--kappa-max``,
-        ``--catheter-diameter``); checked like any device."""
+    def with_overrides(self, kappa_max_per_mm: float | None = None, diameter_mm: float | None = None,
+                       max_entry_angle_deg: float | None = None) -> "Device":
+        """This device with the given limits or diameter replaced (the CLI's ``--kappa-max``,
+        ``--catheter-diameter``, ``--max-entry-angle``); checked like any device."""
         changes = {}
+        if max_entry_angle_deg is not None:
+            changes["max_entry_angle_deg"] = float(max_entry_angle_deg)
         if kappa_max_per_mm is not None:
             changes["kappa_max_per_mm"] = float(kappa_max_per_mm)
         if diameter_mm is not None:

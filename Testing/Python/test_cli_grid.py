@@ -137,3 +137,75 @@ def test_console_script_and_patient_shortcut(cohort_root, tmp_path):
     assert summary["voxel_counts"]["target"] > 0
     assert summary["inputs"]["target"] == "structure 'thalamus_right'"
     assert summary["inputs"]["cst"].endswith("cst.tck")
+
+
+def _label_file(phantom, path, shift_mm=0.0, value=4):
+    """A label map on the phantom T1's geometry (a block of ``value``), optionally shifted away."""
+    import SimpleITK as sitk
+    t1 = sitk.ReadImage(str(phantom["t1"]))
+    labels = np.zeros(sitk.GetArrayFromImage(t1).shape, np.uint8)
+    centre = np.array(labels.shape) // 2
+    labels[tuple(slice(c - 3, c + 3) for c in centre)] = value
+    image = sitk.GetImageFromArray(labels)
+    image.CopyInformation(t1)
+    image.SetOrigin(tuple(o + shift_mm for o in t1.GetOrigin()))
+    sitk.WriteImage(image, str(path))
+    return path
+
+
+@pytest.mark.parametrize("case", ["avoid_no_overlap", "avoid_missing_label", "margin_negative", "margin_nan",
+                                  "entry_zone_empty", "entry_zone_bad"])
+def test_no_go_and_entry_zone_bad_input_one_line_exit_2_nothing_written(phantom, tmp_path, capsys, case):
+    labels = _label_file(phantom, tmp_path / "labels.nii.gz")
+    far = _label_file(phantom, tmp_path / "far.nii.gz", shift_mm=900.0)
+    extra, message = {
+        "avoid_no_overlap": (["--avoid", far], "overlap"),
+        "avoid_missing_label": (["--avoid", f"{labels}:7"], "7"),
+        "margin_negative": (["--margin", "-0.5"], "margin"),
+        "margin_nan": (["--structure-margin", "vessels=nan"], "margin"),
+        # Far below the convexity: inside the grid, but no entry voxel lies within 5 mm of it.
+        "entry_zone_empty": (["--entry-zone", "0,0,-40,5"], "the nearest entry voxel is at RAS"),
+        "entry_zone_bad": (["--entry-zone", "0,0,40,-1"], "positive radius"),
+    }[case]
+    out = tmp_path / "out"
+    code, stdout, stderr = run_cli(capsys, "grid", "--t1", phantom["t1"], "--tof", phantom["tof"], "--target",
+                                   "0,-10,0,6", "--spacing", 4, "--extent", 120, *extra, "--out", out)
+    assert code == 2 and message in stderr, stderr
+    assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr
+    assert not out.exists() and stdout == ""
+
+
+def test_an_entry_zone_restricts_the_entry_region_and_info_lists_it(phantom, tmp_path, capsys):
+    whole, zoned = tmp_path / "whole", tmp_path / "zoned"
+    common = ["--t1", phantom["t1"], "--tof", phantom["tof"], "--target", "0,-10,0,6", "--spacing", 4,
+              "--extent", 120]
+    assert run_cli(capsys, "grid", *common, "--out", whole)[0] == 0
+    code, stdout, _ = run_cli(capsys, "info", "--grid", whole, "--json")
+    listing = json.loads(stdout)
+    assert code == 0 and listing["entry_voxels"] > 20 and len(listing["entry_examples"]) == 8
+    centre = np.array(listing["entry_examples"][0]["entry_ras"])
+    assert run_cli(capsys, "grid", *common, "--entry-zone", ",".join(map(str, centre)) + ",12", "--out", zoned)[0] == 0
+    grid = load_grid(zoned)
+    points = grid.index_to_ras_points(np.argwhere(grid.masks["entry"]))
+    assert 0 < len(points) < listing["entry_voxels"]
+    assert np.linalg.norm(points - centre, axis=1).max() <= 12 + 1e-6
+    # Every zoned entry was an entry of the whole region too.
+    whole_grid = load_grid(whole)
+    assert whole_grid.masks["entry"][grid.masks["entry"]].all()
+    code, stdout, _ = run_cli(capsys, "info", "--grid", zoned)
+    assert code == 0 and "within 12 mm of RAS" in stdout and "plan --entry" in stdout
+    # The listed entries and the grid's target plan without --target.
+    target = listing["target_ras"]
+    assert whole_grid.masks["target"][tuple(np.round(whole_grid.ras_to_index_points(np.array(target))).astype(int))]
+    entry = ",".join(str(v) for v in listing["entry_examples"][0]["entry_ras"])
+    code, stdout, stderr = run_cli(capsys, "plan", "--grid", whole, "--planner", "arcs", "--entry", entry, "--json",
+                                   "--kappa-max", "0.05")
+    payload = json.loads(stdout)
+    assert code in (0, 1) and payload["ends"]["target_given_ras"] == pytest.approx(target), stderr
+
+
+def test_info_lists_a_patients_named_targets(capsys):
+    code, stdout, _ = run_cli(capsys, "info", "--patient", 7, "--resolution", "reduced")
+    assert code == 0 and "thalamus_right" in stdout and "stn_left" in stdout and "default thalamus_right" in stdout
+    code, stdout, _ = run_cli(capsys, "info", "--patient", 7, "--resolution", "reduced", "--json")
+    assert set(json.loads(stdout)["targets"]) >= {"thalamus_left", "thalamus_right", "putamen_left"}

@@ -37,7 +37,7 @@ def ras(grid, cell):
 def test_plan_json_and_markups(grid_dir, tmp_path, capsys, planner):
     folder, grid = grid_dir
     out = tmp_path / f"{planner}.mrk.json"
-    code = main(["plan", "--grid", str(folder), "--planner", planner, "--entry", ras(grid, (10, 18, 15)),
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--planner", planner, "--entry", ras(grid, (10, 18, 15)),
                  "--target", ras(grid, (30, 18, 15)), "--iterations", "3000", "--seed", "3", "--out", str(out), "--json",
                  # A loose curvature limit: this test is about the JSON and the curve file, and a grid
                  # planner's detour round the slab bends more than the default catheter can.
@@ -58,7 +58,7 @@ def test_plan_json_and_markups(grid_dir, tmp_path, capsys, planner):
 def test_negative_coordinates_are_accepted(grid_dir, capsys):
     folder, grid = grid_dir
     assert grid.index_to_ras_points(np.array([10, 18, 15.0]))[0] < 0
-    code = main(["plan", "--grid", str(folder), "--entry", ras(grid, (10, 18, 15)), "--target", ras(grid, (12, 18, 15))])
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--entry", ras(grid, (10, 18, 15)), "--target", ras(grid, (12, 18, 15))])
     assert code == 0
     assert "lattice: a feasible path" in capsys.readouterr().out
 
@@ -72,7 +72,7 @@ def test_plan_errors_exit_2(grid_dir, tmp_path, capsys, entry, target, message):
     folder, grid = grid_dir
     target_text = ras(grid, target) if max(target) < 100 else "300,0,0"
     out = tmp_path / "x.mrk.json"
-    code = main(["plan", "--grid", str(folder), "--entry", ras(grid, entry), "--target", target_text, "--out", str(out)])
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--entry", ras(grid, entry), "--target", target_text, "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
@@ -93,7 +93,7 @@ def test_plan_bad_arguments(grid_dir, tmp_path, capsys):
 def test_plan_with_a_ga3c_model_file(grid_dir, tmp_path, capsys, straight_steering_model):
     folder, grid = grid_dir
     model = straight_steering_model(tmp_path, 3)
-    arguments = ["plan", "--grid", str(folder), "--entry", ras(grid, (10, 18, 25)), "--target",
+    arguments = ["plan", "--entry-anywhere", "--grid", str(folder), "--entry", ras(grid, (10, 18, 25)), "--target",
                  ras(grid, (30, 18, 25))]
     code = main(arguments + ["--planner", "ga3c", "--model", str(model), "--json"])
     result = json.loads(capsys.readouterr().out)
@@ -129,12 +129,12 @@ def test_plan_batch_prepares_once_and_matches_single_plans(grid_dir, tmp_path, c
     folder, grid = grid_dir
     cell_pairs = [((10, 18, 15), (30, 18, 15)), ((12, 10, 12), (28, 25, 18)), ((15, 30, 25), (25, 6, 5))]
     pairs = _pairs_file(tmp_path, grid, cell_pairs)
-    code = main(["plan", "--grid", str(folder), "--planner", planner, "--pairs", str(pairs), "--iterations", "2000",
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--planner", planner, "--pairs", str(pairs), "--iterations", "2000",
                  "--seed", "3", "--kappa-max", "0.5"])
     batch = json.loads(capsys.readouterr().out)
     assert code == 0 and batch["prepare_s"] >= 0 and [r["pair"] for r in batch["results"]] == [0, 1, 2]
     for index, (entry, target) in enumerate(cell_pairs):
-        assert main(["plan", "--grid", str(folder), "--planner", planner, "--entry", ras(grid, entry), "--target",
+        assert main(["plan", "--entry-anywhere", "--grid", str(folder), "--planner", planner, "--entry", ras(grid, entry), "--target",
                      ras(grid, target), "--iterations", "2000", "--seed", str(3 + index), "--json",
                      "--kappa-max", "0.5"]) == 0
         single = json.loads(capsys.readouterr().out)
@@ -150,7 +150,6 @@ def test_plan_batch_prepares_once_and_matches_single_plans(grid_dir, tmp_path, c
     ('[{"entry_ras": [0, 0], "target_ras": [0, 0, 0]}]', "pair 0 needs entry_ras"),
     ('[{"entry_ras": [0, 0, "x"], "target_ras": [0, 0, 0]}]', "pair 0 needs entry_ras"),
     ('[{"entry_ras": [0, 0, 0], "target_ras": [0, 0, 1e400]}]', "pair 0 needs target_ras"),
-    ('[{"entry_ras": [500, 0, 0], "target_ras": [0, 0, 0]}]', "outside"),
 ])
 def test_a_bad_pairs_file_is_one_line_exit_2_and_prints_nothing(grid_dir, tmp_path, capsys, content, message):
     folder, _ = grid_dir
@@ -169,3 +168,51 @@ def test_a_batch_takes_no_single_pair_options(grid_dir, tmp_path, capsys):
     assert code == 2 and "takes no --entry" in capsys.readouterr().err
     code = main(["plan", "--grid", str(folder)])
     assert code == 2 and "--pairs FILE" in capsys.readouterr().err
+
+
+def test_a_batch_gives_a_bad_pair_its_own_status_and_plans_the_others(grid_dir, tmp_path, capsys):
+    folder, grid = grid_dir
+    pairs = tmp_path / "pairs.json"
+    good = {"entry_ras": [float(v) for v in grid.index_to_ras_points(np.array([10, 18, 25]))],
+            "target_ras": [float(v) for v in grid.index_to_ras_points(np.array([30, 18, 25]))]}
+    pairs.write_text(json.dumps([{"entry_ras": [500, 0, 0], "target_ras": good["target_ras"]}, good,
+                                 {"entry_ras": good["entry_ras"], "target_ras": [0.0, 0.0, 0.0]}]))
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--planner", "arcs", "--pairs", str(pairs),
+                 "--kappa-max", "0.5"])
+    captured = capsys.readouterr()
+    results = json.loads(captured.out)["results"]
+    assert code == 1 and captured.err == ""
+    assert [r["status"] for r in results] == ["invalid_start", "exact_solution", "invalid_goal"]
+    assert "outside the grid" in results[0]["reason"] and "obstacle" in results[2]["reason"]
+    assert results[1]["success"] and results[1]["ends"]["entry_moved_mm"] == 0.0
+
+
+def test_an_entry_outside_the_entry_region_is_refused_naming_the_nearest_entry(grid_dir, capsys):
+    folder, grid = grid_dir
+    entry, target = ras(grid, (10, 18, 25)), ras(grid, (30, 18, 25))
+    code = main(["plan", "--grid", str(folder), "--planner", "arcs", "--entry", entry, "--target", target])
+    err = capsys.readouterr().err
+    assert code == 2 and "outside the entry region" in err and len(err.strip().splitlines()) == 1, err
+    nearest = [float(v) for v in err.split("the nearest valid entry is ")[1].split(",")[:3]]
+    cell = tuple(int(v) for v in np.round(grid.ras_to_index_points(np.array(nearest))))
+    assert grid.masks["entry"][cell]
+    # The named entry is taken (it may not reach the target: that is the planner's verdict, exit 0 or 1).
+    code = main(["plan", "--grid", str(folder), "--planner", "arcs", "--entry", ",".join(map(str, nearest)),
+                 "--target", target, "--kappa-max", "0.5", "--json"])
+    assert code in (0, 1) and json.loads(capsys.readouterr().out)["ends"]["entry_moved_mm"] < 0.01
+
+
+def test_moved_ends_are_reported_in_the_json_the_text_and_the_markups(grid_dir, tmp_path, capsys):
+    folder, grid = grid_dir
+    entry = grid.index_to_ras_points(np.array([10.3, 18.0, 25.4]))
+    target = grid.index_to_ras_points(np.array([30.0, 18.0, 25.0]))
+    out = tmp_path / "plan.mrk.json"
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--planner", "arcs", "--kappa-max", "0.5",
+                 "--entry", ",".join(f"{v:.4f}" for v in entry), "--target", ",".join(f"{v:.4f}" for v in target),
+                 "--out", str(out)])
+    text = capsys.readouterr().out
+    assert code == 0 and "ends moved onto voxel centres: entry 0.50 mm" in text, text
+    markup = json.loads(out.read_text())["markups"][0]
+    moved = {m["name"]: m["value"] for m in markup["measurements"]}
+    assert moved["entry moved"] == pytest.approx(0.5, abs=1e-3) and moved["target moved"] == pytest.approx(0, abs=1e-3)
+    assert "entry 0.50 mm" in markup["controlPoints"][0]["description"]

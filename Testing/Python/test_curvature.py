@@ -588,7 +588,7 @@ def test_a_problem_refuses_a_device_the_grid_was_not_margined_for():
 @pytest.mark.parametrize("planner", ["lattice", "arcs", "astar", "rrtstar"])
 def test_plan_json_prints_the_measured_curve_for_every_planner(open_grid_dir, capsys, planner):
     folder, grid = open_grid_dir
-    code = main(["plan", "--grid", str(folder), "--planner", planner, "--entry", ras_text(grid, (5, 20, 20)),
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--planner", planner, "--entry", ras_text(grid, (5, 20, 20)),
                  "--target", ras_text(grid, (55, 20, 20)), "--json"] + (["--iterations", "2000"] if planner == "rrtstar"
                                                                     else []))
     result = json.loads(capsys.readouterr().out)
@@ -608,7 +608,7 @@ def test_plan_json_prints_the_measured_curve_for_every_planner(open_grid_dir, ca
 
 def test_plan_device_flags(open_grid_dir, capsys, tmp_path):
     folder, grid = open_grid_dir
-    args = ["plan", "--grid", str(folder), "--planner", "arcs", "--entry", ras_text(grid, (5, 20, 20)),
+    args = ["plan", "--entry-anywhere", "--grid", str(folder), "--planner", "arcs", "--entry", ras_text(grid, (5, 20, 20)),
             "--target", ras_text(grid, (55, 20, 20)), "--json"]
     assert main(args + ["--device", "unc100"]) == 0
     result = json.loads(capsys.readouterr().out)
@@ -632,7 +632,7 @@ def test_plan_device_flags(open_grid_dir, capsys, tmp_path):
 def test_bad_device_input_is_one_line_exit_2_and_writes_nothing(open_grid_dir, tmp_path, capsys, flags, message):
     folder, grid = open_grid_dir
     out = tmp_path / "curve.mrk.json"
-    code = main(["plan", "--grid", str(folder), "--entry", ras_text(grid, (5, 20, 20)), "--target",
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--entry", ras_text(grid, (5, 20, 20)), "--target",
                  ras_text(grid, (55, 20, 20)), "--out", str(out)] + flags)
     captured = capsys.readouterr()
     assert code == 2 and captured.out == ""
@@ -648,7 +648,7 @@ def test_a_diameter_that_leaves_no_free_space_is_one_line_exit_2(tmp_path, capsy
                          entry_min_height_mm=None)
     save_grid(grid, tmp_path / "grid")
     out = tmp_path / "curve.mrk.json"
-    code = main(["plan", "--grid", str(tmp_path / "grid"), "--entry", ras_text(grid, (5, 8, 8)), "--target",
+    code = main(["plan", "--entry-anywhere", "--grid", str(tmp_path / "grid"), "--entry", ras_text(grid, (5, 8, 8)), "--target",
                  ras_text(grid, (10, 8, 8)), "--catheter-diameter", "16", "--out", str(out)])
     captured = capsys.readouterr()
     assert code == 2 and captured.out == "" and "leaves no free voxel" in captured.err

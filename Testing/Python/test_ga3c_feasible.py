@@ -112,7 +112,7 @@ def test_the_device_limit_bounds_the_plans(tmp_path, straight_steering_model, ca
 
     save_grid(grid, tmp_path / "grid")
     for kappa in (0.01, 0.03):
-        code = main(["plan", "--grid", str(tmp_path / "grid"), "--planner", "ga3c", "--model", str(model),
+        code = main(["plan", "--entry-anywhere", "--grid", str(tmp_path / "grid"), "--planner", "ga3c", "--model", str(model),
                      "--ga3c-k", "16", "--entry", ras_text(grid, start), "--target", ras_text(grid, goal),
                      "--kappa-max", str(kappa), "--catheter-diameter", str(2 * RADIUS_MM), "--json"])
         payload = json.loads(capsys.readouterr().out)
@@ -305,7 +305,7 @@ def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path
     from conftest import ras_text
 
     save_grid(grid, tmp_path / "grid")
-    arguments = ["plan", "--grid", str(tmp_path / "grid"), "--planner", "ga3c", "--model", model, "--entry",
+    arguments = ["plan", "--entry-anywhere", "--grid", str(tmp_path / "grid"), "--planner", "ga3c", "--model", model, "--entry",
                  ras_text(grid, (10, 55)), "--target", ras_text(grid, (70, 55)), "--kappa-max", "0.03",
                  "--catheter-diameter", str(2 * RADIUS_MM), "--seed", "0", "--json"]
     assert main(arguments + ["--ga3c-no-reaim"]) == 1

@@ -105,7 +105,7 @@ def test_the_clearance_profile_names_the_nearest_structure():
 def test_plan_writes_the_steering_file_and_the_profile(open_grid_dir, tmp_path, capsys):
     folder, grid = open_grid_dir
     steering = tmp_path / "steer.json"
-    code = main(["plan", "--grid", str(folder), "--entry", ras_text(grid, (5, 20, 20)), "--target",
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--entry", ras_text(grid, (5, 20, 20)), "--target",
                  ras_text(grid, (55, 20, 20)), "--out-steering", str(steering), "--json"])
     result = json.loads(capsys.readouterr().out)
     assert code == 0 and result["success"]
@@ -121,7 +121,7 @@ def test_plan_writes_the_steering_file_and_the_profile(open_grid_dir, tmp_path, 
 
 def test_a_bad_steering_path_is_one_line_exit_2(open_grid_dir, tmp_path, capsys):
     folder, grid = open_grid_dir
-    code = main(["plan", "--grid", str(folder), "--entry", ras_text(grid, (5, 20, 20)), "--target",
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--entry", ras_text(grid, (5, 20, 20)), "--target",
                  ras_text(grid, (55, 20, 20)), "--out-steering", str(tmp_path / "steer.txt")])
     captured = capsys.readouterr()
     assert code == 2 and "--out-steering must end with .json" in captured.err

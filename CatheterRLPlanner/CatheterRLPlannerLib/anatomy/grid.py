@@ -95,6 +95,8 @@ class GridConfig:
     margins_mm: dict = field(default_factory=dict)
     avoid: tuple = ()                      # AvoidSpec of the user's own no-go structures
     midline_plane: object = None           # a MidlinePlane; None: estimated from the brain's symmetry
+    # (R, A, S, radius_mm): entries only within this sphere (a burr-hole site); None: the whole region.
+    entry_zone: tuple | None = None
 
     @property
     def catheter_radius_mm(self) -> float:
@@ -137,6 +139,11 @@ class GridConfig:
         for spec in self.avoid:
             if not isinstance(spec, AvoidSpec):
                 raise PlannerInputError(f"avoid holds AvoidSpec values, got {spec!r}")
+        if self.entry_zone is not None:
+            zone = tuple(self.entry_zone)
+            if (len(zone) != 4 or not all(isinstance(v, (int, float)) and np.isfinite(v) for v in zone)
+                    or not zone[3] > 0):
+                raise PlannerInputError(f"the entry zone is R,A,S,RADIUS_MM with a positive radius, got {zone}")
         if len({spec.margin_mm for spec in self.avoid}) > 1:
             raise PlannerInputError("the --avoid structures are one class: give them one margin (or none)")
 
@@ -470,8 +477,7 @@ class OccupancyGrid:
         centre = self.metadata.get("brain_centroid_ras")
         masks["entry"] = _entry_mask(brain, free, self.spacing_mm, self.index_to_ras, radius_mm,
                                      self.metadata.get("entry_min_height_mm", 0.0),
-                                     np.asarray(centre) if centre is not None else None,
-                                     hemisphere=self.metadata.get("entry_hemisphere"))
+                                     np.asarray(centre) if centre is not None else None, rules=self.metadata)
         masks["target"] = self.masks["target"] & free if "target" in self.masks else np.zeros(self.shape, bool)
         metadata = {**self.metadata, "remargined_from_radius_mm": float(self.catheter_radius_mm)}
         return OccupancyGrid(occupancy=occupancy, clearance_mm=self.clearance_mm, masks=masks,
@@ -546,9 +552,13 @@ class OccupancyGrid:
 
 def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_to_ras: np.ndarray,
                 catheter_radius_mm: float, min_height_mm: float | None, centroid_ras: np.ndarray | None,
-                depth_mm: np.ndarray | None = None, hemisphere: dict | None = None) -> np.ndarray:
+                depth_mm: np.ndarray | None = None, rules: dict | None = None) -> np.ndarray:
     """Free voxels in the outermost free shell under the brain's outer surface (the skull side);
-    ``depth_mm``, the distance to the outside of the brain, when it is already known."""
+    ``depth_mm``, the distance to the outside of the brain, when it is already known. ``rules``
+    (the grid's metadata) may restrict them to a hemisphere (``entry_hemisphere``) and to a sphere
+    (``entry_zone``)."""
+    rules = rules or {}
+    hemisphere = rules.get("entry_hemisphere")
     if depth_mm is None:
         depth_mm = distance_to_mask_mm(~brain, spacing)
     shell = free & (depth_mm <= catheter_radius_mm + float(spacing.max()) + 1e-6)
@@ -565,6 +575,9 @@ def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_
         ras = cells @ index_to_ras[:3, :ndim].T + index_to_ras[:3, ndim]
         side = ras @ np.asarray(hemisphere["normal_ras"], float) - float(hemisphere["offset_mm"])
         shell[tuple(cells[side * float(hemisphere["sign"]) <= 0].T)] = False
+    if rules.get("entry_zone") and shell.any():
+        from .regions import zone_mask
+        shell &= zone_mask(shell.shape, index_to_ras, rules["entry_zone"])
     return shell
 
 
@@ -610,7 +623,7 @@ def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_t
         raise _no_free_voxel(catheter_radius_mm)
     brain = ~raw["outside_brain"] if "outside_brain" in raw else np.ones(shape, dtype=bool)
     masks["entry"] = _entry_mask(brain, free, spacing, index_to_ras, catheter_radius_mm,
-                                 entry_min_height_mm, centroid_ras, depth, metadata.get("entry_hemisphere"))
+                                 entry_min_height_mm, centroid_ras, depth, metadata)
     masks["target"] = (target & free) if target is not None else np.zeros(shape, dtype=bool)
     metadata = dict(metadata)
     metadata["entry_min_height_mm"] = entry_min_height_mm
@@ -712,9 +725,22 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
         "anatomy": anatomy,
         **({"entry_hemisphere": hemisphere} if hemisphere else {}),
     }
-    return assemble_grid(raw, target_mask, reference.ijk_to_ras, config.catheter_radius_mm, metadata,
+    if config.entry_zone is not None:
+        zone = [float(v) for v in config.entry_zone]
+        metadata["entry_zone"] = {"centre_ras": zone[:3], "radius_mm": zone[3]}
+    grid = assemble_grid(raw, target_mask, reference.ijk_to_ras, config.catheter_radius_mm, metadata,
                          entry_min_height_mm=config.entry_min_height_mm, centroid_ras=centroid_ras,
                          margins_mm=margins)
+    if config.entry_zone is not None and not grid.masks["entry"].any():
+        from .regions import empty_zone_error, nearest_entry_ras
+        unzoned = dict(grid.metadata)
+        unzoned.pop("entry_zone")
+        brain = ~grid.masks["outside_brain"]
+        everywhere = _entry_mask(brain, grid.free, grid.spacing_mm, grid.index_to_ras, grid.catheter_radius_mm,
+                                 grid.metadata.get("entry_min_height_mm"), centroid_ras, rules=unzoned)
+        grid.masks["entry"] = everywhere
+        raise empty_zone_error(metadata["entry_zone"], nearest_entry_ras(grid, zone[:3]))
+    return grid
 
 
 def _midline(raw: dict, brain, t1_image: sitk.Image, brain_on_grid: np.ndarray, reference: ImageGeometry,

@@ -63,6 +63,7 @@ class AccessMap:
     time_s: float
     workers: int
     stats: dict = field(default_factory=dict)
+    entry_ras: np.ndarray | None = None     # the entry cells' centres, RAS mm (N, 3)
 
     def volume(self, shape, values: np.ndarray, outside: float = -1.0, unreachable: float = 0.0) -> np.ndarray:
         """A float32 volume of ``values`` at the entry cells, ``unreachable`` at unreachable entries
@@ -80,6 +81,8 @@ class AccessMap:
                 "min_clearance_mm_median_of_reachable": (float(np.median(self.min_clearance_mm[reachable]))
                                                          if reachable.any() else None),
                 "best_entries": [{"cell": [int(v) for v in self.entry_cells[i]],
+                                  **({"entry_ras": [round(float(v), 2) for v in self.entry_ras[i]]}
+                                     if self.entry_ras is not None else {}),
                                   "min_clearance_mm": float(self.min_clearance_mm[i]),
                                   "length_mm": float(self.length_mm[i]), "planner": self.planner[i]}
                                  for i in best if reachable[i]], **self.stats}
@@ -130,6 +133,7 @@ class PendingAccessMap:
         for planner in planners:
             planner.prepare(grid)
         self.entries, self.target_cell, self.workers = entries, target_cell, workers
+        self._entry_ras = grid.index_to_ras_points(entries)
         self._stages = [name for name, _ in STAGES] + ([fallback] if fallback else [])
         self._clock = Stopwatch()
         self._chunks = [np.arange(start, min(start + _CHUNK, len(entries))) for start in range(0, len(entries), _CHUNK)]
@@ -165,7 +169,7 @@ class PendingAccessMap:
                          min_clearance_mm=np.array([r[2] for r in rows], float),
                          length_mm=np.array([r[3] for r in rows], float), planner=[r[4] for r in rows],
                          target_cell=self.target_cell, time_s=self._clock.elapsed_s, workers=self.workers,
-                         stats={"stages": self._stages})
+                         stats={"stages": self._stages}, entry_ras=self._entry_ras)
 
     def _parts_alive(self):
         """The workers' chunks as they finish; a worker that dies takes its chunk with it, and a

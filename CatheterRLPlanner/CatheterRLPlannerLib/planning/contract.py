@@ -35,6 +35,8 @@ class PlanStatus(str, enum.Enum):
     TIMEOUT = "timeout"                 # the time, iteration, expansion or step budget ran out
     INFEASIBLE = "infeasible"           # the target was reached only by paths that break a constraint
     NO_SOLUTION = "no_solution"         # the planner stopped without a path, and without a proof
+    INVALID_START = "invalid_start"     # the entry cannot start a plan (outside the grid or region, occupied)
+    INVALID_GOAL = "invalid_goal"       # the target cannot end a plan (outside the grid, occupied)
 
 
 # What a curvature-constrained planner optimises. "safest": the path keeping the most clearance from
@@ -76,10 +78,19 @@ class PlanningProblem:
     @classmethod
     def from_ras(cls, grid: OccupancyGrid, entry_ras, target_ras, budget_s: float | None = None,
                  max_iterations: int | None = None, seed: int = 0, device: Device | None = None,
-                 objective: str = DEFAULT_OBJECTIVE) -> "PlanningProblem":
-        """Checks both points: inside the grid (on the plane for a 2D map) and in free space."""
-        start = grid.ras_to_cell(entry_ras, "entry")
-        goal = grid.ras_to_cell(target_ras, "target")
+                 objective: str = DEFAULT_OBJECTIVE, entry_region: bool = True) -> "PlanningProblem":
+        """Checks both points: inside the grid (on the plane for a 2D map) and in free space, and the
+        entry in the grid's entry region when it has one (``entry_region=False`` skips that check)."""
+        cells = []
+        for role, point in (("entry", entry_ras), ("target", target_ras)):
+            try:
+                cells.append(grid.ras_to_cell(point, role))
+            except PlannerInputError as error:    # its own type, with the role it concerns
+                error.role = role
+                raise
+        start, goal = cells
+        if entry_region:
+            check_entry_region(grid, entry_ras, start)
         return cls(grid=grid, start_cell=start, goal_cell=goal, budget_s=budget_s, max_iterations=max_iterations,
                    seed=seed, device=device, objective=objective)
 
@@ -122,6 +133,20 @@ class PlanningProblem:
             raise InvalidProblemError(f"the device '{self.device.name}' is {self.device.diameter_mm:g} mm thick but the "
                                       f"grid's margin is for {2 * grid.catheter_radius_mm:g} mm; re-margin the grid "
                                       "(OccupancyGrid.with_catheter_radius) or use the grid's diameter", "device")
+
+
+def check_entry_region(grid: OccupancyGrid, entry_ras, cell) -> None:
+    """Refuse an entry outside the grid's entry region (when it has one), naming the nearest valid entry."""
+    from ..anatomy.regions import in_entry_region, nearest_entry_ras
+
+    nearest = nearest_entry_ras(grid, entry_ras)
+    if nearest is None or in_entry_region(grid, cell):
+        return
+    given = ", ".join(f"{float(v):.1f}" for v in np.asarray(entry_ras, float))
+    point = ",".join(f"{v:.1f}" for v in nearest[0])
+    raise InvalidProblemError(f"entry RAS {given} is outside the entry region (free voxels on the brain's convexity "
+                              f"on the target's side); the nearest valid entry is {point}, {nearest[1]:.1f} mm away "
+                              "('catheter-rl-planner info --grid DIR' lists the region)", "entry")
 
 
 @dataclass

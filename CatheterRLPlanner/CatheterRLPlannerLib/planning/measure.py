@@ -108,6 +108,21 @@ def measure_result(result: PlanResult, problem: PlanningProblem, conversion: str
     return MeasuredPlan(result, points, metrics, reached=True, grid=grid)
 
 
+def end_moves(problem: PlanningProblem, entry_ras, target_ras) -> dict:
+    """How far the given entry and target are from the cell centres the planners start and end at
+    (RAS, mm): the planners search between cell centres, so a user's exact point moves by up to
+    half a voxel diagonal, and the output says by how much."""
+    grid = problem.grid
+    ends = {}
+    for role, given, cell in (("entry", entry_ras, problem.start_cell), ("target", target_ras, problem.goal_cell)):
+        given = np.asarray(given, float).reshape(3)
+        used = grid.index_to_ras_points(np.asarray(cell, float))
+        ends[f"{role}_given_ras"] = [round(float(v), 4) for v in given]
+        ends[f"{role}_used_ras"] = [round(float(v), 4) for v in used]
+        ends[f"{role}_moved_mm"] = round(float(np.linalg.norm(used - given)), 4)
+    return ends
+
+
 def plan_and_measure(planner: Planner, problem: PlanningProblem, conversion: str = DEFAULT_CONVERSION,
                      step_mm: float = DEFAULT_STEP_MM) -> MeasuredPlan:
     """Solve ``problem`` with ``planner``, then :func:`measure_result`: a success is a feasible path."""
