@@ -289,7 +289,8 @@ def _free_points(grid_dir):
 def test_plan_arguments_out_of_range(small_grid_dir, tmp_path, capsys, extra, message):
     entry, target = _free_points(small_grid_dir)
     out = tmp_path / "path.mrk.json"
-    code = main(["plan", "--grid", str(small_grid_dir), "--entry", entry, "--target", target, "--out", str(out)] + extra)
+    code = main(["plan", "--entry-anywhere", "--grid", str(small_grid_dir), "--entry", entry, "--target", target,
+                 "--out", str(out)] + extra)
     err = capsys.readouterr().err
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
@@ -651,3 +652,21 @@ def test_a_catheter_that_leaves_no_free_voxel_is_an_error():
     empty = np.zeros_like(vessels)
     with pytest.raises(EmptyMaskError, match="leaves no free voxel"):
         assemble_grid({"outside_brain": empty, "vessels": vessels, "cst": empty}, None, np.eye(4), 6.0, {})
+
+
+def test_progress_rows_written_before_the_first_update_have_every_column(tmp_path):
+    """A busy machine can log a window before the trainer's first update: that row still carries the
+    loss columns (NaN), so the file's header matches every later row."""
+    import csv
+    import math
+
+    from conftest import small_training_config
+    from CatheterRLPlannerLib.training.ga3c import GA3C
+    from CatheterRLPlannerLib.training.trainer import LOSS_FIELDS
+
+    run = GA3C(small_training_config(total_steps=1_000), tmp_path / "run", progress=False)
+    row = run._log(None, tmp_path / "progress.csv", 0.0, 0, 1.0)
+    assert set(LOSS_FIELDS) <= set(row) and all(math.isnan(row[name]) for name in LOSS_FIELDS)
+    with open(tmp_path / "progress.csv", newline="") as handle:
+        header = next(csv.reader(handle))
+    assert set(LOSS_FIELDS) <= set(header)

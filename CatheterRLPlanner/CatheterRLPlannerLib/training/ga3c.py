@@ -55,7 +55,7 @@ from ..rl.environments import make_env, state_specs
 from .agent import SharedArrays, agent_main, buffer_specs
 from .maps import describe_maps, holdout_maps, training_maps
 from .predictor import Predictor
-from .trainer import Trainer
+from .trainer import LOSS_FIELDS, Trainer
 
 JOIN_TIMEOUT_S = 5.0
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -134,7 +134,7 @@ class GA3C:
                          "predictions": 0, "predicted_states": 0, "trained_segments": 0, "trained_samples": 0}
         self.stats = RunningStats()
         self.best = {"success_rate": -1.0, "env_steps": 0, "state": None}
-        self.loss_stats: dict = {}
+        self.loss_stats: dict = dict.fromkeys(LOSS_FIELDS, math.nan)
         self.lag_sum = 0.0
         self.lag_count = 0
         self.n_envs = config.envs_per_agent

@@ -14,6 +14,9 @@ from torch.nn import functional as F
 
 from .agent import QUEUE_TIMEOUT_S, PipeReader
 
+# The trainer's loss columns of progress.csv: NaN until the first update, so every row has them.
+LOSS_FIELDS = ("policy_loss", "value_loss", "entropy", "grad_norm")
+
 
 def n_step_returns(reward: torch.Tensor, done: torch.Tensor, bootstrap_value: torch.Tensor, gamma: float
                    ) -> torch.Tensor:
@@ -117,5 +120,5 @@ class Trainer:
         server.counters["env_steps"] += samples
         server.counters["trained_samples"] += samples
         server.counters["trained_segments"] += len(segments)
-        server.loss_stats = {"policy_loss": float(policy_loss.detach()), "value_loss": float(value_loss.detach()),
-                           "entropy": float(entropy.mean().detach()), "grad_norm": float(grad_norm)}
+        server.loss_stats = dict(zip(LOSS_FIELDS, (float(policy_loss.detach()), float(value_loss.detach()),
+                                                   float(entropy.mean().detach()), float(grad_norm))))
