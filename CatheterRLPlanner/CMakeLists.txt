@@ -13,6 +13,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/anatomy/midline.py
   CatheterRLPlannerLib/anatomy/rasterize.py
   CatheterRLPlannerLib/anatomy/readers.py
+  CatheterRLPlannerLib/anatomy/regions.py
   CatheterRLPlannerLib/anatomy/segmentation.py
   CatheterRLPlannerLib/anatomy/structures.py
   CatheterRLPlannerLib/anatomy/synthetic.py
@@ -21,6 +22,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/device.py
   CatheterRLPlannerLib/errors.py
   CatheterRLPlannerLib/evaluation/__init__.py
+  CatheterRLPlannerLib/evaluation/nogo.py
   CatheterRLPlannerLib/evaluation/protocol.py
   CatheterRLPlannerLib/io_utils.py
   CatheterRLPlannerLib/markups.py

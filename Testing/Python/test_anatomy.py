@@ -166,3 +166,35 @@ def test_grid_cli_refuses_a_bad_margin_in_one_line(tmp_path, capsys):
         err = capsys.readouterr().err
         assert code == 2 and len(err.strip().splitlines()) == 1, (bad, err)
         assert not (tmp_path / "g").exists()
+
+
+def test_the_evaluation_reports_crossings_margins_and_why_pairs_are_unsolvable(tmp_path):
+    """The leave-one-out report's clinical section on a held-out patient: no feasible path crosses
+    a structure or breaks a margin (by the labels and the cohort's reference), and every pair the
+    oracle cannot solve is planned again on the plain grid and given its cause."""
+    from CatheterRLPlannerLib.evaluation.protocol import EvaluationConfig, run_evaluation, write_outputs
+
+    config = EvaluationConfig(dim=3, pairs=8, folds=(7,), planners=("arcs", "lattice"), seed=11)
+    result = run_evaluation(config)
+    feasible = [r for r in result["records"] if r["success"]]
+    assert feasible, "no feasible path to check"
+    for record in feasible:
+        assert record["nogo"] and all(not item["crosses"] and item["keeps_margin"] for item in record["nogo"].values())
+        assert record["reference"]["crosses_ventricles"] is False and record["reference"]["crosses_midline"] is False
+        assert 0 <= record["entry_angle_deg"] < 90
+    nogo = result["summary"]["nogo"]
+    assert nogo["planners"]["lattice"]["feasible"] == sum(r["planner"] == "lattice" for r in feasible)
+    assert all(count == 0 for count in nogo["planners"]["arcs"]["crossing"].values())
+    unsolvable = nogo["unsolvable"]
+    assert unsolvable["planned_on_plain_grid"] == unsolvable["pairs"] == sum(
+        o["verdict"] != "solvable" for o in result["oracle"])
+    assert (unsolvable["plain_solvable"] + unsolvable["plain_unsolvable"] + unsolvable["plain_unknown"]
+            + unsolvable["plain_invalid"]) == unsolvable["pairs"]
+    for verdict in result["oracle"]:
+        cause = verdict.get("nogo_cause")
+        if cause and cause["plain_verdict"] == "solvable":
+            # A plain path that breaks nothing would have been a solution on the no-go grid too.
+            assert cause["crosses"] or cause["within_margin"]
+    write_outputs(result, config, tmp_path / "eval")
+    report = (tmp_path / "eval" / "report_3d.md").read_text()
+    assert "what the feasible paths pass" in report and "Pairs the oracle cannot solve, and why" in report

@@ -76,6 +76,9 @@ class EvaluationConfig:
     conversion: str = DEFAULT_CONVERSION
     seed: int = 2020
     objective: str = "safest"                         # the curvature planners' objective; the oracle's is shortest
+    # Cohort folds: check feasible paths against the reference anatomy, and plan unsolvable pairs again
+    # on the plain grid to name what made them unsolvable (evaluation.nogo).
+    nogo_analysis: bool = True
 
     @property
     def resolved_device(self) -> Device:
@@ -106,10 +109,11 @@ def draw_pairs(grid, count: int, seed: int) -> list[tuple[tuple[int, ...], tuple
     raise PlannerInputError(f"could draw only {len(pairs)} connected entry/target pairs of {count}")
 
 
-def fold_grid(patient_id: int, config: EvaluationConfig):
+def fold_grid(patient_id: int, config: EvaluationConfig, nogo_anatomy: bool = True):
     from ..anatomy import cohort
 
-    grid = cohort.get_grid(patient_id, config.cohort_resolution, spacing_mm=config.grid_spacing_mm)
+    grid = cohort.get_grid(patient_id, config.cohort_resolution, spacing_mm=config.grid_spacing_mm,
+                           nogo_anatomy=nogo_anatomy)
     grid = grid.with_catheter_radius(config.resolved_device.radius_mm)
     return grid if config.dim == 3 else cohort.map2d_through_target(grid)
 
@@ -187,6 +191,13 @@ def evaluate_fold(config: EvaluationConfig, fold: int, grid=None, progress=None)
     records, oracle = [], []
     planners = {name: fold_planner(name, config, fold) for name in config.planners}
     oracle_planner = planners.get("lattice") or make_planner("lattice")
+    reference = plain = None
+    if grid is None and config.nogo_analysis:     # a cohort patient: its reference anatomy is known
+        from ..anatomy import cohort
+        from .nogo import Reference
+
+        reference = Reference(cohort.get_patient(fold, config.cohort_resolution))
+        plain = fold_grid(fold, config, nogo_anatomy=False)
     grid = grid if grid is not None else fold_grid(fold, config)
     if config.device is None:
         device = default_device(diameter_mm=2 * grid.catheter_radius_mm)   # a given grid's own catheter
@@ -206,6 +217,12 @@ def evaluate_fold(config: EvaluationConfig, fold: int, grid=None, progress=None)
                 record["waypoints_ijk"] = np.asarray(measured.result.waypoints_ijk).tolist()
                 # Kept exact (the JSON records leave it out): a rounded curve bends at the rounding.
                 record["trajectory_ras"] = np.asarray(measured.trajectory_ras, float).tolist()
+            if measured.result.success and config.nogo_analysis:
+                from .nogo import entry_angle_deg, path_findings
+                record["nogo"] = path_findings(grid, measured.trajectory_ras)
+                record["entry_angle_deg"] = entry_angle_deg(grid, entry, measured.trajectory_ras)
+                if reference is not None:
+                    record["reference"] = reference.findings(grid, measured.trajectory_ras)
             if name == "lattice" and config.objective == "shortest":
                 verdict = _verdict(measured)
             records.append(record)
@@ -215,6 +232,11 @@ def evaluate_fold(config: EvaluationConfig, fold: int, grid=None, progress=None)
             problem = PlanningProblem(grid, entry, target, budget_s=config.oracle_budget_s, seed=index,
                                       device=device, objective="shortest")
             verdict = _verdict(plan_and_measure(oracle_planner, problem, conversion=config.conversion))
+        if plain is not None and verdict["verdict"] != "solvable":
+            from .nogo import explain_unsolvable
+            plain_grid = plain.with_catheter_radius(device.radius_mm)
+            verdict["nogo_cause"] = explain_unsolvable(plain_grid, grid, entry, target, device,
+                                                       config.oracle_budget_s, config.conversion)
         oracle.append({"fold": fold, "pair": index, **verdict})
     return records, oracle, grid, device
 
@@ -294,6 +316,9 @@ def summarise(records: list[dict], config: EvaluationConfig, oracle: list[dict] 
                 else:
                     tests[feature] = None
             summary["tests"][f"ga3c_vs_{baseline}"] = tests
+    if any(r.get("nogo") is not None for r in records):
+        from .nogo import summarise_nogo
+        summary["nogo"] = summarise_nogo(records, oracle, config.planners)
     return summary
 
 
@@ -458,6 +483,23 @@ def _per_patient_table(records: list[dict], config: EvaluationConfig) -> list[st
     return lines + [""]
 
 
+def _ga3c_provenance(records: list[dict]) -> list[str]:
+    """Where GA3C's feasible paths came from, and how many pieces the chosen curve has: a single
+    piece is one arc from the insertion, planned before the policy's first step."""
+    rows = [r for r in records if r["planner"] == "ga3c" and r["success"] and r.get("path_from")]
+    if not rows:
+        return []
+    sources = {}
+    for r in rows:
+        sources[r["path_from"]] = sources.get(r["path_from"], 0) + 1
+    pieces = [r.get("chosen_pieces") or 0 for r in rows]
+    return ["## What GA3C's paths came from", "",
+            f"Of GA3C's {len(rows)} feasible paths: " + ", ".join(f"{n} from {k}" for k, n in sorted(sources.items()))
+            + f". {sum(p == 1 for p in pieces)} are one arc from the insertion (no policy step), "
+              f"{sum(p == 2 for p in pieces)} have two pieces and {sum(p > 2 for p in pieces)} three or more "
+              "(steered by the policy or joined from its trail).", ""]
+
+
 def _rate(value) -> str:
     return "-" if value is None else f"{value:.0%}"
 
@@ -513,6 +555,11 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
     lines += ["", "The paper normalises curvature in its own (unpublished) way, so its smoothness indices are not "
               "on our scale; compare the ordering of the planners, not the values.", ""]
     lines += _per_patient_table(result["records"], config)
+    if summary.get("nogo"):
+        from .nogo import markdown_section
+        present = {name for r in result["records"] if r.get("nogo") for name in r["nogo"]}
+        lines += markdown_section(summary["nogo"], present)
+    lines += _ga3c_provenance(result["records"])
     lines += ["## Mann-Whitney U tests (two-sided), GA3C against each baseline, reached paths", ""]
     for comparison, tests in summary["tests"].items():
         baseline = comparison.split("_vs_")[1]
