@@ -76,8 +76,8 @@ if IN_DESKTOP_SLICER:
         targetRadiusMm: float = 5.0
         t1Threshold: float = 0.0
         tofThreshold: float = 0.0
-        catheterDiameterMm: float = 2.5
-        kappaMaxPerMm: float = 0.014
+        catheterDiameterMm: float = 0.0      # 0: the device preset's
+        kappaMaxPerMm: float = 0.0           # 0: the device preset's
         gridSpacingMm: float = 2.0
         runGA3C: bool = True
         runAStar: bool = True
@@ -85,6 +85,15 @@ if IN_DESKTOP_SLICER:
         runLattice: bool = True
         runArcs: bool = False
         modelFile: str = ""
+        devicePreset: str = "eden2020"
+        # The no-go anatomy and the safety margin (the CLI's grid options), and the planners' objective.
+        avoidVentricles: bool = True
+        avoidSulci: bool = True
+        avoidMidline: bool = True
+        marginMm: float = 1.0
+        objective: str = "safest"
+        entryZone: vtkMRMLMarkupsFiducialNode
+        entryZoneRadiusMm: float = 0.0
         inspectCurve: vtkMRMLMarkupsCurveNode
         depthMm: float = 0.0
 
@@ -217,12 +226,16 @@ if IN_DESKTOP_SLICER:
                 return not self._cancelled
 
             with slicer.util.tryWithErrorDisplay("Planning failed.", waitCursor=True):
+                zone = None
+                if p.entryZone is not None and p.entryZone.GetNumberOfControlPoints() and p.entryZoneRadiusMm > 0:
+                    zone = (*self.logic.pointsRas(p.entryZone)[0], p.entryZoneRadiusMm)
+                device = self.logic.presetDevice(p.devicePreset, p.kappaMaxPerMm or None, p.catheterDiameterMm or None)
                 out = self.logic.plan(p.t1Volume, p.tofVolume, p.cstNode, p.entryPoints, p.targetPoints,
-                                      planners=planners, targetRadiusMm=p.targetRadiusMm,
-                                      catheterDiameterMm=p.catheterDiameterMm, kappaMaxPerMm=p.kappaMaxPerMm,
+                                      planners=planners, targetRadiusMm=p.targetRadiusMm, device=device,
                                       t1Threshold=p.t1Threshold or None, tofThreshold=p.tofThreshold or None,
                                       gridSpacingMm=p.gridSpacingMm, modelFile=p.modelFile or None,
-                                      progress=progress)
+                                      ventricles=p.avoidVentricles, sulci=p.avoidSulci, midline=p.avoidMidline,
+                                      marginMm=p.marginMm, objective=p.objective, entryZone=zone, progress=progress)
                 self.ui.resultsTable.setMRMLTableNode(out["table"])
                 self.ui.statusLabel.setText(f"{len(out['curves'])} trajectories planned")
 
@@ -298,6 +311,14 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         except PlannerInputError as error:
             problems.append(str(error))
         return problems
+
+    @staticmethod
+    def presetDevice(preset="eden2020", kappaMaxPerMm=None, catheterDiameterMm=None):
+        """The panel's device: a preset (Resources/Devices) or a device .json, with the panel's
+        curvature limit and diameter (None keeps the preset's)."""
+        from CatheterRLPlannerLib.device import load_device
+        return load_device(preset or "eden2020").with_overrides(kappa_max_per_mm=kappaMaxPerMm,
+                                                                diameter_mm=catheterDiameterMm)
 
     def clearCache(self):
         """Forget the last plan's grid, device and map (their nodes go with a closed scene)."""
@@ -439,11 +460,17 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
     def plan(self, t1Node, tofNode, cstNode, entryPointsNode, targetPointsNode, planners=("ga3c", "astar", "rrtstar"),
              targetRadiusMm=5.0, catheterDiameterMm=2.5, kappaMaxPerMm=0.014, t1Threshold=None, tofThreshold=None,
              gridSpacingMm=2.0, gridExtentMm=256.0, cstTubeRadiusMm=2.0, modelFile=None, rrtstarBudgetS=1.0,
-             seed=0, progress=None, device=None):
+             seed=0, progress=None, device=None, ventricles=True, sulci=True, midline=True, marginMm=None,
+             structureMarginsMm=None, objective="safest", entryZone=None, entryAnywhere=False):
         """Plan every entry/target pair with every planner.
 
         The catheter is ``device`` (a preset name, a device .json file or a ``Device``) when given,
-        otherwise the default preset with ``catheterDiameterMm`` and ``kappaMaxPerMm``. Returns a
+        otherwise the default preset with ``catheterDiameterMm`` and ``kappaMaxPerMm``. The grid
+        avoids the ventricles, the sulci and the midline unless turned off, with ``marginMm``
+        (default 1 mm) beyond the catheter radius, per structure in ``structureMarginsMm``;
+        ``entryZone`` (R, A, S, radius mm) restricts the entries, and an entry outside the entry region
+        is refused naming the nearest valid one (``entryAnywhere=True`` skips that check). The
+        curvature planners use ``objective`` ("safest" or "shortest"). Returns a
         dict: ``grid`` (the core OccupancyGrid), ``segmentation``, ``curves`` (a curve node per
         reached path; an infeasible one is named so), ``table`` and ``rows`` (the metrics, with
         ``success`` meaning feasible). ``progress(done, total, message)`` returning False cancels.
@@ -471,9 +498,14 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         elif not isinstance(device, Device):
             device = load_device(device)
         report("building the occupancy grid")
+        from CatheterRLPlannerLib.anatomy.structures import DEFAULT_MARGIN_MM
         config = GridConfig(spacing_mm=gridSpacingMm, extent_mm=gridExtentMm, catheter_diameter_mm=device.diameter_mm,
                             t1_threshold=t1Threshold, tof_threshold=tofThreshold, cst_tube_radius_mm=cstTubeRadiusMm,
-                            centre_ras=None)
+                            centre_ras=None, ventricles=bool(ventricles), sulci=bool(sulci), midline=bool(midline),
+                            margin_mm=DEFAULT_MARGIN_MM if marginMm is None else float(marginMm),
+                            margins_mm=dict(structureMarginsMm or {}),
+                            entry_zone=tuple(float(v) for v in entryZone) if entryZone is not None else None)
+        config.validate()          # bad settings are refused before the images are read
         target = TargetSpec(centre_ras=tuple(targets.mean(axis=0)), radius_mm=max(targetRadiusMm, float(
             np.linalg.norm(targets - targets.mean(axis=0), axis=1).max()) + targetRadiusMm))
         grid = build_grid(self.imageFromVolumeNode(t1Node), self.imageFromVolumeNode(tofNode),
@@ -491,7 +523,8 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
             for pairIndex, (entry, targetPoint) in enumerate(pairs):
                 report(f"{name}: pair {pairIndex + 1} of {len(pairs)}")
                 problem = PlanningProblem.from_ras(grid, entry, targetPoint, budget_s=rrtstarBudgetS, seed=seed + pairIndex,
-                                                   device=device)
+                                                   device=device, objective=objective,
+                                                   entry_region=not entryAnywhere)
                 measured = plan_and_measure(planner, problem)
                 row = {"pair": pairIndex, **measured.record()}
                 if measured.reached:

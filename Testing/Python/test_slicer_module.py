@@ -266,3 +266,94 @@ def test_the_planner_cache_is_keyed_by_the_device(module, scenario):
         if row["success"]:
             assert row["max_curvature_per_mm"] <= kappa * (1 + 1e-6) + 1e-7
     assert logic.lastDevice.kappa_max_per_mm == 0.03
+
+
+def _parameter_names(module_path):
+    """The parameter node's fields, read from the module source (the wrapper exists only in Slicer)."""
+    import ast
+    tree = ast.parse(Path(module_path).read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef) and node.name == "CatheterRLPlannerParameterNode":
+            return {item.target.id for item in node.body if isinstance(item, ast.AnnAssign)}
+    raise AssertionError("no parameter node class")
+
+
+def test_every_panel_widget_is_bound_to_a_parameter_and_back():
+    import xml.etree.ElementTree as ET
+    ui = ET.parse(MODULE_DIR / "Resources" / "UI" / "CatheterRLPlanner.ui")
+    bound = {prop.find("string").text for prop in ui.iter("property") if prop.get("name") == "SlicerParameterName"}
+    fields = _parameter_names(MODULE_DIR / "CatheterRLPlanner.py")
+    assert bound == fields, (bound ^ fields)
+    # The safety controls the issue of clinical planning asks for are on the panel.
+    assert {"avoidVentricles", "avoidSulci", "avoidMidline", "marginMm", "objective", "entryZone",
+            "entryZoneRadiusMm", "devicePreset"} <= bound
+
+
+def _one_pair(scene, outcome, entry=None):
+    entries = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "safety entry")
+    entries.AddControlPoint(*(outcome["entries_ras"][0] if entry is None else entry))
+    target = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "safety target")
+    target.AddControlPoint(*outcome["target_ras"])
+    return entries, target
+
+
+def test_the_safety_settings_reach_the_grid_and_the_plans(module, scenario):
+    scene, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    nodes = outcome["nodes"]
+    entries, target = _one_pair(scene, outcome)
+    plain = logic.plan(nodes["t1"], nodes["tof"], nodes["cst"], entries, target, planners=("arcs",),
+                       ventricles=False, sulci=False, midline=False, marginMm=0.0, objective="shortest")
+    counts = plain["grid"].voxel_counts()
+    assert counts.get("ventricles", 0) == 0 and counts.get("sulci", 0) == 0 and counts.get("midline", 0) == 0
+    assert all(value == 0.0 for value in plain["grid"].margins_mm.values())
+    safe = logic.plan(nodes["t1"], nodes["tof"], nodes["cst"], entries, target, planners=("arcs",), marginMm=1.0,
+                      structureMarginsMm={"ventricles": 2.5})
+    grid = safe["grid"]
+    assert grid.voxel_counts()["ventricles"] > 0 and grid.voxel_counts()["sulci"] > 0
+    assert grid.margins_mm["ventricles"] == 2.5 and grid.margins_mm["vessels"] == 1.0
+    segments = safe["segmentation"].GetSegmentation()
+    names = {segments.GetNthSegment(i).GetName() for i in range(segments.GetNumberOfSegments())}
+    assert "ventricles" in names
+    for rows in (plain["rows"], safe["rows"]):
+        assert rows[0]["planner"] == "arcs"
+    if safe["rows"][0]["success"]:
+        assert safe["rows"][0]["min_clearance_mm"] >= grid.catheter_radius_mm - 1e-6
+        assert safe["rows"][0]["nearest_structure"] is not None
+    with pytest.raises(ValueError, match="margin"):
+        logic.plan(nodes["t1"], nodes["tof"], nodes["cst"], entries, target, planners=("arcs",), marginMm=float("nan"))
+
+
+def test_the_entry_zone_and_the_entry_region_from_the_logic(module, scenario):
+    from CatheterRLPlannerLib.errors import EmptyMaskError, PlannerInputError
+    scene, _, outcome = scenario
+    logic = module.CatheterRLPlannerLogic(scene)
+    nodes = outcome["nodes"]
+    entries, target = _one_pair(scene, outcome)
+    entry = np.asarray(outcome["entries_ras"][0])
+    zoned = logic.plan(nodes["t1"], nodes["tof"], nodes["cst"], entries, target, planners=("arcs",),
+                       entryZone=(*entry, 8.0))
+    grid = zoned["grid"]
+    points = grid.index_to_ras_points(np.argwhere(grid.masks["entry"]))
+    assert len(points) and np.linalg.norm(points - entry, axis=1).max() <= 8.0 + 1e-6
+    assert zoned["rows"][0]["status"] != "invalid_start"
+    with pytest.raises(EmptyMaskError, match="nearest entry voxel"):
+        logic.plan(nodes["t1"], nodes["tof"], nodes["cst"], entries, target, planners=("arcs",),
+                   entryZone=(*outcome["target_ras"], 5.0))
+    # An entry inside the brain, off the convexity: refused, naming the nearest valid entry.
+    midway = np.asarray(outcome["target_ras"]) + (entry - np.asarray(outcome["target_ras"])) * 0.5
+    free = np.argwhere(grid.free & ~grid.masks["entry"])
+    deep = grid.index_to_ras_points(free[np.argmin(np.linalg.norm(grid.index_to_ras_points(free) - midway, axis=1))])
+    inner, _ = _one_pair(scene, outcome, entry=deep)
+    with pytest.raises(PlannerInputError, match="nearest valid entry is"):
+        logic.plan(nodes["t1"], nodes["tof"], nodes["cst"], inner, target, planners=("arcs",))
+
+
+def test_the_panels_device_preset_and_overrides(module):
+    logic = module.CatheterRLPlannerLogic
+    assert logic.presetDevice("unc100").kappa_max_per_mm == 0.01
+    device = logic.presetDevice("eden2020", 0.02, None)
+    assert device.kappa_max_per_mm == 0.02 and device.diameter_mm == 2.5
+    from CatheterRLPlannerLib.errors import PlannerInputError
+    with pytest.raises(PlannerInputError, match="unknown device"):
+        logic.presetDevice("nope")
