@@ -16,7 +16,8 @@ os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
 from .anatomy.grid import OccupancyGrid, PreparedGrids  # noqa: E402
 from .io_utils import atomic_path  # noqa: E402
-from .style import ENTRY_POINT_COLOR, STRUCTURE_COLORS, TARGET_POINT_COLOR, planner_color  # noqa: E402
+from .style import (ENTRY_POINT_COLOR, PLANNER_LABELS, STRUCTURE_COLORS, TARGET_POINT_COLOR,  # noqa: E402
+                    planner_color)
 
 VIEWS = ("sagittal", "coronal", "axial", "closeup")
 # Ventricles half transparent: the deep targets lie beside them.
@@ -128,9 +129,97 @@ def _write_png(renderer, size: tuple[int, int], out_png: str | os.PathLike) -> P
     return out_png
 
 
+# Anatomical letters of the RAS axes, for the edges of a picture.
+_AXIS_LETTERS = (("R", "L"), ("A", "P"), ("S", "I"))
+SCALE_BAR_MM = 20.0
+
+
+def _edge_letter(vector: np.ndarray) -> str:
+    """The anatomical direction(s) a screen direction points to, largest first ('R', 'AS', ...)."""
+    vector = np.asarray(vector, float)
+    order = np.argsort(-np.abs(vector))
+    letters = [(_AXIS_LETTERS[a][0] if vector[a] > 0 else _AXIS_LETTERS[a][1]) for a in order
+               if abs(vector[a]) > 0.35 * np.abs(vector).max()]
+    return "".join(letters)
+
+
+def _text(renderer, text: str, x: float, y: float, size: int = 16, justify: str = "left", bold: bool = False):
+    import vtk
+
+    actor = vtk.vtkTextActor()
+    actor.SetInput(text)
+    prop = actor.GetTextProperty()
+    prop.SetFontSize(size)
+    prop.SetColor(0.0, 0.0, 0.0)
+    prop.SetBold(bold)
+    prop.SetJustification({"left": 0, "centre": 1, "right": 2}[justify])
+    actor.GetPositionCoordinate().SetCoordinateSystemToNormalizedViewport()
+    actor.SetPosition(x, y)
+    renderer.AddViewProp(actor)
+    return actor
+
+
+def _annotate(renderer, size: tuple[int, int], title: str, legend: list[tuple[str, tuple]],
+              scale_bar: bool = True) -> None:
+    """Title, the anatomical directions of the four edges, a colour legend and (the view is
+    orthographic) a scale bar: what a surgeon needs to read a picture on its own."""
+    import vtk
+
+    camera = renderer.GetActiveCamera()
+    up = np.asarray(camera.GetViewUp(), float)
+    forward = np.asarray(camera.GetDirectionOfProjection(), float)
+    right = np.cross(forward, up)
+    _text(renderer, title, 0.02, 0.95, size=18, bold=True)
+    _text(renderer, _edge_letter(up), 0.5, 0.90, size=20, justify="centre", bold=True)
+    _text(renderer, _edge_letter(-up), 0.5, 0.02, size=20, justify="centre", bold=True)
+    _text(renderer, _edge_letter(right), 0.97, 0.5, size=20, justify="right", bold=True)
+    _text(renderer, _edge_letter(-right), 0.03, 0.5, size=20, bold=True)
+    if legend:
+        box = vtk.vtkLegendBoxActor()
+        box.SetNumberOfEntries(len(legend))
+        for index, (label, color) in enumerate(legend):
+            square = vtk.vtkCubeSource()
+            square.Update()
+            box.SetEntry(index, square.GetOutput(), label, [float(c) for c in color])
+        box.GetEntryTextProperty().SetColor(0.0, 0.0, 0.0)
+        box.GetEntryTextProperty().SetFontSize(14)
+        box.BorderOff()
+        box.UseBackgroundOn()           # readable over the anatomy in a close-up
+        box.SetBackgroundColor(1.0, 1.0, 1.0)
+        box.SetBackgroundOpacity(0.85)
+        box.GetPositionCoordinate().SetCoordinateSystemToNormalizedViewport()
+        box.SetPosition(0.74, 0.62)
+        box.SetPosition2(0.25, min(0.3, 0.035 * len(legend) + 0.02))
+        renderer.AddViewProp(box)
+    if scale_bar and camera.GetParallelProjection():
+        # Orthographic: the window's height spans 2 x the parallel scale (mm).
+        pixels = SCALE_BAR_MM * size[1] / (2.0 * camera.GetParallelScale())
+        points = vtk.vtkPoints()
+        x0, y0 = 0.05 * size[0], 0.07 * size[1]
+        points.InsertNextPoint(x0, y0, 0)
+        points.InsertNextPoint(x0 + pixels, y0, 0)
+        line = vtk.vtkCellArray()
+        line.InsertNextCell(2)
+        line.InsertCellPoint(0)
+        line.InsertCellPoint(1)
+        polydata = vtk.vtkPolyData()
+        polydata.SetPoints(points)
+        polydata.SetLines(line)
+        mapper = vtk.vtkPolyDataMapper2D()
+        mapper.SetInputData(polydata)
+        actor = vtk.vtkActor2D()
+        actor.SetMapper(mapper)
+        actor.GetProperty().SetColor(0.0, 0.0, 0.0)
+        actor.GetProperty().SetLineWidth(4)
+        renderer.AddViewProp(actor)
+        _text(renderer, f"{SCALE_BAR_MM:g} mm", 0.05, 0.09, size=14)
+
+
 def render_scene(grid: OccupancyGrid, trajectories: dict[str, list[np.ndarray]], out_png: str | os.PathLike,
-                 view: str = "sagittal", size: tuple[int, int] = (900, 750), entries_ras=None, target_ras=None) -> Path:
-    """Render the anatomy and trajectories (``{planner: [points_ras, ...]}``) to a PNG."""
+                 view: str = "sagittal", size: tuple[int, int] = (900, 750), entries_ras=None, target_ras=None,
+                 title: str | None = None) -> Path:
+    """Render the anatomy and trajectories (``{planner: [points_ras, ...]}``) to a PNG, orthographic,
+    with a title, the anatomical directions, a legend and a scale bar."""
     import vtk
 
     if grid.ndim != 3:
@@ -186,16 +275,26 @@ def render_scene(grid: OccupancyGrid, trajectories: dict[str, list[np.ndarray]],
     camera.SetFocalPoint(*focus)
     camera.SetPosition(*(np.asarray(focus) + distance * direction))
     camera.SetViewUp(*view_up)
-    renderer.ResetCameraClippingRange()
+    camera.ParallelProjectionOn()
     if view != "closeup":
         renderer.ResetCamera()
         camera.Zoom(1.3)
-
+    else:
+        camera.SetParallelScale(0.5 * distance / 2.2 * 1.2)
+    renderer.ResetCameraClippingRange()
+    legend = [(name, color) for name, (color, _) in SURFACES.items()
+              if grid.masks.get(name) is not None and grid.masks[name].any()]
+    legend += [(f"{PLANNER_LABELS.get(planner, planner)} path", planner_color(planner))
+               for planner, paths in trajectories.items() if any(len(p) >= 2 for p in paths)]
+    legend += ([("entry", ENTRY_POINT_COLOR)] if entries_ras is not None else []) + \
+              ([("target point", TARGET_POINT_COLOR)] if target_ras is not None else [])
+    _annotate(renderer, size, title or f"{view} view", legend)
     return _write_png(renderer, size, out_png)
 
 
 def render_access_map(surface_ras, out_png: str | os.PathLike, target_ras=None, view: str = "axial",
-                      size: tuple[int, int] = (900, 750), max_clearance_mm: float | None = None) -> Path:
+                      size: tuple[int, int] = (900, 750), max_clearance_mm: float | None = None,
+                      title: str | None = None) -> Path:
     """The accessibility map (a brain surface whose ``min_clearance_mm`` point scalars are the best
     feasible path's clearance, 0 where no feasible path reaches the target, -1 where no entry
     candidate lies) to a PNG: grey outside the entry region, dark red where no feasible path
@@ -248,6 +347,10 @@ def render_access_map(surface_ras, out_png: str | os.PathLike, target_ras=None, 
     bar.SetLookupTable(table)
     bar.SetTitle("clearance mm")
     bar.SetNumberOfLabels(4)
+    bar.GetPositionCoordinate().SetCoordinateSystemToNormalizedViewport()
+    bar.SetPosition(0.88, 0.12)
+    bar.SetWidth(0.1)
+    bar.SetHeight(0.42)
     bar.GetTitleTextProperty().SetColor(0, 0, 0)
     bar.GetLabelTextProperty().SetColor(0, 0, 0)
     renderer.AddViewProp(bar)
@@ -261,6 +364,13 @@ def render_access_map(surface_ras, out_png: str | os.PathLike, target_ras=None, 
     camera.SetFocalPoint(*focus)
     camera.SetPosition(*(focus + 450.0 * np.asarray(direction, float)))
     camera.SetViewUp(*view_up)
+    camera.ParallelProjectionOn()
     renderer.ResetCamera()
     camera.Zoom(1.3)
+    renderer.ResetCameraClippingRange()
+    legend = [("no entry candidate", (0.75, 0.75, 0.75)), ("no feasible path", (0.6, 0.0, 0.0)),
+              ("feasible: least clearance", (1.0, 0.8, 0.1)), ("feasible: most clearance", (0.15, 0.95, 0.1))]
+    if target_ras is not None:
+        legend.append(("target", TARGET_POINT_COLOR))
+    _annotate(renderer, size, title or f"Entry accessibility, {view} view", legend)
     return _write_png(renderer, size, out_png)
