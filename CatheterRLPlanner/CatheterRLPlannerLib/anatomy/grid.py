@@ -808,7 +808,8 @@ def write_volume_nrrd(grid: OccupancyGrid, array: np.ndarray, path: str | os.Pat
     if np.shape(array) != grid.shape:
         raise PlannerInputError(f"a volume of shape {np.shape(array)} does not fit the grid {grid.shape}")
     with atomic_path(path) as tmp:
-        nrrd.write(str(tmp), _as_3d_array(grid, np.asarray(array)), header=_nrrd_header(grid), index_order="F")
+        nrrd.write(str(tmp), _as_3d_array(grid, np.asarray(array)), header=_nrrd_header(grid), index_order="F",
+                   compression_level=NRRD_COMPRESSION_LEVEL)
 
 
 def brain_surface_ras(grid: OccupancyGrid):
@@ -841,6 +842,9 @@ def brain_surface_ras(grid: OccupancyGrid):
 
 GRID_FILES = ("occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd")
 NOGO_FILE = "nogo_clearance_mm.nrrd"      # written when the grid has margins
+# gzip level of the grid's volumes: level 1 writes a 256^3 grid about 3.6 x faster than pynrrd's
+# default 9, for files about 12 % larger (docs/benchmarks.md, "Saving a grid").
+NRRD_COMPRESSION_LEVEL = 1
 
 
 def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
@@ -871,7 +875,8 @@ def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
         manifest = {}
         for name, array in volumes.items():
             saved = _as_3d_array(grid, array)
-            nrrd.write(str(tmp_dir / name), saved, header=dict(header), index_order="F")
+            nrrd.write(str(tmp_dir / name), saved, header=dict(header), index_order="F",
+                       compression_level=NRRD_COMPRESSION_LEVEL)
             manifest[name] = {"sha256": sha256_file(tmp_dir / name), "shape": list(saved.shape),
                               "bytes": (tmp_dir / name).stat().st_size}
         summary["manifest"] = manifest
