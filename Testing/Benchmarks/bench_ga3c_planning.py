@@ -3,13 +3,13 @@
     .venv/bin/python Testing/Benchmarks/bench_ga3c_planning.py [--dim 3] [--patients 7|all|1,2,...]
                                                                [--pairs 20] [--repeats 3] [--out FILE.json]
                                                                [--competing N | --quiet-and-loaded |
-                                                                --issue-targets]
+                                                                --speed-targets]
                                                                [--spacing 2|1]
 
 ``--spacing 1`` plans on the patients' 1 mm grids (``grid``'s default) the pairs drawn on their 2 mm
 grids (mapped through RAS to the 1 mm cells), so that both spacings plan the same anatomy and pairs.
 
-``--issue-targets`` measures every target of the speed issue in one run, each part in a fresh process:
+``--speed-targets`` measures every speed target in one run, each part in a fresh process:
 GA3C against A* at 2 mm (quiet, then with one competing process) and at 1 mm; RRT*'s search share
 with a 1 s budget and every planner's ``prepare_s`` on patient 7's 256^3 1 mm grid, through the batch
 CLI; the demo from empty caches (``NUMBA_CACHE_DIR`` and ``CATHETER_RL_PLANNER_CACHE`` new folders)
@@ -28,7 +28,7 @@ is the planner's own (model loading excluded: the planner caches its network, an
 configuration warms it and the compiled kernels up first). A* on the same pairs is the reference.
 
 Printed per configuration: success, the median and 90th-percentile time per plan, and the ratios
-median / A* median and median / the issue's 3D target (50 ms per plan; the paper's GA3C took 109 ms
+median / A* median and median / the 3D target (50 ms per plan; the paper's GA3C took 109 ms
 on a Titan XP GPU).
 """
 
@@ -75,13 +75,13 @@ def main(argv=None) -> int:
     parser.add_argument("--spacing", type=float, default=2.0, help="grid spacing in mm (default 2, the cohort's)")
     parser.add_argument("--quiet-and-loaded", action="store_true",
                         help="run quiet and with one competing process, in fresh processes, side by side")
-    parser.add_argument("--issue-targets", action="store_true",
+    parser.add_argument("--speed-targets", action="store_true",
                         help="measure every speed target (GA3C at 2 and 1 mm, loaded, RRT*, preparation, demo)")
     args = parser.parse_args(argv)
     if args.quiet_and_loaded:
         return _quiet_and_loaded(args)
-    if args.issue_targets:
-        return _issue_targets(args)
+    if args.speed_targets:
+        return _speed_targets(args)
     competitors = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.competing)]
     try:
         return _run(args)
@@ -182,7 +182,7 @@ def _demo_times(folder) -> dict:
     return times
 
 
-def _issue_targets(args) -> int:
+def _speed_targets(args) -> int:
     quiet = _fresh_run(args, 0, 2.0)
     loaded = _fresh_run(args, 1, 2.0)
     fine = _fresh_run(args, 0, 1.0)

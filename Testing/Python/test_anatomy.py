@@ -198,3 +198,23 @@ def test_the_evaluation_reports_crossings_margins_and_why_pairs_are_unsolvable(t
     write_outputs(result, config, tmp_path / "eval")
     report = (tmp_path / "eval" / "report_3d.md").read_text()
     assert "what the feasible paths pass" in report and "Pairs the oracle cannot solve, and why" in report
+
+
+def test_entries_lie_on_the_convexity_not_at_the_mouth_of_a_fissure(grid7):
+    """Every entry is at the surface of the brain's closed hull; a free voxel at the mouth of a deep
+    fissure (at the brain's own boundary but far below the hull) is not an entry."""
+    from CatheterRLPlannerLib.anatomy.regions import convexity_depth_mm, entry_points_ras, target_point_ras
+    from CatheterRLPlannerLib.anatomy.segmentation import distance_to_mask_mm
+
+    brain = ~grid7.masks["outside_brain"]
+    hull_depth, tolerance = convexity_depth_mm(brain, grid7.spacing_mm)
+    entries = grid7.masks["entry"]
+    reach = grid7.catheter_radius_mm + float(grid7.spacing_mm.max())
+    assert hull_depth[entries].max() <= reach + 2 * tolerance + 1e-6
+    # Free voxels at the brain's boundary deep under the hull exist (fissures, cisterns), and none is an entry.
+    depth = distance_to_mask_mm(~brain, grid7.spacing_mm)
+    fissure = grid7.free & (depth <= reach) & (hull_depth > 10.0)
+    assert fissure.any() and not (fissure & entries).any()
+    # No entry a few centimetres from a deep target.
+    distances = np.linalg.norm(entry_points_ras(grid7) - target_point_ras(grid7), axis=1)
+    assert distances.min() > 30.0

@@ -467,10 +467,11 @@ def get_grid(patient_id: int, resolution: str = "full", spacing_mm: float = 1.0,
 
     ``nogo_anatomy=False`` builds it from vessels, CST and the brain boundary alone, without margins
     (for ablations and for tests of pairs found on such grids)."""
-    from .grid import GridConfig, TargetSpec, build_grid, load_grid, save_grid
+    from .grid import GRID_FORMAT_VERSION, GridConfig, TargetSpec, build_grid, load_grid, save_grid
 
     patient = get_patient(patient_id, resolution, root)
-    key = f"s{spacing_mm:g}_e{extent_mm:g}_d{catheter_diameter_mm:g}" + ("" if nogo_anatomy else "_plain")
+    key = (f"v{GRID_FORMAT_VERSION}_s{spacing_mm:g}_e{extent_mm:g}_d{catheter_diameter_mm:g}"
+           + ("" if nogo_anatomy else "_plain"))
     directory = patient.directory / "grids" / key
     if (directory / "grid.json").exists():
         return load_grid(directory)

@@ -43,7 +43,9 @@ LABELS = {"free": 0, "vessels": 1, "cst": 2, "outside_brain": 3, "margin": 4, "t
           "ventricles": 7, "sulci": 8, "midline": 9, "avoid": 10}
 LABEL_PRIORITY = ("vessels", "cst", "ventricles", "avoid", "midline", "sulci", "outside_brain", "margin", "target",
                   "entry")
-GRID_FORMAT_VERSION = 3     # 2: grid.json holds a manifest of the files; 3: no-go anatomy and margins
+# 2: grid.json holds a manifest of the files; 3: no-go anatomy and margins; 4: entries on the brain's
+# closed hull (the files are those of 3; the version keys the cohort's grid cache).
+GRID_FORMAT_VERSION = 4
 
 
 # Peak memory of building a grid, per voxel of the cube: measured here with /usr/bin/time on patient
@@ -561,7 +563,13 @@ def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_
     hemisphere = rules.get("entry_hemisphere")
     if depth_mm is None:
         depth_mm = distance_to_mask_mm(~brain, spacing)
-    shell = free & (depth_mm <= catheter_radius_mm + float(spacing.max()) + 1e-6)
+    reach = catheter_radius_mm + float(spacing.max()) + 1e-6
+    shell = free & (depth_mm <= reach)
+    if shell.any() and brain.ndim == 3:
+        # On the convexity: at the closed hull's surface, not at the mouth of a fissure or cistern.
+        from .regions import convexity_depth_mm
+        hull_depth, tolerance = convexity_depth_mm(brain, spacing)
+        shell &= hull_depth <= reach + 2.0 * tolerance
     if min_height_mm is not None and centroid_ras is not None and shell.any():
         cells = np.argwhere(shell)
         ndim = brain.ndim

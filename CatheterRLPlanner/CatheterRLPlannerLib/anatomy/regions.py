@@ -15,6 +15,35 @@ from ..errors import EmptyMaskError
 
 # How many spread-out entry points a summary lists (farthest-point order, so they cover the region).
 SUMMARY_ENTRY_COUNT = 8
+# The convexity is the surface of the brain closed by this radius (mm): it bridges sulci, the
+# interhemispheric and transverse fissures and the cisterns, openings up to twice as wide, so an
+# entry cannot sit at the mouth of a deep fissure next to the target (docs/anatomy.md, "Entries").
+CONVEXITY_CLOSING_MM = 10.0
+# The hull is computed on a grid of about this spacing (mm): it only has to be smooth, not fine.
+CONVEXITY_SPACING_MM = 2.0
+
+
+def convexity_depth_mm(brain: np.ndarray, spacing_mm: np.ndarray) -> tuple[np.ndarray, float]:
+    """The depth (mm) of every voxel below the brain's closed hull (morphological closing by
+    :data:`CONVEXITY_CLOSING_MM`, holes filled), and the hull's own resolution (mm), the tolerance
+    of that depth. Computed on a coarser grid and read back by nearest cell."""
+    from scipy import ndimage
+
+    from .segmentation import distance_to_mask_mm
+
+    spacing_mm = np.asarray(spacing_mm, float)
+    factor = max(1, int(round(CONVEXITY_SPACING_MM / float(spacing_mm.max()))))
+    coarse = brain[tuple(slice(None, None, factor) for _ in brain.shape)]
+    coarse_spacing = spacing_mm * factor
+    # Pad so the closing never meets the array's edge.
+    pad = int(np.ceil(CONVEXITY_CLOSING_MM / coarse_spacing.min())) + 2
+    padded = np.pad(coarse, pad)
+    dilated = distance_to_mask_mm(padded, coarse_spacing) <= CONVEXITY_CLOSING_MM
+    hull = ~(distance_to_mask_mm(~dilated, coarse_spacing) <= CONVEXITY_CLOSING_MM)
+    hull = ndimage.binary_fill_holes(hull | padded)
+    depth = distance_to_mask_mm(~hull, coarse_spacing)[tuple(slice(pad, -pad) for _ in brain.shape)]
+    index = tuple(np.minimum(np.arange(n) // factor, depth.shape[axis] - 1) for axis, n in enumerate(brain.shape))
+    return depth[np.ix_(*index)], float(coarse_spacing.max())
 
 
 def entry_cells(grid) -> np.ndarray:
