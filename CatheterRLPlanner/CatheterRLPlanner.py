@@ -372,6 +372,19 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
             return CstInput(streamlines_ras=streamlines, tube_radius_mm=tubeRadiusMm, source=cstNode.GetName())
         raise ValueError(f"the CST node '{cstNode.GetName()}' must be a segmentation, a label map or a streamline model")
 
+    def loadVolume(self, path, name=None, labelMap=False):
+        """A volume node from an image file (NIfTI, NRRD, MHA; a DICOM series folder), read with the
+        library's checked readers, in its own IJK-to-RAS geometry. Works without Slicer's GUI, where
+        ``slicer.util.loadVolume`` needs the application."""
+        from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
+        from CatheterRLPlannerLib.anatomy.readers import read_image
+
+        image = read_image(path, role="label map" if labelMap else "volume")
+        name = name or os.path.basename(str(path)).split(".")[0]
+        className = "vtkMRMLLabelMapVolumeNode" if labelMap else "vtkMRMLScalarVolumeNode"
+        return self.addVolumeFromArray(array_from_sitk(image), ImageGeometry.from_sitk(image).ijk_to_ras, name,
+                                       className)
+
     @staticmethod
     def pointsRas(markupsNode):
         count = markupsNode.GetNumberOfControlPoints() if markupsNode is not None else 0
@@ -732,13 +745,9 @@ def newHeadlessScene():
 def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None, accessSurface=None):
     """Write a scene with the T1, the anatomy segmentation, the trajectories, the metrics table, the
     first trajectory's clearance profile (table and chart) and, when given, the accessibility map."""
-    import SimpleITK as sitk
-    from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
-
     scene = scene or newHeadlessScene()
     logic = CatheterRLPlannerLogic(scene)
-    image = sitk.ReadImage(str(t1Path))
-    logic.addVolumeFromArray(array_from_sitk(image), ImageGeometry.from_sitk(image).ijk_to_ras, "T1")
+    logic.loadVolume(t1Path, "T1")
     logic.obstacleSegmentation(grid)
     curves = [logic.curveNode(points, name, planner_color(planner)) for name, planner, points in trajectories]
     logic.resultsTable(rows)
@@ -755,21 +764,15 @@ def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None, acc
 def runSampleScenario(scene, folder, patientId=2, planners=("astar", "rrtstar", "ga3c"), entryCount=2,
                       cohortRoot=None):
     """Load a cohort patient into ``scene`` as nodes (oblique ToF included), plan, and save the scene."""
-    import SimpleITK as sitk
     from CatheterRLPlannerLib.anatomy import cohort
-    from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
     from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
     from CatheterRLPlannerLib.model.model_io import default_model_path
 
     patient = cohort.get_patient(patientId, "reduced", root=cohortRoot)
     logic = CatheterRLPlannerLogic(scene)
     nodes = {}
-    for role, path, className in (("t1", patient.t1, "vtkMRMLScalarVolumeNode"),
-                                  ("tof", patient.tof, "vtkMRMLScalarVolumeNode"),
-                                  ("cst", patient.cst_label, "vtkMRMLLabelMapVolumeNode")):
-        image = sitk.ReadImage(str(path))
-        nodes[role] = logic.addVolumeFromArray(array_from_sitk(image), ImageGeometry.from_sitk(image).ijk_to_ras,
-                                               role.upper(), className)
+    for role, path in (("t1", patient.t1), ("tof", patient.tof), ("cst", patient.cst_label)):
+        nodes[role] = logic.loadVolume(path, role.upper(), labelMap=role == "cst")
     structures = patient.structures
     import json
     target = json.loads(structures.read_text())["structures"][patient.default_target]

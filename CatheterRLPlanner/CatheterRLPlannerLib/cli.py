@@ -582,10 +582,11 @@ def _run_access(args: argparse.Namespace) -> int:
         print(f"{summary['reachable']} of {summary['entries']} entry candidates reach the target with a feasible path "
               f"({result.time_s:.1f} s, {result.workers} workers); written to {out}")
         if summary["best_entries"]:
-            print("safest entries (largest minimum clearance beyond the margins first; paste into plan --entry):")
+            print("safest entries (no-go clearance beyond the margins: the largest minimum, then the largest mean; "
+                  "paste into plan --entry):")
             for item in summary["best_entries"]:
-                print(f"  {','.join(f'{v:.1f}' for v in item['entry_ras'])}   clearance {item['min_clearance_mm']:.2f} "
-                      f"mm, length {item['length_mm']:.1f} mm")
+                print(f"  {','.join(f'{v:.1f}' for v in item['entry_ras'])}   clearance min {item['min_clearance_mm']:.2f}"
+                      f" / mean {item['mean_clearance_mm']:.2f} mm, length {item['length_mm']:.1f} mm")
     return 0
 
 

@@ -55,7 +55,16 @@ def test_the_map_scores_every_entry_as_its_own_plan_would():
             first = next(name for name, planner in stages.items() if planner.solve(problem).success)
             assert result.planner[index] == first
             measured = plan_and_measure(stages[first], problem)
-            assert measured.metrics.min_clearance_mm == pytest.approx(result.min_clearance_mm[index])
+            # Scored by the path's no-go clearance (the brain boundary left out), sampled independently.
+            nogo = grid.nogo_clearance()
+            cells = np.round(grid.ras_to_index_points(measured.trajectory_ras)).astype(int)
+            nearest = nogo[tuple(np.clip(cells, 0, np.array(grid.shape) - 1).T)]
+            assert result.min_clearance_mm[index] == pytest.approx(nearest.min(), abs=0.75 * grid.spacing_mm.max())
+            assert result.mean_clearance_mm[index] >= result.min_clearance_mm[index]
+    # The best entries are ranked by the smallest clearance, then the mean.
+    best = result.summary()["best_entries"]
+    keys = [(round(b["min_clearance_mm"], 1), b["mean_clearance_mm"]) for b in best]
+    assert keys == sorted(keys, reverse=True) and all(len(b["entry_ras"]) == 3 for b in best)
     # The sheet hides the target from the entries above it, except through its hole and round its edge.
     above = [i for i, cell in enumerate(result.entry_cells) if cell[2] >= 29]
     assert above and result.reachable[above].any() and not result.reachable[above].all()

@@ -6,8 +6,8 @@ default single arcs, then its whole family, each only where the previous found n
 optionally completed by a fallback planner, and measures the plan as every front end does
 (:func:`.measure.plan_and_measure`): an entry is **reachable** when the plan is feasible for the
 device, which happens exactly when the whole arcs family (or the fallback) finds a feasible path;
-its score is the minimum clearance of the path the first successful stage returns (its shortest),
-with its length beside it.
+its score is the minimum no-go clearance (beyond the margins, the brain boundary left out) of the
+path the first successful stage returns (its shortest), with its length beside it.
 
 The fallback is off by default: on the 140 leave-one-out pairs, neither GA3C nor the lattice found
 a feasible path in 3D where ``arcs`` found none (``arcs`` solved all 119 pairs the lattice oracle
@@ -28,6 +28,7 @@ from ..anatomy.grid import OccupancyGrid
 from ..device import Device
 from ..errors import PlannerInputError
 from .contract import PlanningProblem, Stopwatch
+from ..space.validity import clearance_along
 from .measure import plan_and_measure
 from .registry import make_planner
 
@@ -64,6 +65,7 @@ class AccessMap:
     workers: int
     stats: dict = field(default_factory=dict)
     entry_ras: np.ndarray | None = None     # the entry cells' centres, RAS mm (N, 3)
+    mean_clearance_mm: np.ndarray | None = None     # the path's mean no-go clearance: breaks ties
 
     def volume(self, shape, values: np.ndarray, outside: float = -1.0, unreachable: float = 0.0) -> np.ndarray:
         """A float32 volume of ``values`` at the entry cells, ``unreachable`` at unreachable entries
@@ -75,7 +77,11 @@ class AccessMap:
 
     def summary(self) -> dict:
         reachable = self.reachable
-        best = np.argsort(-np.where(reachable, self.min_clearance_mm, -np.inf))[:10]
+        # Safest first: the largest smallest no-go clearance (to 0.1 mm), then the largest mean.
+        low = np.where(reachable, np.round(self.min_clearance_mm, 1), -np.inf)
+        mean = (np.where(reachable, self.mean_clearance_mm, -np.inf) if self.mean_clearance_mm is not None
+                else np.zeros(len(reachable)))
+        best = np.lexsort((-mean, -low))[:10]
         return {"entries": int(len(reachable)), "reachable": int(reachable.sum()),
                 "target_cell": [int(v) for v in self.target_cell], "time_s": self.time_s, "workers": self.workers,
                 "min_clearance_mm_median_of_reachable": (float(np.median(self.min_clearance_mm[reachable]))
@@ -84,6 +90,8 @@ class AccessMap:
                                   **({"entry_ras": [round(float(v), 2) for v in self.entry_ras[i]]}
                                      if self.entry_ras is not None else {}),
                                   "min_clearance_mm": float(self.min_clearance_mm[i]),
+                                  **({"mean_clearance_mm": round(float(self.mean_clearance_mm[i]), 3)}
+                                     if self.mean_clearance_mm is not None else {}),
                                   "length_mm": float(self.length_mm[i]), "planner": self.planner[i]}
                                  for i in best if reachable[i]], **self.stats}
 
@@ -93,13 +101,16 @@ def _plan_entries(indices: np.ndarray) -> list:
     rows = []
     for index in indices:
         entry = tuple(int(v) for v in _WORK["entries"][index])
-        found = (False, np.nan, np.nan, "")
+        found = (False, np.nan, np.nan, "", np.nan)
         for stage, planner in zip(_WORK["stages"], planners):
             # An entry's score is its shortest path's (the objective only changes which path is drawn).
             measured = plan_and_measure(planner, PlanningProblem(grid, entry, target, device=device, seed=int(index),
                                                                  objective="shortest"))
             if measured.result.success:
-                found = (True, measured.metrics.min_clearance_mm, measured.metrics.length_mm, stage)
+                # Scored by the no-go clearance: the clearance map's minimum is the brain boundary's
+                # at the entry for most paths, the same for every entry.
+                nogo = clearance_along(grid, measured.trajectory_ras, nogo=True)
+                found = (True, float(nogo.min()), measured.metrics.length_mm, stage, float(nogo.mean()))
                 break
         rows.append((int(index),) + found)
     return rows
@@ -168,6 +179,7 @@ class PendingAccessMap:
         return AccessMap(entry_cells=self.entries, reachable=np.array([r[1] for r in rows], bool),
                          min_clearance_mm=np.array([r[2] for r in rows], float),
                          length_mm=np.array([r[3] for r in rows], float), planner=[r[4] for r in rows],
+                         mean_clearance_mm=np.array([r[5] for r in rows], float),
                          target_cell=self.target_cell, time_s=self._clock.elapsed_s, workers=self.workers,
                          stats={"stages": self._stages}, entry_ras=self._entry_ras)
 

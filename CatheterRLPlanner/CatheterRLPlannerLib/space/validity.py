@@ -225,11 +225,13 @@ def point_free(occupancy, clearance, offset, ps0, ps1, ps2, pad, ndim, x0, x1, x
     return occupancy[flat] == 0
 
 
-def clearance_along(grid: OccupancyGrid, points_ras: np.ndarray) -> np.ndarray:
+def clearance_along(grid: OccupancyGrid, points_ras: np.ndarray, nogo: bool = False) -> np.ndarray:
     """Clearance (mm) at RAS points, linearly interpolated; 0 outside the grid, inf on a map
-    without obstacles."""
+    without obstacles. ``nogo=True``: the clearance to the no-go structures alone (beyond their
+    margins, the brain boundary left out)."""
     index = grid.ras_to_index_points(points_ras)
-    values = ndimage.map_coordinates(grid.clearance_mm, index.T, order=1, mode="nearest")
+    field = grid.nogo_clearance() if nogo else grid.clearance_mm
+    values = ndimage.map_coordinates(field, index.T, order=1, mode="nearest")
     # An infinite clearance (no obstacle at all) times a zero interpolation weight is NaN.
     values[np.isnan(values)] = np.inf
     outside = ~grid.contains_index(index)
