@@ -30,6 +30,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/model/config.py
   CatheterRLPlannerLib/model/model_io.py
   CatheterRLPlannerLib/model/network.py
+  CatheterRLPlannerLib/options.py
   CatheterRLPlannerLib/planning/__init__.py
   CatheterRLPlannerLib/planning/access.py
   CatheterRLPlannerLib/planning/arcs.py

@@ -15,7 +15,7 @@ from typing import Callable, Sequence
 
 from . import __version__
 from .errors import InputReadError, PlannerInputError, TrainingFailedError
-from .trajectory import CONVERSIONS as CONVERSION_CHOICES, DEFAULT_CONVERSION
+from .options import CONVERSIONS as CONVERSION_CHOICES, DEFAULT_CONVERSION
 
 EXIT_BAD_INPUT = 2
 
@@ -23,6 +23,15 @@ EXIT_BAD_INPUT = 2
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2, as for every other bad input
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+class _ExamplesFormatter(argparse.HelpFormatter):
+    """Wraps a description; keeps a text of several lines (the examples) as written."""
+
+    def _fill_text(self, text, width, indent):
+        if "\n" in text:
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
 
 
 def _float_list(text: str, count: int, what: str) -> tuple[float, ...]:
@@ -40,7 +49,9 @@ def _float_list(text: str, count: int, what: str) -> tuple[float, ...]:
 # --------------------------------------------------------------------------------------------
 def _add_grid_parser(sub) -> None:
     p = sub.add_parser("grid", help="build the occupancy grid from T1, ToF and CST images",
-                       description="Build the 3D occupancy grid (and optionally the 2D map) from anatomy.")
+                       description="Build the 3D occupancy grid (and optionally the 2D map) from anatomy.",
+                       epilog="examples:\n  catheter-rl-planner grid --t1 t1.nii.gz --tof tof.nii.gz --cst cst.trk --target 15,-15,13,5 --out grid\n  catheter-rl-planner grid --patient 7 --spacing 2 --out grid7          # a cohort patient\n  catheter-rl-planner grid ... --avoid aseg.nii.gz:4,43@2 --entry-zone 30,20,60,15 --out grid",
+                       formatter_class=_ExamplesFormatter)
     src = p.add_argument_group("inputs (either --t1/--tof or --patient)")
     src.add_argument("--t1", help="T1 image (NIfTI, NRRD, MHA, or a DICOM series folder)")
     src.add_argument("--tof", help="time-of-flight angiogram")
@@ -142,9 +153,12 @@ def _run_grid(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 def _add_cohort_parser(sub) -> None:
     p = sub.add_parser("cohort", help="generate the default patient cohort's images",
-                       description="Write patients' T1, ToF, CST (label and streamlines) and targets.")
+                       description="Write patients' T1, ToF, CST (label and streamlines) and targets.",
+                       epilog="example:\n  catheter-rl-planner cohort --patients 1-7 --out cohort",
+                       formatter_class=_ExamplesFormatter)
     p.add_argument("--patients", default="1-7", help="patient ids, for example '1-7' or '1,3' (default 1-7)")
-    p.add_argument("--resolution", choices=("full", "reduced"), default="full")
+    p.add_argument("--resolution", choices=("full", "reduced"), default="full",
+                   help="full: 1 mm images (the default); reduced: 2 mm, for quick tests")
     p.add_argument("--out", required=True, help="output folder (one subfolder per patient)")
     p.set_defaults(func=_run_cohort)
 
@@ -220,7 +234,9 @@ def device_from_args(args: argparse.Namespace, grid_diameter_mm: float | None = 
 
 def _add_plan_parser(sub) -> None:
     p = sub.add_parser("plan", help="plan one trajectory on a grid built by 'grid'",
-                       description="Plan one entry-to-target trajectory and measure it.")
+                       description="Plan one entry-to-target trajectory and measure it.",
+                       epilog="examples:\n  catheter-rl-planner info --grid grid                 # valid entries and the target\n  catheter-rl-planner plan --grid grid --entry 47.8,0,53.3 --out path.mrk.json --out-steering steer.json\n  catheter-rl-planner plan --grid grid --entry 47.8,0,53.3 --target 15.8,-16,13.3 --planner arcs --json\n  catheter-rl-planner plan --grid grid --pairs pairs.json --planner lattice",
+                       formatter_class=_ExamplesFormatter)
     p.add_argument("--grid", required=True, help="grid folder written by 'catheter-rl-planner grid'")
     p.add_argument("--planner", default="lattice",
                    help="lattice (the default: curvature-constrained, complete at its resolution), arcs, ga3c, astar "
@@ -457,7 +473,7 @@ def _add_info_parser(sub) -> None:
                                    "named targets of a cohort patient, ready for 'grid --target'.",
                        epilog="examples:\n  catheter-rl-planner info --grid grid7\n"
                               "  catheter-rl-planner info --patient 7",
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       formatter_class=_ExamplesFormatter)
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--grid", help="grid folder written by 'catheter-rl-planner grid'")
     source.add_argument("--patient", type=int, help="a cohort patient (1-7): its named target structures")
@@ -532,7 +548,9 @@ def _run_info(args: argparse.Namespace) -> int:
 def _add_access_parser(sub) -> None:
     p = sub.add_parser("access", help="score every entry candidate of a grid for one target",
                        description="Where to enter: plan from every entry candidate of the grid's entry region to "
-                                   "one target with the arcs planner and write the accessibility map.")
+                                   "one target with the arcs planner and write the accessibility map.",
+                       epilog="example:\n  catheter-rl-planner access --grid grid --out access     # the grid's own target",
+                       formatter_class=_ExamplesFormatter)
     p.add_argument("--grid", required=True, help="grid folder written by 'catheter-rl-planner grid'")
     p.add_argument("--target", help="target point R,A,S in mm (default: the grid's target region)")
     _add_device_arguments(p, "override the catheter's outer diameter, mm (default: the grid's)")
@@ -595,7 +613,9 @@ def _run_access(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 def _add_train_parser(sub) -> None:
     p = sub.add_parser("train", help="train a GA3C model",
-                       description="Train a GA3C model; checkpoints, CSV and TensorBoard logs go to RUN_DIR.")
+                       description="Train a GA3C model; checkpoints, CSV and TensorBoard logs go to RUN_DIR.",
+                       epilog="example:\n  catheter-rl-planner train --out run --max-minutes 60   (then --resume to continue)",
+                       formatter_class=_ExamplesFormatter)
     p.add_argument("--config", help="training config (JSON, the fields of TrainConfig); default: the defaults")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
@@ -632,12 +652,15 @@ def _run_train(args: argparse.Namespace) -> int:
 def _add_evaluate_parser(sub) -> None:
     p = sub.add_parser("evaluate", help="the paper's evaluation protocol on the cohort",
                        description="GA3C vs A* and RRT* on held-out patients: success, time, smoothness, "
-                                   "Mann-Whitney U tests, box plots and a Markdown report.")
-    p.add_argument("--dim", type=int, choices=(2, 3), required=True)
+                                   "Mann-Whitney U tests, box plots and a Markdown report.",
+                       epilog="examples:\n  catheter-rl-planner evaluate --dim 3 --folds all --pairs 20 --out eval3d\n  catheter-rl-planner evaluate --dim 2 --folds 7 --planners arcs,lattice --objective shortest --out eval2d",
+                       formatter_class=_ExamplesFormatter)
+    p.add_argument("--dim", type=int, choices=(2, 3), required=True,
+                   help="3: the 3D grids; 2: the coronal 2D maps through the target")
     p.add_argument("--model", help="GA3C model for the held-out patient (default: the shipped model)")
     p.add_argument("--model-dir", help="folder of per-fold models ga3c[_steer]_<dim>d_fold<N>.safetensors "
                                        "(default: the shipped leave-one-out models, Resources/Models/folds)")
-    p.add_argument("--pairs", type=int, default=20)
+    p.add_argument("--pairs", type=int, default=20, help="entry/target pairs per test patient (default 20)")
     p.add_argument("--folds", default="7", help="'all' (leave-one-out over the 7 patients) or patient ids, e.g. 7")
     p.add_argument("--planners", default="ga3c,astar,rrtstar,arcs,lattice",
                    help="planners to compare (default ga3c,astar,rrtstar,arcs,lattice); the lattice oracle always runs")
@@ -646,11 +669,12 @@ def _add_evaluate_parser(sub) -> None:
                    help="the curvature planners' objective (default safest); the oracle always finds the shortest")
     p.add_argument("--oracle-budget-s", type=float, default=10.0,
                    help="time budget of the lattice oracle per pair (default 10 s)")
-    p.add_argument("--rrtstar-budget-s", type=float, default=1.0)
+    p.add_argument("--rrtstar-budget-s", type=float, default=1.0, help="RRT*'s time budget per pair, s (default 1)")
     _add_conversion_argument(p)
     _add_ga3c_arguments(p)
-    p.add_argument("--out", required=True)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", required=True, help="output folder: report, records, figures (replaced whole; a folder "
+                                                "holding anything but an earlier run is refused)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _add_ray_argument(p, "evaluate each held-out patient as a Ray task: on a local Ray instance, or on the "
                          "cluster at ADDRESS (auto, HOST:PORT or ray://HOST:PORT)")
     p.set_defaults(func=_run_evaluate)
@@ -722,7 +746,10 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 
 
 def _add_demo_parser(sub) -> None:
-    p = sub.add_parser("demo", help="the whole pipeline on the shipped patient with the shipped models")
+    p = sub.add_parser("demo", help="the whole pipeline on the shipped patient with the shipped models",
+                       description="Grids from the shipped patient (the MNI152 template's T1 and CST with synthetic vessels), plans with every planner on 2D and 3D pairs, the feasibility oracle, reports, pictures, Markups curves, an access map, a clearance profile, a steering file and a Slicer scene, all in one folder.",
+                       epilog="example:\n  catheter-rl-planner demo --out demo-output",
+                       formatter_class=_ExamplesFormatter)
     p.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
     p.add_argument("--pairs", type=int, default=5, help="entry/target pairs per map (default 5)")
     _add_device_arguments(p, "override the device's outer diameter, mm (the demo's grids are built for it)")

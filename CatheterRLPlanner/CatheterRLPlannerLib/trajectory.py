@@ -44,6 +44,7 @@ from scipy.linalg import solveh_banded
 from .anatomy.grid import LABELS, OccupancyGrid
 from .device import CURVATURE_ABSOLUTE_TOLERANCE_PER_MM, CURVATURE_RELATIVE_TOLERANCE
 from .errors import PlannerInputError
+from .options import CONVERSIONS, DEFAULT_CONVERSION  # noqa: F401  (the conversions' names, re-exported)
 from .space.polyline import arc_samples, deduplicate, resample_polyline
 from .space.validity import clearance_along
 
@@ -54,8 +55,6 @@ DEFAULT_STEP_MM = 1.0
 MIN_STEP_MM = 0.01
 MAX_STEP_MM = 10.0
 _DENSE_SAMPLES_PER_SEGMENT = 32
-CONVERSIONS = ("corridor", "interpolating")
-DEFAULT_CONVERSION = "corridor"
 # Bending stiffness of the corridor fit as a length: wiggles shorter than this are smoothed away
 # unless the corridor forbids it. Long against a cell, short against a 71 mm bend radius.
 DEFAULT_SMOOTHING_LENGTH_MM = 20.0

@@ -18,7 +18,8 @@ PACKAGE = "CatheterRLPlannerLib"
 # Lowest first; a module may import its own layer and the layers below it. The README's Layout
 # section shows the same order.
 LAYERS = (
-    ("foundation", ("", "errors", "io_utils", "resources", "style", "threads", "cluster", "markups", "device")),
+    ("foundation", ("", "errors", "options", "io_utils", "resources", "style", "threads", "cluster", "markups",
+                    "device")),
     ("anatomy", ("anatomy",)),
     ("space", ("space",)),
     ("trajectories", ("trajectory", "render", "steering")),

@@ -102,3 +102,17 @@ def test_the_slicer_requirements_are_pyprojects_own():
     lines = [line.strip() for line in (root / "CatheterRLPlanner" / "Resources" / "requirements.txt").read_text()
              .splitlines() if line.strip() and not line.startswith("#")]
     assert lines and set(lines) <= declared, set(lines) - declared
+
+
+def test_the_command_line_answers_help_without_the_heavy_imports():
+    """`--help` builds every subcommand's parser without importing numpy, scipy, SimpleITK or torch
+    (they cost seconds); each subcommand has a description and an example."""
+    import subprocess
+    import sys
+
+    code = ("import sys, argparse; from CatheterRLPlannerLib.cli import build_parser; p = build_parser(); "
+            "sub = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)][0]; "
+            "bad = [n for n, s in sub.choices.items() if not s.description or 'example' not in (s.epilog or '')]; "
+            "heavy = [m for m in ('numpy', 'scipy', 'SimpleITK', 'torch') if m in sys.modules]; print(bad, heavy)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "[] []", out

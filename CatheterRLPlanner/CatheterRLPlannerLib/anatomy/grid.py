@@ -195,7 +195,9 @@ def parse_target(text: str, structures_file: str | os.PathLike | None = None) ->
     structures = load_structures(structures_file) if structures_file else {}
     if text in structures:
         return TargetSpec(name=text)
-    hint = f"; known structures: {', '.join(sorted(structures))}" if structures else ""
+    hint = (f"; known structures: {', '.join(sorted(structures))}" if structures else
+            "; named structures come from a structures.json beside the T1, or from a cohort patient "
+            "(--patient N; 'catheter-rl-planner info --patient N' lists them)")
     raise PlannerInputError(f"target '{text}' is neither a file, 'R,A,S[,radius]' nor a known structure{hint}")
 
 
