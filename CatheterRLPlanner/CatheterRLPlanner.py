@@ -353,9 +353,9 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         if cstNode.IsA("vtkMRMLSegmentationNode"):
             labelmap = self.scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode", "__cst_export")
             try:
-                logic = slicer.vtkSlicerSegmentationsModuleLogic()
-                logic.SetMRMLScene(self.scene)
-                logic.ExportAllSegmentsToLabelmapNode(cstNode, labelmap, slicer.vtkSegmentation.EXTENT_REFERENCE_GEOMETRY)
+                # Static: a second module logic on the scene would register its nodes again (a warning).
+                slicer.vtkSlicerSegmentationsModuleLogic.ExportAllSegmentsToLabelmapNode(
+                    cstNode, labelmap, slicer.vtkSegmentation.EXTENT_REFERENCE_GEOMETRY)
                 return CstInput(mask_image=self.imageFromVolumeNode(labelmap), source=cstNode.GetName())
             finally:
                 self.scene.RemoveNode(labelmap)
@@ -423,9 +423,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         labelmap = self.addVolumeFromArray(labels, grid.ijk_to_ras, "__anatomy_labels", "vtkMRMLLabelMapVolumeNode")
         segmentation = self.scene.AddNewNodeByClass("vtkMRMLSegmentationNode", name)
         segmentation.CreateDefaultDisplayNodes()
-        logic = slicer.vtkSlicerSegmentationsModuleLogic()
-        logic.SetMRMLScene(self.scene)
-        logic.ImportLabelmapToSegmentationNode(labelmap, segmentation)
+        slicer.vtkSlicerSegmentationsModuleLogic.ImportLabelmapToSegmentationNode(labelmap, segmentation)
         self.scene.RemoveNode(labelmap)
         segments = segmentation.GetSegmentation()
         present = [structure for value, structure in enumerate(names, start=1) if (labels == value).any()]
@@ -733,7 +731,9 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
 def newHeadlessScene():
     """A scene with the logics Slicer would attach (for slicer-core, outside desktop Slicer)."""
     scene = slicer.vtkMRMLScene()
-    logics = [slicer.vtkSlicerApplicationLogic(), slicer.vtkSlicerColorLogic(),
+    # MRML's colour logic: the default colour tables, without the Slicer colour logic's search for
+    # colour files, which has no application home outside Slicer and prints an error.
+    logics = [slicer.vtkSlicerApplicationLogic(), slicer.vtkMRMLColorLogic(),
               slicer.vtkSlicerSegmentationsModuleLogic(), slicer.vtkSlicerMarkupsLogic()]
     for logic in logics:
         logic.SetMRMLScene(scene)

@@ -598,7 +598,7 @@ def _run_access(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print(f"{summary['reachable']} of {summary['entries']} entry candidates reach the target with a feasible path "
-              f"({result.time_s:.1f} s, {result.workers} workers); written to {out}")
+              f"({result.time_s:.1f} s, {result.workers} worker{'s' if result.workers != 1 else ''}); written to {out}")
         if summary["best_entries"]:
             print("safest entries (no-go clearance beyond the margins: the largest minimum, then the largest mean; "
                   "paste into plan --entry):")
