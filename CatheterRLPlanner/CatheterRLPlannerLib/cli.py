@@ -113,6 +113,14 @@ def _run_grid(args: argparse.Namespace) -> int:
     target = parse_target(target_text, structures_file) if target_text else None
     from .anatomy.structures import DEFAULT_MARGIN_MM, parse_avoid
 
+    avoid = tuple(parse_avoid(text) for text in args.avoid)
+    out_dir = Path(args.out).resolve()
+    for flag, value in (("--t1", t1), ("--tof", tof), ("--cst", cst), ("--target", target and target.label_path),
+                        *(("--avoid", spec.path) for spec in avoid)):
+        if value and (out_dir == Path(value).resolve() or out_dir in Path(value).resolve().parents):
+            raise PlannerInputError(f"{flag} '{value}' is inside --out '{args.out}', which is replaced whole: write "
+                                    "the grid to another folder")
+
     margins = {}
     for item in args.structure_margin:
         name, _, value = item.partition("=")
@@ -125,7 +133,7 @@ def _run_grid(args: argparse.Namespace) -> int:
                         cst_tube_radius_mm=args.cst_radius, ventricles=not args.no_ventricles, sulci=not args.no_sulci,
                         midline=not args.allow_midline,
                         margin_mm=DEFAULT_MARGIN_MM if args.margin is None else args.margin, margins_mm=margins,
-                        avoid=tuple(parse_avoid(text) for text in args.avoid),
+                        avoid=avoid,
                         entry_zone=_float_list(args.entry_zone, 4, "--entry-zone") if args.entry_zone else None)
     started = time.perf_counter()
     grid = build_grid(t1, tof, cst, target, config, structures_file=structures_file)
@@ -271,7 +279,7 @@ def _add_plan_parser(sub) -> None:
 
 def _run_plan(args: argparse.Namespace) -> int:
     from .anatomy.grid import load_grid
-    from .markups import curve_markup, write_markups
+    from .markups import curve_markup, markups_text
     from .planning import PlanningProblem
     from .planning.measure import end_moves, plan_and_measure
     from .space.gridgraph import cells_connected
@@ -289,6 +297,7 @@ def _run_plan(args: argparse.Namespace) -> int:
         raise PlannerInputError(f"--out-steering must end with .json, got '{args.out_steering}'")
     entry = _float_list(args.entry, 3, "--entry")
     target = _float_list(args.target, 3, "--target") if args.target is not None else None
+    _check_outputs_apart(args)
     planner = _planner_from_args(args)
     grid = load_grid(args.grid)
     if target is None:
@@ -310,6 +319,7 @@ def _run_plan(args: argparse.Namespace) -> int:
                       if ends[role + "_moved_mm"] > 0.005)
     if result.success:
         points, metrics = measured.trajectory_ras, measured.metrics
+        texts = {}
         if args.out:
             measurements = {"length": (metrics.length_mm, "mm"),
                             "curvature max": (metrics.max_curvature_per_mm, "mm-1"),
@@ -317,13 +327,13 @@ def _run_plan(args: argparse.Namespace) -> int:
                             "entry moved": (ends["entry_moved_mm"], "mm"),
                             "target moved": (ends["target_moved_mm"], "mm")}
             description = f"ends moved onto voxel centres: {moved}" if moved else ""
-            write_markups(args.out, [curve_markup(points, f"{result.planner}-trajectory",
-                                                  planner_color(result.planner), measurements, description)])
+            texts[args.out] = markups_text([curve_markup(points, f"{result.planner}-trajectory",
+                                                         planner_color(result.planner), measurements, description)])
         if args.out_steering:
-            from .io_utils import write_json_atomic
             from .steering import steering_plan
 
-            write_json_atomic(args.out_steering, steering_plan(points, device, target))
+            texts[args.out_steering] = json.dumps(steering_plan(points, device, target), indent=2) + "\n"
+        _write_together(texts)
     if args.json:
         print(json.dumps(payload, indent=2))
     elif result.success:
@@ -334,6 +344,39 @@ def _run_plan(args: argparse.Namespace) -> int:
     else:
         print(f"{result.planner}: no feasible path ({result.reason})")
     return 0 if result.success else 1
+
+
+def _check_outputs_apart(args: argparse.Namespace) -> None:
+    """Refuse outputs that would overwrite the command's own inputs (the grid's files, the device or
+    model file) or each other, before anything is planned."""
+    outputs = {flag: Path(value).resolve() for flag, value in (("--out", args.out),
+                                                                ("--out-steering", args.out_steering)) if value}
+    if len(set(outputs.values())) < len(outputs):
+        raise PlannerInputError("--out and --out-steering name the same file; give two files")
+    grid_dir = Path(args.grid).resolve()
+    inputs = {Path(value).resolve(): flag for flag, value in (("--device", args.device), ("--model", args.model))
+              if value and Path(value).exists()}
+    for flag, path in outputs.items():
+        if grid_dir == path or grid_dir in path.parents:
+            raise PlannerInputError(f"{flag} '{path}' is inside the grid folder '{grid_dir}'; write it elsewhere "
+                                    "(the grid's files are checked against their manifest)")
+        if path in inputs:
+            raise PlannerInputError(f"{flag} '{path}' is the {inputs[path]} file this command reads; write it "
+                                    "elsewhere")
+        if path.is_dir():
+            raise PlannerInputError(f"{flag} '{path}' is a folder; give a file name")
+
+
+def _write_together(texts: dict) -> None:
+    """Write every file or none: each is written beside its final name first, and the files are
+    renamed into place only when all are written (a full disk leaves the earlier files as they were)."""
+    import contextlib
+
+    from .io_utils import atomic_path
+
+    with contextlib.ExitStack() as stack:
+        for path, text in texts.items():
+            stack.enter_context(atomic_path(path)).write_text(text)
 
 
 def _grid_target(grid) -> tuple[float, ...]:

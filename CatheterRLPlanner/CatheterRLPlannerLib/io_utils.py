@@ -131,6 +131,7 @@ def sha256_file(path: str | os.PathLike, dir_fd: int | None = None) -> str:
 
 
 RUN_MARKER = "run.json"
+WRITTEN_BY = "catheter-rl-planner"          # the marker of a run of this program
 
 
 def check_output_folder(final_dir: str | os.PathLike, marker: str = RUN_MARKER) -> Path:
@@ -144,10 +145,34 @@ def check_output_folder(final_dir: str | os.PathLike, marker: str = RUN_MARKER) 
     final_dir = Path(final_dir)
     if final_dir.exists() and not final_dir.is_dir():
         raise PlannerInputError(f"output '{final_dir}' exists and is not a folder")
-    if final_dir.is_dir() and any(final_dir.iterdir()) and not (final_dir / marker).exists():
-        raise PlannerInputError(f"output '{final_dir}' is a folder that holds no earlier run ({marker}); choose a "
-                                "new or empty folder (an output folder is replaced whole)")
+    if final_dir.is_dir() and any(final_dir.iterdir()):
+        foreign = _foreign_files(final_dir, marker)
+        if foreign is None:
+            raise PlannerInputError(f"output '{final_dir}' is a folder that holds no earlier run of this program "
+                                    f"({marker}); choose a new or empty folder (an output folder is replaced whole)")
+        if foreign:
+            raise PlannerInputError(f"output '{final_dir}' holds files its earlier run did not write "
+                                    f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); move them or "
+                                    "choose another folder (an output folder is replaced whole)")
     return final_dir
+
+
+def folder_files(folder: Path) -> list[str]:
+    """Every file under ``folder``, as sorted paths relative to it."""
+    return sorted(str(path.relative_to(folder)) for path in folder.rglob("*") if not path.is_dir())
+
+
+def _foreign_files(folder: Path, marker: str) -> list[str] | None:
+    """The files in a folder that its marker does not list (None: no marker of this program)."""
+    try:
+        description = json.loads((folder / marker).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if not isinstance(description, dict) or description.get("written_by") != WRITTEN_BY \
+            or not isinstance(description.get("files"), list):
+        return None
+    listed = set(description["files"]) | {marker}
+    return [name for name in folder_files(folder) if name not in listed]
 
 
 @contextlib.contextmanager
@@ -163,4 +188,7 @@ def output_folder(final_dir: str | os.PathLike, description: dict | None = None,
     final_dir = check_output_folder(final_dir, marker)
     with atomic_folder(final_dir) as work:
         yield work
-        write_json_atomic(work / marker, {**(description or {}), "completed": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        # The marker lists what the run wrote: the next run may replace exactly those files.
+        write_json_atomic(work / marker, {**(description or {}), "written_by": WRITTEN_BY,
+                                          "completed": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                                          "files": folder_files(work)})

@@ -38,9 +38,14 @@ def curve_markup(points_ras: np.ndarray, name: str, color=PLANNER_COLORS["ga3c"]
                         "lineColorFadingHueOffset": 0.0, "handlesInteractive": False, "snapMode": "toVisibleSurface"}}
 
 
+def markups_text(markups: list[dict]) -> str:
+    """The ``.mrk.json`` file's text for ``markups``."""
+    return json.dumps({"@schema": MARKUPS_SCHEMA, "markups": markups}, indent=2) + "\n"
+
+
 def write_markups(path: str | os.PathLike, markups: list[dict]) -> None:
     with atomic_path(path) as tmp:
-        Path(tmp).write_text(json.dumps({"@schema": MARKUPS_SCHEMA, "markups": markups}, indent=2) + "\n")
+        Path(tmp).write_text(markups_text(markups))
 
 
 def read_curve_points_ras(path: str | os.PathLike) -> list[np.ndarray]:

@@ -134,7 +134,7 @@ _AXIS_LETTERS = (("R", "L"), ("A", "P"), ("S", "I"))
 SCALE_BAR_MM = 20.0
 
 
-def _edge_letter(vector: np.ndarray) -> str:
+def edge_letter(vector: np.ndarray) -> str:
     """The anatomical direction(s) a screen direction points to, largest first ('R', 'AS', ...)."""
     vector = np.asarray(vector, float)
     order = np.argsort(-np.abs(vector))
@@ -170,10 +170,10 @@ def _annotate(renderer, size: tuple[int, int], title: str, legend: list[tuple[st
     forward = np.asarray(camera.GetDirectionOfProjection(), float)
     right = np.cross(forward, up)
     _text(renderer, title, 0.02, 0.95, size=18, bold=True)
-    _text(renderer, _edge_letter(up), 0.5, 0.90, size=20, justify="centre", bold=True)
-    _text(renderer, _edge_letter(-up), 0.5, 0.02, size=20, justify="centre", bold=True)
-    _text(renderer, _edge_letter(right), 0.97, 0.5, size=20, justify="right", bold=True)
-    _text(renderer, _edge_letter(-right), 0.03, 0.5, size=20, bold=True)
+    _text(renderer, edge_letter(up), 0.5, 0.90, size=20, justify="centre", bold=True)
+    _text(renderer, edge_letter(-up), 0.5, 0.02, size=20, justify="centre", bold=True)
+    _text(renderer, edge_letter(right), 0.97, 0.5, size=20, justify="right", bold=True)
+    _text(renderer, edge_letter(-right), 0.03, 0.5, size=20, bold=True)
     if legend:
         box = vtk.vtkLegendBoxActor()
         box.SetNumberOfEntries(len(legend))

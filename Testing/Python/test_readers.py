@@ -165,3 +165,80 @@ def test_streamline_errors(tmp_path):
     junk.write_bytes(b"garbage")
     with pytest.raises(InputReadError, match="cannot read"):
         read_streamlines(junk)
+
+
+def _nifti(tmp_path, volume, name="t1.nii.gz"):
+    geometry, array = volume
+    path = tmp_path / name
+    sitk.WriteImage(sitk_from_array(array.astype(np.float32), geometry), str(path))
+    return path
+
+
+def test_a_flipped_byte_in_a_compressed_nifti_is_refused(tmp_path, volume):
+    """nibabel stops at the last voxel and never checks the gzip trailer; the reader inflates the
+    file to its end, so a byte flipped in the compressed data is refused instead of giving wrong
+    voxels. Stored (level 0) deflate blocks keep the flipped file decodable, as a flip in real
+    compressed data often is."""
+    import gzip
+    path = _nifti(tmp_path, volume, "t1.nii")
+    raw = path.read_bytes()
+    packed = bytearray(gzip.compress(raw, compresslevel=0))
+    packed[len(packed) - 200] ^= 0x01                     # inside the voxel data, before the trailer
+    damaged = tmp_path / "t1.nii.gz"
+    damaged.write_bytes(bytes(packed))
+    import nibabel as nib
+    assert np.asarray(nib.load(str(damaged)).dataobj).size      # nibabel alone reads it without a word
+    with pytest.raises(InputReadError, match="damaged"):
+        read_image(damaged, role="T1")
+
+
+def _patched_nifti(tmp_path, volume, offset, fmt, value):
+    """An uncompressed NIfTI-1 with one header field overwritten in place (nibabel would repair it)."""
+    import struct
+    path = _nifti(tmp_path, volume, "t1.nii")
+    data = bytearray(path.read_bytes())
+    struct.pack_into("<" + fmt, data, offset, value)
+    bad = tmp_path / "bad.nii"
+    bad.write_bytes(bytes(data))
+    return bad
+
+
+@pytest.mark.parametrize("pixdim", [float("nan"), 0.0, -1.1])
+def test_broken_voxel_sizes_are_refused(tmp_path, volume, pixdim):
+    bad = _patched_nifti(tmp_path, volume, 80, "f", pixdim)          # pixdim[1]
+    with pytest.raises(InvalidImageError, match="voxel sizes"):
+        read_image(bad, role="T1")
+
+
+def test_an_image_without_orientation_is_refused(tmp_path, volume):
+    import struct
+    path = _nifti(tmp_path, volume, "t1.nii")
+    data = bytearray(path.read_bytes())
+    struct.pack_into("<hh", data, 252, 0, 0)                         # qform_code, sform_code
+    bad = tmp_path / "bad.nii"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(InvalidImageError, match="no orientation"):
+        read_image(bad, role="T1")
+
+
+def test_a_trk_cut_at_a_record_boundary_is_refused(tmp_path):
+    import nibabel as nib
+    lines = [np.array([[0.0, 0, i], [1, 1, i], [2, 2, i]], np.float32) for i in range(10)]
+    path = tmp_path / "cst.trk"
+    header = {nib.streamlines.Field.VOXEL_TO_RASMM: np.eye(4), nib.streamlines.Field.VOXEL_SIZES: (1.0, 1.0, 1.0),
+              nib.streamlines.Field.DIMENSIONS: (50, 50, 50)}
+    nib.streamlines.TrkFile(nib.streamlines.Tractogram(lines, affine_to_rasmm=np.eye(4)), header).save(str(path))
+    assert len(read_streamlines(path)) == 10
+    data = path.read_bytes()
+    record = 4 + 3 * 3 * 4                     # n_points, then 3 points of 3 float32
+    path.write_bytes(data[:len(data) - 4 * record])
+    with pytest.raises(InputReadError, match="holds 6 streamlines but its header declares 10"):
+        read_streamlines(path)
+
+
+def test_an_empty_cst_label_map_is_refused(tmp_path, volume):
+    geometry, array = volume
+    path = tmp_path / "cst.nii.gz"
+    sitk.WriteImage(sitk_from_array(np.zeros_like(array, dtype=np.uint8), geometry), str(path))
+    with pytest.raises(EmptyMaskError, match="has no voxel"):
+        read_cst(path)

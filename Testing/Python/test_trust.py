@@ -670,3 +670,104 @@ def test_progress_rows_written_before_the_first_update_have_every_column(tmp_pat
     with open(tmp_path / "progress.csv", newline="") as handle:
         header = next(csv.reader(handle))
     assert set(LOSS_FIELDS) <= set(header)
+
+
+def _planned_pair(small_grid_dir, capsys):
+    """An entry and target that the default planner joins on the small grid (searched, not assumed)."""
+    grid = load_grid(small_grid_dir)
+    free = np.argwhere(grid.free & ~grid.masks["entry"])
+    centre = free[np.argmin(np.linalg.norm(free - free.mean(axis=0), axis=1))]
+    target_text = ",".join(f"{v:.3f}" for v in grid.index_to_ras_points(centre.astype(float)))
+    for cell in np.argwhere(grid.masks["entry"])[::7]:
+        entry = ",".join(f"{v:.3f}" for v in grid.index_to_ras_points(cell.astype(float)))
+        if main(["plan", "--grid", str(small_grid_dir), "--planner", "arcs", "--entry", entry,
+                 "--target", target_text, "--kappa-max", "0.05"]) == 0:
+            capsys.readouterr()
+            return entry, target_text
+    pytest.skip("no feasible pair on the small grid")
+
+
+def test_plan_outputs_never_overwrite_the_commands_inputs(small_grid_dir, tmp_path, capsys):
+    entry, target = _planned_pair(small_grid_dir, capsys)
+    device = tmp_path / "device.json"
+    device.write_text((Path(__file__).resolve().parents[2] / "Resources" / "Devices" / "eden2020.json").read_text())
+    grid_json = (small_grid_dir / "grid.json").read_bytes()
+    common = ["plan", "--grid", str(small_grid_dir), "--planner", "arcs", "--entry", entry, "--target", target,
+              "--kappa-max", "0.05"]
+    for extra, message in ((["--out-steering", str(small_grid_dir / "grid.json")], "inside the grid folder"),
+                           (["--device", str(device), "--out-steering", str(device)], "is the --device file"),
+                           (["--out", str(tmp_path / "a.mrk.json"), "--out-steering", str(tmp_path / "a.mrk.json")],
+                            "name the same file")):
+        code = main(common + extra)
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (extra, err)
+    assert (small_grid_dir / "grid.json").read_bytes() == grid_json
+    assert load_grid(small_grid_dir).ndim == 3 and json.loads(device.read_text())["name"] == "eden2020"
+
+
+def test_two_outputs_are_written_together_or_not_at_all(small_grid_dir, tmp_path, capsys, monkeypatch):
+    """A full disk while the steering file is written leaves the curve file as it was, not new."""
+    entry, target = _planned_pair(small_grid_dir, capsys)
+    curve, steering = tmp_path / "plan.mrk.json", tmp_path / "steer.json"
+    curve.write_text("old curve")
+    steering.write_text("old steering")
+    real_write_text = Path.write_text
+
+    def full_disk(self, text, *args, **kwargs):
+        if self.name.startswith(".steer-"):
+            raise OSError(28, "No space left on device", str(self))
+        return real_write_text(self, text, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    code = main(["plan", "--grid", str(small_grid_dir), "--planner", "arcs", "--entry", entry, "--target", target,
+                 "--kappa-max", "0.05", "--out", str(curve), "--out-steering", str(steering)])
+    err = capsys.readouterr().err
+    assert code == 2 and "No space left" in err
+    assert curve.read_text() == "old curve" and steering.read_text() == "old steering"
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith((".plan-", ".steer-"))]   # no temporaries
+
+
+def test_grid_out_never_replaces_a_folder_holding_its_inputs_or_the_users_files(phantom, tmp_path, capsys):
+    import shutil
+    case = tmp_path / "case"
+    case.mkdir()
+    for role in ("t1", "tof"):
+        shutil.copy(phantom[role], case / Path(phantom[role]).name)
+    (case / "grid.json").write_text("{}")          # a folder that only looks like a grid folder
+    t1, tof = case / Path(phantom["t1"]).name, case / Path(phantom["tof"]).name
+    code = main(["grid", "--t1", str(t1), "--tof", str(tof), "--spacing", "4", "--extent", "120", "--out", str(case)])
+    err = capsys.readouterr().err
+    assert code == 2 and "inside --out" in err and t1.exists() and tof.exists()
+    grid = tmp_path / "grid"
+    assert main(["grid", "--t1", str(t1), "--tof", str(tof), "--spacing", "4", "--extent", "120",
+                 "--out", str(grid)]) == 0
+    (grid / "mynotes.txt").write_text("notes")
+    code = main(["grid", "--t1", str(t1), "--tof", str(tof), "--spacing", "4", "--extent", "120", "--out", str(grid)])
+    err = capsys.readouterr().err
+    assert code == 2 and "mynotes.txt" in err and (grid / "mynotes.txt").read_text() == "notes"
+    (grid / "mynotes.txt").unlink()
+    assert main(["grid", "--t1", str(t1), "--tof", str(tof), "--spacing", "4", "--extent", "120",
+                 "--out", str(grid)]) == 0            # a grid folder of the grid's own files is replaced
+
+
+def test_run_folders_are_replaced_only_when_they_hold_exactly_an_earlier_run(tmp_path):
+    from CatheterRLPlannerLib.errors import PlannerInputError
+    from CatheterRLPlannerLib.io_utils import check_output_folder, output_folder
+
+    users = tmp_path / "thesis"
+    users.mkdir()
+    (users / "run.json").write_text('{"anything": 1}')      # a run.json this program did not write
+    (users / "thesis.tex").write_text("chapter 1")
+    with pytest.raises(PlannerInputError, match="no earlier run of this program"):
+        check_output_folder(users)
+    run = tmp_path / "run"
+    with output_folder(run, {"command": "test"}) as work:
+        (work / "report.md").write_text("report")
+        (work / "figures").mkdir()
+        (work / "figures" / "a.png").write_bytes(b"png")
+    assert json.loads((run / "run.json").read_text())["files"] == ["figures/a.png", "report.md"]
+    check_output_folder(run)                                 # exactly an earlier run: replaceable
+    (run / "figures" / "mine.txt").write_text("mine")
+    with pytest.raises(PlannerInputError, match="figures/mine.txt"):
+        check_output_folder(run)
+    assert (users / "thesis.tex").read_text() == "chapter 1"

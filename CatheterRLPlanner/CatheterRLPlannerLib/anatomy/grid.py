@@ -870,9 +870,12 @@ def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
     if out_dir.exists() and not out_dir.is_dir():
         raise PlannerInputError(f"output '{out_dir}' exists and is not a folder")
     # The folder is replaced whole: never a folder that holds anything but a grid.
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "grid.json").exists():
-        raise PlannerInputError(f"output '{out_dir}' is a folder that is not a grid folder; choose a new or empty "
-                                "folder (a grid folder is replaced whole)")
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        foreign = _non_grid_files(out_dir)
+        if foreign:
+            raise PlannerInputError(f"output '{out_dir}' holds files that are not a grid's ({', '.join(foreign[:3])}"
+                                    f"{', ...' if len(foreign) > 3 else ''}); choose a new or empty folder (a grid "
+                                    "folder is replaced whole)")
     header = _nrrd_header(grid)
     volumes = {"occupancy.nrrd": grid.occupancy.astype(np.uint8),
                "clearance_mm.nrrd": grid.clearance_mm.astype(np.float32),
@@ -896,6 +899,22 @@ def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
 
 
 _REQUIRED_KEYS = ("ndim", "shape", "ijk_to_ras", "catheter_radius_mm")
+
+
+def _non_grid_files(folder: Path) -> list[str]:
+    """What in a folder is not part of a saved grid: files its grid.json does not list, and
+    subfolders that are not grids themselves (the 2D map is one). Everything when it has no grid.json."""
+    try:
+        listed = set(json.loads((folder / "grid.json").read_text()).get("files", [])) | {"grid.json"}
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return sorted(path.name for path in folder.iterdir())
+    foreign = []
+    for path in sorted(folder.iterdir()):
+        if path.is_dir() and not path.is_symlink():
+            foreign += [f"{path.name}/{name}" for name in _non_grid_files(path)]
+        elif path.name not in listed:
+            foreign.append(path.name)
+    return foreign
 
 
 def _summary_checksum(summary: dict) -> str:

@@ -143,6 +143,45 @@ def check_image_complete(path: str | os.PathLike, role: str = "image") -> None:
                              f"data, the file holds {found:,}); copy or export it again")
 
 
+def _check_gzip_crc(path: Path) -> None:
+    """Inflate a gzip file to its end, so that its CRC and length trailer are checked: nibabel stops
+    at the last voxel and never reads them, so a flipped byte would give wrong voxels silently."""
+    import gzip
+
+    with gzip.open(path, "rb") as handle:
+        while handle.read(1 << 22):
+            pass
+
+
+def _raw_nifti_header(path: Path):
+    """The NIfTI header as written: nibabel's loader repairs zero voxel sizes to 1 and would hide them."""
+    import gzip
+    import io
+
+    import nibabel as nib
+
+    opener = gzip.open if path.name.lower().endswith(".gz") else open
+    with opener(path, "rb") as handle:
+        raw = handle.read(540)
+    kind = nib.Nifti2Header if int.from_bytes(raw[:4], "little") == 540 or int.from_bytes(raw[:4], "big") == 540 \
+        else nib.Nifti1Header
+    return kind.from_fileobj(io.BytesIO(raw), check=False)
+
+
+def _check_nifti_geometry(header, path: Path, role: str) -> None:
+    """Refuse voxel sizes that are not positive finite numbers, and an image with no orientation
+    (qform and sform codes both 0), which ITK would place by its voxel sizes alone: a NaN size is
+    read as 1 mm, a zero one with a warning, a negative one mirrors the image."""
+    sizes = np.asarray(header["pixdim"][1:4], float)
+    if not np.all(np.isfinite(sizes)) or not np.all(sizes > 0):
+        raise InvalidImageError(f"{role} {_describe(path)} has voxel sizes (pixdim) {', '.join(f'{v:g}' for v in sizes)}; "
+                                "they must be positive numbers: fix the header or export the image again")
+    qform, sform = int(header["qform_code"]), int(header["sform_code"])
+    if qform == 0 and sform == 0:
+        raise InvalidImageError(f"{role} {_describe(path)} has no orientation (its qform and sform codes are 0), so "
+                                "it cannot be placed in patient space; export it again with its orientation")
+
+
 def _check_nifti(path: Path, role: str) -> None:
     """A NIfTI file decoded once with nibabel: every voxel its header declares must be there, and a
     floating-point one must hold no NaN (SimpleITK reads NaN as 0 and zero-fills a truncated file,
@@ -150,12 +189,15 @@ def _check_nifti(path: Path, role: str) -> None:
     import nibabel as nib
 
     try:
+        if path.name.lower().endswith(".gz"):
+            _check_gzip_crc(path)
         image = nib.load(str(path))
         values = np.asanyarray(image.dataobj)
     except Exception as error:           # EOFError, OSError, zlib and header errors: all damage
         reason = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
         raise InputReadError(f"cannot read {role} {_describe(path)}: it is truncated or damaged ({reason}); "
                              f"{IMAGE_HINT}") from None
+    _check_nifti_geometry(_raw_nifti_header(path), path, role)
     if not np.issubdtype(values.dtype, np.floating):
         return
     bad = int(np.count_nonzero(~np.isfinite(values)))
@@ -279,6 +321,12 @@ def read_streamlines(path: str | os.PathLike, coordinate_system: str | None = No
             raise InputReadError(f"cannot read {role} {_describe(path)} as {suffix} tractography ({error})") from None
         # nibabel returns streamlines in RAS+ millimetres ("RASMM") for both formats.
         lines = [np.asarray(s, dtype=float) for s in tractogram.streamlines]
+        # A .trk's header counts its streamlines (0: unknown); a file cut at a record boundary
+        # loads without error but with fewer (nibabel's header then reports what it read).
+        declared = _trk_declared_count(path) if suffix == ".trk" else None
+        if declared and len(lines) != declared:
+            raise InputReadError(f"{role} {_describe(path)} holds {len(lines)} streamlines but its header declares "
+                                 f"{declared}: the file is truncated or damaged; copy or export it again")
     elif suffix in (".vtk", ".vtp"):
         lines = _read_vtk_polylines(path, coordinate_system, role)
     else:
@@ -291,6 +339,20 @@ def read_streamlines(path: str | os.PathLike, coordinate_system: str | None = No
         if not np.all(np.isfinite(line)):
             raise InvalidImageError(f"{role} {_describe(path)} has NaN or infinite coordinates")
     return lines
+
+
+def _trk_declared_count(path: Path) -> int | None:
+    """``n_count`` of a TrackVis header (bytes 988-991; ``hdr_size`` 1000 at 996 gives the byte order)."""
+    import struct
+
+    with open(path, "rb") as handle:
+        header = handle.read(1000)
+    if len(header) < 1000:
+        return None
+    for order in "<>":
+        if struct.unpack_from(order + "i", header, 996)[0] == 1000:
+            return struct.unpack_from(order + "i", header, 988)[0]
+    return None
 
 
 def _read_vtk_polylines(path: Path, coordinate_system: str | None, role: str) -> list[np.ndarray]:
@@ -352,6 +414,9 @@ def read_cst(path: str | os.PathLike, tube_radius_mm: float = 2.0, coordinate_sy
         lines = read_streamlines(path, coordinate_system, role="CST streamlines")
         return CstInput(streamlines_ras=lines, tube_radius_mm=tube_radius_mm, source=str(path))
     image = read_label_image(path, role="CST label map", segment_names=segment_names)
+    if not np.any(sitk.GetArrayViewFromImage(image)):
+        raise EmptyMaskError(f"the CST {_describe(path)} has no voxel: a grid built from it would have no CST; "
+                             "check the file (or leave --cst out to plan without the tract)")
     return CstInput(mask_image=image, tube_radius_mm=tube_radius_mm, source=str(path))
 
 

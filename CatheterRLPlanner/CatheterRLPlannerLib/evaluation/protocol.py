@@ -397,16 +397,42 @@ def path_picture(grid, records: list[dict], path: Path, title: str) -> None:
                   label=PLANNER_LABELS.get(record["planner"], record["planner"]))
         axis.plot(*cells[0], "o", color=hex_color(ENTRY_POINT_COLOR), markersize=5)
         axis.plot(*cells[-1], "s", color=hex_color(TARGET_POINT_COLOR), markersize=5)
+    axis.plot([], [], "o", color=hex_color(ENTRY_POINT_COLOR), label="entry")
+    axis.plot([], [], "s", color=hex_color(TARGET_POINT_COLOR), label="target point")
+    axis.plot([], [], color=hex_color(STRUCTURE_COLORS["target"]), linewidth=1.0, label="target region")
     handles, labels = axis.get_legend_handles_labels()
     unique = dict(zip(labels, handles))
     axis.legend(unique.values(), unique.keys(), loc="upper right", fontsize=8)
-    axis.set_title(title, fontsize=10)
+    axis.set_title(title + "\nwhite: free; black: obstacles, their margins and outside the brain", fontsize=9)
     axis.set_xticks([])
     axis.set_yticks([])
+    _orient_axes(axis, grid, occupancy.shape)
     figure.tight_layout()
     with atomic_path(path) as tmp:
         figure.savefig(tmp, dpi=110, format="png")
     plt.close(figure)
+
+
+def _orient_axes(axis, grid, shape) -> None:
+    """The anatomical direction at each edge of a slice picture, and a 20 mm scale bar."""
+    from ..render import edge_letter
+
+    if grid.ndim == 3:
+        columns, rows = grid.index_to_ras[:3, 0], grid.index_to_ras[:3, 2]
+        spacing = float(grid.spacing_mm[0])
+    else:
+        columns, rows = grid.index_to_ras[:3, 0], grid.index_to_ras[:3, 1]
+        spacing = float(grid.spacing_mm[0])
+    style = dict(fontsize=11, fontweight="bold", transform=axis.transAxes, ha="center", va="center",
+                 bbox=dict(facecolor="white", edgecolor="none", pad=1.5))
+    axis.text(0.98, 0.5, edge_letter(columns), **style)
+    axis.text(0.02, 0.5, edge_letter(-columns), **style)
+    axis.text(0.5, 0.98, edge_letter(rows), **style)
+    axis.text(0.5, 0.02, edge_letter(-rows), **style)
+    length = 20.0 / spacing
+    x0, y0 = 0.04 * shape[0], 0.05 * shape[1]
+    axis.plot([x0, x0 + length], [y0, y0], color="white", linewidth=3)
+    axis.text(x0, y0 + 0.02 * shape[1], "20 mm", color="white", fontsize=8)
 
 
 def profile_plot(grid, records: list[dict], path: Path, title: str) -> bool:
@@ -578,6 +604,14 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
     return "\n".join(lines) + "\n"
 
 
+def _figure_pair(records: list[dict], fold: int) -> int:
+    """The pair the figures show: the first of the fold that the most planners solve (a pair no
+    curvature planner solves would show only the infeasible paths of A* and RRT*)."""
+    pairs = sorted({r["pair"] for r in records if r["fold"] == fold})
+    solved = {pair: sum(r["success"] for r in records if r["fold"] == fold and r["pair"] == pair) for pair in pairs}
+    return max(pairs, key=lambda pair: (solved[pair], -pair)) if pairs else 0
+
+
 def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.PathLike) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -587,14 +621,15 @@ def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.Path
               f"{config.dim}D: normalised features of every reached path (feasible or not)")
     figures[f"Normalised features ({'Fig. 4' if config.dim == 2 else 'Fig. 5'})"] = box_name
     first_fold = config.folds[0]
-    pair_records = [r for r in result["records"] if r["fold"] == first_fold and r["pair"] == 0]
+    pair = _figure_pair(result["records"], first_fold)
+    pair_records = [r for r in result["records"] if r["fold"] == first_fold and r["pair"] == pair]
     picture_name = f"paths_{config.dim}d_patient{first_fold}.png"
     path_picture(result["grids"][first_fold], pair_records, out_dir / picture_name,
-                 f"Patient {first_fold}, pair 0: each planner's path (Fig. 6)")
-    figures["Paths of each planner on one pair (Fig. 6)"] = picture_name
+                 f"Patient {first_fold}, pair {pair}: each planner's path (Fig. 6)")
+    figures[f"Paths of each planner on pair {pair} of patient {first_fold} (Fig. 6)"] = picture_name
     profile_name = f"clearance_profile_{config.dim}d_patient{first_fold}.png"
     if profile_plot(result["grids"][first_fold], pair_records, out_dir / profile_name,
-                    f"Patient {first_fold}, pair 0: clearance along each planner's path"):
+                    f"Patient {first_fold}, pair {pair}: clearance along each planner's path"):
         figures["Clearance along each planner's path on that pair"] = profile_name
     if config.dim == 3:
         from ..render import render_scene
@@ -607,7 +642,7 @@ def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.Path
             for view in ("sagittal", "closeup"):
                 name = f"render_3d_patient{first_fold}_{view}.png"
                 render_scene(result["grids"][first_fold], paths, out_dir / name, view, entries_ras=[first[0]],
-                             target_ras=first[-1])
+                             target_ras=first[-1], title=f"Patient {first_fold}, pair {pair}: {view} view")
                 figures[f"3D rendering, {view} view (Fig. 7)"] = name
     records = [{k: v for k, v in r.items() if k != "trajectory_ras"} for r in result["records"]]
     write_json_atomic(out_dir / f"evaluation_{config.dim}d.json",

@@ -52,7 +52,6 @@ from .heap import heap_pop, heap_push
 DEFAULT_HEADING_BINS = {2: 32, 3: 8}
 # The safest objective's rungs: extra clearance from the no-go structures (mm) tried largest first.
 SAFEST_RUNGS_MM = (2.0, 1.0, 0.5)
-SAFEST_MIN_EXTRA_S = 0.02
 
 # Search outcomes of the kernel.
 FOUND_OPTIMAL, EXHAUSTED, OUT_OF_BUDGET = 0, 1, 2
@@ -406,10 +405,16 @@ class LatticePlanner:
         SAFEST_LENGTH_RATIO times as long as the shortest; the shortest when no rung has one."""
         budget = min(max_length, SAFEST_LENGTH_RATIO * float(shortest[:, 10].sum()) * (1 + 1e-9))
         stats["safest_extra_mm"] = 0.0
-        # The rungs may take twice what the shortest search took (at least SAFEST_MIN_EXTRA_S): an
-        # anytime improvement, never more than about three times the shortest objective's time.
-        budget_s = min(budget_s, clock.elapsed_s + max(2.0 * clock.elapsed_s, SAFEST_MIN_EXTRA_S))
+        # The rungs may take twice what the shortest search took: an anytime improvement, at most
+        # about three times the shortest objective's time (docs/anatomy.md, "The safest objective").
+        budget_s = min(budget_s, clock.elapsed_s + 2.0 * clock.elapsed_s)
+        # The shortest path itself keeps some extra clearance: it is the shortest path of every rung
+        # up to that, and those rungs need no search.
+        kept = checker.nogo_min_mean_each(shortest[None], np.array([len(shortest)]))[0, 0] - checker.radius_mm
         for extra in SAFEST_RUNGS_MM:
+            if kept >= extra:
+                stats["safest_extra_mm"] = extra
+                return shortest
             raised = checker.raised(extra)
             ends = [raised.cell_to_mm(cell) for cell in (problem.start_cell, problem.goal_cell)]
             if not all(point_valid_mm(raised.free, raised.clearance, raised.spacing, raised.radius_mm, *point)
