@@ -360,7 +360,7 @@ class LatticePlanner:
                                   f"{bins} heading bins per quarter turn, {length_rule})", clock.elapsed_s, stats)
 
     def _search(self, problem: PlanningProblem, checker: CurveChecker, max_length: float, budget_s: float,
-                clock: Stopwatch, stats: dict, record: bool = True):
+                clock: Stopwatch, stats: dict, record: bool = True, seed_with_arcs: bool | None = None):
         """One lattice search on ``checker``'s map: (outcome, pieces or None, improved on arcs, expansions)."""
         device = problem.resolved_device
         kappa_max = device.kappa_max_per_mm
@@ -370,7 +370,7 @@ class LatticePlanner:
         goal = checker.cell_to_mm(problem.goal_cell)
         # The arcs planner's curve is an upper bound the search must beat (and the path if it cannot).
         seed = None
-        if self.seed_with_arcs:
+        if self.seed_with_arcs if seed_with_arcs is None else seed_with_arcs:
             seed, facts = self._arcs.shortest(problem, checker)
             if record:
                 stats["arcs"] = facts
@@ -405,9 +405,11 @@ class LatticePlanner:
         SAFEST_LENGTH_RATIO times as long as the shortest; the shortest when no rung has one."""
         budget = min(max_length, SAFEST_LENGTH_RATIO * float(shortest[:, 10].sum()) * (1 + 1e-9))
         stats["safest_extra_mm"] = 0.0
-        # The rungs may take twice what the shortest search took: an anytime improvement, at most
-        # about three times the shortest objective's time (docs/anatomy.md, "The safest objective").
-        budget_s = min(budget_s, clock.elapsed_s + 2.0 * clock.elapsed_s)
+        # The rungs' searches may take twice what the shortest search took, in all: an anytime
+        # improvement, about three times the shortest objective's time (docs/anatomy.md, "The
+        # safest objective"). Only search time counts, so a rung map built on a grid's first plan,
+        # or a first call's compilation, does not change which path a plan returns.
+        search_budget_s = min(2.0 * clock.elapsed_s, max(0.0, budget_s - clock.elapsed_s))
         # The shortest path itself keeps some extra clearance: it is the shortest path of every rung
         # up to that, and those rungs need no search.
         kept = checker.nogo_min_mean_each(shortest[None], np.array([len(shortest)]))[0, 0] - checker.radius_mm
@@ -420,9 +422,13 @@ class LatticePlanner:
             if not all(point_valid_mm(raised.free, raised.clearance, raised.spacing, raised.radius_mm, *point)
                        for point in ends):
                 continue
-            if clock.elapsed_s >= budget_s:
+            if search_budget_s <= 0:
                 break
-            _, pieces, _, _ = self._search(problem, raised, budget, budget_s, clock, stats, record=False)
+            # Unseeded: the rung's whole cost is its search, which stops at the budget.
+            started = clock.elapsed_s
+            _, pieces, _, _ = self._search(problem, raised, budget, started + search_budget_s, clock, stats,
+                                           record=False, seed_with_arcs=False)
+            search_budget_s -= clock.elapsed_s - started
             if pieces is not None and checker.valid(pieces):
                 stats["safest_extra_mm"] = extra
                 return pieces
