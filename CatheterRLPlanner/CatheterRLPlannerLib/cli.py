@@ -34,6 +34,11 @@ class _ExamplesFormatter(argparse.HelpFormatter):
         return super()._fill_text(text, width, indent)
 
 
+def _ras(point) -> str:
+    """An RAS point as the command line takes it back: 'R,A,S' to 0.1 mm."""
+    return ",".join(f"{float(v):.1f}" for v in point)
+
+
 def _float_list(text: str, count: int, what: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(","))
@@ -546,7 +551,7 @@ def _run_info(args: argparse.Namespace) -> int:
         print(f"patient {args.patient}: named targets for 'grid --patient {args.patient} --target NAME' "
               f"(default {patient.default_target})")
         for name, item in listing["targets"].items():
-            print(f"  {name:<16} centre RAS {','.join(f'{v:.1f}' for v in item['centre_ras'])}  "
+            print(f"  {name:<16} centre RAS {_ras(item['centre_ras'])}  "
                   f"radius {item['radius_mm']:.1f} mm")
         return 0
     from .anatomy.grid import load_grid
@@ -562,7 +567,7 @@ def _run_info(args: argparse.Namespace) -> int:
     point = listing["target_ras"]
     print(f"grid {tuple(grid.shape)} at {grid.spacing_mm[0]:g} mm; catheter radius {grid.catheter_radius_mm:g} mm; "
           "margins " + ", ".join(f"{name} {value:g}" for name, value in grid.margins_mm.items()) + " mm")
-    print("target: " + (f"RAS {','.join(f'{v:.1f}' for v in point)} ({listing['target_voxels']} voxels; "
+    print("target: " + (f"RAS {_ras(point)} ({listing['target_voxels']} voxels; "
                         f"{listing['target_description']}); plan and access use it without --target" if point
                         else "none (give plan --target R,A,S)"))
     rules = listing["entry_rules"]
@@ -572,15 +577,15 @@ def _run_info(args: argparse.Namespace) -> int:
         where.append(f"the {rules['hemisphere']} hemisphere")
     if rules.get("zone"):
         zone = rules["zone"]
-        where.append(f"within {zone['radius_mm']:g} mm of RAS {','.join(f'{v:.1f}' for v in zone['centre_ras'])}")
+        where.append(f"within {zone['radius_mm']:g} mm of RAS {_ras(zone['centre_ras'])}")
     print(f"entry region: {listing['entry_voxels']} voxels on the convexity, " + ", ".join(where))
     if listing["entry_voxels"]:
         low, high = listing["entry_bounds_ras"]
-        print(f"  RAS extent {','.join(f'{v:.1f}' for v in low)} to {','.join(f'{v:.1f}' for v in high)}")
+        print(f"  RAS extent {_ras(low)} to {_ras(high)}")
         print("  spread-out entries (paste into plan --entry):")
         for item in listing["entry_examples"]:
             distance = item.get("distance_to_target_mm")
-            print(f"    {','.join(f'{v:.1f}' for v in item['entry_ras'])}" +
+            print(f"    {_ras(item['entry_ras'])}" +
                   (f"   {distance:.1f} mm straight to the target" if distance is not None else ""))
     return 0
 
@@ -646,7 +651,7 @@ def _run_access(args: argparse.Namespace) -> int:
             print("safest entries (no-go clearance beyond the margins: the largest minimum, then the largest mean; "
                   "paste into plan --entry):")
             for item in summary["best_entries"]:
-                print(f"  {','.join(f'{v:.1f}' for v in item['entry_ras'])}   clearance min {item['min_clearance_mm']:.2f}"
+                print(f"  {_ras(item['entry_ras'])}   clearance min {item['min_clearance_mm']:.2f}"
                       f" / mean {item['mean_clearance_mm']:.2f} mm, length {item['length_mm']:.1f} mm")
     return 0
 
