@@ -36,7 +36,7 @@ class _ExamplesFormatter(argparse.HelpFormatter):
 
 def _ras(point) -> str:
     """An RAS point as the command line takes it back: 'R,A,S' to 0.1 mm."""
-    return ",".join(f"{float(v):.1f}" for v in point)
+    return ",".join(f"{round(float(v), 1) + 0.0:.1f}" for v in point)      # + 0.0: no "-0.0"
 
 
 def _float_list(text: str, count: int, what: str) -> tuple[float, ...]:

@@ -314,11 +314,16 @@ class LatticePlanner:
         self._arcs = ArcsPlanner(step_mm=self.step_mm)
 
     def prepare(self, grid: OccupancyGrid) -> None:
-        """The grid's arrays for the compiled checks, once per grid."""
+        """The grid's arrays for the compiled checks, once per grid: on a grid with no-go margins also
+        the safest objective's rung maps (the default objective), so no plan builds them."""
         self.prepared.get(grid, self._build)
 
     def _build(self, grid: OccupancyGrid) -> CurveChecker:
-        return CurveChecker(grid, self.step_mm)
+        checker = CurveChecker(grid, self.step_mm)
+        if any(value > 0 for value in grid.margins_mm.values()):
+            for extra in SAFEST_RUNGS_MM:
+                checker.raised(extra)
+        return checker
 
     def solve(self, problem: PlanningProblem) -> PlanResult:
         """The lattice's shortest feasible path (under the ``safest`` objective, then the safest rung's,
