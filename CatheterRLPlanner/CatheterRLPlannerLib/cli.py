@@ -18,6 +18,7 @@ from .errors import InputReadError, PlannerInputError, TrainingFailedError
 from .options import CONVERSIONS as CONVERSION_CHOICES, DEFAULT_CONVERSION
 
 EXIT_BAD_INPUT = 2
+MAX_BATCH_PAIRS = 1_000_000          # plan --pairs
 
 
 class _Parser(argparse.ArgumentParser):
@@ -440,15 +441,15 @@ def _read_pairs(path_text: str) -> list[tuple[tuple[float, ...], tuple[float, ..
     """The batch file: a JSON list of {"entry_ras": [R, A, S], "target_ras": [R, A, S]}."""
     import math
 
+    from .io_utils import read_json_file
+
     path = Path(path_text)
-    if not path.is_file():
-        raise InputReadError(f"--pairs '{path}' is not a file")
-    try:
-        payload = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise InputReadError(f"--pairs '{path}' is not valid JSON ({error})") from None
+    payload = read_json_file(path, "--pairs")
     if not isinstance(payload, list) or not payload:
         raise PlannerInputError(f"--pairs '{path}' must hold a non-empty JSON list of pairs")
+    if len(payload) > MAX_BATCH_PAIRS:
+        raise PlannerInputError(f"--pairs '{path}' holds {len(payload):,} pairs; a batch may hold at most "
+                                f"{MAX_BATCH_PAIRS:,}")
     pairs = []
     for index, item in enumerate(payload):
         points = []

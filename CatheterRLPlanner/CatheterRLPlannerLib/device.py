@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -148,12 +147,9 @@ def load_device(name_or_path: str | os.PathLike | None = None) -> Device:
             raise PlannerInputError(f"unknown device '{text}'; the presets are {', '.join(device_names())}, or give "
                                     "a device .json file")
         path = preset
-    if not path.is_file():
-        raise InputReadError(f"device file '{path}' does not exist")
-    try:
-        payload = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise InputReadError(f"device file '{path}' is not valid JSON ({error})") from None
+    from .io_utils import read_json_file
+
+    payload = read_json_file(path, "device file", max_bytes=2 ** 20)
     return device_from_dict(payload, f"device file '{path}'")
 
 

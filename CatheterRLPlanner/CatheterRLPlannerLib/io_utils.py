@@ -37,6 +37,33 @@ def atomic_path(final_path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+# Inputs of JSON are small; a larger file is refused before it is read (a pairs file of a million
+# pairs is about 80 MB).
+MAX_JSON_BYTES = 128 * 2 ** 20
+
+
+def read_json_file(path: str | os.PathLike, what: str, max_bytes: int = MAX_JSON_BYTES):
+    """A JSON file a user gave: refused in one line when it is missing, a folder, larger than
+    ``max_bytes``, not UTF-8, not JSON, or nested too deeply for the parser."""
+    from .errors import InputReadError
+
+    path = Path(path)
+    if path.is_dir():
+        raise InputReadError(f"{what} '{path}' is a folder, not a JSON file")
+    if not path.is_file():
+        raise InputReadError(f"{what} '{path}' does not exist")
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise InputReadError(f"{what} '{path}' is {size / 2 ** 20:.0f} MiB; a JSON input may be at most "
+                             f"{max_bytes / 2 ** 20:.0f} MiB")
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise InputReadError(f"{what} '{path}' is not valid JSON ({error})") from None
+    except RecursionError:
+        raise InputReadError(f"{what} '{path}' is nested too deeply to be JSON this program reads") from None
+
+
 def write_json_atomic(path: str | os.PathLike, payload: object) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")

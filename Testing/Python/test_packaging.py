@@ -116,3 +116,13 @@ def test_the_command_line_answers_help_without_the_heavy_imports():
             "heavy = [m for m in ('numpy', 'scipy', 'SimpleITK', 'torch') if m in sys.modules]; print(bad, heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "[] []", out
+
+
+def test_the_extensions_screenshot_and_icon_exist():
+    """Every file the extension's CMakeLists points at on the repository is in it."""
+    import re
+    text = (ROOT / "CMakeLists.txt").read_text()
+    urls = re.findall(r"https://raw\.githubusercontent\.com/[^/]+/[^/]+/[^/]+/([^\"\s]+)", text)
+    assert urls, "the CMakeLists names no repository file"
+    for relative in urls:
+        assert (ROOT / relative).is_file(), relative

@@ -771,3 +771,41 @@ def test_run_folders_are_replaced_only_when_they_hold_exactly_an_earlier_run(tmp
     with pytest.raises(PlannerInputError, match="figures/mine.txt"):
         check_output_folder(run)
     assert (users / "thesis.tex").read_text() == "chapter 1"
+
+
+def test_deeply_nested_or_huge_json_is_one_line(small_grid_dir, tmp_path, capsys):
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 1_000_000)
+    entry, target = _free_points(small_grid_dir)
+    for argv in (["plan", "--grid", str(small_grid_dir), "--pairs", str(deep)],
+                 ["plan", "--grid", str(small_grid_dir), "--entry", entry, "--target", target, "--device", str(deep)],
+                 ["train", "--config", str(deep), "--out", str(tmp_path / "run")]):
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 2 and "nested too deeply" in err and len(err.strip().splitlines()) == 1, (argv, err)
+    (tmp_path / "folder.json").mkdir()
+    code = main(["plan", "--grid", str(small_grid_dir), "--entry", entry, "--target", target,
+                 "--device", str(tmp_path / "folder.json")])
+    err = capsys.readouterr().err
+    assert code == 2 and "is a folder" in err
+    from CatheterRLPlannerLib.errors import InputReadError
+    from CatheterRLPlannerLib.io_utils import read_json_file
+    big = tmp_path / "big.json"
+    big.write_bytes(b" " * (3 * 2 ** 20))
+    with pytest.raises(InputReadError, match="at most 2 MiB"):
+        read_json_file(big, "pairs", max_bytes=2 * 2 ** 20)
+
+
+@pytest.mark.parametrize("pairs", ["1000000000", "-5", "0"])
+def test_evaluate_bounds_its_pairs_before_planning(tmp_path, capsys, pairs):
+    code = main(["evaluate", "--dim", "2", "--folds", "7", "--pairs", pairs, "--planners", "arcs",
+                 "--out", str(tmp_path / "eval")])
+    err = capsys.readouterr().err
+    assert code == 2 and "must be an integer in [1, 10,000]" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "eval").exists()
+
+
+def test_a_nan_point_is_named_plainly(small_grid_dir, capsys):
+    code = main(["plan", "--grid", str(small_grid_dir), "--entry", "nan,0,0", "--target", "0,0,0"])
+    err = capsys.readouterr().err
+    assert code == 2 and "not a finite point" in err and "np.float64" not in err, err

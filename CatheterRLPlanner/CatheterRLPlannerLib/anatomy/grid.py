@@ -352,7 +352,7 @@ class OccupancyGrid:
         """The grid cell holding an RAS point, checked to be inside the grid (and free)."""
         ras = np.asarray(ras, dtype=float).reshape(3)
         if not np.all(np.isfinite(ras)):
-            raise PlannerInputError(f"{role} RAS {tuple(ras)} is not a finite point")
+            raise PlannerInputError(f"{role} RAS {_point_text(ras)} is not a finite point")
         index = self.ras_to_index_points(ras)
         lo, hi = self.bounds_ras()
         if not self.contains_index(index)[0]:
@@ -937,6 +937,9 @@ def _read_regular(name: str, dir_fd: int, grid_dir: Path) -> bytes:
                              "with 'catheter-rl-planner grid'") from None
     if not stat.S_ISREG(info.st_mode):
         raise InputReadError(f"'{grid_dir / name}' is not a regular file")
+    from ..io_utils import MAX_JSON_BYTES
+    if name.endswith(".json") and info.st_size > MAX_JSON_BYTES:
+        raise InputReadError(f"'{grid_dir / name}' is {info.st_size / 2 ** 20:.0f} MiB, not a grid's summary")
     fd = os.open(name, os.O_RDONLY, dir_fd=dir_fd)
     with os.fdopen(fd, "rb") as handle:
         return handle.read()
@@ -991,6 +994,8 @@ def load_grid(grid_dir: str | os.PathLike) -> OccupancyGrid:
             summary = json.loads(_read_regular("grid.json", dir_fd, grid_dir).decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as error:
             raise InputReadError(f"cannot read '{grid_dir / 'grid.json'}' ({error})") from None
+        except RecursionError:
+            raise InputReadError(f"cannot read '{grid_dir / 'grid.json'}' (nested too deeply)") from None
         _check_summary(summary, grid_dir)
         if "manifest" in summary and "checksum" not in summary:
             raise InputReadError(f"'{grid_dir / 'grid.json'}' has a manifest but no checksum; it was changed after "

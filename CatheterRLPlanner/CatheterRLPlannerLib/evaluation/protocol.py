@@ -89,8 +89,19 @@ class EvaluationConfig:
         return self.resolved_device.kappa_max_per_mm
 
 
+# Pairs per test patient: enough for any study; the draw tries 500 times as many.
+MAX_PAIRS_PER_FOLD = 10_000
+
+
+def check_pairs_count(count) -> None:
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or not 1 <= count <= MAX_PAIRS_PER_FOLD:
+        raise PlannerInputError(f"the number of pairs per test patient must be an integer in [1, "
+                                f"{MAX_PAIRS_PER_FOLD:,}], got {count}")
+
+
 def draw_pairs(grid, count: int, seed: int) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
     """Entry (skull side) / target (target region) cell pairs joined through free space."""
+    check_pairs_count(count)
     rng = np.random.default_rng(seed)
     labels = connectivity_labels(grid.free)
     entries = np.argwhere(grid.masks["entry"])
@@ -154,6 +165,7 @@ def run_evaluation(config: EvaluationConfig, progress=None, grids: dict | None =
     it finishes.
     """
     grids = dict(grids or {})
+    check_pairs_count(config.pairs)
     for fold in config.folds:                 # fail fast on a missing model, before any task starts
         for name in config.planners:
             fold_planner(name, config, fold)

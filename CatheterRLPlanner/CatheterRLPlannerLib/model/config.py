@@ -204,13 +204,10 @@ class TrainConfig:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TrainConfig":
+        from ..io_utils import read_json_file
+
         path = Path(path)
-        try:
-            payload = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputReadError(f"config file '{path}' does not exist") from None
-        except json.JSONDecodeError as error:
-            raise InputReadError(f"config file '{path}' is not valid JSON ({error})") from None
+        payload = read_json_file(path, "config file", max_bytes=2 ** 20)
         if not isinstance(payload, dict):
             raise InputReadError(f"config file '{path}' must hold a JSON object")
         return cls.from_dict(payload)
