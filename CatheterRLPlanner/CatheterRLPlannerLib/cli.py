@@ -62,6 +62,8 @@ def _add_grid_parser(sub) -> None:
     src.add_argument("--t1", help="T1 image (NIfTI, NRRD, MHA, or a DICOM series folder)")
     src.add_argument("--tof", help="time-of-flight angiogram")
     src.add_argument("--cst", help="CST: label map, Slicer .seg.nrrd, or streamlines (.trk/.tck/.vtk/.vtp)")
+    src.add_argument("--t1-series", metavar="UID", help="the series to read when --t1 is a DICOM folder of several")
+    src.add_argument("--tof-series", metavar="UID", help="the series to read when --tof is a DICOM folder of several")
     src.add_argument("--patient", type=int, help="use patient N of the default cohort (generated on first use)")
     src.add_argument("--resolution", choices=("full", "reduced"), default="full",
                      help="cohort resolution for --patient (default: full)")
@@ -114,6 +116,17 @@ def _run_grid(args: argparse.Namespace) -> int:
         if not args.t1 or not args.tof:
             raise PlannerInputError("--t1 and --tof are required (or use --patient N)")
         t1, tof, cst, target_text = args.t1, args.tof, args.cst, args.target
+        from .anatomy.readers import read_image
+        for role, series in (("t1", args.t1_series), ("tof", args.tof_series)):
+            if series is not None:
+                if not Path(getattr(args, role)).is_dir():
+                    raise PlannerInputError(f"--{role}-series names a DICOM series, but --{role} is not a folder")
+                image = read_image(getattr(args, role), role.upper() if role == "t1" else "ToF", series=series)
+                image.SetMetaData("CatheterRLPlanner_Source", getattr(args, role))
+                if role == "t1":
+                    t1 = image
+                else:
+                    tof = image
         candidate = Path(args.t1).parent / "structures.json"
         structures_file = candidate if candidate.exists() else None
     target = parse_target(target_text, structures_file) if target_text else None
@@ -121,7 +134,8 @@ def _run_grid(args: argparse.Namespace) -> int:
 
     avoid = tuple(parse_avoid(text) for text in args.avoid)
     out_dir = Path(args.out).resolve()
-    for flag, value in (("--t1", t1), ("--tof", tof), ("--cst", cst), ("--target", target and target.label_path),
+    for flag, value in (("--t1", args.t1), ("--tof", args.tof), ("--cst", cst),
+                        ("--target", target and target.label_path),
                         *(("--avoid", spec.path) for spec in avoid)):
         if value and (out_dir == Path(value).resolve() or out_dir in Path(value).resolve().parents):
             raise PlannerInputError(f"{flag} '{value}' is inside --out '{args.out}', which is replaced whole: write "

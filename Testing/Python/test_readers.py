@@ -242,3 +242,44 @@ def test_an_empty_cst_label_map_is_refused(tmp_path, volume):
     sitk.WriteImage(sitk_from_array(np.zeros_like(array, dtype=np.uint8), geometry), str(path))
     with pytest.raises(EmptyMaskError, match="has no voxel"):
         read_cst(path)
+
+
+def test_a_dicom_folder_with_two_series_is_refused_unless_one_is_named(tmp_path, volume):
+    import shutil
+    geometry, array = volume
+    write_dicom_series(tmp_path / "a", array, geometry)
+    folder = tmp_path / "both"
+    shutil.copytree(tmp_path / "a", folder)
+    # A second series in the same folder: the same slices under another series UID, 20 mm away.
+    for path in sorted((tmp_path / "a").glob("*.dcm")):
+        image = sitk.ReadImage(str(path))
+        for key in image.GetMetaDataKeys():
+            image.SetMetaData(key, image.GetMetaData(key))
+        image.SetMetaData("0020|000e", "1.2.826.0.1.3680043.2.1125.2")
+        image.SetMetaData("0008|103e", "shifted")
+        origin = list(image.GetOrigin())
+        origin[0] -= 20.0                                  # LPS x: 20 mm to the right
+        image.SetOrigin(origin)
+        position = image.GetMetaData("0020|0032").split("\\")
+        image.SetMetaData("0020|0032", "\\".join([f"{float(position[0]) - 20.0:.6f}"] + position[1:]))
+        writer = sitk.ImageFileWriter()
+        writer.KeepOriginalImageUIDOn()
+        writer.SetFileName(str(folder / f"b_{path.name}"))
+        writer.Execute(image)
+    with pytest.raises(InputReadError, match="holds 2 DICOM series"):
+        read_image(folder, "T1")
+    chosen = read_image(folder, "T1", series="1.2.826.0.1.3680043.2.1125.1")
+    np.testing.assert_allclose(ImageGeometry.from_sitk(chosen).ijk_to_ras, geometry.ijk_to_ras, atol=1e-3)
+    assert chosen.GetMetaData("CatheterRLPlanner_DICOMSeries") == "1.2.826.0.1.3680043.2.1125.1"
+    with pytest.raises(InputReadError, match="has no series 9.9"):
+        read_image(folder, "T1", series="9.9")
+
+
+def test_a_dicom_series_with_missing_slices_is_refused(tmp_path):
+    geometry = oblique_geometry((12, 10, 12), (1.0, 1.0, 1.5), (5.0, -7.0, 3.0), (0.0, 0.0, 15.0))
+    array = np.arange(np.prod(geometry.shape), dtype=np.int16).reshape(geometry.shape)
+    write_dicom_series(tmp_path / "dicom", array, geometry)
+    for k in (4, 5, 6):
+        (tmp_path / "dicom" / f"slice{k:03d}.dcm").unlink()
+    with pytest.raises(InputReadError, match="not evenly spaced"):
+        read_image(tmp_path / "dicom", "T1")

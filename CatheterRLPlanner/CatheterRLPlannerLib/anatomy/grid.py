@@ -647,10 +647,17 @@ def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_t
 # Building from images
 # --------------------------------------------------------------------------------------------
 def _as_image(value: sitk.Image | str | os.PathLike, role: str) -> tuple[sitk.Image, str]:
+    """The image and where it came from (a DICOM folder with the series UID it was read from)."""
     if isinstance(value, sitk.Image):
         from .readers import validate_image
-        return validate_image(value, role), "<in memory>"
-    return read_image(value, role), str(value)
+        image = validate_image(value, role)
+        source = (image.GetMetaData("CatheterRLPlanner_Source") if image.HasMetaDataKey("CatheterRLPlanner_Source")
+                  else "<in memory>")
+    else:
+        image, source = read_image(value, role), str(value)
+    if image.HasMetaDataKey("CatheterRLPlanner_DICOMSeries"):
+        source = f"{source} (DICOM series {image.GetMetaData('CatheterRLPlanner_DICOMSeries')})"
+    return image, source
 
 
 def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.PathLike,

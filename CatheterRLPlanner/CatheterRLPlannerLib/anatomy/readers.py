@@ -206,11 +206,68 @@ def _check_nifti(path: Path, role: str) -> None:
                                 "(for example with 0) before building a grid")
 
 
-def read_image(path: str | os.PathLike, role: str = "image") -> sitk.Image:
-    """Read a 3D scalar image from any format SimpleITK reads, or from a DICOM series folder.
+def _dicom_series_files(folder: Path, role: str, series: str | None) -> tuple[str, list[str]]:
+    """The one series of a DICOM folder (``series``: its UID, when the folder holds several), and its
+    files; refused when the folder holds several and none is named, or when slices are missing."""
+    series_ids = list(sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(folder)))
+    if not series_ids:
+        raise InputReadError(f"{role} folder {_describe(folder)} holds no DICOM series; {IMAGE_HINT}")
+    if series is None and len(series_ids) > 1:
+        listing = "; ".join(f"{uid} ({len(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), uid))} files"
+                            f"{_series_description(folder, uid)})" for uid in series_ids)
+        raise InputReadError(f"{role} folder {_describe(folder)} holds {len(series_ids)} DICOM series: {listing}; "
+                             "name one with its --...-series option")
+    if series is not None and series not in series_ids:
+        raise InputReadError(f"{role} folder {_describe(folder)} has no series {series}; it has "
+                             f"{', '.join(series_ids)}")
+    uid = series or series_ids[0]
+    files = list(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), uid))
+    _check_slice_spacing(files, folder, role)
+    return uid, files
+
+
+def _series_description(folder: Path, uid: str) -> str:
+    first = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), uid)[0]
+    reader = sitk.ImageFileReader()
+    reader.SetFileName(first)
+    reader.ReadImageInformation()
+    text = reader.GetMetaData("0008|103e").strip() if reader.HasMetaDataKey("0008|103e") else ""
+    return f", '{text}'" if text else ""
+
+
+def _check_slice_spacing(files: list[str], folder: Path, role: str) -> None:
+    """Slices evenly spaced along the slice normal: a gap (missing slices) would stretch the volume."""
+    if len(files) < 3:
+        return
+    positions = []
+    normal = None
+    for name in files:
+        reader = sitk.ImageFileReader()
+        reader.SetFileName(name)
+        reader.ReadImageInformation()
+        if not reader.HasMetaDataKey("0020|0032"):
+            return
+        positions.append([float(v) for v in reader.GetMetaData("0020|0032").split("\\")])
+        if normal is None and reader.HasMetaDataKey("0020|0037"):
+            cosines = [float(v) for v in reader.GetMetaData("0020|0037").split("\\")]
+            normal = np.cross(cosines[:3], cosines[3:6])
+    if normal is None:
+        return
+    depth = np.sort(np.asarray(positions) @ normal)
+    gaps = np.diff(depth)
+    if gaps.min() <= 0 or gaps.max() > 1.5 * np.median(gaps):
+        missing = int(round(float(np.sum(gaps / np.median(gaps) - 1))))
+        raise InputReadError(f"{role} folder {_describe(folder)}: its slices are not evenly spaced (gaps of "
+                             f"{np.median(gaps):.3g} to {gaps.max():.3g} mm; about {max(missing, 1)} missing or "
+                             "duplicated); export the whole series again")
+
+
+def read_image(path: str | os.PathLike, role: str = "image", series: str | None = None) -> sitk.Image:
+    """Read a 3D scalar image from any format SimpleITK reads, or from a DICOM series folder
+    (``series``: the series UID, needed when the folder holds several).
 
     NIfTI, NRRD and MetaImage files are first checked to hold every voxel their header declares
-    (:func:`check_image_complete`).
+    (:func:`check_image_complete`); a DICOM series to have no missing slices.
     """
     path = Path(path)
     if not path.exists():
@@ -221,17 +278,11 @@ def read_image(path: str | os.PathLike, role: str = "image") -> sitk.Image:
         raise InputReadError(f"{role} {_describe(path)} is not a regular file or a folder; {IMAGE_HINT}")
     try:
         if path.is_dir():
-            series_ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(path))
-            if not series_ids:
-                raise InputReadError(f"{role} folder {_describe(path)} holds no DICOM series; {IMAGE_HINT}")
-            # A folder with several series is ambiguous; take the one with the most slices and say so
-            # in the image metadata rather than guessing silently.
-            best = max(series_ids, key=lambda sid: len(
-                sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path), sid)))
+            uid, files = _dicom_series_files(path, role, series)
             reader = sitk.ImageSeriesReader()
-            reader.SetFileNames(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path), best))
+            reader.SetFileNames(files)
             image = reader.Execute()
-            image.SetMetaData("CatheterRLPlanner_DICOMSeries", best)
+            image.SetMetaData("CatheterRLPlanner_DICOMSeries", uid)
         else:
             image = sitk.ReadImage(str(path))
     except InputReadError:
