@@ -809,3 +809,18 @@ def test_a_nan_point_is_named_plainly(small_grid_dir, capsys):
     code = main(["plan", "--grid", str(small_grid_dir), "--entry", "nan,0,0", "--target", "0,0,0"])
     err = capsys.readouterr().err
     assert code == 2 and "not a finite point" in err and "np.float64" not in err, err
+
+
+def test_a_fold_model_that_saw_its_test_patient_is_refused(tmp_path, capsys):
+    """A model whose card lists patient 7 among its training maps, given as fold 7's: refused."""
+    import shutil
+    models = Path(__file__).resolve().parents[2] / "Resources" / "Models" / "folds"
+    folder = tmp_path / "models"
+    folder.mkdir()
+    for suffix in (".safetensors", "_card.json"):         # fold 1's model (trained on 2-7) named as fold 7's
+        shutil.copy(models / f"ga3c_steer_2d_fold1{suffix}", folder / f"ga3c_steer_2d_fold7{suffix}")
+    code = main(["evaluate", "--dim", "2", "--folds", "7", "--pairs", "2", "--planners", "ga3c",
+                 "--model-dir", str(folder), "--out", str(tmp_path / "eval")])
+    err = capsys.readouterr().err
+    assert code == 2 and "was trained on patient 7" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "eval").exists()

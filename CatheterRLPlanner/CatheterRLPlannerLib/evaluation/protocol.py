@@ -33,7 +33,7 @@ from scipy import stats
 from ..device import Device, default_device
 from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path, write_json_atomic
-from ..model.model_io import fold_model_path
+from ..model.model_io import default_model_path, fold_model_path, training_patients
 from ..planning import PlanningProblem, make_planner
 from ..planning.lattice import LatticePlanner
 from ..planning.measure import plan_and_measure
@@ -129,19 +129,33 @@ def fold_grid(patient_id: int, config: EvaluationConfig, nogo_anatomy: bool = Tr
     return grid if config.dim == 3 else cohort.map2d_through_target(grid)
 
 
+def fold_model(config: EvaluationConfig, fold: int) -> Path:
+    """The GA3C model that plans held-out patient ``fold``: the config's, else the shipped fold model
+    (the shipped default model for fold 7); refused when missing or when its card lists the patient
+    among its training maps."""
+    model = config.model_paths.get(fold)
+    if model is None:
+        candidate = fold_model_path(config.dim, fold, action_space=config.ga3c_action_space)
+        if candidate.exists():
+            model = candidate
+        elif fold == 7:
+            model = default_model_path(config.dim, config.ga3c_action_space)
+        else:
+            raise InputReadError(f"no GA3C model for fold {fold}: '{candidate}' does not exist; train it with "
+                                 "Resources/Models/configs/train_folds.py or pass --model-dir")
+    model = Path(model)
+    if fold in training_patients(model):
+        raise InputReadError(f"the GA3C model for fold {fold} ('{model}') was trained on patient {fold} (its card "
+                             "lists it among its training maps); a test patient must be planned by a model that "
+                             "never saw it")
+    return model
+
+
 def fold_planner(name: str, config: EvaluationConfig, fold: int):
     """The planner ``name`` as the evaluation runs it on held-out patient ``fold``: GA3C with that
-    fold's model (one that never saw the patient) and the config's GA3C options."""
+    fold's model (:func:`fold_model`) and the config's GA3C options."""
     if name == "ga3c":
-        model = config.model_paths.get(fold)
-        if model is None:
-            candidate = fold_model_path(config.dim, fold, action_space=config.ga3c_action_space)
-            if candidate.exists():
-                model = str(candidate)
-            elif fold != 7:
-                raise InputReadError(f"no GA3C model for fold {fold}: '{candidate}' does not exist; train it with "
-                                     "Resources/Models/configs/train_folds.py or pass --model-dir")
-        return make_planner("ga3c", model_path=model, mode=config.ga3c_mode, k=config.ga3c_k,
+        return make_planner("ga3c", model_path=str(fold_model(config, fold)), mode=config.ga3c_mode, k=config.ga3c_k,
                             action_space=config.ga3c_action_space, reversed_fraction=config.ga3c_reversed_fraction,
                             reaim_insertions=config.ga3c_reaim_insertions, fallback=config.fallback,
                             kappa_max_per_mm=config.kappa_max_per_mm,
@@ -521,6 +535,17 @@ def _per_patient_table(records: list[dict], config: EvaluationConfig) -> list[st
     return lines + [""]
 
 
+def _model_listing(config: EvaluationConfig) -> list[str]:
+    """Which model file planned each test patient, with its SHA-256 (first 16 hex digits)."""
+    from ..io_utils import sha256_file
+
+    lines = ["## The GA3C models", "", "| test patient | model | SHA-256 |", "| --- | --- | --- |"]
+    for fold in config.folds:
+        model = fold_model(config, fold)
+        lines.append(f"| {fold} | `{model.name}` | `{sha256_file(model)[:16]}` |")
+    return lines + [""]
+
+
 def _ga3c_provenance(records: list[dict]) -> list[str]:
     """Where GA3C's feasible paths came from, and how many pieces the chosen curve has: a single
     piece is one arc from the insertion, planned before the policy's first step."""
@@ -598,6 +623,8 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
         present = {name for r in result["records"] if r.get("nogo") for name in r["nogo"]}
         lines += markdown_section(summary["nogo"], present)
     lines += _ga3c_provenance(result["records"])
+    if "ga3c" in config.planners:
+        lines += _model_listing(config)
     lines += ["## Mann-Whitney U tests (two-sided), GA3C against each baseline, reached paths", ""]
     for comparison, tests in summary["tests"].items():
         baseline = comparison.split("_vs_")[1]

@@ -36,6 +36,19 @@ def card_path_for(model_path: str | os.PathLike) -> Path:
     return model_path.with_name(f"{stem}_card.json")
 
 
+def training_patients(model_path: str | os.PathLike) -> set[int]:
+    """The cohort patients a model's card lists among its training maps (empty without a card)."""
+    from ..io_utils import read_json_file
+
+    card_path = card_path_for(model_path)
+    if not card_path.is_file():
+        return set()
+    card = read_json_file(card_path, "model card", max_bytes=16 * 2 ** 20)
+    maps = card.get("training_maps") if isinstance(card, dict) else None
+    return {int(item["patient"]) for item in maps or [] if isinstance(item, dict) and item.get("source") == "cohort"
+            and isinstance(item.get("patient"), int)}
+
+
 def save_model_weights(network: ActorCritic, path: str | os.PathLike) -> Path:
     """Write the network's weights as safetensors, atomically (the card is the caller's)."""
     from safetensors.torch import save_file
