@@ -824,3 +824,22 @@ def test_a_fold_model_that_saw_its_test_patient_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "was trained on patient 7" in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "eval").exists()
+
+
+@pytest.mark.parametrize("field, value", [("t_max", 10 ** 9), ("envs_per_agent", 10 ** 8), ("eval_episodes", 10 ** 12),
+                                          ("synthetic_shape", [100_000, 100_000]), ("agents", 10 ** 6)])
+def test_training_sizes_are_bounded_before_anything_is_allocated(tmp_path, capsys, field, value):
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({field: value}))
+    code = main(["train", "--config", str(config), "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert code == 2 and field in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_ga3c_rollouts_are_bounded(small_grid_dir, capsys):
+    entry, target = _free_points(small_grid_dir)
+    code = main(["plan", "--entry-anywhere", "--grid", str(small_grid_dir), "--planner", "ga3c", "--ga3c-k", "1000000",
+                 "--entry", entry, "--target", target])
+    err = capsys.readouterr().err
+    assert code == 2 and "must be in [1, 4096]" in err, err

@@ -145,9 +145,15 @@ class TrainConfig:
             raise PlannerInputError(f"holdout patient {self.holdout_patient} is also a training patient")
         if self.optimizer not in ("adam", "rmsprop"):
             raise PlannerInputError(f"optimizer must be 'adam' or 'rmsprop', got {self.optimizer!r}")
-        for name in ("agents", "envs_per_agent", "t_max", "total_steps", "segments_per_update"):
-            if getattr(self, name) < 1:
-                raise PlannerInputError(f"{name} must be >= 1, got {getattr(self, name)}")
+        # Upper bounds before anything is allocated: each is far beyond what one machine trains with.
+        for name, high in (("agents", 256), ("envs_per_agent", 4096), ("t_max", 10_000), ("total_steps", 10 ** 12),
+                           ("segments_per_update", 4096), ("eval_episodes", 100_000), ("synthetic_maps", 100_000),
+                           ("predictor_max_batch_agents", 4096), ("torch_threads", 256)):
+            value = getattr(self, name)
+            if not 1 <= value <= high and not (name == "eval_episodes" and value == 0):
+                raise PlannerInputError(f"{name} must be in [1, {high:,}], got {value}")
+        if len(self.synthetic_shape) not in (2, 3) or not all(8 <= n <= 512 for n in self.synthetic_shape):
+            raise PlannerInputError(f"synthetic_shape must be 2 or 3 sizes in [8, 512], got {self.synthetic_shape}")
         if not 0 < self.gamma <= 1:
             raise PlannerInputError(f"gamma must be in (0, 1], got {self.gamma}")
         if self.temperature_end <= 0 or self.temperature_start <= 0:

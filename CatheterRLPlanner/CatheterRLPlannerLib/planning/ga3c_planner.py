@@ -81,6 +81,8 @@ VIEW_MIN_FACTOR = 2
 # Rollouts of best_of_k per (action space, dimension). A steering rollout's insertion heading is
 # part of the plan; 64 rollouts with half of them reversed are what make the plans smoother than
 # RRT*'s on held-out patients, in 2D and 3D (README).
+# Rollouts per plan: one batch of states per step; 4096 is 64 times the steering default.
+MAX_K = 4096
 DEFAULT_K = {("grid", 2): 8, ("grid", 3): 8, ("steer", 2): 64, ("steer", 3): 64}
 # The fraction of steering rollouts planned from the target back to the entry (see the module
 # docstring): the crowded end of a path is near the target, and a rollout that starts there may
@@ -195,8 +197,8 @@ class GA3CPlanner:
             raise PlannerInputError(f"GA3C mode must be one of {MODES}, got {self.mode!r}")
         if self.fallback not in (None, "astar", "lattice"):
             raise PlannerInputError(f"fallback must be 'lattice', 'astar' or none, got {self.fallback!r}")
-        if self.k is not None and self.k < 1:
-            raise PlannerInputError(f"k must be >= 1, got {self.k}")
+        if self.k is not None and not 1 <= self.k <= MAX_K:
+            raise PlannerInputError(f"k (GA3C's rollouts per plan) must be in [1, {MAX_K}], got {self.k}")
         if not 0.0 <= self.dropout < 1.0:
             raise PlannerInputError(f"the MC-dropout rate must be in [0, 1), got {self.dropout}")
         if not self.temperature > 0:
