@@ -31,6 +31,13 @@ def atomic_path(final_path: str | os.PathLike) -> Iterator[Path]:
         os.umask(umask)
         os.chmod(tmp_path, 0o666 & ~umask)
         os.replace(tmp_path, final_path)
+    except OSError as error:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        if error.filename is not None and Path(error.filename) == tmp_path:
+            # The user asked for the final file, not for its temporary twin: name that one.
+            raise OSError(error.errno, error.strerror, str(final_path)) from None
+        raise
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()

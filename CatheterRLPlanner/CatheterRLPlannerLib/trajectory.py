@@ -261,12 +261,17 @@ def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None
                              point_count=len(points))
 
 
+def check_step_mm(step_mm: float) -> None:
+    """The trajectory sampling step every front end takes (``--step-mm``), checked once for all planners."""
+    if not (np.isfinite(step_mm) and MIN_STEP_MM <= step_mm <= MAX_STEP_MM):
+        raise PlannerInputError(f"the trajectory step must be in [{MIN_STEP_MM}, {MAX_STEP_MM}] mm, got {step_mm} mm")
+
+
 def convert_paths(waypoints_list: list[np.ndarray], grid: OccupancyGrid, step_mm: float = DEFAULT_STEP_MM,
                   conversion: str = DEFAULT_CONVERSION) -> list[np.ndarray]:
     """The shared curvilinear conversion of planners' waypoints (see the module docstring); the
     corridor fits several paths in one batch."""
-    if not (np.isfinite(step_mm) and MIN_STEP_MM <= step_mm <= MAX_STEP_MM):
-        raise PlannerInputError(f"the trajectory step must be in [{MIN_STEP_MM}, {MAX_STEP_MM}] mm, got {step_mm} mm")
+    check_step_mm(step_mm)
     if conversion == "corridor":
         return corridor_trajectories(waypoints_list, grid, step_mm)
     if conversion == "interpolating":

@@ -723,6 +723,7 @@ def test_two_outputs_are_written_together_or_not_at_all(small_grid_dir, tmp_path
                  "--kappa-max", "0.05", "--out", str(curve), "--out-steering", str(steering)])
     err = capsys.readouterr().err
     assert code == 2 and "No space left" in err
+    assert str(steering) in err and ".steer-" not in err, err        # the file the user named, not a temporary
     assert curve.read_text() == "old curve" and steering.read_text() == "old steering"
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith((".plan-", ".steer-"))]   # no temporaries
 
@@ -843,3 +844,13 @@ def test_ga3c_rollouts_are_bounded(small_grid_dir, capsys):
                  "--entry", entry, "--target", target])
     err = capsys.readouterr().err
     assert code == 2 and "must be in [1, 4096]" in err, err
+
+
+@pytest.mark.parametrize("planner", ["lattice", "arcs", "astar"])
+@pytest.mark.parametrize("step", ["0", "nan"])
+def test_a_bad_trajectory_step_is_refused_by_every_planner(small_grid_dir, capsys, planner, step):
+    entry, target = _free_points(small_grid_dir)
+    code = main(["plan", "--entry-anywhere", "--grid", str(small_grid_dir), "--planner", planner, "--step-mm", step,
+                 "--entry", entry, "--target", target])
+    err = capsys.readouterr().err
+    assert code == 2 and "trajectory step" in err, (planner, step, err)

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..trajectory import (DEFAULT_CONVERSION, DEFAULT_STEP_MM, MIN_STEP_MM, TrajectoryMetrics, evaluate_path,
-                          trajectory_metrics)
+from ..trajectory import (DEFAULT_CONVERSION, DEFAULT_STEP_MM, MIN_STEP_MM, TrajectoryMetrics, check_step_mm,
+                          evaluate_path, trajectory_metrics)
 from .contract import Planner, PlanningProblem, PlanResult, PlanStatus
 
 # Metric keys a plan that reached nothing reports as None (the CLI's JSON keeps its shape either way).
@@ -82,6 +82,7 @@ class MeasuredPlan:
 def measure_result(result: PlanResult, problem: PlanningProblem, conversion: str = DEFAULT_CONVERSION,
                    step_mm: float = DEFAULT_STEP_MM) -> MeasuredPlan:
     """Measure a planner's result on its problem and judge its feasibility (see the module docstring)."""
+    check_step_mm(step_mm)          # for every planner, not only those whose waypoints are resampled
     if not result.success:
         return MeasuredPlan(result, None, None, reached=False)
     grid = problem.grid
@@ -126,4 +127,5 @@ def end_moves(problem: PlanningProblem, entry_ras, target_ras) -> dict:
 def plan_and_measure(planner: Planner, problem: PlanningProblem, conversion: str = DEFAULT_CONVERSION,
                      step_mm: float = DEFAULT_STEP_MM) -> MeasuredPlan:
     """Solve ``problem`` with ``planner``, then :func:`measure_result`: a success is a feasible path."""
+    check_step_mm(step_mm)                      # before the planning, not after it
     return measure_result(planner.solve(problem), problem, conversion, step_mm)
