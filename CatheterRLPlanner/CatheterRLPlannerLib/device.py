@@ -92,7 +92,13 @@ class Device:
             changes["kappa_max_per_mm"] = float(kappa_max_per_mm)
         if diameter_mm is not None:
             changes["diameter_mm"] = float(diameter_mm)
-        return dataclasses.replace(self, **changes) if changes else self
+        changes = {key: value for key, value in changes.items() if getattr(self, key) != value}
+        if not changes:
+            return self
+        # The preset's description no longer holds for the changed values: say so in it.
+        overridden = ", ".join(f"{key} {value:g}" for key, value in changes.items())
+        return dataclasses.replace(self, **changes,
+                                   description=f"{self.description} Overridden here: {overridden}.".strip())
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

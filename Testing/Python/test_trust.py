@@ -854,3 +854,12 @@ def test_a_bad_trajectory_step_is_refused_by_every_planner(small_grid_dir, capsy
                  "--entry", entry, "--target", target])
     err = capsys.readouterr().err
     assert code == 2 and "trajectory step" in err, (planner, step, err)
+
+
+def test_an_overridden_preset_says_so_in_its_description():
+    from CatheterRLPlannerLib.device import load_device
+    rigid = load_device("rigid")
+    curved = rigid.with_overrides(kappa_max_per_mm=0.014)
+    assert "only straight insertions" in curved.description and "Overridden here: kappa_max_per_mm 0.014" in \
+        curved.description
+    assert rigid.with_overrides(diameter_mm=rigid.diameter_mm) is rigid        # no change, no note
