@@ -255,7 +255,7 @@ def test_a_grid_output_folder_of_something_else_is_not_replaced(phantom, tmp_pat
     (precious / "notes.txt").write_text("keep me")
     code = main(["grid", "--t1", str(phantom["t1"]), "--tof", str(phantom["tof"]), "--extent", "120", "--spacing", "4",
                  "--out", str(precious)])
-    assert code == 2 and "not a grid folder" in capsys.readouterr().err
+    assert code == 2 and "not a grid's" in capsys.readouterr().err
     assert (precious / "notes.txt").read_text() == "keep me"
 
 
