@@ -8,7 +8,7 @@ in 2D and 3D:
   ``map_coordinates``): every single circular arc from the entry to the target with curvature <=
   kappa_max, over a fine grid of insertion headings (angle to the chord) and bending planes,
   sampled every 0.5 mm, and the straight line, feasible when inside the grid with clearance >= the
-  catheter radius at every sample (the metrics' rule, and the issue's count);
+  catheter radius at every sample (the metrics' rule);
 * ``arcs`` (and ``lattice`` when registered), planned and measured as the CLI does.
 
 It prints, per dimension, how many pairs each solves, whether ``arcs`` solves every pair the brute

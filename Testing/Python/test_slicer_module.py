@@ -284,7 +284,7 @@ def test_every_panel_widget_is_bound_to_a_parameter_and_back():
     bound = {prop.find("string").text for prop in ui.iter("property") if prop.get("name") == "SlicerParameterName"}
     fields = _parameter_names(MODULE_DIR / "CatheterRLPlanner.py")
     assert bound == fields, (bound ^ fields)
-    # The safety controls the issue of clinical planning asks for are on the panel.
+    # The safety controls a clinical planner needs are on the panel.
     assert {"avoidVentricles", "avoidSulci", "avoidMidline", "marginMm", "objective", "entryZone",
             "entryZoneRadiusMm", "devicePreset"} <= bound
 

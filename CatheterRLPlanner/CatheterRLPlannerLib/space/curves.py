@@ -27,7 +27,7 @@ from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
 
 PIECE_WIDTH = 11
-# Samples of a checked curve are this far apart at most: the spacing of the brute-force
+# Samples of a checked curve are this far apart at most: the spacing of the brute-force
 # reference, and a quarter of a 2 mm voxel.
 DEFAULT_CHECK_STEP_MM = 0.5
 # The smallest step of the whole-curve certification (mm): a curve that comes within this step
