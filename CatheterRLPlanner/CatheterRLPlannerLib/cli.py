@@ -482,7 +482,7 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
     """Every pair of the batch on one grid with one planner, prepared once."""
     from .anatomy.grid import load_grid
     from .planning import PlanningProblem
-    from .planning.contract import Stopwatch
+    from .planning.contract import PlanStatus, Stopwatch
     from .planning.measure import end_moves, plan_and_measure
     from .trajectory import DEFAULT_STEP_MM
 
@@ -507,8 +507,8 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
             role = getattr(error, "role", None)
             if role not in ("entry", "target"):
                 raise
-            problems.append((None, {"status": "invalid_start" if role == "entry" else "invalid_goal",
-                                    "reason": str(error)}))
+            status = PlanStatus.INVALID_START if role == "entry" else PlanStatus.INVALID_GOAL
+            problems.append((None, {"status": status.value, "reason": str(error)}))
     clock = Stopwatch()
     planner.prepare(grid)
     prepare_s = clock.elapsed_s

@@ -186,9 +186,14 @@ def check_output_folder(final_dir: str | os.PathLike, marker: str = RUN_MARKER) 
                                     f"({marker}); choose a new or empty folder (an output folder is replaced whole)")
         if foreign:
             raise PlannerInputError(f"output '{final_dir}' holds files its earlier run did not write "
-                                    f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); move them or "
-                                    "choose another folder (an output folder is replaced whole)")
+                                    f"({names_text(foreign)}); move them or choose another folder (an output "
+                                    "folder is replaced whole)")
     return final_dir
+
+
+def names_text(names: list[str], shown: int = 3) -> str:
+    """The first ``shown`` names, comma-separated, and '...' when there are more (for one-line errors)."""
+    return ", ".join(names[:shown]) + (", ..." if len(names) > shown else "")
 
 
 def folder_files(folder: Path) -> list[str]:

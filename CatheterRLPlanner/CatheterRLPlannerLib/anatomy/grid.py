@@ -30,7 +30,7 @@ import SimpleITK as sitk
 
 from ..errors import (EmptyMaskError, InObstacleError, InputReadError, NoOverlapError, OutsideGridError,
                       PlannerInputError)
-from ..io_utils import atomic_folder, sha256_file, write_json_atomic
+from ..io_utils import atomic_folder, names_text, sha256_file, write_json_atomic
 from .geometry import LPS_TO_RAS, ImageGeometry, array_from_sitk
 from .rasterize import rasterize_tubes
 from .readers import CstInput, boxes_overlap, image_bounds_ras, read_image, read_label_image
@@ -572,22 +572,23 @@ def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_
         from .regions import convexity_depth_mm
         hull_depth, tolerance = convexity_depth_mm(brain, spacing)
         shell &= hull_depth <= reach + 2.0 * tolerance
-    if min_height_mm is not None and centroid_ras is not None and shell.any():
-        cells = np.argwhere(shell)
-        ndim = brain.ndim
-        s_coordinate = cells @ index_to_ras[2, :ndim] + index_to_ras[2, ndim]
-        low = s_coordinate < centroid_ras[2] + min_height_mm
-        shell[tuple(cells[low].T)] = False
-    if hemisphere is not None and shell.any():
+    if not shell.any():
+        return shell
+    # The height, hemisphere and zone rules, on the shell's cells (their RAS computed once).
+    cells = np.argwhere(shell)
+    ndim = brain.ndim
+    ras = cells @ index_to_ras[:3, :ndim].T + index_to_ras[:3, ndim]
+    keep = np.ones(len(cells), dtype=bool)
+    if min_height_mm is not None and centroid_ras is not None:
+        keep &= ras[:, 2] >= centroid_ras[2] + min_height_mm
+    if hemisphere is not None:
         # Entries on the target's side of the midline only (a path may not cross it).
-        cells = np.argwhere(shell)
-        ndim = brain.ndim
-        ras = cells @ index_to_ras[:3, :ndim].T + index_to_ras[:3, ndim]
         side = ras @ np.asarray(hemisphere["normal_ras"], float) - float(hemisphere["offset_mm"])
-        shell[tuple(cells[side * float(hemisphere["sign"]) <= 0].T)] = False
-    if rules.get("entry_zone") and shell.any():
-        from .regions import zone_mask
-        shell &= zone_mask(shell.shape, index_to_ras, rules["entry_zone"])
+        keep &= side * float(hemisphere["sign"]) > 0
+    zone = rules.get("entry_zone")
+    if zone:
+        keep &= np.linalg.norm(ras - np.asarray(zone["centre_ras"], float), axis=1) <= float(zone["radius_mm"])
+    shell[tuple(cells[~keep].T)] = False
     return shell
 
 
@@ -752,11 +753,10 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
         from .regions import empty_zone_error, nearest_entry_ras
         unzoned = dict(grid.metadata)
         unzoned.pop("entry_zone")
-        brain = ~grid.masks["outside_brain"]
-        everywhere = _entry_mask(brain, grid.free, grid.spacing_mm, grid.index_to_ras, grid.catheter_radius_mm,
-                                 grid.metadata.get("entry_min_height_mm"), centroid_ras, rules=unzoned)
-        grid.masks["entry"] = everywhere
-        raise empty_zone_error(metadata["entry_zone"], nearest_entry_ras(grid, zone[:3]))
+        everywhere = _entry_mask(~grid.masks["outside_brain"], grid.free, grid.spacing_mm, grid.index_to_ras,
+                                 grid.catheter_radius_mm, grid.metadata.get("entry_min_height_mm"), centroid_ras,
+                                 rules=unzoned)
+        raise empty_zone_error(metadata["entry_zone"], nearest_entry_ras(grid, zone[:3], everywhere))
     return grid
 
 
@@ -880,9 +880,8 @@ def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
     if out_dir.is_dir() and any(out_dir.iterdir()):
         foreign = _non_grid_files(out_dir)
         if foreign:
-            raise PlannerInputError(f"output '{out_dir}' holds files that are not a grid's ({', '.join(foreign[:3])}"
-                                    f"{', ...' if len(foreign) > 3 else ''}); choose a new or empty folder (a grid "
-                                    "folder is replaced whole)")
+            raise PlannerInputError(f"output '{out_dir}' holds files that are not a grid's ({names_text(foreign)}); "
+                                    "choose a new or empty folder (a grid folder is replaced whole)")
     header = _nrrd_header(grid)
     volumes = {"occupancy.nrrd": grid.occupancy.astype(np.uint8),
                "clearance_mm.nrrd": grid.clearance_mm.astype(np.float32),

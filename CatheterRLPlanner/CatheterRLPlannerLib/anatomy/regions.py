@@ -46,20 +46,21 @@ def convexity_depth_mm(brain: np.ndarray, spacing_mm: np.ndarray) -> tuple[np.nd
     return depth[np.ix_(*index)], float(coarse_spacing.max())
 
 
-def entry_cells(grid) -> np.ndarray:
-    """The entry region's cells, (N, ndim) grid indices."""
-    mask = grid.masks.get("entry")
+def entry_cells(grid, mask: np.ndarray | None = None) -> np.ndarray:
+    """The entry region's cells (or those of ``mask``), (N, ndim) grid indices."""
+    mask = grid.masks.get("entry") if mask is None else mask
     return np.argwhere(mask) if mask is not None else np.zeros((0, grid.ndim), int)
 
 
-def entry_points_ras(grid) -> np.ndarray:
-    """The entry region's voxel centres in RAS (N, 3)."""
-    return grid.index_to_ras_points(entry_cells(grid))
+def entry_points_ras(grid, mask: np.ndarray | None = None) -> np.ndarray:
+    """The entry region's voxel centres (or those of ``mask``) in RAS (N, 3)."""
+    return grid.index_to_ras_points(entry_cells(grid, mask))
 
 
-def nearest_entry_ras(grid, ras) -> tuple[np.ndarray, float] | None:
-    """The entry-region voxel centre nearest an RAS point and its distance (mm); None without entries."""
-    points = entry_points_ras(grid)
+def nearest_entry_ras(grid, ras, mask: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
+    """The entry-region voxel centre (or ``mask``'s) nearest an RAS point and its distance (mm); None
+    without entries."""
+    points = entry_points_ras(grid, mask)
     if not len(points):
         return None
     distances = np.linalg.norm(points - np.asarray(ras, float).reshape(1, 3), axis=1)
@@ -123,15 +124,6 @@ def region_summary(grid, count: int = SUMMARY_ENTRY_COUNT) -> dict:
         rules["zone"] = grid.metadata["entry_zone"]
     summary["entry_rules"] = rules
     return summary
-
-
-def zone_mask(grid_shape, index_to_ras: np.ndarray, zone: dict) -> np.ndarray:
-    """Cells whose centre lies within the zone's sphere (``centre_ras``, ``radius_mm``)."""
-    ndim = len(grid_shape)
-    cells = np.indices(grid_shape).reshape(ndim, -1).T
-    ras = cells @ index_to_ras[:3, :ndim].T + index_to_ras[:3, ndim]
-    inside = np.linalg.norm(ras - np.asarray(zone["centre_ras"], float), axis=1) <= float(zone["radius_mm"])
-    return inside.reshape(grid_shape)
 
 
 def empty_zone_error(zone: dict, nearest: tuple[np.ndarray, float] | None) -> EmptyMaskError:
