@@ -46,9 +46,9 @@ def path_findings(grid, points_ras: np.ndarray) -> dict:
 def entry_angle_deg(grid, entry_cell, points_ras: np.ndarray) -> float | None:
     """The angle between the path's first tangent and the brain surface's inward normal at the entry
     (degrees; None where the grid has no surface there)."""
-    from ..space.curves import CurveChecker
+    from ..space.curves import inward_normal_mm
 
-    normal_mm = CurveChecker(grid, 1.0).inward_normal_mm(entry_cell)
+    normal_mm = inward_normal_mm(grid, entry_cell)
     points = np.asarray(points_ras, float)
     if normal_mm is None or len(points) < 2:
         return None

@@ -705,22 +705,29 @@ class CurveChecker:
         return curve_samples(pieces, len(pieces), self.step_mm)
 
     def inward_normal_mm(self, cell, window: int = 4) -> np.ndarray | None:
-        """The unit inward normal of the brain surface near ``cell`` (mm frame): the gradient of the
-        brain mask smoothed over a few voxels. None on a grid without a brain mask or deep inside it."""
-        mask = self.grid.masks.get("outside_brain")
-        if mask is None:
-            return None
-        from scipy import ndimage
+        """The unit inward normal of the brain surface near ``cell`` (:func:`inward_normal_mm`)."""
+        return inward_normal_mm(self.grid, cell, window)
 
-        cell = np.asarray(cell, int)
-        lo = np.maximum(cell - window, 0)
-        hi = np.minimum(cell + window + 1, self.grid.shape)
-        brain = (~mask[tuple(slice(a, b) for a, b in zip(lo, hi))]).astype(float)
-        smooth = ndimage.gaussian_filter(brain, sigma=1.5, mode="nearest")
-        centre = tuple(cell - lo)
-        gradient = np.array([np.gradient(smooth, axis=a)[centre] for a in range(self.ndim)]) / self.spacing[:self.ndim]
-        if not np.linalg.norm(gradient) > 1e-9:
-            return None
-        normal = np.zeros(3)
-        normal[:self.ndim] = gradient / np.linalg.norm(gradient)
-        return normal
+
+def inward_normal_mm(grid, cell, window: int = 4) -> np.ndarray | None:
+    """The unit inward normal of the brain surface near ``cell`` (the grid's mm frame, 3 components):
+    the gradient of the brain mask smoothed over a few voxels. None on a grid without a brain mask or
+    deep inside it."""
+    mask = grid.masks.get("outside_brain")
+    if mask is None:
+        return None
+    from scipy import ndimage
+
+    ndim = grid.ndim
+    cell = np.asarray(cell, int)
+    lo = np.maximum(cell - window, 0)
+    hi = np.minimum(cell + window + 1, grid.shape)
+    brain = (~mask[tuple(slice(a, b) for a, b in zip(lo, hi))]).astype(float)
+    smooth = ndimage.gaussian_filter(brain, sigma=1.5, mode="nearest")
+    centre = tuple(cell - lo)
+    gradient = np.array([np.gradient(smooth, axis=a)[centre] for a in range(ndim)]) / grid.spacing_mm[:ndim]
+    if not np.linalg.norm(gradient) > 1e-9:
+        return None
+    normal = np.zeros(3)
+    normal[:ndim] = gradient / np.linalg.norm(gradient)
+    return normal
