@@ -191,6 +191,37 @@ def test_the_certified_curve_check_answers_as_every_sample_would(ndim, distance_
                                                         for n in picks])
 
 
+def test_the_samples_alone_ablation_answers_as_every_sample_does_and_the_whole_curve_refuses_more(monkeypatch):
+    """bench_curve_check.py's control: with ALONG_CURVE off, a chain is valid exactly when every
+    sample keeps the radius (scipy lookups); the whole-curve check accepts a subset of those, and
+    each chain only it refuses dips under the radius between samples, or within its tolerance."""
+    from scipy.ndimage import map_coordinates
+    from CatheterRLPlannerLib.space import curves
+
+    rng = np.random.default_rng(77)
+    shape = (60, 50, 40)
+    grid = _map(rng.random(shape) < 0.002, 1.0, spacing_mm=1.5)
+    whole = curves.CurveChecker(grid)
+    monkeypatch.setattr(curves, "ALONG_CURVE", False)
+    samples_only = curves.CurveChecker(grid)
+    assert samples_only.certify[4] == 0.0 and whole.certify[4] == 1.0
+    count = 400
+    arcs, _ = _random_pieces(rng, shape, 1.5, count)
+    ones = np.ones(count, np.int64)
+    by_samples = samples_only.valid_each(arcs[:, None, :], ones)
+    by_whole = whole.valid_each(arcs[:, None, :], ones)
+    expected = np.empty(count, bool)
+    for n in range(count):
+        points = np.vstack([arcs[n, :3][None], whole.samples_mm(arcs[n:n + 1])])[:, :3] / whole.spacing
+        inside = np.all((points >= 0) & (points <= np.asarray(shape) - 1), axis=1)
+        values = map_coordinates(np.asarray(grid.clearance_mm, float), points[inside].T, order=1)
+        expected[n] = inside.all() and values.min() >= grid.catheter_radius_mm
+    np.testing.assert_array_equal(by_samples, expected)
+    assert not np.any(by_whole & ~by_samples)
+    only_samples = np.flatnonzero(by_samples & ~by_whole)
+    assert all(_whole_curve_verdict(grid, whole, arcs[n:n + 1]) is not True for n in only_samples)
+
+
 @pytest.mark.parametrize("ndim", [2, 3])
 def test_the_first_valid_candidate_is_found_as_every_sample_would_find_it(ndim):
     """Chains checked in a row look first where the last one failed (a hint): whatever the hint

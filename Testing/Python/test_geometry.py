@@ -81,3 +81,42 @@ def test_geometry_covering_contains_box():
     corners = np.array([[x, y, z] for x in (-50, 50) for y in (-60, 70) for z in (-40, 60)], float)
     assert geometry.contains_ijk(geometry.ras_to_ijk_points(corners)).all()
     assert geometry.is_oblique()
+
+
+def _resample_whole(mask, source, target, mode):
+    """The reference: the mask resampled onto every voxel of the target grid (no window)."""
+    from scipy import ndimage as nd
+    values = mask.astype(np.uint8)
+    if mode == "conservative":
+        width = np.abs(source.direction_ras.T @ target.ijk_to_ras[:3, :3]).sum(axis=1)
+        pool = np.maximum(1, np.ceil(width / source.spacing_mm - 1e-6).astype(int))
+        if np.any(pool > 1):
+            values = nd.maximum_filter(values, size=tuple(int(p) for p in pool), mode="constant")
+    image = sitk_from_array(values if mode == "conservative" else values.astype(np.float32), source)
+    kind = sitk.sitkUInt8 if mode == "conservative" else sitk.sitkFloat32
+    out = array_from_sitk(sitk.Resample(image, target.to_sitk_reference(kind), sitk.Transform(),
+                                        sitk.sitkNearestNeighbor if mode == "conservative" else sitk.sitkLinear,
+                                        0.0, kind))
+    return out > 0 if mode == "conservative" else out >= 0.5
+
+
+@pytest.mark.parametrize("mode", ["conservative", "majority"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_resampling_only_the_masks_window_gives_the_whole_grids_result(mode, seed):
+    rng = np.random.default_rng(seed)
+    source = oblique_geometry((40, 36, 30), (0.7, 0.9, 1.3), tuple(rng.uniform(-20, 0, 3)), tuple(rng.uniform(-30, 30, 3)))
+    mask = np.zeros(source.shape, bool)
+    lo = rng.integers(0, 15, 3)
+    mask[tuple(slice(a, a + int(n)) for a, n in zip(lo, rng.integers(4, 14, 3)))] = True
+    mask &= rng.random(source.shape) < 0.7
+    mask[0, 0, 0] = seed == 2                    # a voxel at the source's corner
+    target = ImageGeometry.centred_cube(source.ijk_to_ras_points(np.array([20.0, 18.0, 15.0])), 40.0, 1.1)
+    np.testing.assert_array_equal(resample_mask(mask, source, target, mode=mode),
+                                  _resample_whole(mask, source, target, mode))
+
+
+def test_a_mask_outside_the_target_grid_resamples_to_nothing():
+    source = ImageGeometry(shape=(10, 10, 10), ijk_to_ras=np.eye(4))
+    target = ImageGeometry.centred_cube(np.array([100.0, 0, 0]), 10.0, 1.0)
+    assert not resample_mask(np.ones(source.shape, bool), source, target, mode="majority").any()
+    assert not resample_mask(np.zeros(source.shape, bool), source, target, mode="conservative").any()

@@ -80,3 +80,58 @@ def test_distance_matches_scipy_exact_edt_anisotropic():
     spacing = np.array([0.7, 1.0, 1.6])
     expected = ndimage.distance_transform_edt(~mask, sampling=spacing)
     np.testing.assert_allclose(distance_to_mask_mm(mask, spacing), expected, atol=1e-4)
+
+
+def _brain_and_structures(seed: int):
+    """A ball of brain in a box, a structure inside it and one reaching out of it (as the CST does
+    below the brain, or a vessel outside it)."""
+    rng = np.random.default_rng(seed)
+    shape = (48, 44, 40)
+    ijk = np.indices(shape).transpose(1, 2, 3, 0)
+    brain = np.linalg.norm((ijk - np.array([22, 21, 20])) * [1.0, 1.1, 0.9], axis=-1) < 15
+    inside = brain & (rng.random(shape) < 0.002)
+    reaching = np.zeros(shape, bool)
+    reaching[20:23, 18:22, 2:20] = True
+    return brain, inside, reaching
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_distances_on_the_brains_window_equal_the_whole_grids(seed):
+    from CatheterRLPlannerLib.anatomy.segmentation import brain_window, distance_in_window_mm
+
+    brain, inside, reaching = _brain_and_structures(seed)
+    spacing = np.array([1.0, 1.0, 1.5])
+    window = brain_window(~brain, inside, reaching)
+    rest = np.ones(brain.shape, bool)
+    rest[window] = False
+    assert rest.any() and not (brain | inside | reaching)[rest].any()
+    # The outside of the brain (and any set that holds it): exact everywhere.
+    for mask in (~brain, ~brain | inside):
+        np.testing.assert_array_equal(distance_in_window_mm(mask, spacing, window, 0.0),
+                                      distance_to_mask_mm(mask, spacing))
+    # A structure inside the window: exact inside it, the given value beyond.
+    for mask in (inside, reaching, inside | reaching):
+        got = distance_in_window_mm(mask, spacing, window, np.inf)
+        np.testing.assert_allclose(got[window], distance_to_mask_mm(mask, spacing)[window], atol=1e-5)
+        assert np.isinf(got[rest]).all()
+    # A window that leaves part of the structure out: computed whole, then cut.
+    small = brain_window(~brain)
+    got = distance_in_window_mm(reaching, spacing, small, np.inf)
+    np.testing.assert_array_equal(got[small], distance_to_mask_mm(reaching, spacing)[small])
+
+
+def test_the_clearance_maps_on_the_window_are_exact_and_the_nogo_map_holds_around_the_brain():
+    from CatheterRLPlannerLib.anatomy.structures import NOGO_BAND_VOXELS, clearance_maps
+
+    brain, inside, reaching = _brain_and_structures(0)
+    spacing = np.array([1.0, 1.0, 1.5])
+    raw = {"outside_brain": ~brain, "vessels": inside, "cst": reaching}
+    margins = {"outside_brain": 0.0, "vessels": 1.0, "cst": 2.0}
+    clearance, nogo, depth = clearance_maps(raw, margins, spacing)
+    whole = {name: distance_to_mask_mm(mask, spacing) - margins[name] for name, mask in raw.items()}
+    expected_nogo = np.maximum(np.minimum(whole["vessels"], whole["cst"]), 0)
+    np.testing.assert_allclose(depth, whole["outside_brain"], atol=1e-5)
+    np.testing.assert_allclose(clearance, np.minimum(expected_nogo, np.maximum(whole["outside_brain"], 0)), atol=1e-5)
+    band = ndimage.binary_dilation(brain, structure=np.ones((3, 3, 3), bool), iterations=NOGO_BAND_VOXELS)
+    np.testing.assert_allclose(nogo[band], expected_nogo[band], atol=1e-5)
+    assert np.isinf(nogo[~band]).all()

@@ -115,6 +115,14 @@ class ImageGeometry:
         matrix[:3, 3] = np.asarray(centre_ras, dtype=float) - spacing * (shape - 1) / 2.0
         return cls(shape=tuple(shape), ijk_to_ras=matrix)
 
+    def sub_grid(self, lo_ijk, hi_ijk) -> "ImageGeometry":
+        """The voxels ``lo_ijk`` to ``hi_ijk`` (inclusive) of this grid, as a grid of their own."""
+        lo = np.asarray(lo_ijk, dtype=int)
+        shape = np.asarray(hi_ijk, dtype=int) - lo + 1
+        matrix = self.ijk_to_ras.copy()
+        matrix[:3, 3] = self.ijk_to_ras_points(lo)
+        return ImageGeometry(shape=tuple(int(n) for n in shape), ijk_to_ras=matrix)
+
     def to_sitk_reference(self, pixel_type: int = sitk.sitkUInt8) -> sitk.Image:
         """An empty SimpleITK image with this geometry (for ``sitk.Resample``)."""
         image = sitk.Image([int(n) for n in self.shape], pixel_type)

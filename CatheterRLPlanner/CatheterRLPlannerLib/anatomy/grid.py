@@ -34,7 +34,8 @@ from ..io_utils import atomic_folder, names_text, sha256_file, write_json_atomic
 from .geometry import LPS_TO_RAS, ImageGeometry, array_from_sitk
 from .rasterize import rasterize_tubes
 from .readers import CstInput, boxes_overlap, image_bounds_ras, read_image, read_label_image
-from .segmentation import brain_mask_from_t1, distance_to_mask_mm, resample_mask, vessel_mask_from_tof
+from .segmentation import (brain_mask_from_t1, brain_window, distance_in_window_mm, resample_mask,
+                           vessel_mask_from_tof)
 from .structures import (BOUNDARY, DEFAULT_MARGIN_MM, NOGO_STRUCTURES, RAW_STRUCTURES, AvoidSpec, check_margin,
                          clearance_maps, margins_for)
 
@@ -564,7 +565,7 @@ def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_
     rules = rules or {}
     hemisphere = rules.get("entry_hemisphere")
     if depth_mm is None:
-        depth_mm = distance_to_mask_mm(~brain, spacing)
+        depth_mm = distance_in_window_mm(~brain, spacing, brain_window(~brain), 0.0)
     reach = catheter_radius_mm + float(spacing.max()) + 1e-6
     shell = free & (depth_mm <= reach)
     if shell.any() and brain.ndim == 3:
@@ -623,7 +624,8 @@ def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_t
         clearance, nogo, depth = clearance_maps(raw, margins, spacing)
         depth = depth if BOUNDARY in raw else None
     else:   # no margins: one distance transform of every obstacle; the no-go map when asked for
-        clearance = distance_to_mask_mm(obstacle, spacing)
+        window = brain_window(raw[BOUNDARY]) if BOUNDARY in raw else None
+        clearance = distance_in_window_mm(obstacle, spacing, window, 0.0)
         nogo = None
     metadata = {**metadata, "margins_mm": {name: margins[name] for name in raw}}
     occupancy = obstacle | (clearance < catheter_radius_mm)
@@ -666,10 +668,31 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
                target: TargetSpec | None = None, config: GridConfig | None = None,
                structures_file: str | os.PathLike | None = None) -> OccupancyGrid:
     """Build the 3D occupancy grid from a T1, a ToF and optionally the CST and a target region."""
-    from .readers import read_cst
-
     config = config or GridConfig()
     config.validate()
+    # The images and their masks at native resolution are gone once the structures are on the grid.
+    raw, target_mask, reference, centroid_ras, margins, metadata = _structures_on_grid(
+        t1, tof, cst, target, config, structures_file)
+    grid = assemble_grid(raw, target_mask, reference.ijk_to_ras, config.catheter_radius_mm, metadata,
+                         entry_min_height_mm=config.entry_min_height_mm, centroid_ras=centroid_ras,
+                         margins_mm=margins)
+    if config.entry_zone is not None and not grid.masks["entry"].any():
+        from .regions import empty_zone_error, nearest_entry_ras
+        unzoned = dict(grid.metadata)
+        unzoned.pop("entry_zone")
+        everywhere = _entry_mask(~grid.masks["outside_brain"], grid.free, grid.spacing_mm, grid.index_to_ras,
+                                 grid.catheter_radius_mm, grid.metadata.get("entry_min_height_mm"), centroid_ras,
+                                 rules=unzoned)
+        raise empty_zone_error(metadata["entry_zone"], nearest_entry_ras(grid, [float(v) for v in config.entry_zone[:3]], everywhere))
+    return grid
+
+
+def _structures_on_grid(t1, tof, cst, target: TargetSpec | None, config: GridConfig,
+                        structures_file) -> tuple[dict, np.ndarray | None, ImageGeometry, np.ndarray, dict, dict]:
+    """The raw structure masks on the reference grid, the target mask, the reference grid, the
+    brain's centroid, the structures' margins and the grid's metadata."""
+    from .readers import read_cst
+
     t1_image, t1_source = _as_image(t1, "T1")
     tof_image, tof_source = _as_image(tof, "ToF")
     if isinstance(cst, (str, os.PathLike)):
@@ -746,18 +769,7 @@ def build_grid(t1: sitk.Image | str | os.PathLike, tof: sitk.Image | str | os.Pa
     if config.entry_zone is not None:
         zone = [float(v) for v in config.entry_zone]
         metadata["entry_zone"] = {"centre_ras": zone[:3], "radius_mm": zone[3]}
-    grid = assemble_grid(raw, target_mask, reference.ijk_to_ras, config.catheter_radius_mm, metadata,
-                         entry_min_height_mm=config.entry_min_height_mm, centroid_ras=centroid_ras,
-                         margins_mm=margins)
-    if config.entry_zone is not None and not grid.masks["entry"].any():
-        from .regions import empty_zone_error, nearest_entry_ras
-        unzoned = dict(grid.metadata)
-        unzoned.pop("entry_zone")
-        everywhere = _entry_mask(~grid.masks["outside_brain"], grid.free, grid.spacing_mm, grid.index_to_ras,
-                                 grid.catheter_radius_mm, grid.metadata.get("entry_min_height_mm"), centroid_ras,
-                                 rules=unzoned)
-        raise empty_zone_error(metadata["entry_zone"], nearest_entry_ras(grid, zone[:3], everywhere))
-    return grid
+    return raw, target_mask, reference, centroid_ras, margins, metadata
 
 
 def _midline(raw: dict, brain, t1_image: sitk.Image, brain_on_grid: np.ndarray, reference: ImageGeometry,
@@ -862,6 +874,8 @@ NOGO_FILE = "nogo_clearance_mm.nrrd"      # written when the grid has margins
 # gzip level of the grid's volumes: level 1 writes a 256^3 grid about 3.6 x faster than pynrrd's
 # default 9, for files about 12 % larger (docs/benchmarks.md, "Saving a grid").
 NRRD_COMPRESSION_LEVEL = 1
+# The grid's files are written by this many threads, one file each (the machines have 2 cores).
+NRRD_WRITE_THREADS = 2
 
 
 def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
@@ -882,22 +896,30 @@ def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
         if foreign:
             raise PlannerInputError(f"output '{out_dir}' holds files that are not a grid's ({names_text(foreign)}); "
                                     "choose a new or empty folder (a grid folder is replaced whole)")
+    from concurrent.futures import ThreadPoolExecutor
+
     header = _nrrd_header(grid)
-    volumes = {"occupancy.nrrd": grid.occupancy.astype(np.uint8),
-               "clearance_mm.nrrd": grid.clearance_mm.astype(np.float32),
-               "labels.nrrd": grid.labels}
+    # The arrays as they are (no copies): a 256^3 float map is 67 MB.
+    volumes = {"occupancy.nrrd": lambda: grid.occupancy.view(np.uint8),
+               "clearance_mm.nrrd": lambda: np.asarray(grid.clearance_mm, dtype=np.float32),
+               "labels.nrrd": lambda: grid.labels}
     if grid.nogo_clearance_mm is not None:
-        volumes[NOGO_FILE] = grid.nogo_clearance_mm.astype(np.float32)
+        volumes[NOGO_FILE] = lambda: np.asarray(grid.nogo_clearance_mm, dtype=np.float32)
     summary = grid.summary()
     summary["files"] = sorted(volumes)
+
+    def write(tmp_dir: Path, name: str) -> dict:
+        saved = _as_3d_array(grid, volumes[name]())
+        nrrd.write(str(tmp_dir / name), saved, header=dict(header), index_order="F",
+                   compression_level=NRRD_COMPRESSION_LEVEL)
+        return {"sha256": sha256_file(tmp_dir / name), "shape": list(saved.shape),
+                "bytes": (tmp_dir / name).stat().st_size}
+
     with atomic_folder(out_dir) as tmp_dir:
-        manifest = {}
-        for name, array in volumes.items():
-            saved = _as_3d_array(grid, array)
-            nrrd.write(str(tmp_dir / name), saved, header=dict(header), index_order="F",
-                       compression_level=NRRD_COMPRESSION_LEVEL)
-            manifest[name] = {"sha256": sha256_file(tmp_dir / name), "shape": list(saved.shape),
-                              "bytes": (tmp_dir / name).stat().st_size}
+        # zlib releases the GIL: the files compress side by side (NRRD_WRITE_THREADS).
+        with ThreadPoolExecutor(max_workers=NRRD_WRITE_THREADS) as pool:
+            written = {name: pool.submit(write, tmp_dir, name) for name in volumes}
+            manifest = {name: future.result() for name, future in written.items()}
         summary["manifest"] = manifest
         summary["checksum"] = _summary_checksum(summary)
         write_json_atomic(tmp_dir / "grid.json", summary)

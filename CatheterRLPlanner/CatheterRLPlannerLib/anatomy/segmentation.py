@@ -141,13 +141,86 @@ def resample_mask(mask: np.ndarray, source: ImageGeometry, target: ImageGeometry
         pool = np.maximum(1, np.ceil(target_width_along_source / source.spacing_mm - 1e-6).astype(int))
         if np.any(pool > 1):
             values = ndimage.maximum_filter(values, size=tuple(int(p) for p in pool), mode="constant")
+    out = np.zeros(target.shape, dtype=bool)
+    window = _target_window(values, source, target)
+    if window is None:
+        return out
     source_image = sitk_from_array(values if mode == "conservative" else values.astype(np.float32), source)
     interpolator = sitk.sitkNearestNeighbor if mode == "conservative" else sitk.sitkLinear
     output_type = sitk.sitkUInt8 if mode == "conservative" else sitk.sitkFloat32
-    resampled = sitk.Resample(source_image, target.to_sitk_reference(output_type), sitk.Transform(),
-                              interpolator, 0.0, output_type)
+    lo, hi = window
+    resampled = sitk.Resample(source_image, target.sub_grid(lo, hi).to_sitk_reference(output_type),
+                              sitk.Transform(), interpolator, 0.0, output_type)
     array = array_from_sitk(resampled)
-    return array >= 0.5 if mode == "majority" else array > 0
+    out[tuple(slice(a, b + 1) for a, b in zip(lo, hi))] = array >= 0.5 if mode == "majority" else array > 0
+    return out
+
+
+def _target_window(values: np.ndarray, source: ImageGeometry, target: ImageGeometry):
+    """The target voxels (lowest and highest index) that can see a set source voxel, or None.
+
+    Only they are resampled: a linear or nearest sample further than one source voxel from the
+    mask's box is 0. A structure such as the ventricles covers a few percent of a 256^3 grid.
+    """
+    nonzero = [np.flatnonzero(np.any(values, axis=tuple(a for a in range(3) if a != axis))) for axis in range(3)]
+    if any(index.size == 0 for index in nonzero):
+        return None
+    lo = np.array([index[0] for index in nonzero], dtype=float) - 1.0
+    hi = np.array([index[-1] for index in nonzero], dtype=float) + 1.0
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    seen = target.ras_to_ijk_points(source.ijk_to_ras_points(corners))
+    first = np.maximum(np.floor(seen.min(axis=0)).astype(int) - 1, 0)
+    last = np.minimum(np.ceil(seen.max(axis=0)).astype(int) + 1, np.asarray(target.shape) - 1)
+    if np.any(last < first):
+        return None
+    return first, last
+
+
+def brain_window(outside_brain: np.ndarray, *structures: np.ndarray, pad: int = 2) -> tuple[slice, ...] | None:
+    """The box of the brain and the given structures, grown by ``pad`` voxels (within the grid), or
+    None when there is no brain.
+
+    Every voxel beyond it is outside the brain, so distances to the outside of the brain (or to a
+    set that contains it) computed on the box alone are exact: the box's faces are outside voxels,
+    and any outside voxel beyond them has one on the faces at least as close. Distances to the
+    structures computed on the box are exact inside it, since none of their voxels lies beyond.
+    """
+    inside = ~np.asarray(outside_brain, dtype=bool)
+    for mask in structures:
+        inside = inside | mask
+    window = []
+    for axis in range(inside.ndim):
+        index = np.flatnonzero(np.any(inside, axis=tuple(a for a in range(inside.ndim) if a != axis)))
+        if index.size == 0:
+            return None
+        window.append(slice(max(0, int(index[0]) - pad), min(inside.shape[axis], int(index[-1]) + pad + 1)))
+    return tuple(window)
+
+
+def distance_in_window_mm(mask: np.ndarray, spacing_mm: np.ndarray, window: tuple[slice, ...] | None,
+                          beyond: float) -> np.ndarray:
+    """:func:`distance_to_mask_mm` inside ``window``, and ``beyond`` outside it.
+
+    Computed on the window alone when the mask has no voxel beyond it (exact inside), or when the
+    mask holds every voxel beyond it (the outside of the brain, with :func:`brain_window`: exact
+    everywhere, 0 beyond); otherwise computed whole and then set to ``beyond`` outside the window. On a 256^3 grid the brain's box is about a fifth
+    of the voxels.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if window is None:
+        return distance_to_mask_mm(mask, spacing_mm)
+    rest = np.ones(mask.shape, dtype=bool)
+    rest[window] = False
+    outside = mask[rest]
+    if outside.all():         # the mask holds everything beyond the window: 0 there, exactly
+        beyond = 0.0
+    elif outside.any():
+        distance = distance_to_mask_mm(mask, spacing_mm)
+        distance[rest] = beyond
+        return distance
+    distance = np.full(mask.shape, beyond, dtype=np.float32)
+    distance[window] = distance_to_mask_mm(mask[window], spacing_mm)
+    return distance
 
 
 def distance_to_mask_mm(mask: np.ndarray, spacing_mm: np.ndarray) -> np.ndarray:

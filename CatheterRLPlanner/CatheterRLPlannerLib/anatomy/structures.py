@@ -35,6 +35,9 @@ MAX_MARGIN_MM = 20.0
 # A target this close to the midline plane (beyond radius and margin) cannot be reached without
 # touching it: the grid then leaves the midline out and says so.
 MIDLINE_TARGET_EXCEPTION_MM = 5.0
+# The no-go clearance is kept this many voxels around the brain: catheter points lie inside it, and
+# their linear interpolation reads voxels at most one away.
+NOGO_BAND_VOXELS = 2
 
 
 def check_margin(value: float, what: str = "margin") -> float:
@@ -156,8 +159,13 @@ def clearance_maps(raw: dict[str, np.ndarray], margins_mm: dict[str, float], spa
     0, over every structure and over the no-go structures alone (inf where there are none), and the
     distance to the brain boundary (inf without one).
 
-    One distance transform per distinct margin: the structures sharing a margin are one mask."""
-    from .segmentation import distance_to_mask_mm
+    One distance transform per distinct margin: the structures sharing a margin are one mask. With
+    a brain boundary the transforms run on the box of the brain and the structures
+    (:func:`.segmentation.brain_window`), and the no-go clearance is kept within
+    :data:`NOGO_BAND_VOXELS` of the brain, which holds every catheter point and every voxel its
+    interpolation reads; beyond, it reads inf (and its file stays small). The clearance and the
+    depth are exact everywhere."""
+    from .segmentation import brain_window, distance_in_window_mm
 
     shape = next(iter(raw.values())).shape
     groups: dict[tuple[float, bool], np.ndarray] = {}
@@ -166,15 +174,36 @@ def clearance_maps(raw: dict[str, np.ndarray], margins_mm: dict[str, float], spa
             continue
         key = (float(margins_mm.get(name, 0.0)), name == BOUNDARY)
         groups[key] = groups[key] | mask if key in groups else mask.copy()
-    nogo = np.full(shape, np.inf, dtype=np.float32)
-    boundary = np.full(shape, np.inf, dtype=np.float32)
+    window = brain_window(raw[BOUNDARY], *(mask for name, mask in raw.items() if name != BOUNDARY)) \
+        if BOUNDARY in raw else None
+    maps: dict[bool, np.ndarray] = {}       # in place: each map is a 256^3 float array of 67 MB
     for (margin, is_boundary), mask in groups.items():
-        distance = distance_to_mask_mm(mask, spacing_mm) - np.float32(margin)
-        target = boundary if is_boundary else nogo
-        np.minimum(target, distance, out=target)
+        distance = distance_in_window_mm(mask, spacing_mm, window, np.inf)
+        distance -= np.float32(margin)
+        if is_boundary in maps:
+            np.minimum(maps[is_boundary], distance, out=maps[is_boundary])
+        else:
+            maps[is_boundary] = distance
+        del distance
+    nogo = maps.get(False, np.full(shape, np.inf, dtype=np.float32))
+    boundary = maps.get(True, np.full(shape, np.inf, dtype=np.float32))
     np.maximum(nogo, 0.0, out=nogo)
-    clearance = np.minimum(nogo, np.maximum(boundary, 0.0))
+    if window is not None and False in maps:
+        nogo[~brain_band(raw[BOUNDARY], window)] = np.inf
+    clearance = np.maximum(boundary, 0.0)
+    np.minimum(clearance, nogo, out=clearance)
     return clearance, nogo, boundary
+
+
+def brain_band(outside_brain: np.ndarray, window: tuple[slice, ...]) -> np.ndarray:
+    """The brain and the voxels within :data:`NOGO_BAND_VOXELS` of it (26-connected steps); the
+    brain lies inside ``window``, which leaves the band's room."""
+    from scipy import ndimage
+
+    band = np.zeros(outside_brain.shape, dtype=bool)
+    structure = np.ones((3,) * outside_brain.ndim, dtype=bool)
+    band[window] = ndimage.binary_dilation(~outside_brain[window], structure=structure, iterations=NOGO_BAND_VOXELS)
+    return band
 
 
 def structure_distances_mm(grid, points_ras: np.ndarray, names=RAW_STRUCTURES) -> dict[str, float | None]:

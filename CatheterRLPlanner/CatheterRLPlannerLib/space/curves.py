@@ -33,6 +33,10 @@ DEFAULT_CHECK_STEP_MM = 0.5
 # The smallest step of the whole-curve certification (mm): a curve that comes within this step
 # times the clearance map's Lipschitz bound (about 0.01 mm) of the radius is refused.
 MIN_ADVANCE_MM = 0.005
+# False checks a curve at its samples alone (each lookup vouching for the samples its clearance
+# covers), as before the points between samples were certified: the ablation that
+# bench_curve_check.py times. Read when a checker is made.
+ALONG_CURVE = True
 _STRAIGHT_KAPPA = 1e-12
 
 
@@ -370,6 +374,9 @@ def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count,
                     return False, (base + length * i / n) / total
             base += length
         return True, hint
+    if certify[4] == 0.0:
+        return _samples_valid(free, clearance, spacing, radius, certify, pieces, count, step, safe_until,
+                              total, point), hint
     # The whole curve, not only its samples: march from the start, each lookup certifying the arc
     # length its clearance margin covers (the Lipschitz bound), the next lookup where that ends.
     base = 0.0
@@ -402,6 +409,32 @@ def hinted_curve_valid(free, clearance, spacing, radius, certify, pieces, count,
         safe_until = base + length + _clearance_reach_mm(value, radius, certify[0])
         base += length
     return True, hint
+
+
+@numba.njit(cache=True)
+def _samples_valid(free, clearance, spacing, radius, certify, pieces, count, step, safe_until, total, point):
+    """The ablation of the whole-curve certification (:data:`ALONG_CURVE` False): every sample keeps
+    the rule, each lookup vouching for the samples within its reach and the grid's box, as the check
+    did before it certified the points between samples."""
+    base = 0.0
+    for p in range(count):
+        length = pieces[p, 10]
+        n = _samples_of(length, step)
+        for i in range(1, n + 1):
+            s = base + length * i / n
+            if s <= safe_until:
+                continue
+            piece_point(pieces[p], length * i / n, point)
+            value = _point_clearance_mm(free, clearance, spacing, radius, point[0], point[1], point[2])
+            if value < radius:
+                return False
+            reach = _clearance_reach_mm(value, radius, certify[0])
+            for a in range(3):
+                if certify[1 + a] > 0.0:
+                    reach = min(reach, max(0.0, point[a]), max(0.0, certify[1 + a] - point[a]))
+            safe_until = s + reach
+        base += length
+    return True
 
 
 @numba.njit(cache=True)
@@ -578,22 +611,28 @@ def pack_pieces(starts, headings, bends, kappa, length) -> np.ndarray:
                            np.asarray(length, float)[..., None]], axis=-1)
 
 
-def certification(clearance: np.ndarray, spacing: np.ndarray) -> np.ndarray:
-    """What :func:`curve_valid` certifies samples with: (4,) the Lipschitz bound of the interpolated
-    clearance map (mm per mm) and the grid's box extent in mm per axis (0 for an axis of one cell).
+def certification(clearance: np.ndarray, spacing: np.ndarray, region: np.ndarray | None = None) -> np.ndarray:
+    """What :func:`curve_valid` certifies samples with: (5,) the Lipschitz bound of the interpolated
+    clearance map (mm per mm), the grid's box extent in mm per axis (0 for an axis of one cell), and
+    1 to certify the whole curve (0: its samples alone, :data:`ALONG_CURVE`).
 
     Within a cell, the trilinear interpolant's derivative along axis a is a mean of the cell's edge
     differences along a over the spacing, so its gradient is at most sqrt(sum_a D_a^2), D_a the
     largest edge difference along a over the spacing; the interpolant is continuous across cells, so
     that bounds it everywhere. A Euclidean distance map gives D_a <= 1, but any map is measured.
+    ``region``: edges that cross its border are left out (a map made of two parts, one of them
+    where no catheter point lies).
     """
-    out = np.zeros(4)
+    out = np.zeros(5)
+    out[4] = 1.0 if ALONG_CURVE else 0.0
     total = 0.0
     for axis in range(clearance.ndim):
         if clearance.shape[axis] > 1:
             # A grid without obstacles has an infinite clearance everywhere (inf - inf is no change).
             with np.errstate(invalid="ignore"):
                 steps = np.abs(np.diff(clearance, axis=axis))
+            if region is not None:
+                steps[np.diff(region, axis=axis)] = 0.0
             largest = float(np.nanmax(steps)) / float(spacing[axis]) if not np.isnan(steps).all() else 0.0
             total += largest * largest
             out[1 + axis] = (clearance.shape[axis] - 1) * float(spacing[axis])
@@ -646,7 +685,9 @@ class CurveChecker:
             other.clearance = np.ascontiguousarray(np.minimum(self.clearance, self.nogo - extra_mm))
             other.free = np.ascontiguousarray((self.free.astype(bool) & (other.clearance >= self.radius_mm))
                                               .astype(np.uint8))
-            other.certify = certification(other.clearance, self.spacing)
+            # The no-go map reads inf beyond its band around the brain (outside the brain, where
+            # the map is 0): the step at the band's edge is not one any catheter point sees.
+            other.certify = certification(other.clearance, self.spacing, region=np.isfinite(self.nogo))
             other._raised = {}
             self._raised[extra_mm] = other
         return self._raised[extra_mm]
