@@ -37,6 +37,44 @@ def ras_grid(geometry: ImageGeometry) -> np.ndarray:
     return geometry.ijk_to_ras_points(ijk).reshape(*geometry.shape, 3)
 
 
+DICOM_SERIES_UID = "1.2.826.0.1.3680043.2.1125.1"
+
+
+def write_dicom_series(folder, array_ijk, geometry, series_uid=DICOM_SERIES_UID, description=None, prefix="slice"):
+    """A minimal MR DICOM series, one file per k slice, with position and orientation tags."""
+    folder.mkdir(exist_ok=True)
+    image = sitk_from_array(array_ijk, geometry)
+    direction = image.GetDirection()
+    writer = sitk.ImageFileWriter()
+    writer.KeepOriginalImageUIDOn()
+    for k in range(image.GetDepth()):
+        slice_image = image[:, :, k]
+        position = image.TransformIndexToPhysicalPoint((0, 0, k))
+        tags = [("0008|0060", "MR"), ("0020|000e", series_uid), ("0020|000d", DICOM_SERIES_UID + ".0"),
+                ("0020|0013", str(k + 1)), ("0020|0032", "\\".join(f"{p:.6f}" for p in position)),
+                ("0020|0037", "\\".join(f"{d:.6f}" for d in direction[0:1] + direction[3:4] + direction[6:7]
+                                        + direction[1:2] + direction[4:5] + direction[7:8])),
+                ("0018|0050", f"{image.GetSpacing()[2]:.6f}"),
+                ("0028|0030", f"{image.GetSpacing()[1]:.6f}\\{image.GetSpacing()[0]:.6f}")]
+        if description:
+            tags.append(("0008|103e", description))
+        for tag, value in tags:
+            slice_image.SetMetaData(tag, value)
+        writer.SetFileName(str(folder / f"{prefix}{k:03d}.dcm"))
+        writer.Execute(slice_image)
+
+
+def write_two_series(folder, array_ijk, geometry):
+    """A DICOM folder of two series: the volume, and the same slices 20 mm to the right under
+    another series UID (as a second acquisition left in the same export)."""
+    write_dicom_series(folder, array_ijk, geometry)
+    shifted = geometry.ijk_to_ras.copy()
+    shifted[0, 3] += 20.0
+    write_dicom_series(folder, array_ijk, ImageGeometry(geometry.shape, shifted), series_uid=DICOM_SERIES_UID[:-1] + "2",
+                       description="shifted", prefix="b_slice")
+    return folder
+
+
 @pytest.fixture
 def phantom(tmp_path: Path) -> dict:
     """A ball 'brain' (r 40 mm at the RAS origin), one straight vessel, a CST slab, on distinct grids.

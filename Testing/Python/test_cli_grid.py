@@ -209,3 +209,28 @@ def test_info_lists_a_patients_named_targets(capsys):
     assert code == 0 and "thalamus_right" in stdout and "stn_left" in stdout and "default thalamus_right" in stdout
     code, stdout, _ = run_cli(capsys, "info", "--patient", 7, "--resolution", "reduced", "--json")
     assert set(json.loads(stdout)["targets"]) >= {"thalamus_left", "thalamus_right", "putamen_left"}
+
+
+def test_grid_cli_reads_the_named_series_of_a_dicom_folder_and_records_it(phantom, tmp_path, capsys):
+    import SimpleITK as sitk
+    from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
+    from conftest import DICOM_SERIES_UID, write_two_series
+
+    t1 = sitk.ReadImage(str(phantom["t1"]))
+    folder = write_two_series(tmp_path / "t1_dicom", array_from_sitk(t1).astype(np.int16), ImageGeometry.from_sitk(t1))
+    common = ["grid", "--t1", folder, "--tof", phantom["tof"], "--cst", phantom["cst"], "--spacing", 4,
+              "--extent", 120, "--target", "0,-10,0,6"]
+    code, stdout, stderr = run_cli(capsys, *common, "--out", tmp_path / "refused")
+    assert code == 2 and stdout == ""
+    assert len(stderr.strip().splitlines()) == 1
+    assert "holds 2 DICOM series" in stderr and DICOM_SERIES_UID in stderr and "shifted" in stderr
+    assert "--t1-series" in stderr
+    assert not (tmp_path / "refused").exists()
+    code, stdout, stderr = run_cli(capsys, *common, "--t1-series", DICOM_SERIES_UID, "--out", tmp_path / "g", "--json")
+    assert code == 0, stderr
+    summary = json.loads(stdout)
+    assert summary["inputs"]["t1"] == f"{folder} (DICOM series {DICOM_SERIES_UID})"
+    # The brain where the NIfTI puts it: the shifted series would move it 20 mm to the right.
+    reference = run_cli(capsys, *common[:2], phantom["t1"], *common[3:], "--out", tmp_path / "n", "--json")
+    assert reference[0] == 0
+    np.testing.assert_allclose(summary["brain_centroid_ras"], json.loads(reference[1])["brain_centroid_ras"], atol=0.05)

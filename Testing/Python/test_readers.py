@@ -8,7 +8,7 @@ from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
 from CatheterRLPlannerLib.anatomy.readers import read_cst, read_image, read_label_image, read_streamlines
 from CatheterRLPlannerLib.errors import EmptyMaskError, InputReadError, InvalidImageError
 
-from conftest import oblique_geometry
+from conftest import DICOM_SERIES_UID, oblique_geometry, write_dicom_series, write_two_series
 
 
 @pytest.fixture
@@ -26,28 +26,6 @@ def test_read_image_formats_keep_geometry(tmp_path, volume, suffix):
     image = read_image(path)
     np.testing.assert_array_equal(array_from_sitk(image), array)
     np.testing.assert_allclose(ImageGeometry.from_sitk(image).ijk_to_ras, geometry.ijk_to_ras, atol=1e-4)
-
-
-def write_dicom_series(folder, array_ijk, geometry):
-    """A minimal CT-like DICOM series, one file per k slice, with position and orientation tags."""
-    folder.mkdir()
-    image = sitk_from_array(array_ijk, geometry)
-    direction = image.GetDirection()
-    writer = sitk.ImageFileWriter()
-    writer.KeepOriginalImageUIDOn()
-    series_uid = "1.2.826.0.1.3680043.2.1125.1"
-    for k in range(image.GetDepth()):
-        slice_image = image[:, :, k]
-        position = image.TransformIndexToPhysicalPoint((0, 0, k))
-        for tag, value in [("0008|0060", "MR"), ("0020|000e", series_uid), ("0020|000d", series_uid + ".0"),
-                           ("0020|0013", str(k + 1)), ("0020|0032", "\\".join(f"{p:.6f}" for p in position)),
-                           ("0020|0037", "\\".join(f"{d:.6f}" for d in direction[0:1] + direction[3:4] + direction[6:7]
-                                                   + direction[1:2] + direction[4:5] + direction[7:8])),
-                           ("0018|0050", f"{image.GetSpacing()[2]:.6f}"),
-                           ("0028|0030", f"{image.GetSpacing()[1]:.6f}\\{image.GetSpacing()[0]:.6f}")]:
-            slice_image.SetMetaData(tag, value)
-        writer.SetFileName(str(folder / f"slice{k:03d}.dcm"))
-        writer.Execute(slice_image)
 
 
 def test_read_dicom_series_folder(tmp_path, volume):
@@ -245,32 +223,13 @@ def test_an_empty_cst_label_map_is_refused(tmp_path, volume):
 
 
 def test_a_dicom_folder_with_two_series_is_refused_unless_one_is_named(tmp_path, volume):
-    import shutil
     geometry, array = volume
-    write_dicom_series(tmp_path / "a", array, geometry)
-    folder = tmp_path / "both"
-    shutil.copytree(tmp_path / "a", folder)
-    # A second series in the same folder: the same slices under another series UID, 20 mm away.
-    for path in sorted((tmp_path / "a").glob("*.dcm")):
-        image = sitk.ReadImage(str(path))
-        for key in image.GetMetaDataKeys():
-            image.SetMetaData(key, image.GetMetaData(key))
-        image.SetMetaData("0020|000e", "1.2.826.0.1.3680043.2.1125.2")
-        image.SetMetaData("0008|103e", "shifted")
-        origin = list(image.GetOrigin())
-        origin[0] -= 20.0                                  # LPS x: 20 mm to the right
-        image.SetOrigin(origin)
-        position = image.GetMetaData("0020|0032").split("\\")
-        image.SetMetaData("0020|0032", "\\".join([f"{float(position[0]) - 20.0:.6f}"] + position[1:]))
-        writer = sitk.ImageFileWriter()
-        writer.KeepOriginalImageUIDOn()
-        writer.SetFileName(str(folder / f"b_{path.name}"))
-        writer.Execute(image)
+    folder = write_two_series(tmp_path / "both", array, geometry)
     with pytest.raises(InputReadError, match="holds 2 DICOM series"):
         read_image(folder, "T1")
-    chosen = read_image(folder, "T1", series="1.2.826.0.1.3680043.2.1125.1")
+    chosen = read_image(folder, "T1", series=DICOM_SERIES_UID)
     np.testing.assert_allclose(ImageGeometry.from_sitk(chosen).ijk_to_ras, geometry.ijk_to_ras, atol=1e-3)
-    assert chosen.GetMetaData("CatheterRLPlanner_DICOMSeries") == "1.2.826.0.1.3680043.2.1125.1"
+    assert chosen.GetMetaData("CatheterRLPlanner_DICOMSeries") == DICOM_SERIES_UID
     with pytest.raises(InputReadError, match="has no series 9.9"):
         read_image(folder, "T1", series="9.9")
 

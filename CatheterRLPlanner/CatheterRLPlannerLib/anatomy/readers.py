@@ -216,7 +216,7 @@ def _dicom_series_files(folder: Path, role: str, series: str | None) -> tuple[st
         listing = "; ".join(f"{uid} ({len(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), uid))} files"
                             f"{_series_description(folder, uid)})" for uid in series_ids)
         raise InputReadError(f"{role} folder {_describe(folder)} holds {len(series_ids)} DICOM series: {listing}; "
-                             "name one with its --...-series option")
+                             f"name one (series=, or --{role.lower()}-series on the command line)")
     if series is not None and series not in series_ids:
         raise InputReadError(f"{role} folder {_describe(folder)} has no series {series}; it has "
                              f"{', '.join(series_ids)}")
