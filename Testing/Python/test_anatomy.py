@@ -198,6 +198,23 @@ def test_the_evaluation_reports_crossings_margins_and_why_pairs_are_unsolvable(t
     write_outputs(result, config, tmp_path / "eval")
     report = (tmp_path / "eval" / "report_3d.md").read_text()
     assert "what the feasible paths pass" in report and "Pairs the oracle cannot solve, and why" in report
+    # The user's table: one row per pair with its coordinates and the safest feasible path.
+    rows = [line for line in report.split("## The plans, pair by pair")[1].split("\n## ")[0].splitlines()
+            if line.startswith("| 7 |")]
+    assert len(rows) == config.pairs
+    from CatheterRLPlannerLib.evaluation.protocol import fold_grid
+    grid = fold_grid(7, config)
+    for row, verdict in zip(rows, sorted(result["oracle"], key=lambda o: o["pair"])):
+        cells = [cell.strip() for cell in row.strip("|").split("|")]
+        entry_cell = next(r["entry_cell"] for r in result["records"] if r["pair"] == verdict["pair"])
+        np.testing.assert_allclose([float(v) for v in cells[2].split(",")],
+                                   grid.index_to_ras_points(np.asarray(entry_cell, float)), atol=0.06)
+        feasible = [r for r in result["records"] if r["pair"] == verdict["pair"] and r["success"]]
+        if feasible:
+            best = max(feasible, key=lambda r: r["min_clearance_mm"])
+            assert float(cells[7]) == pytest.approx(best["min_clearance_mm"], abs=0.006)
+        else:
+            assert cells[4].startswith("none")
 
 
 def test_entries_lie_on_the_convexity_not_at_the_mouth_of_a_fissure(grid7):

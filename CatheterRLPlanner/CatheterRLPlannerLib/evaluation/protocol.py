@@ -263,8 +263,14 @@ def evaluate_fold(config: EvaluationConfig, fold: int, grid=None, progress=None)
             plain_grid = plain.with_catheter_radius(device.radius_mm)
             verdict["nogo_cause"] = explain_unsolvable(plain_grid, grid, entry, target, device,
                                                        config.oracle_budget_s, config.conversion)
-        oracle.append({"fold": fold, "pair": index, **verdict})
+        oracle.append({"fold": fold, "pair": index, **_pair_points(grid, entry, target), **verdict})
     return records, oracle, grid, device
+
+
+def _pair_points(grid, entry, target) -> dict:
+    """A pair's entry and target in RAS (mm), for the report's pair-by-pair table."""
+    points = grid.index_to_ras_points(np.asarray([entry, target], float))
+    return {"entry_ras": [round(float(v), 2) for v in points[0]], "target_ras": [round(float(v), 2) for v in points[1]]}
 
 
 def _verdict(measured) -> dict:
@@ -617,6 +623,7 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
         lines.append(f"| {PLANNER_LABELS[name]} (paper) | - | - | {t[0]} s | {t[1]} s | {t[2]} s | {s[0]} | {s[1]} | {s[2]} | - |")
     lines += ["", "The paper normalises curvature in its own (unpublished) way, so its smoothness indices are not "
               "on our scale; compare the ordering of the planners, not the values.", ""]
+    lines += _plans_table(result, config)
     lines += _per_patient_table(result["records"], config)
     if summary.get("nogo"):
         from .nogo import markdown_section
@@ -629,18 +636,67 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
     for comparison, tests in summary["tests"].items():
         baseline = comparison.split("_vs_")[1]
         lines += [f"### GA3C vs {PLANNER_LABELS.get(baseline, baseline)}", "",
-                  f"| feature | median GA3C | median {PLANNER_LABELS.get(baseline, baseline)} | U | p |", "| --- | --- | --- | --- | --- |"]
+                  f"| feature | median GA3C | median {PLANNER_LABELS.get(baseline, baseline)} | U | p | n |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        few = False
         for feature, test in tests.items():
             if test is None:
-                lines.append(f"| {feature} | - | - | - | - |")
+                lines.append(f"| {feature} | - | - | - | - | - |")
             else:
+                counts = (test["n_ga3c"], test[f"n_{baseline}"])
+                few |= min(counts) < MIN_TEST_SAMPLES
                 lines.append(f"| {feature} | {test['median_ga3c']:.4g} | {test[f'median_{baseline}']:.4g} | "
-                             f"{test['U']:.1f} | {test['p']:.3g} |")
+                             f"{test['U']:.1f} | {test['p']:.3g} | {counts[0]}, {counts[1]} |")
+        if few:
+            lines.append(f"\nFewer than {MIN_TEST_SAMPLES} paths on a side: too few for these p-values to mean much.")
         lines.append("")
     lines += ["## Figures", ""]
     for caption, name in figures.items():
         lines += [f"![{caption}]({name})", "", f"*{caption}*", ""]
     return "\n".join(lines) + "\n"
+
+
+# Below this many reached paths on either side the report says a Mann-Whitney p-value means little.
+MIN_TEST_SAMPLES = 20
+
+
+def _recommended(feasible: list[dict], objective: str) -> dict:
+    """The path the objective prefers among a pair's feasible ones: the most clearance (then the
+    shorter) under ``safest``, the shortest under ``shortest``."""
+    if objective == "shortest":
+        return min(feasible, key=lambda r: r["length_mm"])
+    return max(feasible, key=lambda r: (round(r["min_clearance_mm"], 3), -r["length_mm"]))
+
+
+def _plans_table(result: dict, config: EvaluationConfig) -> list[str]:
+    """The user's answer, pair by pair: where it enters and ends, the recommended path and the others."""
+    records, oracle = result["records"], {(o["fold"], o["pair"]): o for o in result["oracle"]}
+    lines = ["## The plans, pair by pair", "",
+             f"The recommended path is the {config.objective} objective's pick among the feasible ones "
+             + ("(the most clearance, then the shorter)" if config.objective == "safest" else "(the shortest)")
+             + "; min clearance is from the catheter's axis to the nearest structure (vessels, CST, ventricles, "
+             "sulci, midline and the brain boundary), beyond which the catheter's radius and the margins must fit.", "",
+             "| patient | pair | entry RAS (mm) | target RAS (mm) | recommended | length (mm) | max curvature (1/mm) | "
+             "min clearance (mm) | nearest | other feasible paths (length / clearance, mm) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for key in sorted(oracle):
+        pair = oracle[key]
+        feasible = [r for r in records if (r["fold"], r["pair"]) == key and r["success"]]
+        points = (",".join(f"{v:.1f}" for v in pair["entry_ras"]), ",".join(f"{v:.1f}" for v in pair["target_ras"])) \
+            if "entry_ras" in pair else ("-", "-")
+        if not feasible:
+            why = {"unsolvable": "none: the oracle proves there is none", "unknown": "none: the oracle ran out of "
+                   "budget"}.get(pair["verdict"], "none found, though the oracle has one")
+            lines.append(f"| {key[0]} | {key[1]} | {points[0]} | {points[1]} | {why} | - | - | - | - | - |")
+            continue
+        best = _recommended(feasible, config.objective)
+        others = "; ".join(f"{PLANNER_LABELS.get(r['planner'], r['planner'])} {r['length_mm']:.1f} / "
+                           f"{r['min_clearance_mm']:.2f}" for r in feasible if r is not best) or "-"
+        lines.append(f"| {key[0]} | {key[1]} | {points[0]} | {points[1]} | "
+                     f"{PLANNER_LABELS.get(best['planner'], best['planner'])} | {best['length_mm']:.1f} | "
+                     f"{best['max_curvature_per_mm']:.4f} | {best['min_clearance_mm']:.2f} | "
+                     f"{best.get('nearest_structure') or '-'} | {others} |")
+    return lines + [""]
 
 
 def _figure_pair(records: list[dict], fold: int) -> int:
