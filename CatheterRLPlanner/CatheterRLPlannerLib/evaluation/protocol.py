@@ -677,7 +677,7 @@ def _plans_table(result: dict, config: EvaluationConfig) -> list[str]:
              + "; min clearance is from the catheter's axis to the nearest structure (vessels, CST, ventricles, "
              "sulci, midline and the brain boundary), beyond which the catheter's radius and the margins must fit.", "",
              "| patient | pair | entry RAS (mm) | target RAS (mm) | recommended | length (mm) | max curvature (1/mm) | "
-             "min clearance (mm) | nearest | other feasible paths (length / clearance, mm) |",
+             "min clearance (mm) | nearest no-go structure | other feasible paths (length / clearance, mm) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for key in sorted(oracle):
         pair = oracle[key]
