@@ -270,13 +270,16 @@ def _add_plan_parser(sub) -> None:
                    help="lattice (the default: curvature-constrained, complete at its resolution), arcs, ga3c, astar "
                         "or rrtstar")
     p.add_argument("--entry", help="entry point R,A,S in mm")
-    p.add_argument("--target", help="target point R,A,S in mm (default: the grid's target region, its free voxel "
-                                    "nearest the centroid)")
+    p.add_argument("--target", help="target point R,A,S in mm, or a structure named in the grid (info --grid lists "
+                                    "them; default: the grid's target region, its free voxel nearest the centroid)")
     p.add_argument("--entry-anywhere", action="store_true",
                    help="take the entry anywhere in free space, not only in the grid's entry region (the convexity "
                         "on the target's side): for research on phantoms and 2D maps")
     p.add_argument("--pairs", help="batch: a JSON list of {\"entry_ras\": [R, A, S], \"target_ras\": [R, A, S]}; "
                                    "prints a JSON list of results and the one preparation's prepare_s")
+    p.add_argument("--strict", action="store_true",
+                   help="with --pairs: refuse the whole batch when a pair is invalid (its point outside the grid, in "
+                        "an obstacle or outside the entry region) instead of giving that pair its own status")
     p.add_argument("--budget-s", type=float, help="time budget in s (sampling planners; default 1)")
     p.add_argument("--iterations", type=int, help="iteration budget (sampling planners; deterministic with --seed)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling planners and GA3C's rollouts (default 0)")
@@ -308,6 +311,8 @@ def _run_plan(args: argparse.Namespace) -> int:
 
     if args.pairs is not None:
         return _run_plan_batch(args)
+    if args.strict:
+        raise PlannerInputError("--strict applies to a batch (--pairs)")
     if args.entry is None:
         raise PlannerInputError("give --entry (and --target, unless the grid has a target region), or --pairs FILE "
                                 "for a batch; 'catheter-rl-planner info --grid DIR' lists valid entries")
@@ -316,12 +321,10 @@ def _run_plan(args: argparse.Namespace) -> int:
     if args.out_steering and not args.out_steering.endswith(".json"):
         raise PlannerInputError(f"--out-steering must end with .json, got '{args.out_steering}'")
     entry = _float_list(args.entry, 3, "--entry")
-    target = _float_list(args.target, 3, "--target") if args.target is not None else None
     _check_outputs_apart(args)
     planner = _planner_from_args(args)
     grid = load_grid(args.grid)
-    if target is None:
-        target = _grid_target(grid)
+    target = _grid_target(grid, args.target)
     device = device_from_args(args, 2 * grid.catheter_radius_mm)
     grid = grid.with_catheter_radius(device.radius_mm)
     problem = PlanningProblem.from_ras(grid, entry, target, budget_s=args.budget_s, max_iterations=args.iterations,
@@ -399,10 +402,23 @@ def _write_together(texts: dict) -> None:
             stack.enter_context(atomic_path(path)).write_text(text)
 
 
-def _grid_target(grid) -> tuple[float, ...]:
-    """The grid's own target point, for ``plan`` and ``access`` without ``--target``."""
+def _grid_target(grid, text: str | None = None) -> tuple[float, ...]:
+    """``plan`` and ``access``'s target point: R,A,S; a structure named in the grid (its own target
+    region's point when it is the grid's target, else the structure's centre); or, without
+    ``--target``, the grid's own target point."""
     from .anatomy.regions import target_point_ras
 
+    if text is not None and "," not in text:
+        structures = grid.metadata.get("structures") or {}
+        if text not in structures:
+            known = ", ".join(sorted(structures)) or "none (the grid was built without a structures.json)"
+            raise PlannerInputError(f"--target: '{text}' is neither R,A,S nor a structure of the grid; its structures "
+                                    f"are {known}")
+        grid_target = (grid.metadata.get("inputs") or {}).get("target")
+        if grid_target != f"structure '{text}'":
+            return tuple(float(v) for v in structures[text]["centre_ras"])
+    elif text is not None:
+        return tuple(_float_list(text, 3, "--target"))
     point = target_point_ras(grid)
     if point is None:
         raise PlannerInputError("the grid has no target region: give --target R,A,S (or build the grid with --target)")
@@ -507,6 +523,9 @@ def _run_plan_batch(args: argparse.Namespace) -> int:
             role = getattr(error, "role", None)
             if role not in ("entry", "target"):
                 raise
+            if args.strict:
+                raise PlannerInputError(f"--pairs: pair {index} is invalid ({error}); without --strict it gets "
+                                        "its own status and the other pairs are planned") from None
             status = PlanStatus.INVALID_START if role == "entry" else PlanStatus.INVALID_GOAL
             problems.append((None, {"status": status.value, "reason": str(error)}))
     clock = Stopwatch()
@@ -575,7 +594,7 @@ def _run_info(args: argparse.Namespace) -> int:
     grid = load_grid(args.grid)
     listing = {"grid": str(args.grid), "shape": list(grid.shape), "spacing_mm": [float(v) for v in grid.spacing_mm],
                "catheter_radius_mm": grid.catheter_radius_mm, "margins_mm": grid.margins_mm,
-               **region_summary(grid, args.entries)}
+               "structures": grid.metadata.get("structures") or {}, **region_summary(grid, args.entries)}
     if args.json:
         print(json.dumps(listing, indent=2))
         return 0
@@ -585,6 +604,9 @@ def _run_info(args: argparse.Namespace) -> int:
     print("target: " + (f"RAS {_ras(point)} ({listing['target_voxels']} voxels; "
                         f"{listing['target_description']}); plan and access use it without --target" if point
                         else "none (give plan --target R,A,S)"))
+    if listing["structures"]:
+        print("named structures (plan/access --target NAME): " + ", ".join(
+            f"{name} RAS {_ras(item['centre_ras'])}" for name, item in listing["structures"].items()))
     rules = listing["entry_rules"]
     where = [f"above the brain centroid + {rules['min_height_above_centroid_mm']:g} mm"
              if rules.get("min_height_above_centroid_mm") is not None else "the whole outer surface"]
@@ -615,7 +637,8 @@ def _add_access_parser(sub) -> None:
                        epilog="example:\n  catheter-rl-planner access --grid grid --out access     # the grid's own target",
                        formatter_class=_ExamplesFormatter)
     p.add_argument("--grid", required=True, help="grid folder written by 'catheter-rl-planner grid'")
-    p.add_argument("--target", help="target point R,A,S in mm (default: the grid's target region)")
+    p.add_argument("--target", help="target point R,A,S in mm, or a structure named in the grid (info --grid lists "
+                                    "them; default: the grid's target region)")
     _add_device_arguments(p, "override the catheter's outer diameter, mm (default: the grid's)")
     p.add_argument("--fallback", choices=("lattice", "ga3c"), help="also try this planner where arcs finds no "
                                                                     "feasible path (default: none; see the README)")
@@ -631,13 +654,13 @@ def _run_access(args: argparse.Namespace) -> int:
     from .io_utils import check_output_folder, output_folder
     from .planning.access import access_map, write_access_outputs
 
-    target = _float_list(args.target, 3, "--target") if args.target is not None else None
+    if args.target is not None and "," in args.target:
+        _float_list(args.target, 3, "--target")          # a malformed point is refused before the grid is read
     if args.workers is not None and not 1 <= args.workers <= 64:
         raise PlannerInputError(f"--workers must be in [1, 64], got {args.workers}")
     out = check_output_folder(args.out)
     grid = load_grid(args.grid)
-    if target is None:
-        target = _grid_target(grid)
+    target = _grid_target(grid, args.target)
     if grid.ndim != 3:
         raise PlannerInputError("the accessibility map needs a 3D grid")
     device = device_from_args(args, 2 * grid.catheter_radius_mm)

@@ -234,3 +234,31 @@ def test_grid_cli_reads_the_named_series_of_a_dicom_folder_and_records_it(phanto
     reference = run_cli(capsys, *common[:2], phantom["t1"], *common[3:], "--out", tmp_path / "n", "--json")
     assert reference[0] == 0
     np.testing.assert_allclose(summary["brain_centroid_ras"], json.loads(reference[1])["brain_centroid_ras"], atol=0.05)
+
+
+def test_plan_and_access_take_a_structure_named_in_the_grid(tmp_path, capsys):
+    out = tmp_path / "g"
+    code, _, stderr = run_cli(capsys, "grid", "--patient", 7, "--resolution", "reduced", "--spacing", 2, "--out", out)
+    assert code == 0, stderr
+    code, stdout, _ = run_cli(capsys, "info", "--grid", out, "--json")
+    listing = json.loads(stdout)
+    assert {"thalamus_right", "putamen_right"} <= set(listing["structures"])
+    entry = ",".join(str(v) for v in listing["entry_examples"][0]["entry_ras"])
+    by_name = run_cli(capsys, "plan", "--grid", out, "--entry", entry, "--target", "thalamus_right", "--planner", "arcs",
+                      "--json")
+    default = run_cli(capsys, "plan", "--grid", out, "--entry", entry, "--planner", "arcs", "--json")
+    # The grid's own target by name is its target region's point, as without --target.
+    assert json.loads(by_name[1])["ends"] == json.loads(default[1])["ends"]
+    # Another structure by name is its centre (here inside the CST's margin, and refused as such).
+    code, stdout, stderr = run_cli(capsys, "plan", "--grid", out, "--entry", entry, "--target", "putamen_right",
+                                   "--planner", "arcs", "--json")
+    centre = listing["structures"]["putamen_right"]["centre_ras"]
+    if code == 2:
+        assert "target RAS (" + ", ".join(f"{v:.2f}" for v in centre) + ")" in stderr
+    else:
+        np.testing.assert_allclose(json.loads(stdout)["ends"]["target_given_ras"], centre, atol=1e-3)
+    for command in (["plan", "--entry", entry], ["access", "--out", tmp_path / "a"]):
+        code, stdout, stderr = run_cli(capsys, command[0], "--grid", out, *command[1:], "--target", "hippocampus")
+        assert code == 2 and stdout == "" and len(stderr.strip().splitlines()) == 1
+        assert "'hippocampus' is neither R,A,S nor a structure of the grid" in stderr and "thalamus_right" in stderr
+    assert not (tmp_path / "a").exists()

@@ -185,6 +185,18 @@ def test_a_batch_gives_a_bad_pair_its_own_status_and_plans_the_others(grid_dir, 
     assert [r["status"] for r in results] == ["invalid_start", "exact_solution", "invalid_goal"]
     assert "outside the grid" in results[0]["reason"] and "obstacle" in results[2]["reason"]
     assert results[1]["success"] and results[1]["ends"]["entry_moved_mm"] == 0.0
+    # --strict refuses the whole batch in one line, naming the first bad pair, and plans nothing.
+    code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--planner", "arcs", "--pairs", str(pairs),
+                 "--kappa-max", "0.5", "--strict"])
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == "" and len(captured.err.strip().splitlines()) == 1
+    assert "pair 0 is invalid" in captured.err and "outside the grid" in captured.err
+    code = main(["plan", "--grid", str(folder), "--entry", good_text(good["entry_ras"]), "--strict"])
+    assert code == 2 and "--strict applies to a batch" in capsys.readouterr().err
+
+
+def good_text(point):
+    return ",".join(f"{v:.3f}" for v in point)
 
 
 def test_an_entry_outside_the_entry_region_is_refused_naming_the_nearest_entry(grid_dir, capsys):

@@ -769,6 +769,12 @@ def _structures_on_grid(t1, tof, cst, target: TargetSpec | None, config: GridCon
     if config.entry_zone is not None:
         zone = [float(v) for v in config.entry_zone]
         metadata["entry_zone"] = {"centre_ras": zone[:3], "radius_mm": zone[3]}
+    if structures_file is not None:
+        # The named structures' centres, for 'plan --target NAME' and 'info --grid'.
+        metadata["structures"] = {name: {"centre_ras": [round(float(v), 3) for v in entry["centre_ras"]],
+                                         "radius_mm": round(float(entry.get("radius_mm", 0.0)), 3)}
+                                  for name, entry in load_structures(structures_file).items()
+                                  if isinstance(entry, dict) and "centre_ras" in entry}
     return raw, target_mask, reference, centroid_ras, margins, metadata
 
 
