@@ -604,9 +604,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         (clearance against depth, with the catheter radius as a line). Returns (table, chart, profile)."""
         from CatheterRLPlannerLib.trajectory import clearance_profile
 
-        grid = grid if grid is not None else self.lastGrid
-        if grid is None:
-            raise ValueError("plan first (or pass the grid): the profile is measured on the planning grid")
+        grid = self._planningGrid(grid, "the profile is measured")
         profile = clearance_profile(grid, self.curvePointsRas(curveNode))
         name = name or f"{curveNode.GetName()} clearance"
         table = self.scene.AddNewNodeByClass("vtkMRMLTableNode", name)
@@ -645,6 +643,8 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         from CatheterRLPlannerLib.io_utils import write_json_atomic
         from CatheterRLPlannerLib.steering import steering_plan
 
+        if device is None and self.lastDevice is None:
+            self.resumeFromScene()
         plan = steering_plan(self.curvePointsRas(curveNode), device or self.lastDevice)
         if path:
             write_json_atomic(path, plan)
@@ -656,9 +656,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         Returns (model node, the AccessMap). ``planFromSurfacePoint`` plans from a clicked point."""
         from CatheterRLPlannerLib.planning.access import access_map, surface_scores
 
-        grid = grid if grid is not None else self.lastGrid
-        if grid is None:
-            raise ValueError("plan first (or pass the grid): the map is computed on the planning grid")
+        grid = self._planningGrid(grid, "the map is computed")
         device = device or self.lastDevice
         targetCell = grid.ras_to_cell(np.asarray(targetRas, float), "target")
         result = access_map(grid, targetCell, device=device)
@@ -698,11 +696,67 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
             curve = self.curveNode(measured.trajectory_ras, label, planner_color(planner))
         return curve, measured.record()
 
-    # --- saving ---------------------------------------------------------------------------------------------
+    # --- saving and reopening --------------------------------------------------------------------------------
+    STATE_NODE_NAME = "CatheterRLPlanner planning state"
+
+    def _stateNode(self, create=False):
+        """The scripted-module node that names the planning grid's folder and the device file."""
+        for index in range(self.scene.GetNumberOfNodesByClass("vtkMRMLScriptedModuleNode")):
+            node = self.scene.GetNthNodeByClass(index, "vtkMRMLScriptedModuleNode")
+            if node.GetAttribute("CatheterRLPlanner.PlanningState") == "1":
+                return node
+        if not create:
+            return None
+        node = self.scene.AddNewNodeByClass("vtkMRMLScriptedModuleNode", self.STATE_NODE_NAME)
+        node.SetAttribute("CatheterRLPlanner.PlanningState", "1")
+        return node
+
+    def _writePlanningState(self, mrmlPath):
+        """The last plan's grid (a grid folder) and device (a .json) beside the scene, named by the
+        state node relative to the scene's folder, so that a reopened scene can go on."""
+        from CatheterRLPlannerLib.anatomy.grid import save_grid
+        from CatheterRLPlannerLib.io_utils import write_json_atomic
+
+        if self.lastGrid is None:
+            return
+        folder = os.path.dirname(os.path.abspath(mrmlPath))
+        stem = os.path.splitext(os.path.basename(mrmlPath))[0]
+        gridFolder, deviceFile = f"{stem}_grid", f"{stem}_device.json"
+        save_grid(self.lastGrid, os.path.join(folder, gridFolder))
+        node = self._stateNode(create=True)
+        node.SetParameter("GridFolder", gridFolder)
+        if self.lastDevice is not None:
+            write_json_atomic(os.path.join(folder, deviceFile), self.lastDevice.to_dict())
+            node.SetParameter("DeviceFile", deviceFile)
+
+    def resumeFromScene(self):
+        """Take the planning grid and the device back from a reopened scene (see :meth:`saveScene`);
+        True when the scene holds them. The grid folder's checksums are verified on loading."""
+        from CatheterRLPlannerLib.anatomy.grid import load_grid
+        from CatheterRLPlannerLib.device import load_device
+
+        node = self._stateNode()
+        if node is None or not node.GetParameter("GridFolder"):
+            return False
+        root = self.scene.GetRootDirectory() or os.path.dirname(self.scene.GetURL() or "")
+        self.lastGrid = load_grid(os.path.join(root, node.GetParameter("GridFolder")))
+        if node.GetParameter("DeviceFile"):
+            self.lastDevice = load_device(os.path.join(root, node.GetParameter("DeviceFile")))
+        return True
+
+    def _planningGrid(self, grid, what):
+        if grid is not None:
+            return grid
+        if self.lastGrid is None and not self.resumeFromScene():
+            raise ValueError(f"plan first (or pass the grid): {what} on the planning grid")
+        return self.lastGrid
+
     def saveScene(self, mrmlPath):
-        """Write the scene (.mrml) with every node's data beside it (.nrrd, .seg.nrrd, .mrk.json, .tsv)."""
+        """Write the scene (.mrml) with every node's data beside it (.nrrd, .seg.nrrd, .mrk.json, .tsv),
+        and the last plan's grid folder and device file, which :meth:`resumeFromScene` reads back."""
         folder = os.path.dirname(os.path.abspath(mrmlPath))
         os.makedirs(folder, exist_ok=True)
+        self._writePlanningState(mrmlPath)
         extensions = {"vtkMRMLSegmentationNode": ".seg.nrrd", "vtkMRMLMarkupsCurveNode": ".mrk.json",
                       "vtkMRMLMarkupsFiducialNode": ".mrk.json", "vtkMRMLScalarVolumeNode": ".nrrd",
                       "vtkMRMLLabelMapVolumeNode": ".nrrd", "vtkMRMLTableNode": ".tsv", "vtkMRMLModelNode": ".vtk"}
@@ -742,11 +796,16 @@ def newHeadlessScene():
     return scene
 
 
-def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None, accessSurface=None):
+def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None, accessSurface=None, device=None):
     """Write a scene with the T1, the anatomy segmentation, the trajectories, the metrics table, the
-    first trajectory's clearance profile (table and chart) and, when given, the accessibility map."""
+    first trajectory's clearance profile (table and chart), when given the accessibility map, and
+    the grid and device (the default one with the grid's catheter when none is given)."""
+    from CatheterRLPlannerLib.device import default_device
+
     scene = scene or newHeadlessScene()
     logic = CatheterRLPlannerLogic(scene)
+    logic.lastGrid = grid
+    logic.lastDevice = device or default_device(2.0 * grid.catheter_radius_mm)
     logic.loadVolume(t1Path, "T1")
     logic.obstacleSegmentation(grid)
     curves = [logic.curveNode(points, name, planner_color(planner)) for name, planner, points in trajectories]

@@ -109,6 +109,47 @@ def test_scene_saves_and_reloads(module, scenario, tmp_path):
         "cst", "midline", "target", "ventricles", "vessels"]
 
 
+def test_a_reopened_scene_goes_on_with_its_grid_and_device_even_when_moved(module, scenario, tmp_path):
+    import shutil
+
+    scene, folder, outcome = scenario
+    moved = tmp_path / "moved"
+    shutil.copytree(folder, moved)
+    fresh = module.newHeadlessScene()
+    fresh.SetURL(str(moved / Path(outcome["mrml"]).name))
+    assert fresh.Import()
+    logic = module.CatheterRLPlannerLogic(fresh)
+    curve = fresh.GetFirstNodeByName(outcome["curves"][0].GetName())
+    # No plan in this session: the profile, the access map and the steering export use the saved ones.
+    _, _, profile = logic.clearanceProfile(curve)
+    grid = outcome["grid"]
+    np.testing.assert_array_equal(logic.lastGrid.occupancy, grid.occupancy)
+    np.testing.assert_array_equal(logic.lastGrid.clearance_mm, grid.clearance_mm)
+    from CatheterRLPlannerLib.device import default_device
+    assert logic.lastDevice == default_device().with_overrides(kappa_max_per_mm=0.014, diameter_mm=2.5)
+    expected = module.CatheterRLPlannerLogic(scene)
+    expected.lastGrid = grid
+    _, _, reference = expected.clearanceProfile(outcome["curves"][0], grid=grid)
+    np.testing.assert_allclose(profile["clearance_mm"], reference["clearance_mm"], atol=1e-6)
+    state = fresh.GetFirstNodeByName(module.CatheterRLPlannerLogic.STATE_NODE_NAME)
+    assert state.GetParameter("GridFolder") == "CatheterRLPlanner_grid"
+    assert (moved / "CatheterRLPlanner_grid" / "grid.json").exists()
+    assert json.loads((moved / "CatheterRLPlanner_device.json").read_text())["kappa_max_per_mm"] == \
+        logic.lastDevice.kappa_max_per_mm
+    # A damaged grid file is refused by its checksum, not planned on.
+    damaged = tmp_path / "damaged"
+    shutil.copytree(moved, damaged)
+    labels = damaged / "CatheterRLPlanner_grid" / "labels.nrrd"
+    data = bytearray(labels.read_bytes())
+    data[-10] ^= 0xFF
+    labels.write_bytes(bytes(data))
+    again = module.newHeadlessScene()
+    again.SetURL(str(damaged / Path(outcome["mrml"]).name))
+    assert again.Import()
+    with pytest.raises(Exception, match="grid"):
+        module.CatheterRLPlannerLogic(again).resumeFromScene()
+
+
 def test_bad_inputs_raise_clear_errors(module, scenario):
     scene, _, outcome = scenario
     logic = module.CatheterRLPlannerLogic(scene)
@@ -186,7 +227,7 @@ def test_the_clearance_profile_is_a_table_and_a_chart(module, scenario):
     assert radius.GetYColumnName() == "radius_mm"
     assert vtk_table.GetValue(0, 2).ToDouble() == pytest.approx(grid.catheter_radius_mm)
     with pytest.raises(ValueError, match="plan first"):
-        module.CatheterRLPlannerLogic(scene).clearanceProfile(curve)
+        module.CatheterRLPlannerLogic(module.newHeadlessScene()).clearanceProfile(curve)
 
 
 def test_steering_export_from_the_logic_reintegrates_onto_the_curve(module, scenario, tmp_path):
