@@ -557,17 +557,32 @@ class OccupancyGrid:
 
 def _entry_mask(brain: np.ndarray, free: np.ndarray, spacing: np.ndarray, index_to_ras: np.ndarray,
                 catheter_radius_mm: float, min_height_mm: float | None, centroid_ras: np.ndarray | None,
-                depth_mm: np.ndarray | None = None, rules: dict | None = None) -> np.ndarray:
-    """Free voxels in the outermost free shell under the brain's outer surface (the skull side);
-    ``depth_mm``, the distance to the outside of the brain, when it is already known. ``rules``
-    (the grid's metadata) may restrict them to a hemisphere (``entry_hemisphere``) and to a sphere
-    (``entry_zone``)."""
+                rules: dict | None = None) -> np.ndarray:
+    """Free voxels in the outermost free shell under the brain's outer surface (the skull side).
+    ``rules`` (the grid's metadata) may restrict them to a hemisphere (``entry_hemisphere``) and to
+    a sphere (``entry_zone``)."""
+    depth_mm = distance_in_window_mm(~brain, spacing, brain_window(~brain), 0.0)
+    return _entry_rules(_entry_shell(free, depth_mm, spacing, catheter_radius_mm), brain, spacing, index_to_ras,
+                        catheter_radius_mm, min_height_mm, centroid_ras, rules)
+
+
+def _entry_shell(free: np.ndarray, depth_mm: np.ndarray, spacing: np.ndarray, catheter_radius_mm: float) -> np.ndarray:
+    """The free voxels within one voxel of the catheter's radius below the brain's surface."""
+    return free & (depth_mm <= _shell_reach_mm(spacing, catheter_radius_mm))
+
+
+def _shell_reach_mm(spacing: np.ndarray, catheter_radius_mm: float) -> float:
+    return catheter_radius_mm + float(np.max(spacing)) + 1e-6
+
+
+def _entry_rules(shell: np.ndarray, brain: np.ndarray, spacing: np.ndarray, index_to_ras: np.ndarray,
+                 catheter_radius_mm: float, min_height_mm: float | None, centroid_ras: np.ndarray | None,
+                 rules: dict | None) -> np.ndarray:
+    """The entry shell (:func:`_entry_shell`) cut to the convexity and to the height, hemisphere
+    and zone rules of ``rules`` (the grid's metadata)."""
     rules = rules or {}
     hemisphere = rules.get("entry_hemisphere")
-    if depth_mm is None:
-        depth_mm = distance_in_window_mm(~brain, spacing, brain_window(~brain), 0.0)
-    reach = catheter_radius_mm + float(spacing.max()) + 1e-6
-    shell = free & (depth_mm <= reach)
+    reach = _shell_reach_mm(spacing, catheter_radius_mm)
     if shell.any() and brain.ndim == 3:
         # On the convexity: at the closed hull's surface, not at the mouth of a fissure or cistern.
         from .regions import convexity_depth_mm
@@ -635,8 +650,12 @@ def assemble_grid(raw: dict[str, np.ndarray], target: np.ndarray | None, index_t
     if not free.any():
         raise _no_free_voxel(catheter_radius_mm)
     brain = ~raw["outside_brain"] if "outside_brain" in raw else np.ones(shape, dtype=bool)
-    masks["entry"] = _entry_mask(brain, free, spacing, index_to_ras, catheter_radius_mm,
-                                 entry_min_height_mm, centroid_ras, depth, metadata)
+    if depth is None:
+        depth = distance_in_window_mm(~brain, spacing, brain_window(~brain), 0.0)
+    shell = _entry_shell(free, depth, spacing, catheter_radius_mm)
+    del depth           # 67 MB on a 256^3 grid, not needed by the convexity's own distance maps
+    masks["entry"] = _entry_rules(shell, brain, spacing, index_to_ras, catheter_radius_mm, entry_min_height_mm,
+                                  centroid_ras, metadata)
     masks["target"] = (target & free) if target is not None else np.zeros(shape, dtype=bool)
     metadata = dict(metadata)
     metadata["entry_min_height_mm"] = entry_min_height_mm
@@ -902,6 +921,8 @@ def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
         if foreign:
             raise PlannerInputError(f"output '{out_dir}' holds files that are not a grid's ({names_text(foreign)}); "
                                     "choose a new or empty folder (a grid folder is replaced whole)")
+    import contextlib
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
     header = _nrrd_header(grid)
@@ -914,10 +935,15 @@ def save_grid(grid: OccupancyGrid, out_dir: str | os.PathLike) -> dict:
     summary = grid.summary()
     summary["files"] = sorted(volumes)
 
+    # pynrrd copies a volume whole before compressing it: one float map at a time keeps that copy
+    # to 67 MB on a 256^3 grid, while the byte maps are written beside it.
+    one_float_map = threading.Lock()
+
     def write(tmp_dir: Path, name: str) -> dict:
         saved = _as_3d_array(grid, volumes[name]())
-        nrrd.write(str(tmp_dir / name), saved, header=dict(header), index_order="F",
-                   compression_level=NRRD_COMPRESSION_LEVEL)
+        with one_float_map if saved.itemsize > 1 else contextlib.nullcontext():
+            nrrd.write(str(tmp_dir / name), saved, header=dict(header), index_order="F",
+                       compression_level=NRRD_COMPRESSION_LEVEL)
         return {"sha256": sha256_file(tmp_dir / name), "shape": list(saved.shape),
                 "bytes": (tmp_dir / name).stat().st_size}
 
