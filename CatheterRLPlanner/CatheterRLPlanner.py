@@ -525,10 +525,9 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         segmentation = self.obstacleSegmentation(grid)
         curves, rows = [], []
         for name in planners:
-            options = {"model_path": modelFile, "kappa_max_per_mm": device.kappa_max_per_mm} if name == "ga3c" else {}
-            # Keyed by every option that changes a plan: the device (its kappa_max ranks GA3C's
-            # rollouts) and the model; the other planners take the device from each problem.
-            key = (name, modelFile, device if name == "ga3c" else None)
+            options = {"model_path": modelFile} if name == "ga3c" else {}
+            # Keyed by the options that change a plan (GA3C's model); the device comes with each problem.
+            key = (name, modelFile if name == "ga3c" else None)
             planner = self._planners.get(key) or make_planner(name, **options)
             self._planners[key] = planner
             for pairIndex, (entry, targetPoint) in enumerate(pairs):

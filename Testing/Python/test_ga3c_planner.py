@@ -210,8 +210,8 @@ def test_ranking_never_chooses_a_trajectory_that_loses_clearance():
     detour = np.vstack([[20.0, 31.3], [25.0, 26.0], [35.0, 26.0], [40.0, 31.3]])
     planner = GA3CPlanner()
     # The straight path is smoother and shorter, but only the detour keeps the catheter clear.
-    assert planner.rank(grid, [straight_but_too_close, detour]) == 1
-    assert planner.rank(grid, [straight_but_too_close]) is None
+    assert planner.rank(grid, [straight_but_too_close, detour], 0.014) == 1
+    assert planner.rank(grid, [straight_but_too_close], 0.014) is None
 
 
 @pytest.mark.parametrize("dim,action_space", [(2, "grid"), (3, "grid"), (2, "steer"), (3, "steer")])

@@ -55,3 +55,11 @@ def test_the_quick_start_runs_as_written_and_prints_what_the_readme_shows(tmp_pa
 @pytest.mark.parametrize("word", ["session", "issue 2", "issue 3"])
 def test_the_readme_speaks_of_the_project_only(word):
     assert word not in README.read_text().lower()
+
+
+def test_the_readme_layout_lists_every_module_of_the_library():
+    layout = README.read_text().split("## Layout")[1]
+    library = README.parent / "CatheterRLPlanner" / "CatheterRLPlannerLib"
+    missing = sorted(str(path.relative_to(library)) for path in library.rglob("*.py")
+                     if path.name != "__init__.py" and f"{path.name}`" not in layout.replace(", ", "`, `"))
+    assert not missing, f"the README's Layout does not list {missing}"

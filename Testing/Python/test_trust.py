@@ -846,6 +846,19 @@ def test_ga3c_rollouts_are_bounded(small_grid_dir, capsys):
     assert code == 2 and "must be in [1, 4096]" in err, err
 
 
+@pytest.mark.parametrize("flag, value, message", [("--iterations", "1000000000000", "iteration budget must be in"),
+                                                   ("--budget-s", "1e9", "time budget must be in"),
+                                                   ("--budget-s", "inf", "time budget must be in")])
+def test_the_planning_budgets_are_bounded(small_grid_dir, capsys, flag, value, message):
+    """An RRT* with 10^12 iterations ran on with nothing printed (and its tree grew without end)."""
+    entry, target = _free_points(small_grid_dir)
+    code = main(["plan", "--entry-anywhere", "--grid", str(small_grid_dir), "--planner", "rrtstar", flag, value,
+                 "--entry", entry, "--target", target])
+    captured = capsys.readouterr()
+    assert code == 2 and message in captured.err and captured.out == "", captured.err
+    assert len(captured.err.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("planner", ["lattice", "arcs", "astar"])
 @pytest.mark.parametrize("step", ["0", "nan"])
 def test_a_bad_trajectory_step_is_refused_by_every_planner(small_grid_dir, capsys, planner, step):

@@ -158,7 +158,6 @@ def fold_planner(name: str, config: EvaluationConfig, fold: int):
         return make_planner("ga3c", model_path=str(fold_model(config, fold)), mode=config.ga3c_mode, k=config.ga3c_k,
                             action_space=config.ga3c_action_space, reversed_fraction=config.ga3c_reversed_fraction,
                             reaim_insertions=config.ga3c_reaim_insertions, fallback=config.fallback,
-                            kappa_max_per_mm=config.kappa_max_per_mm,
                             conversion=config.conversion)
     return make_planner(name)
 

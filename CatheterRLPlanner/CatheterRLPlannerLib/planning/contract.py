@@ -55,6 +55,11 @@ class InvalidProblemError(PlannerInputError):
         self.role = role                # "entry", "target", "budget", "seed" or "device"
 
 
+# Budgets beyond these are typos, not plans: an hour of planning, and an RRT* tree of ten million
+# nodes (about 2 GB), which a 1 s budget never comes near (some 8 thousand iterations).
+MAX_BUDGET_S = 3600.0
+MAX_ITERATIONS = 10_000_000
+
 @dataclass
 class PlanningProblem:
     """One entry/target pair to plan on a grid (cells are grid indices).
@@ -123,12 +128,14 @@ class PlanningProblem:
         if tuple(self.start_cell) == tuple(self.goal_cell):
             raise InvalidProblemError(f"the entry and the target are the same cell {tuple(self.start_cell)}; a path "
                                       "needs two points at least a voxel apart", "target")
-        if self.budget_s is not None and not self.budget_s > 0:
-            raise InvalidProblemError(f"the time budget must be positive, got {self.budget_s} s", "budget")
+        if self.budget_s is not None and not 0 < self.budget_s <= MAX_BUDGET_S:
+            raise InvalidProblemError(f"the time budget must be in (0, {MAX_BUDGET_S:g}] s, got {self.budget_s} s",
+                                      "budget")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2 ** 32:
             raise InvalidProblemError(f"the seed must be an integer in [0, 2^32), got {self.seed}", "seed")
-        if self.max_iterations is not None and self.max_iterations < 1:
-            raise InvalidProblemError(f"the iteration budget must be >= 1, got {self.max_iterations}", "budget")
+        if self.max_iterations is not None and not 1 <= self.max_iterations <= MAX_ITERATIONS:
+            raise InvalidProblemError(f"the iteration budget must be in [1, {MAX_ITERATIONS:,}], got "
+                                      f"{self.max_iterations}", "budget")
         if self.device is not None and abs(self.device.radius_mm - grid.catheter_radius_mm) > 1e-6:
             raise InvalidProblemError(f"the device '{self.device.name}' is {self.device.diameter_mm:g} mm thick but the "
                                       f"grid's margin is for {2 * grid.catheter_radius_mm:g} mm; re-margin the grid "

@@ -67,7 +67,7 @@ from ..rl.steer_env import bend_directions
 from ..space.curves import PIECE_WIDTH, CurveChecker, arc_to_point, pack_pieces, reverse_pieces, unit
 from ..space.validity import polylines_keep_clearance
 from ..threads import apply_thread_policy
-from ..trajectory import DEFAULT_CONVERSION, DEFAULT_KAPPA_MAX_PER_MM, evaluate_paths
+from ..trajectory import DEFAULT_CONVERSION, evaluate_paths
 from .arcs import (SAFEST_CLEARANCE_RESOLUTION_MM, ArcsPlanner, CurveCandidates, connection_candidates, curve_result,
                    directions_around)
 from .astar import AStarPlanner
@@ -170,9 +170,9 @@ class GA3CPlanner:
     Options: ``model_path`` (default: the shipped model of the grid's dimension and
     ``action_space``), ``mode`` (``greedy`` or ``best_of_k``), ``k`` rollouts, sampling
     ``temperature`` and MC ``dropout``, ``max_steps``, ``loop_visits`` (cell moves),
-    ``fallback`` (``"lattice"``, or ``"astar"`` for cell-move models), ``kappa_max_per_mm`` and
-    ``conversion`` for ranking cell-move rollouts, ``reversed_fraction`` and ``reaim_insertions``
-    (steering; see ``REAIM_MAX_BATCHES``).
+    ``fallback`` (``"lattice"``, or ``"astar"`` for cell-move models), ``conversion`` for ranking
+    cell-move rollouts, ``reversed_fraction`` and ``reaim_insertions`` (steering; see
+    ``REAIM_MAX_BATCHES``). The catheter (its κ_max and diameter) is the problem's device alone.
     """
 
     model_path: str | os.PathLike | None = None
@@ -183,7 +183,6 @@ class GA3CPlanner:
     max_steps: int | None = None
     loop_visits: int = 4
     fallback: str | None = None
-    kappa_max_per_mm: float | None = None
     conversion: str | None = None              # the trajectory conversion used to rank rollouts
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
     reversed_fraction: float | None = None     # steering: share run target -> entry (DEFAULT_REVERSED_FRACTION)
@@ -386,7 +385,7 @@ class GA3CPlanner:
         successes = [r for r in range(len(paths)) if status[r] is Rollout.SUCCESS]
         candidates = [paths[r] for r in successes]
         if candidates:
-            best = self.rank(grid, candidates, None, self._kappa(problem))
+            best = self.rank(grid, candidates, problem.resolved_device.kappa_max_per_mm)
             if best is not None:
                 stats["chosen_rollout"] = successes[best]
                 return PlanResult.from_waypoints(self.name, grid, candidates[best], clock.elapsed_s, stats)
@@ -700,24 +699,18 @@ class GA3CPlanner:
                                     f"{max(diameters):g} mm; the device's is {device.diameter_mm:g} mm")
         return kappa
 
-    def _kappa(self, problem: PlanningProblem) -> float:
-        """The curvature limit rollouts are ranked by: the option, else the problem's device."""
-        if self.kappa_max_per_mm is not None:
-            return float(self.kappa_max_per_mm)
-        return problem.resolved_device.kappa_max_per_mm
-
     @staticmethod
     def _unflatten_trails(env, trail: np.ndarray, ends: list[int]) -> list[list[tuple]]:
         """(steps + 1, K) flat padded indices -> per rollout the list of grid cells it visited."""
         ijk = env.maps.cells_of(0, trail)                                        # (S, K, ndim)
         return [[tuple(int(v) for v in ijk[t, r]) for t in range(ends[r] + 1)] for r in range(trail.shape[1])]
 
-    def rank(self, grid, paths: list[np.ndarray], measured: dict | None = None,
-             kappa_max_per_mm: float | None = None) -> int | None:
-        """The best path's index: smoothest, then shortest, among those whose measured trajectory
-        keeps the catheter's clearance (None when none does: a success must be a safe one).
-        ``measured`` keeps each path's measurement (None when unsafe) for a later ranking."""
-        kappa = kappa_max_per_mm if kappa_max_per_mm is not None else (self.kappa_max_per_mm or DEFAULT_KAPPA_MAX_PER_MM)
+    def rank(self, grid, paths: list[np.ndarray], kappa_max_per_mm: float, measured: dict | None = None) -> int | None:
+        """The best path's index: smoothest (curvature over the device's ``kappa_max_per_mm``), then
+        shortest, among those whose measured trajectory keeps the catheter's clearance (None when none
+        does: a success must be a safe one). ``measured`` keeps each path's measurement (None when
+        unsafe) for a later ranking."""
+        kappa = float(kappa_max_per_mm)
         conversion = self.conversion or DEFAULT_CONVERSION
         measured = {} if measured is None else measured
         # A confident policy repeats itself: measure each distinct path once, all in one batch.

@@ -8,21 +8,19 @@ error, never a ``TypeError`` to parse.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 
 from ..errors import PlannerInputError
-from .arcs import ArcsPlanner
-from .astar import AStarPlanner
 from .contract import Planner
-from .ga3c_planner import GA3CPlanner
-from .lattice import LatticePlanner
-from .rrtstar import RRTStarPlanner
 
-PLANNERS: dict[str, type] = {
-    "astar": AStarPlanner,
-    "rrtstar": RRTStarPlanner,
-    "ga3c": GA3CPlanner,
-    "arcs": ArcsPlanner,
-    "lattice": LatticePlanner,
+# Each planner's module and class, imported when the planner is first made: importing the planning
+# package loads neither torch (GA3C) nor the compiled kernels of the curvature planners.
+PLANNERS: dict[str, tuple[str, str]] = {
+    "astar": ("astar", "AStarPlanner"),
+    "rrtstar": ("rrtstar", "RRTStarPlanner"),
+    "ga3c": ("ga3c_planner", "GA3CPlanner"),
+    "arcs": ("arcs", "ArcsPlanner"),
+    "lattice": ("lattice", "LatticePlanner"),
 }
 
 
@@ -50,4 +48,5 @@ def make_planner(name: str, **options) -> Planner:
 def _planner_class(name: str) -> type:
     if name not in PLANNERS:
         raise PlannerInputError(f"unknown planner '{name}'; choose one of {', '.join(planner_names())}")
-    return PLANNERS[name]
+    module, cls = PLANNERS[name]
+    return getattr(importlib.import_module(f"{__package__}.{module}"), cls)
