@@ -17,7 +17,18 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/anatomy/segmentation.py
   CatheterRLPlannerLib/anatomy/structures.py
   CatheterRLPlannerLib/anatomy/synthetic.py
-  CatheterRLPlannerLib/cli.py
+  CatheterRLPlannerLib/cli/__init__.py
+  CatheterRLPlannerLib/cli/__main__.py
+  CatheterRLPlannerLib/cli/access.py
+  CatheterRLPlannerLib/cli/cohort.py
+  CatheterRLPlannerLib/cli/common.py
+  CatheterRLPlannerLib/cli/demo.py
+  CatheterRLPlannerLib/cli/evaluate.py
+  CatheterRLPlannerLib/cli/grid.py
+  CatheterRLPlannerLib/cli/info.py
+  CatheterRLPlannerLib/cli/plan.py
+  CatheterRLPlannerLib/cli/train.py
+  CatheterRLPlannerLib/cluster.py
   CatheterRLPlannerLib/demo.py
   CatheterRLPlannerLib/device.py
   CatheterRLPlannerLib/errors.py
@@ -40,6 +51,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/planning/heap.py
   CatheterRLPlannerLib/planning/lattice.py
   CatheterRLPlannerLib/planning/measure.py
+  CatheterRLPlannerLib/planning/pairs.py
   CatheterRLPlannerLib/planning/registry.py
   CatheterRLPlannerLib/planning/rrtstar.py
   CatheterRLPlannerLib/render.py
@@ -58,13 +70,12 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/steering.py
   CatheterRLPlannerLib/style.py
   CatheterRLPlannerLib/threads.py
-  CatheterRLPlannerLib/cluster.py
   CatheterRLPlannerLib/training/__init__.py
   CatheterRLPlannerLib/training/agent.py
   CatheterRLPlannerLib/training/ga3c.py
   CatheterRLPlannerLib/training/maps.py
-  CatheterRLPlannerLib/training/ray_agents.py
   CatheterRLPlannerLib/training/predictor.py
+  CatheterRLPlannerLib/training/ray_agents.py
   CatheterRLPlannerLib/training/trainer.py
   CatheterRLPlannerLib/trajectory.py
   )

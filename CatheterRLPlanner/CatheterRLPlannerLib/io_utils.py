@@ -231,3 +231,13 @@ def output_folder(final_dir: str | os.PathLike, description: dict | None = None,
         write_json_atomic(work / marker, {**(description or {}), "written_by": WRITTEN_BY,
                                           "completed": time.strftime("%Y-%m-%dT%H:%M:%S"),
                                           "files": folder_files(work)})
+
+
+def write_together(texts: dict) -> None:
+    """Write every file or none: each is written beside its final name first, and the files are
+    renamed into place only when all are written (a full disk leaves the earlier files as they were)."""
+    import contextlib
+
+    with contextlib.ExitStack() as stack:
+        for path, text in texts.items():
+            stack.enter_context(atomic_path(path)).write_text(text)

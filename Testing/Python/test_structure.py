@@ -26,7 +26,7 @@ LARGER_UNITS = {
 
 
 def _tree(path: Path) -> ast.AST:
-    return ast.parse(path.read_text(), str(path))
+    return ast.parse(path.read_text(encoding="utf-8"), str(path))
 
 
 def _compiled(node) -> bool:

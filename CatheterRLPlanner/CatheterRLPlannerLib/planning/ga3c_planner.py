@@ -172,7 +172,7 @@ class GA3CPlanner:
     ``temperature`` and MC ``dropout``, ``max_steps``, ``loop_visits`` (cell moves),
     ``fallback`` (``"lattice"``, or ``"astar"`` for cell-move models), ``conversion`` for ranking
     cell-move rollouts, ``reversed_fraction`` and ``reaim_insertions`` (steering; see
-    ``REAIM_MAX_BATCHES``). The catheter (its κ_max and diameter) is the problem's device alone.
+    ``REAIM_MAX_BATCHES``). The catheter (its kappa_max and diameter) is the problem's device alone.
     """
 
     model_path: str | os.PathLike | None = None

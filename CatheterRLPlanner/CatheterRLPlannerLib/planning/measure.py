@@ -129,3 +129,27 @@ def plan_and_measure(planner: Planner, problem: PlanningProblem, conversion: str
     """Solve ``problem`` with ``planner``, then :func:`measure_result`: a success is a feasible path."""
     check_step_mm(step_mm)                      # before the planning, not after it
     return measure_result(planner.solve(problem), problem, conversion, step_mm)
+
+
+def plan_payload(measured, device, grid) -> dict:
+    """The plan result's JSON schema (``plan --json`` and its batches): one measured plan's status,
+    reason, time, device, waypoints, curve, stats, clearance profile and summary metrics (None where
+    the plan failed, with feasible and collision_free False)."""
+    import numpy as np
+
+    from ..trajectory import clearance_profile, profile_to_json
+
+    result, record = measured.result, measured.record()
+    trajectory = None if measured.trajectory_ras is None else np.round(measured.trajectory_ras, 4).tolist()
+    payload = {"planner": result.planner, "success": result.success, "reached": measured.reached,
+               "status": result.status.value, "reason": result.reason, "time_s": result.time_s,
+               "device": device.to_dict(), "waypoints_ras": np.round(result.waypoints_ras, 4).tolist(),
+               # The measured curve of a success; a reached but infeasible path only for display.
+               "trajectory_ras": trajectory if result.success else None,
+               "best_infeasible": trajectory if measured.reached and not result.success else None,
+               "stats": result.stats, **{key: record.get(key) for key in SUMMARY_METRICS},
+               "clearance_profile": (profile_to_json(clearance_profile(grid, measured.trajectory_ras))
+                                     if measured.reached else None)}
+    if not measured.reached:
+        payload.update(feasible=False, collision_free=False)
+    return payload
