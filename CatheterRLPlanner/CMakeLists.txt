@@ -7,9 +7,11 @@ set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}.py
   CatheterRLPlannerLib/__init__.py
   CatheterRLPlannerLib/anatomy/__init__.py
+  CatheterRLPlannerLib/anatomy/build.py
   CatheterRLPlannerLib/anatomy/cohort.py
   CatheterRLPlannerLib/anatomy/geometry.py
   CatheterRLPlannerLib/anatomy/grid.py
+  CatheterRLPlannerLib/anatomy/grid_io.py
   CatheterRLPlannerLib/anatomy/midline.py
   CatheterRLPlannerLib/anatomy/rasterize.py
   CatheterRLPlannerLib/anatomy/readers.py
@@ -54,6 +56,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/planning/pairs.py
   CatheterRLPlannerLib/planning/registry.py
   CatheterRLPlannerLib/planning/rrtstar.py
+  CatheterRLPlannerLib/prepared.py
   CatheterRLPlannerLib/render.py
   CatheterRLPlannerLib/resources.py
   CatheterRLPlannerLib/rl/__init__.py

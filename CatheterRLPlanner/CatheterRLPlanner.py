@@ -486,7 +486,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         reached path; an infeasible one is named so), ``table`` and ``rows`` (the metrics, with
         ``success`` meaning feasible). ``progress(done, total, message)`` returning False cancels.
         """
-        from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
+        from CatheterRLPlannerLib.anatomy.build import GridConfig, TargetSpec, build_grid
         from CatheterRLPlannerLib.device import Device, default_device, load_device
         from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
         from CatheterRLPlannerLib.planning.measure import plan_and_measure
@@ -713,7 +713,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
     def _writePlanningState(self, mrmlPath):
         """The last plan's grid (a grid folder) and device (a .json) beside the scene, named by the
         state node relative to the scene's folder, so that a reopened scene can go on."""
-        from CatheterRLPlannerLib.anatomy.grid import save_grid
+        from CatheterRLPlannerLib.anatomy.grid_io import save_grid
         from CatheterRLPlannerLib.io_utils import write_json_atomic
 
         if self.lastGrid is None:
@@ -731,7 +731,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
     def resumeFromScene(self):
         """Take the planning grid and the device back from a reopened scene (see :meth:`saveScene`);
         True when the scene holds them. The grid folder's checksums are verified on loading."""
-        from CatheterRLPlannerLib.anatomy.grid import load_grid
+        from CatheterRLPlannerLib.anatomy.grid_io import load_grid
         from CatheterRLPlannerLib.device import load_device
 
         node = self._stateNode()
@@ -823,7 +823,7 @@ def runSampleScenario(scene, folder, patientId=2, planners=("astar", "rrtstar", 
                       cohortRoot=None):
     """Load a cohort patient into ``scene`` as nodes (oblique ToF included), plan, and save the scene."""
     from CatheterRLPlannerLib.anatomy import cohort
-    from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
+    from CatheterRLPlannerLib.anatomy.build import GridConfig, TargetSpec, build_grid
     from CatheterRLPlannerLib.model.model_io import default_model_path
 
     patient = cohort.get_patient(patientId, "reduced", root=cohortRoot)

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from .anatomy import cohort
-from .anatomy.grid import GridConfig, TargetSpec, build_grid, save_grid
+from .anatomy.build import GridConfig, TargetSpec, build_grid
+from .anatomy.grid_io import save_grid
 from .device import Device, default_device
 from .evaluation.protocol import EvaluationConfig, json_summary, run_evaluation, write_outputs
 from .io_utils import check_output_folder, output_folder, write_json_atomic

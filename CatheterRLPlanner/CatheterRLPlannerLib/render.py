@@ -14,7 +14,8 @@ import numpy as np
 
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
-from .anatomy.grid import OccupancyGrid, PreparedGrids  # noqa: E402
+from .anatomy.grid import OccupancyGrid  # noqa: E402
+from .prepared import PreparedGrids  # noqa: E402
 from .io_utils import atomic_path  # noqa: E402
 from .style import (ENTRY_POINT_COLOR, PLANNER_LABELS, STRUCTURE_COLORS, TARGET_POINT_COLOR,  # noqa: E402
                     planner_color)

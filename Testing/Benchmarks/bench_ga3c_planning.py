@@ -138,7 +138,7 @@ def _batch_on_fine_grid(folder) -> dict:
     from pathlib import Path
 
     from CatheterRLPlannerLib.anatomy import cohort
-    from CatheterRLPlannerLib.anatomy.grid import save_grid
+    from CatheterRLPlannerLib.anatomy.grid_io import save_grid
 
     folder = Path(folder)
     grid = cohort.get_grid(7, "reduced", spacing_mm=1.0)

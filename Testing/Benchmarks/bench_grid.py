@@ -25,7 +25,7 @@ import SimpleITK as sitk
 
 from CatheterRLPlannerLib.anatomy import cohort
 from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, rotation_matrix
-from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
+from CatheterRLPlannerLib.anatomy.build import GridConfig, TargetSpec, build_grid
 
 
 def resample_to(image_path: Path, geometry: ImageGeometry, interpolator) -> sitk.Image:

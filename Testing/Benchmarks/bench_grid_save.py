@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "CatheterRLPlanner"
 import nrrd  # noqa: E402
 
 from CatheterRLPlannerLib.anatomy import cohort  # noqa: E402
-from CatheterRLPlannerLib.anatomy.grid import NOGO_FILE, _as_3d_array, _nrrd_header  # noqa: E402
+from CatheterRLPlannerLib.anatomy.grid_io import NOGO_FILE, _as_3d_array, _nrrd_header  # noqa: E402
 
 LEVELS = (9, 6, 1)
 

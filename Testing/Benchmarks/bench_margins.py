@@ -24,7 +24,7 @@ from scipy.ndimage import map_coordinates
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "CatheterRLPlanner"))
 
 from CatheterRLPlannerLib.anatomy import cohort  # noqa: E402
-from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid  # noqa: E402
+from CatheterRLPlannerLib.anatomy.build import GridConfig, TargetSpec, build_grid  # noqa: E402
 from CatheterRLPlannerLib.device import default_device  # noqa: E402
 from CatheterRLPlannerLib.evaluation.protocol import draw_pairs  # noqa: E402
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner  # noqa: E402

@@ -233,7 +233,8 @@ def straight_steering_model():
 def open_grid_dir(tmp_path):
     """A saved 60 x 40 x 40 mm grid (1 mm, catheter 2.5 mm) with a small vessel on the chord from
     cell (5, 20, 20) to (55, 20, 20): a catheter bending at 0.014 mm^-1 passes it (sagitta 4.5 mm)."""
-    from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
+    from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+    from CatheterRLPlannerLib.anatomy.grid_io import save_grid
 
     vessels = np.zeros((60, 40, 40), bool)
     vessels[28:32, 18:22, 18:22] = True

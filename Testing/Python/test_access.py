@@ -8,7 +8,8 @@ import nrrd
 import numpy as np
 import pytest
 
-from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
+from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+from CatheterRLPlannerLib.anatomy.grid_io import save_grid
 from CatheterRLPlannerLib.cli import main
 from CatheterRLPlannerLib.errors import PlannerInputError
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner

@@ -131,7 +131,7 @@ def test_entry_and_target_in_one_cell_is_one_clear_answer(grid7):
 
 
 def test_avoid_structures_from_a_label_map(tmp_path):
-    from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
+    from CatheterRLPlannerLib.anatomy.build import GridConfig, TargetSpec, build_grid
 
     patient = cohort.get_patient(7, "reduced")
     targets = sitk.ReadImage(str(patient.targets))

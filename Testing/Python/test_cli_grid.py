@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from CatheterRLPlannerLib.anatomy.grid import load_grid
+from CatheterRLPlannerLib.anatomy.grid_io import load_grid
 from CatheterRLPlannerLib.cli import main
 
 
@@ -95,7 +95,8 @@ def test_argument_errors_exit_2(capsys):
 
 def test_failed_save_leaves_no_partial_files(phantom, tmp_path, monkeypatch):
     import nrrd
-    from CatheterRLPlannerLib.anatomy.grid import GridConfig, build_grid, save_grid
+    from CatheterRLPlannerLib.anatomy.build import GridConfig, build_grid
+    from CatheterRLPlannerLib.anatomy.grid_io import save_grid
     grid = build_grid(phantom["t1"], phantom["tof"], None, None, GridConfig(spacing_mm=4.0, extent_mm=120.0))
     real_write = nrrd.write
     calls = []
@@ -113,7 +114,7 @@ def test_failed_save_leaves_no_partial_files(phantom, tmp_path, monkeypatch):
         save_grid(grid, out / "g")
     assert sorted(p.name for p in out.iterdir()) == [], "a failed save leaves nothing, not even a temporary"
     # Over an earlier grid, a failed save leaves the earlier grid whole and loadable.
-    from CatheterRLPlannerLib.anatomy.grid import load_grid
+    from CatheterRLPlannerLib.anatomy.grid_io import load_grid
     monkeypatch.setattr(nrrd, "write", real_write)
     old = build_grid(phantom["t1"], phantom["tof"], None, None, GridConfig(spacing_mm=6.0, extent_mm=120.0))
     save_grid(old, out / "g")

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
+from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+from CatheterRLPlannerLib.anatomy.grid_io import save_grid
 from CatheterRLPlannerLib.cli import main
 from CatheterRLPlannerLib.markups import read_curve_points_ras
 

@@ -7,7 +7,7 @@ import SimpleITK as sitk
 
 from CatheterRLPlannerLib.anatomy import cohort
 from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
-from CatheterRLPlannerLib.anatomy.grid import GridConfig, TargetSpec, build_grid
+from CatheterRLPlannerLib.anatomy.build import GridConfig, TargetSpec, build_grid
 from CatheterRLPlannerLib.anatomy.readers import read_streamlines
 
 

@@ -14,7 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from CatheterRLPlannerLib.anatomy.grid import assemble_grid, save_grid
+from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+from CatheterRLPlannerLib.anatomy.grid_io import save_grid
 from CatheterRLPlannerLib.anatomy.synthetic import synthetic_map
 from CatheterRLPlannerLib.cli import main
 from conftest import ras_text

@@ -107,7 +107,7 @@ def test_the_device_limit_bounds_the_plans(tmp_path, straight_steering_model, ca
         plans[kappa] = measured.result.trajectory_ras
     assert plans[0.01].shape != plans[0.03].shape or not np.allclose(plans[0.01], plans[0.03])
     # From the CLI: --kappa-max reaches the rollouts.
-    from CatheterRLPlannerLib.anatomy.grid import save_grid
+    from CatheterRLPlannerLib.anatomy.grid_io import save_grid
     from conftest import ras_text
 
     save_grid(grid, tmp_path / "grid")
@@ -301,7 +301,7 @@ def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path
     start_heading = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
     assert np.degrees(np.arccos(np.clip(start_heading @ chord, -1, 1))) > 30.0
     # From the CLI: --ga3c-no-reaim reaches the planner.
-    from CatheterRLPlannerLib.anatomy.grid import save_grid
+    from CatheterRLPlannerLib.anatomy.grid_io import save_grid
     from conftest import ras_text
 
     save_grid(grid, tmp_path / "grid")

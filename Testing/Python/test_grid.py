@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry
-from CatheterRLPlannerLib.anatomy.grid import (GridConfig, TargetSpec, assemble_grid, build_grid, load_grid,
-                                               parse_target, save_grid)
+from CatheterRLPlannerLib.anatomy.build import GridConfig, TargetSpec, build_grid, parse_target
+from CatheterRLPlannerLib.anatomy.grid import assemble_grid
+from CatheterRLPlannerLib.anatomy.grid_io import load_grid, save_grid
 from CatheterRLPlannerLib.errors import (InObstacleError, InputReadError, NoOverlapError, OutsideGridError,
                                          PlannerInputError)
 

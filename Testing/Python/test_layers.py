@@ -19,7 +19,7 @@ PACKAGE = "CatheterRLPlannerLib"
 # section shows the same order.
 LAYERS = (
     ("foundation", ("", "errors", "options", "io_utils", "resources", "style", "threads", "cluster", "markups",
-                    "device")),
+                    "device", "prepared")),
     ("anatomy", ("anatomy",)),
     ("space", ("space",)),
     ("trajectories", ("trajectory", "render", "steering")),

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from CatheterRLPlannerLib.anatomy.grid import GridConfig, build_grid, load_grid, save_grid
+from CatheterRLPlannerLib.anatomy.build import GridConfig, build_grid
+from CatheterRLPlannerLib.anatomy.grid_io import load_grid, save_grid
 from CatheterRLPlannerLib.anatomy.readers import check_image_complete, read_image
 from CatheterRLPlannerLib.cli import main
 from CatheterRLPlannerLib.errors import InputReadError

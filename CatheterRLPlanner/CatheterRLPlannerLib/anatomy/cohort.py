@@ -467,7 +467,9 @@ def get_grid(patient_id: int, resolution: str = "full", spacing_mm: float = 1.0,
 
     ``nogo_anatomy=False`` builds it from vessels, CST and the brain boundary alone, without margins
     (for ablations and for tests of pairs found on such grids)."""
-    from .grid import GRID_FORMAT_VERSION, GridConfig, TargetSpec, build_grid, load_grid, save_grid
+    from .grid import GRID_FORMAT_VERSION
+    from .build import GridConfig, TargetSpec, build_grid
+    from .grid_io import load_grid, save_grid
 
     patient = get_patient(patient_id, resolution, root)
     key = (f"v{GRID_FORMAT_VERSION}_s{spacing_mm:g}_e{extent_mm:g}_d{catheter_diameter_mm:g}"

@@ -29,7 +29,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..anatomy.grid import load_grid
+    from ..anatomy.grid_io import load_grid
     from ..io_utils import check_output_folder, output_folder
     from ..planning.access import access_map, write_access_outputs
 

@@ -60,7 +60,8 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..anatomy import cohort
-    from ..anatomy.grid import GridConfig, build_grid, parse_target, save_grid
+    from ..anatomy.build import GridConfig, build_grid, parse_target
+    from ..anatomy.grid_io import save_grid
 
     structures_file = None
     if args.patient is not None:

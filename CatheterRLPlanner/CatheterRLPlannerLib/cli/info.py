@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
         raise PlannerInputError(f"--entries must be in [1, 1000], got {args.entries}")
     if args.patient is not None:
         from ..anatomy import cohort
-        from ..anatomy.grid import load_structures
+        from ..anatomy.build import load_structures
 
         patient = cohort.get_patient(args.patient, args.resolution)
         structures = load_structures(patient.structures)
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {name:<16} centre RAS {ras_text(item['centre_ras'])}  "
                   f"radius {item['radius_mm']:.1f} mm")
         return 0
-    from ..anatomy.grid import load_grid
+    from ..anatomy.grid_io import load_grid
     from ..anatomy.regions import region_summary
 
     grid = load_grid(args.grid)

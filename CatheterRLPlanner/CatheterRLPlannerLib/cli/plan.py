@@ -51,7 +51,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..anatomy.grid import load_grid
+    from ..anatomy.grid_io import load_grid
     from ..markups import curve_markup, markups_text
     from ..io_utils import write_together
     from ..planning import PlanningProblem
@@ -161,7 +161,7 @@ def _planner_from_args(args: argparse.Namespace):
 
 def _run_plan_batch(args: argparse.Namespace) -> int:
     """Every pair of the batch on one grid with one planner, prepared once."""
-    from ..anatomy.grid import load_grid
+    from ..anatomy.grid_io import load_grid
     from ..planning import PlanningProblem
     from ..planning.contract import PlanStatus, Stopwatch
     from ..planning.measure import end_moves, plan_and_measure, plan_payload

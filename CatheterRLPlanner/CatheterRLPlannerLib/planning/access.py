@@ -231,7 +231,7 @@ def surface_scores(grid: OccupancyGrid, access: AccessMap):
     from scipy.spatial import cKDTree
     from vtk.util import numpy_support
 
-    from ..anatomy.grid import brain_surface_ras
+    from ..anatomy.grid_io import brain_surface_ras
 
     surface = brain_surface_ras(grid)
     vertices = numpy_support.vtk_to_numpy(surface.GetPoints().GetData()).astype(float)
@@ -277,7 +277,7 @@ def write_access_outputs(grid: OccupancyGrid, access: AccessMap, folder, summary
     ``access.vtk`` (the scored brain surface) and ``access.json`` (``summary``). Returns the surface."""
     from pathlib import Path
 
-    from ..anatomy.grid import write_volume_nrrd
+    from ..anatomy.grid_io import write_volume_nrrd
     from ..io_utils import write_json_atomic
 
     folder = Path(folder)

@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..anatomy.grid import OccupancyGrid, PreparedGrids
+from ..anatomy.grid import OccupancyGrid
+from ..prepared import PreparedGrids
 from ..errors import PlannerInputError
 from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, arcs_around_chord, connection_chains,
                             normal_frame, unit)

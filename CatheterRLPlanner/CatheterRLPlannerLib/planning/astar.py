@@ -21,7 +21,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from ..anatomy.grid import OccupancyGrid, PreparedGrids
+from ..anatomy.grid import OccupancyGrid
+from ..prepared import PreparedGrids
 from ..errors import PlannerInputError
 from ..space.gridgraph import from_padded_flat, move_box_offsets, neighbour_offsets, to_padded_flat
 from ..space.validity import ValidityChecker

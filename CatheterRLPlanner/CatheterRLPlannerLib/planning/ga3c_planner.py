@@ -58,7 +58,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..anatomy.grid import OccupancyGrid, PreparedGrids
+from ..anatomy.grid import OccupancyGrid
+from ..prepared import PreparedGrids
 from ..errors import InputReadError, PlannerInputError
 from ..model.model_io import ACTION_SPACES, default_model_path, load_model
 from ..rl.env_base import EnvConfig

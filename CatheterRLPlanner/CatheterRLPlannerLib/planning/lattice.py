@@ -37,7 +37,8 @@ import numpy as np
 from numba import types
 from numba.typed import Dict
 
-from ..anatomy.grid import OccupancyGrid, PreparedGrids
+from ..anatomy.grid import OccupancyGrid
+from ..prepared import PreparedGrids
 from ..errors import PlannerInputError
 from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, connection_piece, curve_valid,
                             piece_heading, piece_point, point_valid_mm)

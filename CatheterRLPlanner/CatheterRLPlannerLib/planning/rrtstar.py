@@ -27,7 +27,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from ..anatomy.grid import OccupancyGrid, PreparedGrids
+from ..anatomy.grid import OccupancyGrid
+from ..prepared import PreparedGrids
 from ..errors import PlannerInputError
 from ..space.validity import ValidityChecker, motion_valid
 from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
