@@ -6,6 +6,7 @@ set(MODULE_NAME CatheterRLPlanner)
 set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}.py
   CatheterRLPlannerLib/__init__.py
+  CatheterRLPlannerLib/accessibility.py
   CatheterRLPlannerLib/anatomy/__init__.py
   CatheterRLPlannerLib/anatomy/build.py
   CatheterRLPlannerLib/anatomy/cohort.py

@@ -650,10 +650,10 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         return plan
 
     def accessibilityMap(self, targetRas, grid=None, device=None, name="CatheterRLPlanner accessibility"):
-        """Every entry candidate scored for the target (``planning.access``) as a model node of the
+        """Every entry candidate scored for the target (``accessibility``) as a model node of the
         brain surface coloured by the best feasible path's clearance (dark red: no feasible path).
         Returns (model node, the AccessMap). ``planFromSurfacePoint`` plans from a clicked point."""
-        from CatheterRLPlannerLib.planning.access import access_map, surface_scores
+        from CatheterRLPlannerLib.accessibility import access_map, surface_scores
 
         grid = self._planningGrid(grid, "the map is computed")
         device = device or self.lastDevice

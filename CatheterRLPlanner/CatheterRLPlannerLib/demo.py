@@ -21,7 +21,7 @@ from .device import Device, default_device
 from .evaluation.protocol import EvaluationConfig, json_summary, run_evaluation, write_outputs
 from .io_utils import check_output_folder, output_folder, write_json_atomic
 from .markups import curve_markup, write_markups
-from .planning.access import start_access_map
+from .accessibility import start_access_map
 from .style import PLANNER_LABELS, planner_color
 
 DEMO_PATIENT = 7
@@ -135,7 +135,7 @@ def write_trajectories(result: dict, dim: int, folder: Path) -> None:
 def write_access_map(grid, access, folder: Path):
     """The accessibility map ``access`` (of pair 0's target): volumes, surface model, pictures.
     Returns (the surface, its summary)."""
-    from .planning.access import write_access_outputs
+    from .accessibility import write_access_outputs
     from .render import render_access_map
 
     target_ras = grid.index_to_ras_points(np.asarray(access.target_cell, float)[None])[0]

@@ -13,7 +13,8 @@ from CatheterRLPlannerLib.anatomy.grid_io import save_grid
 from CatheterRLPlannerLib.cli import main
 from CatheterRLPlannerLib.errors import PlannerInputError
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
-from CatheterRLPlannerLib.planning.access import STAGES, access_map
+from CatheterRLPlannerLib.accessibility import access_map
+from CatheterRLPlannerLib.planning.access import STAGES
 from CatheterRLPlannerLib.planning.measure import plan_and_measure
 
 
@@ -74,7 +75,7 @@ def test_the_map_scores_every_entry_as_its_own_plan_would():
 def test_a_started_map_is_the_map_and_one_runs_at_a_time():
     """start_access_map returns while its workers plan (the demo draws meanwhile); its result is
     access_map's, and a second map cannot start while the first is pending."""
-    from CatheterRLPlannerLib.planning.access import _WORK, start_access_map
+    from CatheterRLPlannerLib.accessibility import _WORK, start_access_map
 
     grid = _ball_grid()
     target = (22, 22, 16)
@@ -163,7 +164,7 @@ def _die_on_first_chunk(indices):
 
 def test_a_worker_that_dies_fails_the_map_instead_of_hanging(monkeypatch):
     """A process pool waits forever for the chunk of a worker that died; the map says so instead."""
-    from CatheterRLPlannerLib.planning import access
+    from CatheterRLPlannerLib import accessibility as access
 
     _REAL_PLAN_ENTRIES[:] = [access._plan_entries]
     monkeypatch.setattr(access, "_plan_entries", _die_on_first_chunk)

@@ -27,7 +27,7 @@ LAYERS = (
     ("model", ("model",)),
     ("planners", ("planning",)),
     ("experiments", ("training", "evaluation")),
-    ("applications", ("cli", "demo")),
+    ("applications", ("accessibility", "cli", "demo")),
 )
 
 

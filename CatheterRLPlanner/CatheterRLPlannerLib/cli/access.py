@@ -31,7 +31,7 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..anatomy.grid_io import load_grid
     from ..io_utils import check_output_folder, output_folder
-    from ..planning.access import access_map, write_access_outputs
+    from ..accessibility import access_map, write_access_outputs
 
     if args.target is not None and "," in args.target:
         float_list(args.target, 3, "--target")          # a malformed point is refused before the grid is read
