@@ -34,14 +34,10 @@ from .registry import make_planner
 
 FALLBACKS = ("lattice", "ga3c")
 # The staged search: each entry takes the first stage that finds a feasible path, so it is reached
-# exactly when the whole arcs family reaches it. Measured on a fifth of patient 7's entry region
-# (2245 candidates, 2 mm): coarse single arcs (16 angles x 24 planes) took 1.0 s and reached 1929,
-# the default single arcs (48 x 72) 5.3 s and 1968, the whole family 10.0 s and 1976. The last stage
-# leaves out the single arcs the one before it has just found blocked: the whole family's shortest
-# valid curve is then one of its two-arc curves, so the result is the same, and an unreachable entry
-# (a third of the demo's) costs 6.9 ms instead of 10.3 (300 of its entries, one process). With the
-# compiled candidates and the checks' hint it costs 3.0 ms in all three stages, and a
-# reachable one 0.36 ms.
+# exactly when the whole arcs family reaches it; the cheap coarse stage reaches most entries. The
+# last stage leaves out the single arcs the one before has just found blocked (the whole family's
+# shortest valid curve is then one of its two-arc curves, so the result is the same). The stages'
+# times and counts are in docs/benchmarks.md ("The accessibility map").
 STAGES = (("arcs, coarse single", {"two_arcs": False, "heading_levels": 16, "bend_planes": 24}),
           ("arcs, single", {"two_arcs": False}),
           ("arcs", {"single_arcs": False}))

@@ -90,20 +90,12 @@ DEFAULT_K = {("grid", 2): 8, ("grid", 3): 8, ("steer", 2): 64, ("steer", 3): 64}
 # leave it at any heading, where one that ends there must arrive at whatever heading it has.
 DEFAULT_REVERSED_FRACTION = 0.5
 # The share of each kind of steering rollout inserted between the training cone and the device's own
-# (wider) single-arc cone, on chords long enough for one (see GA3CPlanner._cover_device_cone), per
-# dimension. Measured on the 140 leave-one-out pairs with the shipped fold models: in 2D a quarter
-# raised the feasible paths from 123 to 130 of 133 solvable at 0.03 mm^-1 (arcs 129) and from 66 to
-# 67 of 68 at 0.014, the same at 0.01; in 3D, where 8 headings sample a whole ring, it found 113
-# instead of 114 at 0.014 and the same at 0.01 and 0.03, so 3D keeps its rollouts in the cone.
-# Measured again in 2D with one policy for 0.005-0.05 mm^-1 (without hard starts): at 0.03 a share of
-# 0 found 123 of 133, a quarter 131, a half 132, but a half lost a pair at 0.014 (67 of 68 against
-# 68), and a share growing with the device's cone ((cone - training cone) / cone) found 132 at 0.03
-# and 66 at 0.014: the quarter stays.
+# (wider) single-arc cone, per dimension (GA3CPlanner._cover_device_cone): a quarter in 2D reaches
+# the pairs the training cone misses; in 3D the cone's ring is sampled anyway. The measurements
+# behind it are in docs/benchmarks.md ("GA3C's constants").
 DEVICE_CONE_SHARE = {2: 0.25, 3: 0.0}
 # Rollouts still running at this multiple of the first success's step count are dropped: they only
-# cost forward passes. The ranking never chose one that long: on 136 validation plans (10 pairs per
-# patient with seed 9000 + patient, the fold models, 2D and 3D), the chosen rollout was at most 1.12
-# times the shortest successful one in 3D, and beyond 1.5 times in one 2D plan of 69.
+# cost forward passes, and the ranking never chose one that long (docs/benchmarks.md).
 DROP_AFTER_FIRST_SUCCESS = 1.5
 # A steering plan is the path keeping the most clearance among those at most this much longer
 # than the shortest one its rollouts found.
@@ -120,12 +112,10 @@ MAX_CONNECTION_TRIES = 8
 # of the clearance (CurveChecker.shortfall_each), turned by a normal angle of REAIM_FIRST_SPREAD times
 # the wider of the training and the device's single-arc cones, shrinking by REAIM_SHRINK a batch;
 # at most REAIM_MAX_BATCHES batches, and none after REAIM_PATIENCE batches that did not bring the best
-# shortfall below REAIM_PROGRESS times itself. A clear arc ends the search with that path. Where the
-# clear insertions are a thin set (a few of 4096 headings over the device's cone, README), 64 random
-# headings seldom hit one, but the shortfall falls smoothly towards them; a batch costs one batch of
-# arc checks, not a rollout. Rolling the policy out once more from the least blocked insertions found
-# none of the leave-one-out pairs' paths (0 of 21 failed plans in 3D, 0 of 72 in 2D) and raised the
-# 3D p90 plan time from 124 to 181 ms, so a failed search ends the plan.
+# shortfall below REAIM_PROGRESS times itself. A clear arc ends the search with that path. Clear
+# insertions can be a thin set that random headings seldom hit, while the shortfall falls smoothly
+# towards them; a batch costs arc checks, not a rollout. A failed search ends the plan: rolling the
+# policy out again from the least blocked insertions found no path (docs/benchmarks.md).
 REAIM_MAX_BATCHES = 12
 REAIM_CHILDREN = 8
 REAIM_FIRST_SPREAD = 0.25
