@@ -262,7 +262,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
     @classmethod
     def requirements(cls):
         """The requirement lines of ``Resources/requirements.txt`` (the module's declared dependencies)."""
-        with open(cls.REQUIREMENTS_FILE) as handle:
+        with open(cls.REQUIREMENTS_FILE, encoding="utf-8") as handle:
             return [line.strip() for line in handle if line.strip() and not line.lstrip().startswith("#")]
 
     def missingDependencies(self):
@@ -833,7 +833,7 @@ def runSampleScenario(scene, folder, patientId=2, planners=("astar", "rrtstar", 
         nodes[role] = logic.loadVolume(path, role.upper(), labelMap=role == "cst")
     structures = patient.structures
     import json
-    target = json.loads(structures.read_text())["structures"][patient.default_target]
+    target = json.loads(structures.read_text(encoding="utf-8"))["structures"][patient.default_target]
     grid = build_grid(patient.t1, patient.tof, str(patient.cst_label), TargetSpec(name=patient.default_target),
                       GridConfig(spacing_mm=2.0), structures_file=structures)
     targetCell = np.argwhere(grid.masks["target"])

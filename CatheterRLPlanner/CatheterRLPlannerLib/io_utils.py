@@ -73,7 +73,7 @@ def read_json_file(path: str | os.PathLike, what: str, max_bytes: int = MAX_JSON
 
 def write_json_atomic(path: str | os.PathLike, payload: object) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+        tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n", encoding="utf-8")
 
 
 def _exchange(a: Path, b: Path) -> bool:
@@ -204,7 +204,7 @@ def folder_files(folder: Path) -> list[str]:
 def _foreign_files(folder: Path, marker: str) -> list[str] | None:
     """The files in a folder that its marker does not list (None: no marker of this program)."""
     try:
-        description = json.loads((folder / marker).read_text())
+        description = json.loads((folder / marker).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return None
     if not isinstance(description, dict) or description.get("written_by") != WRITTEN_BY \
@@ -240,4 +240,4 @@ def write_together(texts: dict) -> None:
 
     with contextlib.ExitStack() as stack:
         for path, text in texts.items():
-            stack.enter_context(atomic_path(path)).write_text(text)
+            stack.enter_context(atomic_path(path)).write_text(text, encoding="utf-8")

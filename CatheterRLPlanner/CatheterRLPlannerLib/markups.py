@@ -45,12 +45,12 @@ def markups_text(markups: list[dict]) -> str:
 
 def write_markups(path: str | os.PathLike, markups: list[dict]) -> None:
     with atomic_path(path) as tmp:
-        Path(tmp).write_text(markups_text(markups))
+        Path(tmp).write_text(markups_text(markups), encoding="utf-8")
 
 
 def read_curve_points_ras(path: str | os.PathLike) -> list[np.ndarray]:
     """Control points (RAS) of every curve in a ``.mrk.json``."""
-    payload = json.loads(Path(path).read_text())
+    payload = json.loads(Path(path).read_text(encoding="utf-8"))
     curves = []
     for markup in payload["markups"]:
         points = np.array([cp["position"] for cp in markup.get("controlPoints", [])], dtype=float).reshape(-1, 3)

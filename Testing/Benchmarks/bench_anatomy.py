@@ -70,7 +70,7 @@ def main() -> None:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
         Path(args.out).write_text(json.dumps({"command": " ".join(["python"] + sys.argv), "commit": commit,
                                               "date": date.today().isoformat(), "resolution": args.resolution,
-                                              "patients": rows}, indent=2) + "\n")
+                                              "patients": rows}, indent=2) + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":

@@ -132,7 +132,7 @@ def main() -> None:
         out["dims"][str(dim)] = {"summary": summary, "rows": rows}
         print(f"{dim}D: {json.dumps(summary)}", flush=True)
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "bench_curvature_planners.json").write_text(json.dumps(out, indent=1))
+    (RESULTS / "bench_curvature_planners.json").write_text(json.dumps(out, indent=1), encoding="utf-8")
 
 
 if __name__ == "__main__":

@@ -102,7 +102,7 @@ def main() -> None:
         Path(args.out).write_text(json.dumps({"command": " ".join(["python", "Testing/Benchmarks/bench_curve_check.py"]
                                                                   + sys.argv[1:]),
                                               "commit": commit, "date": date.today().isoformat(), "summary": summary,
-                                              "rows": rows}, indent=1) + "\n")
+                                              "rows": rows}, indent=1) + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":

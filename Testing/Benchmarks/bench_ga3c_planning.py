@@ -147,7 +147,7 @@ def _batch_on_fine_grid(folder) -> dict:
     pairs_file = folder / "pairs.json"
     pairs_file.write_text(json.dumps([{"entry_ras": grid.index_to_ras_points(np.asarray(e, float)).tolist(),
                                        "target_ras": grid.index_to_ras_points(np.asarray(t, float)).tolist()}
-                                      for e, t in pairs]))
+                                      for e, t in pairs]), encoding="utf-8")
     out = {"shape": list(grid.shape)}
     for planner in ("rrtstar", "ga3c", "arcs", "lattice", "astar"):
         command = _cli() + ["plan", "--grid", str(folder / "grid_1mm"), "--pairs", str(pairs_file),

@@ -35,7 +35,7 @@ def resample_to(image_path: Path, geometry: ImageGeometry, interpolator) -> sitk
 
 def make_inputs(out: Path, patient_id: int) -> dict:
     patient = cohort.get_patient(patient_id, "full")
-    centre = np.asarray(json.loads(patient.structures.read_text())["structures"]["thalamus_right"]["centre_ras"])
+    centre = np.asarray(json.loads(patient.structures.read_text(encoding="utf-8"))["structures"]["thalamus_right"]["centre_ras"])
     t1_geometry = ImageGeometry.centred_cube(centre, 256.0, 1.0)
     tof_matrix = np.eye(4)
     rotation = rotation_matrix("R", 9.0) @ rotation_matrix("S", -4.0)

@@ -68,7 +68,7 @@ def main() -> None:
     result = {"command": " ".join(["python", "Testing/Benchmarks/bench_grid_save.py"] + sys.argv[1:]),
               "commit": commit, "date": date.today().isoformat(), "shape": list(grid.shape), "levels": rows}
     if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":

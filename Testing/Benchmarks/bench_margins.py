@@ -98,7 +98,7 @@ def main() -> None:
         Path(args.out).write_text(json.dumps({"command": " ".join(["python"] + sys.argv), "commit": commit,
                                               "date": date.today().isoformat(), "patient": args.patient,
                                               "radius_mm": default.catheter_radius_mm, "variants": variants,
-                                              "objectives": objectives}, indent=2) + "\n")
+                                              "objectives": objectives}, indent=2) + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":

@@ -86,7 +86,7 @@ def main() -> None:
         Path(args.out).write_text(json.dumps({"command": " ".join(["python", "Testing/Benchmarks/bench_objectives.py"]
                                                                   + sys.argv[1:]),
                                               "commit": commit, "date": date.today().isoformat(), "summary": summary,
-                                              "rows": rows}, indent=1) + "\n")
+                                              "rows": rows}, indent=1) + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":

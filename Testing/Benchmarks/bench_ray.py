@@ -48,7 +48,7 @@ def main() -> None:
                         "ray_to_processes": round(medians["ray actors"] / max(medians["processes"], 1e-9), 3),
                         "policy_lag": {name: [r["policy_lag_updates"] for r in rows] for name, rows in runs.items()}})
     if args.save:
-        Path(args.save).write_text(json.dumps(results, indent=2))
+        Path(args.save).write_text(json.dumps(results, indent=2), encoding="utf-8")
     if args.json:
         print(json.dumps(results, indent=2))
         return

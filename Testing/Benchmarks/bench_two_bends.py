@@ -41,7 +41,7 @@ def untrained_copy(model_path: Path, path: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     network = ActorCritic(trained.env_config, TrainConfig.from_dict(card["config"]).network)
     save_file({name: tensor.contiguous() for name, tensor in network.state_dict().items()}, str(path))
-    card_path_for(path).write_text(json.dumps({**card, "weights": f"untrained (seed {seed})"}))
+    card_path_for(path).write_text(json.dumps({**card, "weights": f"untrained (seed {seed})"}), encoding="utf-8")
     return path
 
 

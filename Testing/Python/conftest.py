@@ -219,7 +219,7 @@ def _straight_steering_model(tmp_path, ndim):
         network.actor.bias[0] = 5.0
     path = tmp_path / f"straight_{ndim}d.safetensors"
     save_file({k: v.contiguous() for k, v in network.state_dict().items()}, str(path))
-    card_path_for(path).write_text(json.dumps({"config": config.to_dict()}))
+    card_path_for(path).write_text(json.dumps({"config": config.to_dict()}), encoding="utf-8")
     return path
 
 

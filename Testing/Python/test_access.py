@@ -129,7 +129,7 @@ def test_access_cli_writes_the_map_volumes_and_the_surface(ball_dir, tmp_path, c
     reader.Update()
     model = reader.GetOutput()
     assert model.GetNumberOfPoints() > 100 and model.GetPointData().GetArray("min_clearance_mm") is not None
-    assert (out / "access_length_mm.nrrd").exists() and json.loads((out / "access.json").read_text())["entries"]
+    assert (out / "access_length_mm.nrrd").exists() and json.loads((out / "access.json").read_text(encoding="utf-8"))["entries"]
 
 
 @pytest.mark.parametrize("target, message", [("500,0,0", "outside the grid"), ("0,0", "3 comma-separated")])

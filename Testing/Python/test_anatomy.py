@@ -196,7 +196,7 @@ def test_the_evaluation_reports_crossings_margins_and_why_pairs_are_unsolvable(t
             # A plain path that breaks nothing would have been a solution on the no-go grid too.
             assert cause["crosses"] or cause["within_margin"]
     write_outputs(result, config, tmp_path / "eval")
-    report = (tmp_path / "eval" / "report_3d.md").read_text()
+    report = (tmp_path / "eval" / "report_3d.md").read_text(encoding="utf-8")
     assert "what the feasible paths pass" in report and "Pairs the oracle cannot solve, and why" in report
     # The user's table: one row per pair with its coordinates and the safest feasible path.
     rows = [line for line in report.split("## The plans, pair by pair")[1].split("\n## ")[0].splitlines()

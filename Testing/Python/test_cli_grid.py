@@ -33,7 +33,7 @@ def test_grid_cli_end_to_end(phantom, tmp_path, capsys):
     assert np.asarray(summary["ijk_to_ras"]).shape == (4, 4)
     assert {p.name for p in out.iterdir()} == {"occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd", "grid.json",
                                                "nogo_clearance_mm.nrrd", "map2d"}
-    assert json.loads((out / "grid.json").read_text())["voxel_counts"] == summary["voxel_counts"]
+    assert json.loads((out / "grid.json").read_text(encoding="utf-8"))["voxel_counts"] == summary["voxel_counts"]
     grid = load_grid(out)
     assert grid.occupancy.sum() == summary["voxel_counts"]["occupied"]
     assert load_grid(out / "map2d").ndim == 2

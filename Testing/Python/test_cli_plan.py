@@ -121,7 +121,7 @@ def _pairs_file(tmp_path, grid, cell_pairs):
     path = tmp_path / "pairs.json"
     path.write_text(json.dumps([{"entry_ras": grid.index_to_ras_points(np.array(e, float)).tolist(),
                                  "target_ras": grid.index_to_ras_points(np.array(t, float)).tolist()}
-                                for e, t in cell_pairs]))
+                                for e, t in cell_pairs]), encoding="utf-8")
     return path
 
 
@@ -155,7 +155,7 @@ def test_plan_batch_prepares_once_and_matches_single_plans(grid_dir, tmp_path, c
 def test_a_bad_pairs_file_is_one_line_exit_2_and_prints_nothing(grid_dir, tmp_path, capsys, content, message):
     folder, _ = grid_dir
     pairs = tmp_path / "pairs.json"
-    pairs.write_text(content)
+    pairs.write_text(content, encoding="utf-8")
     code = main(["plan", "--grid", str(folder), "--pairs", str(pairs)])
     captured = capsys.readouterr()
     assert code == 2 and message in captured.err and len(captured.err.strip().splitlines()) == 1, captured.err
@@ -177,7 +177,7 @@ def test_a_batch_gives_a_bad_pair_its_own_status_and_plans_the_others(grid_dir, 
     good = {"entry_ras": [float(v) for v in grid.index_to_ras_points(np.array([10, 18, 25]))],
             "target_ras": [float(v) for v in grid.index_to_ras_points(np.array([30, 18, 25]))]}
     pairs.write_text(json.dumps([{"entry_ras": [500, 0, 0], "target_ras": good["target_ras"]}, good,
-                                 {"entry_ras": good["entry_ras"], "target_ras": [0.0, 0.0, 0.0]}]))
+                                 {"entry_ras": good["entry_ras"], "target_ras": [0.0, 0.0, 0.0]}]), encoding="utf-8")
     code = main(["plan", "--entry-anywhere", "--grid", str(folder), "--planner", "arcs", "--pairs", str(pairs),
                  "--kappa-max", "0.5"])
     captured = capsys.readouterr()
@@ -225,7 +225,7 @@ def test_moved_ends_are_reported_in_the_json_the_text_and_the_markups(grid_dir, 
                  "--out", str(out)])
     text = capsys.readouterr().out
     assert code == 0 and "ends moved onto voxel centres: entry 0.50 mm" in text, text
-    markup = json.loads(out.read_text())["markups"][0]
+    markup = json.loads(out.read_text(encoding="utf-8"))["markups"][0]
     moved = {m["name"]: m["value"] for m in markup["measurements"]}
     assert moved["entry moved"] == pytest.approx(0.5, abs=1e-3) and moved["target moved"] == pytest.approx(0, abs=1e-3)
     assert "entry 0.50 mm" in markup["controlPoints"][0]["description"]

@@ -39,7 +39,7 @@ def test_patient_files_and_geometries(reduced_patient):
     assert tof.is_oblique(), "the ToF is acquired oblique, so resampling is exercised"
     np.testing.assert_allclose(tof.spacing_mm, cohort.RESOLUTIONS["reduced"]["tof"])
     np.testing.assert_allclose(t1.spacing_mm, cohort.RESOLUTIONS["reduced"]["t1"])
-    structures = json.loads(reduced_patient.structures.read_text())
+    structures = json.loads(reduced_patient.structures.read_text(encoding="utf-8"))
     assert structures["default_target"] in structures["structures"]
     assert set(structures["structures"]) == set(cohort.TARGET_STRUCTURES)
     lines = read_streamlines(reduced_patient.cst_streamlines)
@@ -60,7 +60,7 @@ def test_grid_from_patient_is_anatomically_sensible(reduced_patient):
     assert 0.002 < counts["vessels"] / brain_voxels < 0.05
     assert counts["cst"] > 0 and counts["target"] > 0 and counts["entry"] > 0
     ras = grid.index_to_ras_points(np.argwhere(grid.masks["target"]))
-    centre = np.asarray(json.loads(reduced_patient.structures.read_text())["structures"]["thalamus_right"]["centre_ras"])
+    centre = np.asarray(json.loads(reduced_patient.structures.read_text(encoding="utf-8"))["structures"]["thalamus_right"]["centre_ras"])
     assert np.linalg.norm(ras.mean(axis=0) - centre) < 3.0
     # Speckle artefacts are single ToF voxels: island removal must drop all of them.
     assert grid.metadata["thresholds"]["tof_automatic"]

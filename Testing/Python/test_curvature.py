@@ -583,13 +583,13 @@ def test_bad_device_files_and_names_fail_clearly(tmp_path):
     with pytest.raises(PlannerInputError, match="unknown device 'nope'; the presets are"):
         load_device("nope")
     broken = tmp_path / "broken.json"
-    broken.write_text("{not json")
+    broken.write_text("{not json", encoding="utf-8")
     with pytest.raises(InputReadError, match="not valid JSON"):
         load_device(broken)
     with pytest.raises(InputReadError, match="does not exist"):
         load_device(tmp_path / "missing.json")
     nan = tmp_path / "nan.json"
-    nan.write_text('{"name": "n", "kappa_max_per_mm": NaN, "diameter_mm": 2}')
+    nan.write_text('{"name": "n", "kappa_max_per_mm": NaN, "diameter_mm": 2}', encoding="utf-8")
     with pytest.raises(PlannerInputError, match="finite"):
         load_device(nan)
 
@@ -649,7 +649,7 @@ def test_plan_device_flags(open_grid_dir, capsys, tmp_path):
     result = json.loads(capsys.readouterr().out)
     assert result["status"] == "no_solution" and not result["reached"]
     custom = tmp_path / "mine.json"
-    custom.write_text(json.dumps({"name": "mine", "kappa_max_per_mm": 0.03, "diameter_mm": 1.0}))
+    custom.write_text(json.dumps({"name": "mine", "kappa_max_per_mm": 0.03, "diameter_mm": 1.0}), encoding="utf-8")
     assert main(args + ["--device", str(custom), "--kappa-max", "0.02"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["device"]["kappa_max_per_mm"] == 0.02 and result["device"]["diameter_mm"] == 1.0

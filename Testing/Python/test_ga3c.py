@@ -75,7 +75,7 @@ def test_checkpoint_resume_continues_from_the_saved_step(tmp_path):
     assert all(b is not None for b in resumed.boundary) and all(resumed.restore_env)
     summary = resumed.train()
     assert summary["env_steps"] >= 40_000 and summary["resumes"] == 1
-    card = json.loads((run / CARD_NAME).read_text())
+    card = json.loads((run / CARD_NAME).read_text(encoding="utf-8"))
     assert card["env_steps"] == summary["env_steps"] and card["code_version"]
     network, loaded_card = load_model(run / MODEL_NAME)
     assert loaded_card["config"]["t_max"] == small_config().t_max
@@ -108,13 +108,13 @@ def test_train_cli_and_config_files(tmp_path, capsys):
     for name in (CHECKPOINT_NAME, MODEL_NAME, CARD_NAME, "config.json", "progress.csv"):
         assert (out / name).exists(), name
     assert (out / "tensorboard").is_dir() and any((out / "tensorboard").iterdir())
-    header = (out / "progress.csv").read_text().splitlines()[0].split(",")
+    header = (out / "progress.csv").read_text(encoding="utf-8").splitlines()[0].split(",")
     assert {"env_steps", "steps_per_s", "episodes", "success_rate", "mean_return", "policy_lag"} <= set(header)
     small_config(total_steps=20_000).save(config_path)
     assert main(["train", "--config", str(config_path), "--out", str(out), "--resume", "--quiet"]) == 0
     assert json.loads(capsys.readouterr().out)["env_steps"] >= 20_000
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"learning_rat": 0.1}))
+    bad.write_text(json.dumps({"learning_rat": 0.1}), encoding="utf-8")
     assert main(["train", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
     assert "unknown training settings: learning_rat" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "nothing"), "--resume"]) == 2
@@ -128,7 +128,7 @@ def test_load_model_rejects_missing_card_and_foreign_files(tmp_path):
     fake.write_bytes(b"not safetensors")
     with pytest.raises(InputReadError, match="card"):
         load_model(fake)
-    (tmp_path / CARD_NAME).write_text(json.dumps({"config": small_config().to_dict()}))
+    (tmp_path / CARD_NAME).write_text(json.dumps({"config": small_config().to_dict()}), encoding="utf-8")
     with pytest.raises(InputReadError, match="cannot load model"):
         load_model(fake)
 

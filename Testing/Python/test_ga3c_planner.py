@@ -124,12 +124,12 @@ def test_evaluation_protocol_outputs(small_model, tmp_path):
     assert {"length_mm", "max_curvature_per_mm", "mean_clearance_mm", "min_clearance_mm"} <= set(
         summary["ga3c"]["p_values"]["astar"])
     outputs = write_outputs(result, config, tmp_path / "eval")
-    report = (tmp_path / "eval" / "report_2d.md").read_text()
+    report = (tmp_path / "eval" / "report_2d.md").read_text(encoding="utf-8")
     assert "Mann-Whitney" in report and "(paper)" in report and "Per test patient" in report
     for name in outputs["figures"].values():
         data = (tmp_path / "eval" / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
-    saved = json.loads((tmp_path / "eval" / "evaluation_2d.json").read_text())
+    saved = json.loads((tmp_path / "eval" / "evaluation_2d.json").read_text(encoding="utf-8"))
     assert len(saved["records"]) == len(result["records"])
 
 

@@ -124,7 +124,7 @@ def test_save_load_round_trip_with_geometry(phantom, tmp_path):
     np.testing.assert_allclose(loaded.index_to_ras, grid.index_to_ras)
     for name in ("margin", "entry", "target"):
         np.testing.assert_array_equal(loaded.masks[name], grid.masks[name])
-    on_disk = json.loads((tmp_path / "g" / "grid.json").read_text())
+    on_disk = json.loads((tmp_path / "g" / "grid.json").read_text(encoding="utf-8"))
     assert on_disk["voxel_counts"] == summary["voxel_counts"] and on_disk["shape"] == [60, 60, 60]
 
     map2d = grid.slice2d()
@@ -165,7 +165,7 @@ def test_parse_target_forms(tmp_path):
     spec = parse_target(f"{label}:3")
     assert spec.label_path == str(label) and spec.label_value == 3
     structures = tmp_path / "structures.json"
-    structures.write_text(json.dumps({"structures": {"thalamus_left": {"label_file": "t.nii.gz", "label_value": 1}}}))
+    structures.write_text(json.dumps({"structures": {"thalamus_left": {"label_file": "t.nii.gz", "label_value": 1}}}), encoding="utf-8")
     assert parse_target("thalamus_left", structures).name == "thalamus_left"
     with pytest.raises(PlannerInputError, match="known structures: thalamus_left"):
         parse_target("amygdala", structures)

@@ -136,11 +136,11 @@ def test_the_checker_sees_an_upward_import(tmp_path, monkeypatch):
     fake = tmp_path / PACKAGE
     (fake / "anatomy").mkdir(parents=True)
     (fake / "planning").mkdir()
-    (fake / "__init__.py").write_text("")
-    (fake / "anatomy" / "__init__.py").write_text("")
-    (fake / "planning" / "__init__.py").write_text("")
-    (fake / "anatomy" / "grid.py").write_text("def f():\n    from ..planning import astar\n")
-    (fake / "planning" / "astar.py").write_text("")
+    (fake / "__init__.py").write_text("", encoding="utf-8")
+    (fake / "anatomy" / "__init__.py").write_text("", encoding="utf-8")
+    (fake / "planning" / "__init__.py").write_text("", encoding="utf-8")
+    (fake / "anatomy" / "grid.py").write_text("def f():\n    from ..planning import astar\n", encoding="utf-8")
+    (fake / "planning" / "astar.py").write_text("", encoding="utf-8")
     monkeypatch.setattr(sys.modules[__name__], "LIB", fake)
     graph = _graph()
     assert f"{PACKAGE}.planning.astar" in graph[f"{PACKAGE}.anatomy.grid"]

@@ -85,7 +85,7 @@ def _train_folds():
 
 def test_training_folds_as_ray_tasks_matches_the_serial_run(local_ray, tmp_path):
     config_file = tmp_path / "tiny.json"
-    config_file.write_text(json.dumps(small_training_config(total_steps=4000, log_seconds=1).to_dict()))
+    config_file.write_text(json.dumps(small_training_config(total_steps=4000, log_seconds=1).to_dict()), encoding="utf-8")
     train_folds = _train_folds()
     common = ["--dim", "2", "--folds", "6,7", "--config", str(config_file)]
     assert train_folds.main(common + ["--runs", str(tmp_path / "serial_runs"),
@@ -95,7 +95,7 @@ def test_training_folds_as_ray_tasks_matches_the_serial_run(local_ray, tmp_path)
     serial_files = sorted(p.name for p in (tmp_path / "serial").iterdir())
     assert serial_files == sorted(p.name for p in (tmp_path / "ray").iterdir()) and len(serial_files) == 6
     for fold in (6, 7):
-        cards = [json.loads((tmp_path / where / f"ga3c_steer_2d_fold{fold}_card.json").read_text())
+        cards = [json.loads((tmp_path / where / f"ga3c_steer_2d_fold{fold}_card.json").read_text(encoding="utf-8"))
                  for where in ("serial", "ray")]
         # The same fold config (held-out patient, seed, budget) trained to its budget both ways; the
         # asynchronous trainer's weights differ from run to run, so they are not compared.
@@ -144,14 +144,14 @@ def test_a_killed_actor_is_replaced_and_a_ray_run_resumes(local_ray, tmp_path):
     assert resumed.counters["env_steps"] == saved and all(resumed.restore_env)
     summary = resumed.train()
     assert summary["env_steps"] >= saved + 20_000 and summary["resumes"] == 1
-    rows = (run / "progress.csv").read_text().splitlines()
+    rows = (run / "progress.csv").read_text(encoding="utf-8").splitlines()
     steps = [float(row.split(",")[1]) for row in rows[1:]]
     assert steps == sorted(steps)
 
 
 def test_train_cli_with_ray(local_ray, tmp_path, capsys):
     config = tmp_path / "config.json"
-    config.write_text(json.dumps(small_training_config(total_steps=3000, log_seconds=1).to_dict()))
+    config.write_text(json.dumps(small_training_config(total_steps=3000, log_seconds=1).to_dict()), encoding="utf-8")
     code = main(["train", "--config", str(config), "--out", str(tmp_path / "run"), "--quiet", "--ray"])
     summary = json.loads(capsys.readouterr().out)
     assert code == 0 and summary["agents_as"] == "ray actors" and summary["env_steps"] >= 3000

@@ -134,7 +134,7 @@ def test_vtk_polylines(tmp_path, suffix, space):
 
 def test_streamline_errors(tmp_path):
     bad = tmp_path / "x.fib"
-    bad.write_text("")
+    bad.write_text("", encoding="utf-8")
     with pytest.raises(InputReadError, match="does not exist"):
         read_streamlines(tmp_path / "none.trk")
     with pytest.raises(InputReadError, match="unknown extension"):

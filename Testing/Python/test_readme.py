@@ -15,7 +15,7 @@ README = Path(__file__).resolve().parents[2] / "README.md"
 
 def quick_start() -> list[tuple[str, str]]:
     """(command, the output the README shows) of each step of the quick start."""
-    section = README.read_text().split("## Plan on your own images")[1].split("\n## ")[0]
+    section = README.read_text(encoding="utf-8").split("## Plan on your own images")[1].split("\n## ")[0]
     return re.findall(r"```bash\n(catheter-rl-planner [^\n]*)\n```\n```\n(.*?)```", section, re.S)
 
 
@@ -54,11 +54,11 @@ def test_the_quick_start_runs_as_written_and_prints_what_the_readme_shows(tmp_pa
 
 @pytest.mark.parametrize("word", ["session", "issue 2", "issue 3"])
 def test_the_readme_speaks_of_the_project_only(word):
-    assert word not in README.read_text().lower()
+    assert word not in README.read_text(encoding="utf-8").lower()
 
 
 def test_the_readme_layout_lists_every_module_of_the_library():
-    layout = README.read_text().split("## Layout")[1]
+    layout = README.read_text(encoding="utf-8").split("## Layout")[1]
     library = README.parent / "CatheterRLPlanner" / "CatheterRLPlannerLib"
     missing = sorted(str(path.relative_to(library)) for path in library.rglob("*.py")
                      if path.name != "__init__.py" and f"{path.name}`" not in layout.replace(", ", "`, `"))

@@ -88,9 +88,9 @@ def test_scene_saves_and_reloads(module, scenario, tmp_path):
     assert mrml.exists()
     files = {p.suffix for p in folder.iterdir()} | {"".join(p.suffixes[-2:]) for p in folder.iterdir()}
     assert {".nrrd", ".seg.nrrd", ".mrk.json", ".mrml"} <= files
-    schema = json.loads(SCHEMA.read_text())
+    schema = json.loads(SCHEMA.read_text(encoding="utf-8"))
     for path in folder.glob("*.mrk.json"):
-        jsonschema.validate(json.loads(path.read_text()), schema)
+        jsonschema.validate(json.loads(path.read_text(encoding="utf-8")), schema)
     fresh = module.newHeadlessScene()
     fresh.SetURL(str(mrml))
     assert fresh.Import()
@@ -134,7 +134,7 @@ def test_a_reopened_scene_goes_on_with_its_grid_and_device_even_when_moved(modul
     state = fresh.GetFirstNodeByName(module.CatheterRLPlannerLogic.STATE_NODE_NAME)
     assert state.GetParameter("GridFolder") == "CatheterRLPlanner_grid"
     assert (moved / "CatheterRLPlanner_grid" / "grid.json").exists()
-    assert json.loads((moved / "CatheterRLPlanner_device.json").read_text())["kappa_max_per_mm"] == \
+    assert json.loads((moved / "CatheterRLPlanner_device.json").read_text(encoding="utf-8"))["kappa_max_per_mm"] == \
         logic.lastDevice.kappa_max_per_mm
     # A damaged grid file is refused by its checksum, not planned on.
     damaged = tmp_path / "damaged"
@@ -238,7 +238,7 @@ def test_steering_export_from_the_logic_reintegrates_onto_the_curve(module, scen
     curve = _first_curve(outcome)
     path = tmp_path / "steering.json"
     plan = logic.exportSteering(curve, str(path))
-    assert json.loads(path.read_text()) == json.loads(json.dumps(plan))
+    assert json.loads(path.read_text(encoding="utf-8")) == json.loads(json.dumps(plan))
     points = logic.curvePointsRas(curve)
     back = integrate_steering(plan, 0.02)
     assert np.linalg.norm(back[-1] - points[-1]) < 0.1
@@ -312,7 +312,7 @@ def test_the_planner_cache_is_keyed_by_the_device(module, scenario):
 def _parameter_names(module_path):
     """The parameter node's fields, read from the module source (the wrapper exists only in Slicer)."""
     import ast
-    tree = ast.parse(Path(module_path).read_text())
+    tree = ast.parse(Path(module_path).read_text(encoding="utf-8"))
     for node in ast.walk(tree):
         if isinstance(node, ast.ClassDef) and node.name == "CatheterRLPlannerParameterNode":
             return {item.target.id for item in node.body if isinstance(item, ast.AnnAssign)}

@@ -109,7 +109,7 @@ def test_plan_writes_the_steering_file_and_the_profile(open_grid_dir, tmp_path, 
                  ras_text(grid, (55, 20, 20)), "--out-steering", str(steering), "--json"])
     result = json.loads(capsys.readouterr().out)
     assert code == 0 and result["success"]
-    plan = json.loads(steering.read_text())
+    plan = json.loads(steering.read_text(encoding="utf-8"))
     assert plan["format"] == "catheter-rl-planner-steering" and plan["device"]["name"] == "eden2020"
     deviation, miss = _deviation(np.asarray(result["trajectory_ras"]), integrate_steering(plan, 0.02))
     assert deviation < 0.1 and miss < 0.1

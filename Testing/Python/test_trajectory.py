@@ -89,11 +89,11 @@ def test_markups_file_validates_against_slicer_schema(tmp_path):
     import jsonschema
     from pathlib import Path
     schema_path = Path(__file__).resolve().parent / "data" / "markups-schema-v1.0.3.json"
-    schema = json.loads(schema_path.read_text())
+    schema = json.loads(schema_path.read_text(encoding="utf-8"))
     points = circle(20.0, 30)
     path = tmp_path / "curve.mrk.json"
     write_markups(path, [curve_markup(points, "astar-trajectory", measurements={"length": (10.0, "mm")})])
-    jsonschema.validate(json.loads(path.read_text()), schema)
+    jsonschema.validate(json.loads(path.read_text(encoding="utf-8")), schema)
     np.testing.assert_allclose(read_curve_points_ras(path)[0], points)
 
 

@@ -96,7 +96,7 @@ def two_grids(phantom, tmp_path):
 
 def test_a_saved_grid_carries_a_manifest_and_loads(two_grids):
     folder = two_grids[4.0]
-    manifest = json.loads((folder / "grid.json").read_text())["manifest"]
+    manifest = json.loads((folder / "grid.json").read_text(encoding="utf-8"))["manifest"]
     assert set(manifest) == {"occupancy.nrrd", "clearance_mm.nrrd", "labels.nrrd", "nogo_clearance_mm.nrrd"}
     for name, entry in manifest.items():
         assert entry["sha256"] == hashlib.sha256((folder / name).read_bytes()).hexdigest()
@@ -115,9 +115,9 @@ def test_a_file_of_another_grid_is_refused(two_grids, name):
 def test_a_clearance_of_another_shape_is_refused_even_without_a_manifest(two_grids):
     """The shape check does not lean on the manifest: a legacy folder cannot crash a planner either."""
     target, other = two_grids[4.0], two_grids[6.0]
-    summary = json.loads((target / "grid.json").read_text())
+    summary = json.loads((target / "grid.json").read_text(encoding="utf-8"))
     del summary["manifest"], summary["checksum"]          # a folder of the first format
-    (target / "grid.json").write_text(json.dumps(summary))
+    (target / "grid.json").write_text(json.dumps(summary), encoding="utf-8")
     (target / "clearance_mm.nrrd").write_bytes((other / "clearance_mm.nrrd").read_bytes())
     with pytest.raises(InputReadError, match="clearance_mm.nrrd has shape"):
         load_grid(target)
@@ -134,9 +134,9 @@ def test_a_clearance_of_another_shape_is_refused_even_without_a_manifest(two_gri
 ])
 def test_a_damaged_grid_json_is_one_clear_line(two_grids, capsys, change, message):
     folder = two_grids[4.0]
-    summary = json.loads((folder / "grid.json").read_text())
+    summary = json.loads((folder / "grid.json").read_text(encoding="utf-8"))
     change(summary)
-    (folder / "grid.json").write_text(json.dumps(summary))
+    (folder / "grid.json").write_text(json.dumps(summary), encoding="utf-8")
     with pytest.raises(InputReadError, match=message):
         load_grid(folder)
     code = main(["plan", "--grid", str(folder), "--entry", "0,0,30", "--target", "0,0,0", "--planner", "astar"])
@@ -146,16 +146,16 @@ def test_a_damaged_grid_json_is_one_clear_line(two_grids, capsys, change, messag
 
 def test_an_edited_grid_json_is_refused(two_grids):
     folder = two_grids[4.0]
-    summary = json.loads((folder / "grid.json").read_text())
+    summary = json.loads((folder / "grid.json").read_text(encoding="utf-8"))
     summary["catheter_radius_mm"] = 0.25            # valid, but not what was saved
-    (folder / "grid.json").write_text(json.dumps(summary))
+    (folder / "grid.json").write_text(json.dumps(summary), encoding="utf-8")
     with pytest.raises(InputReadError, match="changed after it was saved"):
         load_grid(folder)
 
 
 def test_grid_json_that_is_not_an_object_or_not_json(two_grids):
     folder = two_grids[4.0]
-    (folder / "grid.json").write_text("[1, 2]")
+    (folder / "grid.json").write_text("[1, 2]", encoding="utf-8")
     with pytest.raises(InputReadError, match="not a grid description"):
         load_grid(folder)
     (folder / "grid.json").write_bytes(b"\xff\xfe{")
@@ -253,11 +253,11 @@ def test_grid_arguments_out_of_range(phantom, tmp_path, capsys, extra, message):
 def test_a_grid_output_folder_of_something_else_is_not_replaced(phantom, tmp_path, capsys):
     precious = tmp_path / "mine"
     precious.mkdir()
-    (precious / "notes.txt").write_text("keep me")
+    (precious / "notes.txt").write_text("keep me", encoding="utf-8")
     code = main(["grid", "--t1", str(phantom["t1"]), "--tof", str(phantom["tof"]), "--extent", "120", "--spacing", "4",
                  "--out", str(precious)])
     assert code == 2 and "not a grid's" in capsys.readouterr().err
-    assert (precious / "notes.txt").read_text() == "keep me"
+    assert (precious / "notes.txt").read_text(encoding="utf-8") == "keep me"
 
 
 def test_a_target_only_in_obstacles_is_warned_about(phantom, tmp_path, capsys):
@@ -329,9 +329,9 @@ def _edit_card(model_path, change):
     from CatheterRLPlannerLib.model.model_io import card_path_for
 
     card_path = card_path_for(model_path)
-    card = json.loads(card_path.read_text())
+    card = json.loads(card_path.read_text(encoding="utf-8"))
     card = change(card)
-    card_path.write_text(json.dumps(card))
+    card_path.write_text(json.dumps(card), encoding="utf-8")
 
 
 @pytest.mark.parametrize("change, message", [
@@ -397,7 +397,7 @@ def test_a_fifo_as_a_model_is_refused(model_copy):
 ])
 def test_bad_training_configs_are_refused_before_anything_runs(tmp_path, capsys, setting, value, message):
     config = tmp_path / "config.json"
-    config.write_text(json.dumps({setting: value}))
+    config.write_text(json.dumps({setting: value}), encoding="utf-8")
     out = tmp_path / "run"
     code = main(["train", "--config", str(config), "--out", str(out), "--quiet"])
     err = capsys.readouterr().err
@@ -432,16 +432,16 @@ def test_a_second_run_leaves_no_stale_file_and_an_interrupted_one_changes_nothin
     out = tmp_path / "run"
     with output_folder(out) as work:
         for pair in range(5):
-            (work / f"pair{pair}.json").write_text("5-pair run")
+            (work / f"pair{pair}.json").write_text("5-pair run", encoding="utf-8")
     with output_folder(out) as work:
         for pair in range(2):
-            (work / f"pair{pair}.json").write_text("2-pair run")
+            (work / f"pair{pair}.json").write_text("2-pair run", encoding="utf-8")
     assert sorted(p.name for p in out.iterdir()) == ["pair0.json", "pair1.json", "run.json"]
     with pytest.raises(KeyboardInterrupt):
         with output_folder(out) as work:
-            (work / "pair0.json").write_text("interrupted")
+            (work / "pair0.json").write_text("interrupted", encoding="utf-8")
             raise KeyboardInterrupt
-    assert (out / "pair0.json").read_text() == "2-pair run"
+    assert (out / "pair0.json").read_text(encoding="utf-8") == "2-pair run"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
@@ -449,23 +449,23 @@ def test_evaluate_refuses_an_unknown_fold_and_a_file_as_out_before_running(tmp_p
     code = main(["evaluate", "--dim", "2", "--folds", "99", "--pairs", "1", "--out", str(tmp_path / "e")])
     assert code == 2 and "no patient of the cohort" in capsys.readouterr().err
     target = tmp_path / "a_file"
-    target.write_text("x")
+    target.write_text("x", encoding="utf-8")
     code = main(["evaluate", "--dim", "2", "--folds", "7", "--pairs", "1", "--planners", "astar", "--out", str(target)])
     assert code == 2 and "not a folder" in capsys.readouterr().err
-    assert target.read_text() == "x" and not (tmp_path / "e").exists()
+    assert target.read_text(encoding="utf-8") == "x" and not (tmp_path / "e").exists()
 
 
 def _children(pid: int) -> set[int]:
     found = set()
     for task in Path(f"/proc/{pid}/task").iterdir():
-        children = (task / "children").read_text().split() if (task / "children").exists() else []
+        children = (task / "children").read_text(encoding="utf-8").split() if (task / "children").exists() else []
         found.update(int(c) for c in children)
     return found
 
 
 def _alive(pid: int) -> bool:
     try:
-        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+        state = Path(f"/proc/{pid}/stat").read_text(encoding="utf-8").split(")")[-1].split()[0]
     except FileNotFoundError:
         return False
     return state != "Z"
@@ -477,7 +477,7 @@ def test_a_killed_trainer_leaves_no_agents_and_no_shared_memory(tmp_path):
     config.write_text(json.dumps({"map_source": "synthetic", "synthetic_shape": [32, 32], "agents": 2,
                                   "envs_per_agent": 64, "total_steps": 10 ** 9, "eval_episodes": 0,
                                   "env": {"ndim": 2, "start_region": "free", "target_region": "free",
-                                          "max_steps": 100}}))
+                                          "max_steps": 100}}), encoding="utf-8")
     shm_before = set(os.listdir("/dev/shm"))
     process = subprocess.Popen(CLI + ["train", "--config", str(config), "--out", str(tmp_path / "run"), "--quiet"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -510,15 +510,15 @@ def test_partial_checkpoints_are_removed_and_progress_is_trimmed_on_resume(tmp_p
     run = tmp_path / "run"
     GA3C(small_training_config(total_steps=20_000), run, progress=False).train()
     (run / ".checkpoint-abc123.pt").write_bytes(b"half a checkpoint")
-    with open(run / "progress.csv", newline="") as handle:
+    with open(run / "progress.csv", newline="", encoding="utf-8") as handle:
         rows = list(csv.DictReader(handle))
     fields = list(rows[0])
     late = dict(rows[-1], env_steps=str(10 ** 9), wall_time_s="99999")
-    with open(run / "progress.csv", "a", newline="") as handle:
+    with open(run / "progress.csv", "a", newline="", encoding="utf-8") as handle:
         csv.DictWriter(handle, fieldnames=fields).writerow(late)
     resumed = GA3C(small_training_config(total_steps=40_000), run, resume=True, progress=False)
     assert not (run / ".checkpoint-abc123.pt").exists()
-    with open(run / "progress.csv", newline="") as handle:
+    with open(run / "progress.csv", newline="", encoding="utf-8") as handle:
         steps = [float(row["env_steps"]) for row in csv.DictReader(handle)]
     assert steps == sorted(steps) and max(steps) <= resumed.counters["env_steps"]
 
@@ -612,7 +612,7 @@ def test_a_training_whose_agents_cannot_run_is_refused_before_it_starts(tmp_path
     config = tmp_path / "config.json"
     config.write_text(json.dumps({"map_source": "synthetic", "synthetic_shape": [32, 32], "agents": 2,
                                   "envs_per_agent": 16, "eval_episodes": 0,
-                                  "env": {"ndim": 2, "start_region": "entry", "target_region": "free"}}))
+                                  "env": {"ndim": 2, "start_region": "entry", "target_region": "free"}}), encoding="utf-8")
     code = main(["train", "--config", str(config), "--out", str(tmp_path / "run"), "--quiet"])
     err = capsys.readouterr().err
     assert code == 2 and "no reachable entry" in err and len(err.strip().splitlines()) == 1
@@ -668,7 +668,7 @@ def test_progress_rows_written_before_the_first_update_have_every_column(tmp_pat
     run = GA3C(small_training_config(total_steps=1_000), tmp_path / "run", progress=False)
     row = run._log(None, tmp_path / "progress.csv", 0.0, 0, 1.0)
     assert set(LOSS_FIELDS) <= set(row) and all(math.isnan(row[name]) for name in LOSS_FIELDS)
-    with open(tmp_path / "progress.csv", newline="") as handle:
+    with open(tmp_path / "progress.csv", newline="", encoding="utf-8") as handle:
         header = next(csv.reader(handle))
     assert set(LOSS_FIELDS) <= set(header)
 
@@ -691,7 +691,7 @@ def _planned_pair(small_grid_dir, capsys):
 def test_plan_outputs_never_overwrite_the_commands_inputs(small_grid_dir, tmp_path, capsys):
     entry, target = _planned_pair(small_grid_dir, capsys)
     device = tmp_path / "device.json"
-    device.write_text((Path(__file__).resolve().parents[2] / "Resources" / "Devices" / "eden2020.json").read_text())
+    device.write_text((Path(__file__).resolve().parents[2] / "Resources" / "Devices" / "eden2020.json").read_text(encoding="utf-8"))
     grid_json = (small_grid_dir / "grid.json").read_bytes()
     common = ["plan", "--grid", str(small_grid_dir), "--planner", "arcs", "--entry", entry, "--target", target,
               "--kappa-max", "0.05"]
@@ -703,15 +703,15 @@ def test_plan_outputs_never_overwrite_the_commands_inputs(small_grid_dir, tmp_pa
         err = capsys.readouterr().err
         assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (extra, err)
     assert (small_grid_dir / "grid.json").read_bytes() == grid_json
-    assert load_grid(small_grid_dir).ndim == 3 and json.loads(device.read_text())["name"] == "eden2020"
+    assert load_grid(small_grid_dir).ndim == 3 and json.loads(device.read_text(encoding="utf-8"))["name"] == "eden2020"
 
 
 def test_two_outputs_are_written_together_or_not_at_all(small_grid_dir, tmp_path, capsys, monkeypatch):
     """A full disk while the steering file is written leaves the curve file as it was, not new."""
     entry, target = _planned_pair(small_grid_dir, capsys)
     curve, steering = tmp_path / "plan.mrk.json", tmp_path / "steer.json"
-    curve.write_text("old curve")
-    steering.write_text("old steering")
+    curve.write_text("old curve", encoding="utf-8")
+    steering.write_text("old steering", encoding="utf-8")
     real_write_text = Path.write_text
 
     def full_disk(self, text, *args, **kwargs):
@@ -725,7 +725,7 @@ def test_two_outputs_are_written_together_or_not_at_all(small_grid_dir, tmp_path
     err = capsys.readouterr().err
     assert code == 2 and "No space left" in err
     assert str(steering) in err and ".steer-" not in err, err        # the file the user named, not a temporary
-    assert curve.read_text() == "old curve" and steering.read_text() == "old steering"
+    assert curve.read_text(encoding="utf-8") == "old curve" and steering.read_text(encoding="utf-8") == "old steering"
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith((".plan-", ".steer-"))]   # no temporaries
 
 
@@ -735,7 +735,7 @@ def test_grid_out_never_replaces_a_folder_holding_its_inputs_or_the_users_files(
     case.mkdir()
     for role in ("t1", "tof"):
         shutil.copy(phantom[role], case / Path(phantom[role]).name)
-    (case / "grid.json").write_text("{}")          # a folder that only looks like a grid folder
+    (case / "grid.json").write_text("{}", encoding="utf-8")          # a folder that only looks like a grid folder
     t1, tof = case / Path(phantom["t1"]).name, case / Path(phantom["tof"]).name
     code = main(["grid", "--t1", str(t1), "--tof", str(tof), "--spacing", "4", "--extent", "120", "--out", str(case)])
     err = capsys.readouterr().err
@@ -743,10 +743,10 @@ def test_grid_out_never_replaces_a_folder_holding_its_inputs_or_the_users_files(
     grid = tmp_path / "grid"
     assert main(["grid", "--t1", str(t1), "--tof", str(tof), "--spacing", "4", "--extent", "120",
                  "--out", str(grid)]) == 0
-    (grid / "mynotes.txt").write_text("notes")
+    (grid / "mynotes.txt").write_text("notes", encoding="utf-8")
     code = main(["grid", "--t1", str(t1), "--tof", str(tof), "--spacing", "4", "--extent", "120", "--out", str(grid)])
     err = capsys.readouterr().err
-    assert code == 2 and "mynotes.txt" in err and (grid / "mynotes.txt").read_text() == "notes"
+    assert code == 2 and "mynotes.txt" in err and (grid / "mynotes.txt").read_text(encoding="utf-8") == "notes"
     (grid / "mynotes.txt").unlink()
     assert main(["grid", "--t1", str(t1), "--tof", str(tof), "--spacing", "4", "--extent", "120",
                  "--out", str(grid)]) == 0            # a grid folder of the grid's own files is replaced
@@ -758,26 +758,26 @@ def test_run_folders_are_replaced_only_when_they_hold_exactly_an_earlier_run(tmp
 
     users = tmp_path / "thesis"
     users.mkdir()
-    (users / "run.json").write_text('{"anything": 1}')      # a run.json this program did not write
-    (users / "thesis.tex").write_text("chapter 1")
+    (users / "run.json").write_text('{"anything": 1}', encoding="utf-8")      # a run.json this program did not write
+    (users / "thesis.tex").write_text("chapter 1", encoding="utf-8")
     with pytest.raises(PlannerInputError, match="no earlier run of this program"):
         check_output_folder(users)
     run = tmp_path / "run"
     with output_folder(run, {"command": "test"}) as work:
-        (work / "report.md").write_text("report")
+        (work / "report.md").write_text("report", encoding="utf-8")
         (work / "figures").mkdir()
         (work / "figures" / "a.png").write_bytes(b"png")
-    assert json.loads((run / "run.json").read_text())["files"] == ["figures/a.png", "report.md"]
+    assert json.loads((run / "run.json").read_text(encoding="utf-8"))["files"] == ["figures/a.png", "report.md"]
     check_output_folder(run)                                 # exactly an earlier run: replaceable
-    (run / "figures" / "mine.txt").write_text("mine")
+    (run / "figures" / "mine.txt").write_text("mine", encoding="utf-8")
     with pytest.raises(PlannerInputError, match="figures/mine.txt"):
         check_output_folder(run)
-    assert (users / "thesis.tex").read_text() == "chapter 1"
+    assert (users / "thesis.tex").read_text(encoding="utf-8") == "chapter 1"
 
 
 def test_deeply_nested_or_huge_json_is_one_line(small_grid_dir, tmp_path, capsys):
     deep = tmp_path / "deep.json"
-    deep.write_text("[" * 1_000_000)
+    deep.write_text("[" * 1_000_000, encoding="utf-8")
     entry, target = _free_points(small_grid_dir)
     for argv in (["plan", "--grid", str(small_grid_dir), "--pairs", str(deep)],
                  ["plan", "--grid", str(small_grid_dir), "--entry", entry, "--target", target, "--device", str(deep)],
@@ -832,7 +832,7 @@ def test_a_fold_model_that_saw_its_test_patient_is_refused(tmp_path, capsys):
                                           ("synthetic_shape", [100_000, 100_000]), ("agents", 10 ** 6)])
 def test_training_sizes_are_bounded_before_anything_is_allocated(tmp_path, capsys, field, value):
     config = tmp_path / "config.json"
-    config.write_text(json.dumps({field: value}))
+    config.write_text(json.dumps({field: value}), encoding="utf-8")
     code = main(["train", "--config", str(config), "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert code == 2 and field in err and len(err.strip().splitlines()) == 1, err
@@ -877,3 +877,30 @@ def test_an_overridden_preset_says_so_in_its_description():
     assert "only straight insertions" in curved.description and "Overridden here: kappa_max_per_mm 0.014" in \
         curved.description
     assert rigid.with_overrides(diameter_mm=rigid.diameter_mm) is rigid        # no change, no note
+
+
+def test_text_files_are_utf8_whatever_locale_the_process_is_in(tmp_path):
+    """GDCM (reading DICOM) and Slicer set the process's locale to C, whose text encoding is ASCII:
+    the library reads and writes its text files as UTF-8 regardless, so a structures.json naming a
+    structure with an accent, or a report with a Greek letter, works after a DICOM series was read."""
+    import subprocess
+    import sys
+
+    structures = tmp_path / "structures.json"
+    structures.write_bytes(json.dumps({"structures": {"noyau caudé": {"centre_ras": [1.0, 2.0, 3.0], "radius_mm": 4.0}}},
+                                      ensure_ascii=False).encode("utf-8"))
+    code = f"""
+import locale, sys
+sys.path.insert(0, {str(Path(__file__).resolve().parents[2] / 'CatheterRLPlanner')!r})
+locale.setlocale(locale.LC_ALL, "C")
+assert locale.getpreferredencoding(False).upper() in ("ANSI_X3.4-1968", "ASCII"), locale.getpreferredencoding(False)
+from pathlib import Path
+from CatheterRLPlannerLib.anatomy.build import load_structures
+from CatheterRLPlannerLib.io_utils import write_together
+assert load_structures({str(structures)!r})["noyau caudé"]["radius_mm"] == 4.0
+write_together({{Path({str(tmp_path)!r}) / "report.md": "kappa_max κ ≤ 0.014 mm⁻¹"}})
+assert Path({str(tmp_path)!r}, "report.md").read_bytes().decode("utf-8").startswith("kappa_max κ")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={"PATH": "", "LANG": "C.UTF-8", "PYTHONUTF8": "0"})
+    assert out.returncode == 0, out.stderr[-2000:]

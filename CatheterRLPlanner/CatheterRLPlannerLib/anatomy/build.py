@@ -192,7 +192,7 @@ def load_structures(structures_file: str | os.PathLike) -> dict:
     if not path.exists():
         return {}
     try:
-        return json.loads(path.read_text())["structures"]
+        return json.loads(path.read_text(encoding="utf-8"))["structures"]
     except (json.JSONDecodeError, KeyError) as error:
         raise InputReadError(f"cannot read structures file '{path}' ({error})") from None
 

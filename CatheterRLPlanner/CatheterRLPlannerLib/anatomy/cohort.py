@@ -108,11 +108,11 @@ class PatientFiles:
 
     @property
     def info(self) -> dict:
-        return json.loads((self.directory / "patient.json").read_text())
+        return json.loads((self.directory / "patient.json").read_text(encoding="utf-8"))
 
     @property
     def default_target(self) -> str:
-        return json.loads(self.structures.read_text())["default_target"]
+        return json.loads(self.structures.read_text(encoding="utf-8"))["default_target"]
 
 
 # --------------------------------------------------------------------------------------------

@@ -156,7 +156,7 @@ def _non_grid_files(folder: Path) -> list[str]:
     """What in a folder is not part of a saved grid: files its grid.json does not list, and
     subfolders that are not grids themselves (the 2D map is one). Everything when it has no grid.json."""
     try:
-        listed = set(json.loads((folder / "grid.json").read_text()).get("files", [])) | {"grid.json"}
+        listed = set(json.loads((folder / "grid.json").read_text(encoding="utf-8")).get("files", [])) | {"grid.json"}
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
         return sorted(path.name for path in folder.iterdir())
     foreign = []

@@ -743,5 +743,5 @@ def write_outputs(result: dict, config: EvaluationConfig, out_dir: str | os.Path
                       {"config": result["config"], "device": result["device"], "summary": result["summary"],
                        "oracle": result["oracle"], "records": records})
     with atomic_path(out_dir / f"report_{config.dim}d.md") as tmp:
-        tmp.write_text(markdown_report(result, config, figures))
+        tmp.write_text(markdown_report(result, config, figures), encoding="utf-8")
     return {"report": str(out_dir / f"report_{config.dim}d.md"), "figures": figures}

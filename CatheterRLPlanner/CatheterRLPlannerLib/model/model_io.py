@@ -74,7 +74,7 @@ def load_model(model_path: str | os.PathLike) -> tuple[ActorCritic, dict]:
         if not path.is_file():
             raise InputReadError(f"'{path}' is not a regular file")
     try:
-        card = json.loads(card_path.read_text())
+        card = json.loads(card_path.read_text(encoding="utf-8"))
         tensors = load_file(str(model_path))
     except Exception as error:
         raise InputReadError(f"cannot load model '{model_path}' ({str(error).splitlines()[0][:200]})") from None

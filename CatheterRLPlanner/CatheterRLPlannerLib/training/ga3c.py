@@ -321,13 +321,13 @@ class GA3C:
         path = self.run_dir / "progress.csv"
         if not path.exists():
             return
-        with open(path, newline="") as handle:
+        with open(path, newline="", encoding="utf-8") as handle:
             rows = list(csv.DictReader(handle))
             fields = list(rows[0]) if rows else []
         kept = [row for row in rows if float(row.get("env_steps", 0) or 0) <= self.counters["env_steps"]]
         if len(kept) == len(rows):
             return
-        with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
+        with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as handle:
             writer = csv.DictWriter(handle, fieldnames=fields)
             writer.writeheader()
             writer.writerows(kept)
@@ -346,7 +346,7 @@ class GA3C:
                "temperature": self.temperature(), "dropout": self.dropout(),
                "agent_restarts": self.counters["agent_restarts"], **self.loss_stats}
         new_file = not csv_path.exists()
-        with open(csv_path, "a") as handle:
+        with open(csv_path, "a", encoding="utf-8") as handle:
             if new_file:
                 handle.write(",".join(row) + "\n")
             handle.write(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row.values()) + "\n")
