@@ -21,6 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "CatheterRLPlanner"))
 
+from CatheterRLPlannerLib.cli.common import parse_id_list  # noqa: E402
 from CatheterRLPlannerLib.device import default_device  # noqa: E402
 from CatheterRLPlannerLib.evaluation.protocol import EvaluationConfig, draw_pairs, fold_grid, fold_planner  # noqa: E402
 from CatheterRLPlannerLib.planning import PlanningProblem  # noqa: E402
@@ -28,13 +29,6 @@ from CatheterRLPlannerLib.planning.measure import plan_and_measure  # noqa: E402
 from CatheterRLPlannerLib.space import curves  # noqa: E402
 
 CHECKS = ("whole_curve", "samples")
-
-
-def _folds(text: str) -> list[int]:
-    if "-" in text:
-        low, high = text.split("-")
-        return list(range(int(low), int(high) + 1))
-    return [int(v) for v in text.split(",")]
 
 
 def _prepared(name: str, grid, fold: int, config: EvaluationConfig, along_curve: bool):
@@ -61,7 +55,7 @@ def main() -> None:
     config = EvaluationConfig(dim=3, pairs=args.pairs)
     device = default_device()
     rows = {name: [] for name in args.planners.split(",")}
-    for fold in _folds(args.folds):
+    for fold in parse_id_list(args.folds):
         grid = fold_grid(fold, config)
         pairs = draw_pairs(grid, args.pairs, config.seed + fold)
         for name in rows:

@@ -20,6 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "CatheterRLPlanner"))
 
+from CatheterRLPlannerLib.cli.common import parse_id_list  # noqa: E402
 from CatheterRLPlannerLib.device import default_device  # noqa: E402
 from CatheterRLPlannerLib.evaluation.protocol import EvaluationConfig, draw_pairs, fold_grid  # noqa: E402
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner  # noqa: E402
@@ -27,13 +28,6 @@ from CatheterRLPlannerLib.planning.measure import plan_and_measure  # noqa: E402
 from CatheterRLPlannerLib.space.validity import clearance_along  # noqa: E402
 
 OBJECTIVES = ("shortest", "safest")
-
-
-def _folds(text: str) -> list[int]:
-    if "-" in text:
-        low, high = text.split("-")
-        return list(range(int(low), int(high) + 1))
-    return [int(v) for v in text.split(",")]
 
 
 def main() -> None:
@@ -46,7 +40,7 @@ def main() -> None:
     config = EvaluationConfig(dim=3, pairs=args.pairs)
     device = default_device()
     rows = {name: [] for name in args.planners.split(",")}
-    for fold in _folds(args.folds):
+    for fold in parse_id_list(args.folds):
         grid = fold_grid(fold, config)
         pairs = draw_pairs(grid, args.pairs, config.seed + fold)
         for name in rows:

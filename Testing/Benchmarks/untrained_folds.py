@@ -17,7 +17,7 @@ from pathlib import Path
 
 from bench_two_bends import untrained_copy
 
-from CatheterRLPlannerLib.model.config import COHORT_PATIENT_IDS
+from CatheterRLPlannerLib.anatomy.cohort import DEFAULT_PATIENT_IDS as COHORT_PATIENT_IDS
 from CatheterRLPlannerLib.model.model_io import fold_model_path
 
 

@@ -363,7 +363,7 @@ def test_the_untrained_control_has_the_shipped_architecture_and_fresh_weights(tm
 
     import torch
 
-    from CatheterRLPlannerLib.model.config import COHORT_PATIENT_IDS
+    from CatheterRLPlannerLib.anatomy.cohort import DEFAULT_PATIENT_IDS as COHORT_PATIENT_IDS
     from CatheterRLPlannerLib.model.model_io import fold_model_path, load_model
 
     script = Path(__file__).resolve().parents[1] / "Benchmarks" / "untrained_folds.py"

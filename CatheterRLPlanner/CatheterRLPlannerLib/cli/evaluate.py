@@ -43,17 +43,17 @@ def add_parser(sub) -> None:
 
 def _evaluation_config(args: argparse.Namespace):
     from ..evaluation.protocol import EvaluationConfig
-    from ..model.config import COHORT_PATIENT_IDS
+    from ..anatomy.cohort import DEFAULT_PATIENT_IDS
     from ..model.model_io import fold_model_path
 
     folds = tuple(range(1, 8)) if args.folds == "all" else tuple(parse_id_list(args.folds))
     repeated = sorted({fold for fold in folds if folds.count(fold) > 1})
     if repeated:
         raise PlannerInputError(f"--folds names fold {repeated[0]} more than once; each fold is evaluated once")
-    unknown = [fold for fold in folds if fold not in COHORT_PATIENT_IDS]
+    unknown = [fold for fold in folds if fold not in DEFAULT_PATIENT_IDS]
     if unknown:
         raise PlannerInputError(f"fold {unknown[0]} is no patient of the cohort; the folds are "
-                                f"{COHORT_PATIENT_IDS[0]}-{COHORT_PATIENT_IDS[-1]}")
+                                f"{DEFAULT_PATIENT_IDS[0]}-{DEFAULT_PATIENT_IDS[-1]}")
     model_paths = {}
     if args.model:
         if len(folds) != 1:

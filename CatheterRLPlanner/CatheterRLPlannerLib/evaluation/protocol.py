@@ -35,7 +35,6 @@ from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path, write_json_atomic
 from ..model.model_io import default_model_path, fold_model_path, training_patients
 from ..planning import PlanningProblem, make_planner
-from ..planning.lattice import LatticePlanner
 from ..planning.measure import plan_and_measure
 from ..space.gridgraph import connectivity_labels
 from ..style import ENTRY_POINT_COLOR, PLANNER_LABELS, STRUCTURE_COLORS, TARGET_POINT_COLOR, hex_color, planner_color
@@ -593,7 +592,7 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
              "## The oracle: which pairs have a feasible path at all", "",
              f"The lattice search (budget {config.oracle_budget_s:g} s per pair) found a feasible path on "
              f"**{oracle['solvable']} of {oracle['pairs']}** pairs, proved that **{oracle['unsolvable_proven']}** have "
-             f"none at its resolution (arcs of bounded curvature, paths up to {LatticePlanner.max_length_ratio:g} "
+             f"none at its resolution (arcs of bounded curvature, paths up to {make_planner('lattice').max_length_ratio:g} "
              f"times the straight distance), and ran "
              f"out of budget on **{oracle['unknown']}** (unknown). Feasible rates below are also given among the "
              f"{oracle['solvable']} solvable pairs, so that an impossible pair is not read as a planner's failure.", "",

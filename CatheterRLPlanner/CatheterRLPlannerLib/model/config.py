@@ -9,12 +9,10 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 from ..errors import InputReadError, PlannerInputError
+from ..anatomy.cohort import DEFAULT_PATIENT_IDS
 from ..rl.env_base import EnvConfig
 
 
-# The cohort's patients (anatomy.cohort.DEFAULT_PATIENT_IDS); kept here as numbers so that the model
-# layer need not import the cohort generator.
-COHORT_PATIENT_IDS = (1, 2, 3, 4, 5, 6, 7)
 # A layer wider than this is a typo, not a model: fc_size 1e7 asked for 37 GB.
 MAX_LAYER_SIZE = 4096
 
@@ -130,9 +128,9 @@ class TrainConfig:
         if self.map_source == "cohort" and not self.train_patients:
             raise PlannerInputError("train_patients is empty: a cohort run needs at least one training patient")
         for patient in self.train_patients + ((self.holdout_patient,) if self.holdout_patient is not None else ()):
-            if patient not in COHORT_PATIENT_IDS:
+            if patient not in DEFAULT_PATIENT_IDS:
                 raise PlannerInputError(f"patient {patient} is not in the cohort (patients "
-                                        f"{COHORT_PATIENT_IDS[0]}-{COHORT_PATIENT_IDS[-1]})")
+                                        f"{DEFAULT_PATIENT_IDS[0]}-{DEFAULT_PATIENT_IDS[-1]})")
         network = self.network
         if len(network.conv_channels) != 2 or not all(1 <= c <= 512 for c in network.conv_channels):
             raise PlannerInputError(f"conv_channels must be two sizes in 1..512, got {network.conv_channels}")
