@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,9 +103,10 @@ def test_failed_save_leaves_no_partial_files(phantom, tmp_path, monkeypatch):
     calls = []
 
     def failing_write(path, *args, **kwargs):
+        # The files are written by two threads: fail one named file, whatever the order.
         calls.append(path)
         real_write(path, *args, **kwargs)
-        if len(calls) == 2:
+        if Path(path).name == "clearance_mm.nrrd":
             raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(nrrd, "write", failing_write)

@@ -20,8 +20,10 @@ def quick_start() -> list[tuple[str, str]]:
 
 
 def _normal(line: str) -> str:
-    """A line without its timings (they vary run to run)."""
-    return re.sub(r"\d+(\.\d+)? (ms|s)\b", "<time>", line.rstrip())
+    """A line without its timings and worker count (they vary with the machine's load: the thread
+    policy leaves a busy core to the other process)."""
+    line = re.sub(r"\d+(\.\d+)? (ms|s)\b", "<time>", line.rstrip())
+    return re.sub(r"\b\d+ workers?\b", "<workers>", line)
 
 
 def test_the_readme_has_a_quick_start_of_at_most_25_lines_of_commands():

@@ -44,7 +44,9 @@ from ..resources import sample_data_path
 from .geometry import ImageGeometry, geometry_covering, rotation_matrix, sitk_from_array
 from .rasterize import rasterize_tubes
 
-COHORT_VERSION = 2     # 2: reference CSF and midline
+# 2: reference CSF and midline. 3: the patients of 2 as its fixed random stream makes them; caches of
+# 2 written before that fix hold other deformations under the same name, so they are left behind.
+COHORT_VERSION = 3
 DEFAULT_PATIENT_IDS = (1, 2, 3, 4, 5, 6, 7)
 RESOLUTIONS = {
     # t1 spacing, ToF spacing, CST label spacing (mm)
