@@ -12,7 +12,7 @@ import torch
 
 from CatheterRLPlannerLib.cli import main
 from CatheterRLPlannerLib.errors import InputReadError, PlannerInputError
-from CatheterRLPlannerLib.training.config import TrainConfig
+from CatheterRLPlannerLib.model.config import TrainConfig
 from CatheterRLPlannerLib.rl import EnvConfig
 from CatheterRLPlannerLib.model.model_io import CARD_NAME, MODEL_NAME, load_model
 from CatheterRLPlannerLib.training.ga3c import CHECKPOINT_NAME, GA3C, evaluate_policy

@@ -1,12 +1,15 @@
-"""The network's configuration, and the environment and network a model card describes (the
-training's own configuration is :mod:`..training.config`)."""
+"""Training configuration: one dataclass, saved beside every run and every model."""
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import MISSING, dataclass, fields
+import os
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
 
-from ..errors import PlannerInputError
+from ..errors import InputReadError, PlannerInputError
+from ..anatomy.cohort import DEFAULT_PATIENT_IDS
 from ..rl.env_base import EnvConfig
 
 
@@ -14,7 +17,7 @@ from ..rl.env_base import EnvConfig
 MAX_LAYER_SIZE = 4096
 
 
-def check_field_types(config) -> None:
+def _check_field_types(config) -> None:
     """Every field holds a value of its default's type (ints for ints, finite numbers for floats)."""
     for spec in fields(config):
         value = getattr(config, spec.name)
@@ -52,52 +55,172 @@ class NetworkConfig:
     action_feature_head: bool = False
 
 
-def check_network(network: NetworkConfig) -> None:
-    """Refuse network sizes out of range, before anything is allocated."""
-    if len(network.conv_channels) != 2 or not all(1 <= c <= 512 for c in network.conv_channels):
-        raise PlannerInputError(f"conv_channels must be two sizes in 1..512, got {network.conv_channels}")
-    for name in ("fc_size", "lstm_size"):
-        if not 1 <= getattr(network, name) <= MAX_LAYER_SIZE:
-            raise PlannerInputError(f"{name} must be in 1..{MAX_LAYER_SIZE}, got {getattr(network, name)}")
+@dataclass
+class TrainConfig:
+    # --- maps (III-G: every episode draws a map, a start and a target) -------------------
+    map_source: str = "cohort"                  # "cohort" or "synthetic" (random blob maps, for tests)
+    train_patients: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+    holdout_patient: int | None = 7             # leave-one-out: never trained on
+    cohort_resolution: str = "reduced"
+    grid_spacing_mm: float = 2.0
+    # One policy for several catheters: every training map is used at each of these diameters
+    # (None: the grids' own diameter). The steering observation carries the radius (env.observe_device).
+    catheter_diameters_mm: tuple[float, ...] | None = None
+    synthetic_maps: int = 6
+    synthetic_shape: tuple[int, ...] = (32, 32)
+    synthetic_seed: int = 0
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(start_region="free", target_region="free"))
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    # --- GA3C -----------------------------------------------------------------------------
+    agents: int = 2                             # agent processes; each steps a batch of environments
+    envs_per_agent: int = 256
+    t_max: int = 5                              # n-step return horizon (GA3C default)
+    gamma: float = 0.99
+    entropy_beta: float = 0.05
+    value_coefficient: float = 0.5
+    reward_scale: float = 1.0                   # multiplies rewards (never clipped)
+    normalize_advantage: bool = True            # standardise advantages per update (policy loss only)
+    optimizer: str = "adam"                     # "adam" or "rmsprop"
+    learning_rate: float = 1e-3
+    rmsprop_alpha: float = 0.99
+    optimizer_eps: float = 1e-5
+    max_grad_norm: float = 0.5
+    predictor_max_batch_agents: int = 4         # a predictor forward batches up to this many agents' requests
+    segments_per_update: int = 1                # the trainer batches this many segments per update
+    torch_threads: int = 1                      # per thread in the main process (predictor and trainer)
+    # --- exploration (III-F): Boltzmann temperature and MC dropout, both annealed -----------
+    temperature_start: float = 4.0
+    temperature_end: float = 1.0
+    dropout_start: float = 0.2
+    dropout_end: float = 0.0
+    anneal_steps: int = 2_000_000
+    # --- run ------------------------------------------------------------------------------
+    total_steps: int = 10_000_000
+    seed: int = 0
+    checkpoint_minutes: float = 10.0
+    log_seconds: float = 10.0
+    eval_episodes: int = 200
+
+    def validate(self) -> "TrainConfig":
+        """Refuse settings of the wrong type or out of range, with the setting's name."""
+        _check_field_types(self)
+        _check_field_types(self.network)
+        positive = ("learning_rate", "optimizer_eps", "max_grad_norm", "reward_scale", "checkpoint_minutes",
+                    "log_seconds", "grid_spacing_mm")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise PlannerInputError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("entropy_beta", "value_coefficient", "eval_episodes"):
+            if not getattr(self, name) >= 0:
+                raise PlannerInputError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("dropout_start", "dropout_end"):
+            if not 0 <= getattr(self, name) < 1:
+                raise PlannerInputError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        if not 0 < self.rmsprop_alpha < 1:
+            raise PlannerInputError(f"rmsprop_alpha must be in (0, 1), got {self.rmsprop_alpha}")
+        for name in ("predictor_max_batch_agents", "torch_threads", "anneal_steps", "synthetic_maps"):
+            if getattr(self, name) < 1:
+                raise PlannerInputError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.catheter_diameters_mm is not None:
+            diameters = self.catheter_diameters_mm
+            if not diameters or not all(isinstance(d, (int, float)) and 0 < d <= 10 for d in diameters):
+                raise PlannerInputError(f"catheter_diameters_mm must be diameters in (0, 10] mm, got {diameters}")
+        if self.map_source == "cohort" and not self.train_patients:
+            raise PlannerInputError("train_patients is empty: a cohort run needs at least one training patient")
+        for patient in self.train_patients + ((self.holdout_patient,) if self.holdout_patient is not None else ()):
+            if patient not in DEFAULT_PATIENT_IDS:
+                raise PlannerInputError(f"patient {patient} is not in the cohort (patients "
+                                        f"{DEFAULT_PATIENT_IDS[0]}-{DEFAULT_PATIENT_IDS[-1]})")
+        network = self.network
+        if len(network.conv_channels) != 2 or not all(1 <= c <= 512 for c in network.conv_channels):
+            raise PlannerInputError(f"conv_channels must be two sizes in 1..512, got {network.conv_channels}")
+        for name in ("fc_size", "lstm_size"):
+            if not 1 <= getattr(network, name) <= MAX_LAYER_SIZE:
+                raise PlannerInputError(f"{name} must be in 1..{MAX_LAYER_SIZE}, got {getattr(network, name)}")
+        if self.map_source not in ("cohort", "synthetic"):
+            raise PlannerInputError(f"map_source must be 'cohort' or 'synthetic', got {self.map_source!r}")
+        if self.holdout_patient is not None and self.holdout_patient in self.train_patients:
+            raise PlannerInputError(f"holdout patient {self.holdout_patient} is also a training patient")
+        if self.optimizer not in ("adam", "rmsprop"):
+            raise PlannerInputError(f"optimizer must be 'adam' or 'rmsprop', got {self.optimizer!r}")
+        # Upper bounds before anything is allocated: each is far beyond what one machine trains with.
+        for name, high in (("agents", 256), ("envs_per_agent", 4096), ("t_max", 10_000), ("total_steps", 10 ** 12),
+                           ("segments_per_update", 4096), ("eval_episodes", 100_000), ("synthetic_maps", 100_000),
+                           ("predictor_max_batch_agents", 4096), ("torch_threads", 256)):
+            value = getattr(self, name)
+            if not 1 <= value <= high and not (name == "eval_episodes" and value == 0):
+                raise PlannerInputError(f"{name} must be in [1, {high:,}], got {value}")
+        if len(self.synthetic_shape) not in (2, 3) or not all(8 <= n <= 512 for n in self.synthetic_shape):
+            raise PlannerInputError(f"synthetic_shape must be 2 or 3 sizes in [8, 512], got {self.synthetic_shape}")
+        if not 0 < self.gamma <= 1:
+            raise PlannerInputError(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.temperature_end <= 0 or self.temperature_start <= 0:
+            raise PlannerInputError("temperatures must be positive")
+        self.env.resolved()
+        return self
+
+    # --- files ------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, payload: dict) -> "TrainConfig":
+        """A config from its JSON form; unknown keys and wrong types are refused by name."""
+        if not isinstance(payload, dict):
+            raise PlannerInputError(f"a training config is a JSON object, got {type(payload).__name__}")
+        for name in ("env", "network"):
+            if name in payload and not isinstance(payload[name], dict):
+                raise PlannerInputError(f"'{name}' must be a JSON object, got {payload[name]!r}")
+        for name in ("train_patients", "synthetic_shape", "bend_levels", "conv_channels"):
+            container = payload.get("network", {}) if name == "conv_channels" else (
+                payload.get("env", {}) if name == "bend_levels" else payload)
+            if name in container and not isinstance(container[name], (list, tuple)):
+                raise PlannerInputError(f"'{name}' must be a list, got {container[name]!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = set(payload) - known
+        if unknown:
+            raise PlannerInputError(f"unknown training settings: {', '.join(sorted(unknown))}")
+        values = dict(payload)
+        if "env" in values:
+            env_known = {f.name for f in fields(EnvConfig)}
+            bad = set(values["env"]) - env_known
+            if bad:
+                raise PlannerInputError(f"unknown env settings: {', '.join(sorted(bad))}")
+            env = dict(values["env"])
+            for name in ("bend_levels", "kappa_range_per_mm"):       # JSON has lists; the config holds tuples
+                if isinstance(env.get(name), list):
+                    env[name] = tuple(env[name])
+            values["env"] = EnvConfig(**env)
+        if "network" in values:
+            network = dict(values["network"])
+            if "conv_channels" in network:
+                network["conv_channels"] = tuple(network["conv_channels"])
+            bad = set(network) - {f.name for f in fields(NetworkConfig)}
+            if bad:
+                raise PlannerInputError(f"unknown network settings: {', '.join(sorted(bad))}")
+            values["network"] = NetworkConfig(**network)
+        for name in ("train_patients", "synthetic_shape", "catheter_diameters_mm"):
+            if isinstance(values.get(name), list):
+                values[name] = tuple(values[name])
+        config = cls(**values)
+        _check_field_types(config.env)
+        return config.validate()
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "TrainConfig":
+        from ..io_utils import read_json_file
+
+        path = Path(path)
+        payload = read_json_file(path, "config file", max_bytes=2 ** 20)
+        if not isinstance(payload, dict):
+            raise InputReadError(f"config file '{path}' must hold a JSON object")
+        return cls.from_dict(payload)
+
+    def save(self, path: str | os.PathLike) -> None:
+        from ..io_utils import write_json_atomic
+        write_json_atomic(path, self.to_dict())
 
 
-def env_from_dict(payload: dict) -> EnvConfig:
-    """An environment config from its JSON form; unknown keys are refused by name."""
-    bad = set(payload) - {f.name for f in fields(EnvConfig)}
-    if bad:
-        raise PlannerInputError(f"unknown env settings: {', '.join(sorted(bad))}")
-    env = dict(payload)
-    for name in ("bend_levels", "kappa_range_per_mm"):       # JSON has lists; the config holds tuples
-        if isinstance(env.get(name), list):
-            env[name] = tuple(env[name])
-    return EnvConfig(**env)
-
-
-def network_from_dict(payload: dict) -> NetworkConfig:
-    """A network config from its JSON form; unknown keys are refused by name."""
-    network = dict(payload)
-    if "conv_channels" in network:
-        network["conv_channels"] = tuple(network["conv_channels"])
-    bad = set(network) - {f.name for f in fields(NetworkConfig)}
-    if bad:
-        raise PlannerInputError(f"unknown network settings: {', '.join(sorted(bad))}")
-    return NetworkConfig(**network)
-
-
-def card_configs(config: dict) -> tuple[EnvConfig, NetworkConfig]:
-    """The environment and the network a model card's training config describes, checked as the
-    training checked them (the training's own settings are the trainer's, :mod:`..training.config`)."""
-    if not isinstance(config, dict):
-        raise PlannerInputError(f"a training config is a JSON object, got {type(config).__name__}")
-    for name in ("env", "network"):
-        if name in config and not isinstance(config[name], dict):
-            raise PlannerInputError(f"'{name}' must be a JSON object, got {config[name]!r}")
-    if "conv_channels" in config.get("network", {}) and not isinstance(config["network"]["conv_channels"], (list, tuple)):
-        raise PlannerInputError(f"'conv_channels' must be a list, got {config['network']['conv_channels']!r}")
-    env = env_from_dict(config.get("env", {})) if "env" in config else EnvConfig(start_region="free", target_region="free")
-    network = network_from_dict(config.get("network", {}))
-    check_field_types(env)
-    check_field_types(network)
-    check_network(network)
-    env.resolved()
-    return env, network
+def linear_schedule(start: float, end: float, step: int, anneal_steps: int) -> float:
+    fraction = min(1.0, step / max(1, anneal_steps))
+    return start + (end - start) * fraction

@@ -47,7 +47,7 @@ import torch
 from .. import __version__
 from ..errors import InputReadError, PlannerInputError, TrainingFailedError
 from ..io_utils import atomic_path, write_json_atomic
-from .config import TrainConfig, linear_schedule
+from ..model.config import TrainConfig, linear_schedule
 from ..model.model_io import CARD_NAME, MODEL_FORMAT, MODEL_NAME, save_model_weights
 from ..model.network import ActorCritic
 from ..rl.env_base import EnvConfig
