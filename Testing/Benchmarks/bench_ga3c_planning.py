@@ -46,7 +46,7 @@ import numpy as np
 from CatheterRLPlannerLib.evaluation import protocol
 from CatheterRLPlannerLib.io_utils import write_json_atomic
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner
-from CatheterRLPlannerLib.planning.ga3c_planner import DEFAULT_K
+from CatheterRLPlannerLib.planning.ga3c_policy import DEFAULT_K
 
 TARGET_S = 0.050
 STEERING_ROLLOUTS = (16, 32, 64)

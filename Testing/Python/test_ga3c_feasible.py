@@ -274,7 +274,7 @@ def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path
     """A wall across the chord that only an arc inserted steeper than the policy's 30-degree training
     cone clears: a 0.03 mm^-1 device may leave at up to asin(0.03 * 60 / 2) = 64 degrees, and a
     quarter of the rollouts are inserted there, so the plan finds it; without them it does not."""
-    from CatheterRLPlannerLib.planning import ga3c_planner
+    from CatheterRLPlannerLib.planning import ga3c_steering
 
     vessels = np.zeros((90, 110), bool)
     vessels[36:40, 39:71] = True
@@ -288,7 +288,7 @@ def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path
     start_heading = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
     chord = (points[-1] - points[0]) / np.linalg.norm(points[-1] - points[0])
     assert np.degrees(np.arccos(np.clip(start_heading @ chord, -1, 1))) > 30.0
-    monkeypatch.setattr(ga3c_planner, "DEVICE_CONE_SHARE", {2: 0.0, 3: 0.0})
+    monkeypatch.setattr(ga3c_steering, "DEVICE_CONE_SHARE", {2: 0.0, 3: 0.0})
     alone = make_planner("ga3c", model_path=model, reaim_insertions=False).solve(problem)
     assert not alone.success and alone.stats["reaim_batches"] == 0
     # Searching the insertions again by their arcs' clearance shortfall reaches beyond the training

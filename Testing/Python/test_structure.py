@@ -20,7 +20,6 @@ MAX_FUNCTION_LINES = 120
 # Today's larger units and their sizes: a ceiling each, to be split, never to grow.
 LARGER_UNITS = {
     "CatheterRLPlanner.py:CatheterRLPlannerLogic": 524,
-    "CatheterRLPlannerLib/planning/ga3c_planner.py:GA3CPlanner": 570,
     "CatheterRLPlannerLib/training/ga3c.py:GA3C": 420,
 }
 

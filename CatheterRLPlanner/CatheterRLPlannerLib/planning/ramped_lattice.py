@@ -27,14 +27,13 @@ from numba import types
 from numba.typed import Dict
 
 from ..space.curves import PIECE_WIDTH, curve_valid
-from ..space.ramps import PROFILE_WIDTH, connect_profile, entry_state, integrate_knots
+from ..space.ramps import PRIMITIVE_KNOTS, PROFILE_WIDTH, connect_profile, entry_state, integrate_knots, primitive_knots
 from .heap import heap_pop, heap_push, new_heap
 from .lattice_keys import (EXHAUSTED, FOUND_OPTIMAL, OUT_OF_BUDGET, bend_direction, clock_s, final_outcome, free_voxel,
                            grown, heading_bin, over_budget)
 
 STATE = 12                  # p, t, u, v
 _CONNECTION_KNOTS = 5
-_PRIMITIVE_KNOTS = 3
 
 
 @numba.njit(cache=True)
@@ -50,21 +49,6 @@ def aim_curvature(aim, kappas, bends, planar):
         return (kappa if b == 0 else -kappa), 0.0
     angle = 2.0 * math.pi * b / bends
     return kappa * math.cos(angle), kappa * math.sin(angle)
-
-
-@numba.njit(cache=True)
-def primitive_knots(depth, k1, k2, a1, a2, rate, length, knots):
-    """The profile of one primitive from curvature (k1, k2) at ``depth`` towards aim (a1, a2): 3 knots."""
-    d1, d2 = a1 - k1, a2 - k2
-    jump = math.sqrt(d1 * d1 + d2 * d2)
-    reach = jump / rate if rate < math.inf else 0.0
-    if reach > length:                       # it gets as far as the rate allows
-        f = length / reach
-        a1, a2 = k1 + f * d1, k2 + f * d2
-        reach = length
-    knots[0, 0], knots[0, 1], knots[0, 2] = depth, k1, k2
-    knots[1, 0], knots[1, 1], knots[1, 2] = depth + reach, a1, a2
-    knots[2, 0], knots[2, 1], knots[2, 2] = depth + length, a1, a2
 
 
 @numba.njit(cache=True)
@@ -127,7 +111,7 @@ def ramped_lattice_search(free, clearance, spacing, radius, certify, step, goal,
     best_knots = np.zeros((_CONNECTION_KNOTS, PROFILE_WIDTH))
     best_count = 0
     knots = np.zeros((_CONNECTION_KNOTS, PROFILE_WIDTH))
-    pknots = np.zeros((_PRIMITIVE_KNOTS, PROFILE_WIDTH))
+    pknots = np.zeros((PRIMITIVE_KNOTS, PROFILE_WIDTH))
     cells = int(math.ceil(max(primitive, max_length) / sub_mm)) + 4
     pieces = np.zeros((cells, PIECE_WIDTH))
     walk = np.zeros(STATE)
@@ -176,7 +160,7 @@ def ramped_lattice_search(free, clearance, spacing, radius, certify, step, goal,
             a1, a2 = aim_curvature(aim, kappas, bends, planar)
             primitive_knots(g, curvature[node, 0], curvature[node, 1], a1, a2, rate, primitive, pknots)
             state[nodes] = state[node]
-            written = integrate_knots(state[nodes], pknots, _PRIMITIVE_KNOTS, g, sub_mm, pieces)
+            written = integrate_knots(state[nodes], pknots, PRIMITIVE_KNOTS, g, sub_mm, pieces)
             g_child = g + primitive
             d = goal - state[nodes, 0:3]
             if written <= 0 or g_child + math.sqrt(np.sum(d * d)) >= best_cost - 1e-9:
@@ -228,10 +212,10 @@ def ramped_chain(node: int, connection: np.ndarray, parents, aims, states, curva
     for child in lineage[1:]:
         origin = int(parents[child])
         a1, a2 = aim_curvature(int(aims[child]), kappas, bends, planar)
-        primitive_knots_out = np.zeros((_PRIMITIVE_KNOTS, PROFILE_WIDTH))
+        primitive_knots_out = np.zeros((PRIMITIVE_KNOTS, PROFILE_WIDTH))
         primitive_knots(depths[origin], curvatures[origin, 0], curvatures[origin, 1], a1, a2, rate, primitive,
                         primitive_knots_out)
-        written = integrate_knots(walk, primitive_knots_out, _PRIMITIVE_KNOTS, depths[origin], sub_mm, out)
+        written = integrate_knots(walk, primitive_knots_out, PRIMITIVE_KNOTS, depths[origin], sub_mm, out)
         pieces.append(out[:written].copy())
         knots.append(primitive_knots_out[1:])
     written = integrate_knots(walk, connection, len(connection), connection[0, 0], sub_mm, out)

@@ -47,6 +47,7 @@ _NEWTON_ITERATIONS = 25
 _TINY_KAPPA = 1e-12
 _SHORTEST_MM = 1e-7
 PROFILE_WIDTH = 3          # a knot of the piecewise-linear profile: depth (mm), k1, k2 (1/mm)
+PRIMITIVE_KNOTS = 3        # a ramp towards an aim, then its hold
 
 
 @numba.njit(cache=True)
@@ -312,6 +313,22 @@ def connect_profile(state, depth, k1, k2, goal, rate, kappa_max, planar, sub_mm,
     commands[0, 0], commands[0, 1], commands[0, 2] = c1, c2, arc[10]
     origin = np.array([depth, k1, k2])
     return _solve_tail(state, origin, commands, goal, rate, 0.0, kappa_max, planar, sub_mm, knots)
+
+
+@numba.njit(cache=True)
+def primitive_knots(depth, k1, k2, a1, a2, rate, length, knots):
+    """The profile of one primitive of ``length`` mm from curvature (k1, k2) at ``depth`` towards aim (a1, a2):
+    the curvature moves at ``rate`` until it arrives, and holds there (PRIMITIVE_KNOTS knots)."""
+    d1, d2 = a1 - k1, a2 - k2
+    jump = math.sqrt(d1 * d1 + d2 * d2)
+    reach = jump / rate if rate < math.inf else 0.0
+    if reach > length:                       # it gets as far as the rate allows
+        f = length / reach
+        a1, a2 = k1 + f * d1, k2 + f * d2
+        reach = length
+    knots[0, 0], knots[0, 1], knots[0, 2] = depth, k1, k2
+    knots[1, 0], knots[1, 1], knots[1, 2] = depth + reach, a1, a2
+    knots[2, 0], knots[2, 1], knots[2, 2] = depth + length, a1, a2
 
 
 @numba.njit(cache=True)
