@@ -105,21 +105,27 @@ def load_model(model_path: str | os.PathLike) -> tuple[ActorCritic, dict]:
     return network, card
 
 
-def model_stem(ndim: int, action_space: str | None = None) -> str:
-    """The shipped models' file stem: ``ga3c_2d`` (the paper's cell moves) or ``ga3c_steer_2d``."""
+def model_stem(ndim: int, action_space: str | None = None, ramped: bool = False) -> str:
+    """The shipped models' file stem: ``ga3c_2d`` (the paper's cell moves), ``ga3c_steer_2d``, or
+    ``ga3c_steer_ramped_2d`` (steering a curvature that ramps at a bounded rate: :mod:`..rl.ramped_env`)."""
     action_space = action_space or DEFAULT_ACTION_SPACES[ndim]
     if action_space not in ACTION_SPACES:
         raise PlannerInputError(f"the GA3C action space must be one of {ACTION_SPACES}, got {action_space!r}")
-    return f"ga3c_{ndim}d" if action_space == "grid" else f"ga3c_{action_space}_{ndim}d"
+    if action_space == "grid":
+        if ramped:
+            raise PlannerInputError("a curvature rate bound needs the steering action space; the cell moves have none")
+        return f"ga3c_{ndim}d"
+    return f"ga3c_{action_space}_ramped_{ndim}d" if ramped else f"ga3c_{action_space}_{ndim}d"
 
 
-def default_model_path(ndim: int, action_space: str | None = None) -> Path:
-    """The shipped default model of a dimension and action space (Resources/Models)."""
-    return models_dir() / f"{model_stem(ndim, action_space)}.safetensors"
+def default_model_path(ndim: int, action_space: str | None = None, ramped: bool = False) -> Path:
+    """The shipped default model of a dimension and action space (Resources/Models); ``ramped`` for a
+    device whose curvature rate is bounded."""
+    return models_dir() / f"{model_stem(ndim, action_space, ramped)}.safetensors"
 
 
-def fold_model_path(dim: int, fold: int, model_dir=None, action_space: str | None = None) -> Path:
-    """The leave-one-out model of a fold: ``ga3c[_steer]_<dim>d_fold<N>.safetensors`` (shipped in
+def fold_model_path(dim: int, fold: int, model_dir=None, action_space: str | None = None, ramped: bool = False) -> Path:
+    """The leave-one-out model of a fold: ``ga3c[_steer[_ramped]]_<dim>d_fold<N>.safetensors`` (shipped in
     Resources/Models/folds)."""
     folder = Path(model_dir) if model_dir else models_dir() / "folds"
-    return folder / f"{model_stem(dim, action_space)}_fold{fold}.safetensors"
+    return folder / f"{model_stem(dim, action_space, ramped)}_fold{fold}.safetensors"

@@ -66,6 +66,9 @@ class EnvConfig:
     # Steering with connect_goal: an episode whose start already connects is drawn again (rl.steer_env),
     # so that training is spent where the policy's steering is what the planner uses.
     hard_starts: bool = False
+    # Steering with a curvature that ramps (rl.ramped_env): each episode draws its rate bound (1/mm^2)
+    # log-uniformly from this range; None bends at once (rl.steer_env).
+    curvature_rate_range_per_mm2: tuple[float, float] | None = None
 
     def resolved(self) -> "EnvConfig":
         config = EnvConfig(**asdict(self))
@@ -101,6 +104,14 @@ class EnvConfig:
                 if not 0 < low <= high:
                     raise PlannerInputError(f"kappa_range_per_mm must be 0 < low <= high, got {config.kappa_range_per_mm}")
                 config.kappa_range_per_mm = (low, high)
+            if config.curvature_rate_range_per_mm2 is not None:
+                low, high = (float(v) for v in config.curvature_rate_range_per_mm2)
+                if not 0 < low <= high < math.inf:
+                    raise PlannerInputError("curvature_rate_range_per_mm2 must be 0 < low <= high < inf, got "
+                                            f"{config.curvature_rate_range_per_mm2}")
+                config.curvature_rate_range_per_mm2 = (low, high)
+        elif config.curvature_rate_range_per_mm2 is not None:
+            raise PlannerInputError("curvature_rate_range_per_mm2 is a steering option (action_space='steer')")
         return config
 
     @property
@@ -112,8 +123,10 @@ class EnvConfig:
     @property
     def vector_size(self) -> int:
         if self.action_space == "steer":      # direction, distance, heading, offset in the cell, the previous
-            # action's one-hot, the device (limit, radius) when observed, per action the look-ahead and aim
-            return 3 * self.ndim + 1 + 3 * self.action_count + (2 if self.observe_device else 0)
+            # action's one-hot, the device (limit, radius) when observed, per action the look-ahead and aim,
+            # and with a rate the curvature (ndim) and the rate's reach per step
+            ramp = self.ndim + 1 if self.curvature_rate_range_per_mm2 is not None else 0
+            return 3 * self.ndim + 1 + 3 * self.action_count + (2 if self.observe_device else 0) + ramp
         return self.ndim + 1 + self.action_count
 
 

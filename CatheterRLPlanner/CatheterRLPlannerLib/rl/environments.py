@@ -1,4 +1,5 @@
-"""The environment of a config's action space: cell moves (:mod:`.grid_env`) or steering (:mod:`.steer_env`)."""
+"""The environment of a config's action space: cell moves (:mod:`.grid_env`) or steering (:mod:`.steer_env`,
+:mod:`.ramped_env`)."""
 
 from __future__ import annotations
 
@@ -7,13 +8,15 @@ from typing import Sequence
 from ..anatomy.grid import OccupancyGrid
 from .env_base import EnvConfig
 from .grid_env import BatchedCatheterEnv
+from .ramped_env import RampedSteeringEnv
 from .steer_env import SteeringCatheterEnv
 
 
 def env_class(config: EnvConfig):
-    """The batched environment class of the config's action space: cell moves or steering."""
+    """The batched environment class of the config's action space: cell moves, or steering whose
+    curvature jumps or (with a rate range) ramps."""
     if config.action_space == "steer":
-        return SteeringCatheterEnv
+        return SteeringCatheterEnv if config.curvature_rate_range_per_mm2 is None else RampedSteeringEnv
     return BatchedCatheterEnv
 
 

@@ -205,6 +205,95 @@ def _segment_distance_mm(start, end, point, spacing, ndim):
 
 
 @numba.njit(cache=True)
+def step_progress(start, end, target, spacing_m, ndim, voxel):
+    """A step from ``start`` to ``end`` (continuous indices): (how near its chord passes the target (mm),
+    its progress towards the target (voxels), the angle between its chord and the direction to the target)."""
+    passed = _segment_distance_mm(start, end, target, spacing_m, ndim)
+    to_goal_sq = 0.0
+    chord_sq = 0.0
+    dot_goal = 0.0
+    remaining_sq = 0.0
+    for axis in range(ndim):
+        to_goal = (target[axis] - start[axis]) * spacing_m[axis]
+        chord = (end[axis] - start[axis]) * spacing_m[axis]
+        remaining = (target[axis] - end[axis]) * spacing_m[axis]
+        to_goal_sq += to_goal * to_goal
+        chord_sq += chord * chord
+        dot_goal += chord * to_goal
+        remaining_sq += remaining * remaining
+    progress_voxels = (math.sqrt(to_goal_sq) - math.sqrt(remaining_sq)) / voxel
+    alpha = 0.0
+    if to_goal_sq > 0.0 and chord_sq > 0.0:
+        alpha = math.acos(min(1.0, max(-1.0, dot_goal / math.sqrt(chord_sq * to_goal_sq))))
+    return passed, progress_voxels, alpha
+
+
+@numba.njit(cache=True)
+def bend_reward(params, progress_voxels, alpha, fraction, clearance_mm, radius_mm, voxel):
+    """The reward of a step that neither reached nor failed (module docstring); ``params`` as :func:`_step_all`'s."""
+    k_progress, k2, k_bend, kobst, obstacle_voxels = params[1], params[2], params[3], params[4], params[5]
+    reward = k_progress * progress_voxels - k2 * math.exp(alpha / math.pi) - k_bend * fraction * fraction
+    if clearance_mm - radius_mm <= obstacle_voxels * voxel + 1e-4:
+        reward -= kobst
+    return reward
+
+
+@numba.njit(cache=True)
+def failure_reward(params, position, target, spacing_m, ndim, voxel):
+    """The reward of a failed step: more than the per-step costs a straight way to the target would
+    pay at their worst, so that ending an episode is never cheaper than going on."""
+    kw, k2, k_bend, kobst = params[0], params[2], params[3], params[4]
+    to_goal_sq = 0.0
+    for axis in range(ndim):
+        to_goal_sq += ((target[axis] - position[axis]) * spacing_m[axis]) ** 2
+    return -kw - (k2 * math.e + k_bend + kobst) * math.sqrt(to_goal_sq) / voxel
+
+
+@numba.njit(cache=True)
+def observe_common(env, pad, occupancy, clearance, offset, padded_shape_m, spacing_m, ndim, kappa, device_params,
+                   radius, position, heading, target, previous_action, action_count, patch_out, vector_out,
+                   key_out):
+    """The observation but its per-action features: the vector's direction to the target, distance,
+    heading, offset in the cell, previous action and device, and the patch and its key."""
+    device_features = int(device_params[DP_DEVICE_FEATURES])
+    # Vector: direction to target, distance / 100 mm, heading, offset from the cell, previous action.
+    to_target_mm = np.empty(3)
+    for axis in range(ndim):
+        to_target_mm[axis] = (target[env, axis] - position[env, axis]) * spacing_m[axis]
+    write_direction(env, ndim, to_target_mm, vector_out)
+    cell = np.empty(3, np.int64)
+    for axis in range(3):
+        cell[axis] = int(math.floor(position[env, axis] + 0.5)) if axis < ndim else 0
+    for axis in range(ndim):
+        vector_out[env, ndim + 1 + axis] = heading[env, axis]
+        vector_out[env, 2 * ndim + 1 + axis] = position[env, axis] - cell[axis]
+    for a in range(action_count):
+        vector_out[env, 3 * ndim + 1 + a] = 0.0
+    if previous_action[env] >= 0:
+        vector_out[env, 3 * ndim + 1 + previous_action[env]] = 1.0
+    if device_features:
+        # The device: its full bend per step (radians) and its radius, both scaled to about [0, 1].
+        turn = kappa[env] * device_params[DP_STEP_MM]
+        vector_out[env, 3 * ndim + 1 + action_count] = turn / device_params[DP_TURN_SCALE]
+        vector_out[env, 3 * ndim + 2 + action_count] = radius / device_params[DP_RADIUS_SCALE_MM]
+    # The patch around the nearest cell (clamped into the padded map).
+    ps = padded_shape_m
+    goal_offset = np.empty(3, np.int64)
+    for axis in range(ndim):
+        cell[axis] = min(max(cell[axis], 0), ps[axis] - 2 * pad - 1)
+    for axis in range(ndim):
+        goal_offset[axis] = int(math.floor(target[env, axis] + 0.5)) - cell[axis]
+    stride_i = ps[1] * ps[2]
+    centre = offset + (cell[0] + pad) * stride_i + (cell[1] + pad) * ps[2] + (cell[2] + (pad if ndim == 3 else 0))
+    copy_patch(env, centre, pad, ndim, stride_i, ps[2], occupancy, clearance, goal_offset, patch_out)
+    # The patch is a function of its centre and the target's offset from it: one key for both.
+    goal_flat = centre
+    for axis in range(ndim):
+        goal_flat += goal_offset[axis] * (stride_i if axis == 0 else (ps[2] if axis == 1 else 1))
+    key_out[env] = centre * occupancy.shape[0] + goal_flat
+
+
+@numba.njit(cache=True)
 def _observe(env, pad, fractions, axes, arc_tables, occupancy, clearance, offsets, padded_shape, spacing,
              clip_mm, radius_mm, sure_free, ndim, lookahead_steps, kappa, device_params, map_id, position, heading,
              target, previous_action, patch_out, vector_out, mask_out, key_out):
@@ -256,41 +345,9 @@ def _observe(env, pad, fractions, axes, arc_tables, occupancy, clearance, offset
         vector_out[env, base_index + a] = free_steps / lookahead_steps
     if not any_admissible:
         mask_out[env, 0] = True     # a choice still has to be made; it ends the episode as a failure
-    # Vector: direction to target, distance / 100 mm, heading, offset from the cell, previous action.
-    to_target_mm = np.empty(3)
-    for axis in range(ndim):
-        to_target_mm[axis] = (target[env, axis] - position[env, axis]) * spacing[m, axis]
-    write_direction(env, ndim, to_target_mm, vector_out)
-    cell = np.empty(3, np.int64)
-    for axis in range(3):
-        cell[axis] = int(math.floor(position[env, axis] + 0.5)) if axis < ndim else 0
-    for axis in range(ndim):
-        vector_out[env, ndim + 1 + axis] = heading[env, axis]
-        vector_out[env, 2 * ndim + 1 + axis] = position[env, axis] - cell[axis]
-    for a in range(action_count):
-        vector_out[env, 3 * ndim + 1 + a] = 0.0
-    if previous_action[env] >= 0:
-        vector_out[env, 3 * ndim + 1 + previous_action[env]] = 1.0
-    if device_features:
-        # The device: its full bend per step (radians) and its radius, both scaled to about [0, 1].
-        turn = kappa[env] * device_params[DP_STEP_MM]
-        vector_out[env, 3 * ndim + 1 + action_count] = turn / device_params[DP_TURN_SCALE]
-        vector_out[env, 3 * ndim + 2 + action_count] = radius / device_params[DP_RADIUS_SCALE_MM]
-    # The patch around the nearest cell (clamped into the padded map).
-    ps = padded_shape[m]
-    goal_offset = np.empty(3, np.int64)
-    for axis in range(ndim):
-        cell[axis] = min(max(cell[axis], 0), ps[axis] - 2 * pad - 1)
-    for axis in range(ndim):
-        goal_offset[axis] = int(math.floor(target[env, axis] + 0.5)) - cell[axis]
-    stride_i = ps[1] * ps[2]
-    centre = offset + (cell[0] + pad) * stride_i + (cell[1] + pad) * ps[2] + (cell[2] + (pad if ndim == 3 else 0))
-    copy_patch(env, centre, pad, ndim, stride_i, ps[2], occupancy, clearance, goal_offset, patch_out)
-    # The patch is a function of its centre and the target's offset from it: one key for both.
-    goal_flat = centre
-    for axis in range(ndim):
-        goal_flat += goal_offset[axis] * (stride_i if axis == 0 else (ps[2] if axis == 1 else 1))
-    key_out[env] = centre * occupancy.shape[0] + goal_flat
+    observe_common(env, pad, occupancy, clearance, offset, padded_shape[m], spacing[m], ndim, kappa, device_params,
+                   radius, position, heading, target, previous_action, action_count, patch_out, vector_out,
+                   key_out)
 
 
 @numba.njit(cache=True, parallel=True)
@@ -408,8 +465,7 @@ def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, o
     look-ahead steps (the arcs' curvature and length are in each environment's ``arc_tables`` row;
     ``device_params``: the device and reset slots named ``DP_*`` above; its last, ``DP_RESET_DRAWS``, is
     how many times a reset may draw an episode (hard starts; 1 without))."""
-    kw, k_progress, k2, k_bend, kobst = params[0], params[1], params[2], params[3], params[4]
-    obstacle_voxels, goal_radius_mm, clip_mm = params[5], params[6], params[7]
+    kw, goal_radius_mm, clip_mm = params[0], params[6], params[7]
     cone_rad, lookahead_steps = params[8], int(params[9])
     connect_goal = params[10] > 0.0
     for env in numba.prange(actions.shape[0]):
@@ -436,20 +492,8 @@ def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, o
         terminated = False
         failed = False
         if admissible:
-            passed = _segment_distance_mm(position[env], new_position, target[env], spacing[m], ndim)
-            to_goal_sq = 0.0
-            chord_sq = 0.0
-            dot_goal = 0.0
-            remaining_sq = 0.0
-            for axis in range(ndim):
-                to_goal = (target[env, axis] - position[env, axis]) * spacing[m, axis]
-                chord = (new_position[axis] - position[env, axis]) * spacing[m, axis]
-                remaining = (target[env, axis] - new_position[axis]) * spacing[m, axis]
-                to_goal_sq += to_goal * to_goal
-                chord_sq += chord * chord
-                dot_goal += chord * to_goal
-                remaining_sq += remaining * remaining
-            progress_voxels = (math.sqrt(to_goal_sq) - math.sqrt(remaining_sq)) / voxel
+            passed, progress_voxels, alpha = step_progress(position[env], new_position, target[env], spacing[m], ndim,
+                                                           voxel)
             connected = False
             if connect_goal:
                 connected = _connects(ndim, new_position[0], new_position[1], new_position[2], new_heading[0],
@@ -460,27 +504,16 @@ def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, o
                 reward = kw
                 terminated = True
             else:
-                alpha = 0.0
-                if to_goal_sq > 0.0 and chord_sq > 0.0:
-                    alpha = math.acos(min(1.0, max(-1.0, dot_goal / math.sqrt(chord_sq * to_goal_sq))))
-                reward = (k_progress * progress_voxels - k2 * math.exp(alpha / math.pi)
-                          - k_bend * fractions[a] * fractions[a])
                 clearance_mm = clearance_at_index(clearance, offsets[m], ps0, ps1, ps2, pad, ndim, new_position[0],
-                                             new_position[1], new_position[2], clip_mm)
-                if clearance_mm - radius_mm[m] <= obstacle_voxels * voxel + 1e-4:
-                    reward -= kobst
+                                                  new_position[1], new_position[2], clip_mm)
+                reward = bend_reward(params, progress_voxels, alpha, fractions[a], clearance_mm, radius_mm[m], voxel)
             for axis in range(3):
                 position[env, axis] = new_position[axis]
                 heading[env, axis] = new_heading[axis]
             previous_action[env] = a
         else:
             failed = True
-            to_goal_sq = 0.0
-            for axis in range(ndim):
-                to_goal_sq += ((target[env, axis] - position[env, axis]) * spacing[m, axis]) ** 2
-            # More than the per-step costs a straight way to the target would pay at their worst:
-            # ending an episode is never cheaper than going on.
-            reward = -kw - (k2 * math.e + k_bend + kobst) * math.sqrt(to_goal_sq) / voxel
+            reward = failure_reward(params, position[env], target[env], spacing[m], ndim, voxel)
         if record_step(env, reward, terminated, failed, max_steps, steps, episode_return, reward_out, terminated_out,
                         truncated_out, final_return, final_length, final_success):
             if auto_reset:
@@ -566,7 +599,7 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         self.device_params[[DP_KAPPA_LOW, DP_KAPPA_HIGH, DP_STEP_MM]] = low, high, self.step_mm
         self.device_params[DP_DEVICE_FEATURES] = 2 if config.observe_device else 0
         self.device_params[[DP_TURN_SCALE, DP_RADIUS_SCALE_MM]] = DEVICE_TURN_SCALE, DEVICE_RADIUS_SCALE_MM
-        self.device_params[DP_RESET_DRAWS] = HARD_START_DRAWS if config.hard_starts else 1
+        self.device_params[DP_RESET_DRAWS] = self._arc_reset_draws(config)
         self.arc_tables = np.empty((self.n_envs, self.action_count, _ARC_SAMPLES, 4))
         self.set_kappa(config.kappa_max_per_mm)
         self.cone_rad = math.radians(config.heading_cone_deg)
@@ -575,6 +608,10 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
                                 self.cone_rad, config.lookahead_steps, 1.0 if config.connect_goal else 0.0],
                                np.float64)
         self.reset(seed)
+
+    def _arc_reset_draws(self, config: EnvConfig) -> int:
+        """How many times a reset may draw an episode whose start already connects by one arc."""
+        return HARD_START_DRAWS if config.hard_starts else 1
 
     def _kinematics(self):
         maps = self.maps

@@ -102,7 +102,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     out = Path(args.models_out) if args.models_out else MODELS / "folds"
     out.mkdir(parents=True, exist_ok=True)
-    stem = model_stem(args.dim, args.action_space)
+    # A config whose curvature ramps names its folds ga3c_steer_ramped_<dim>d_fold<N>, where the planner looks.
+    ramped = bool(fold_config(args.dim, 7, None, None, args.action_space, args.config)["env"].get(
+        "curvature_rate_range_per_mm2"))
+    stem = model_stem(args.dim, args.action_space, ramped)
     jobs = []
     for fold in (int(f) for f in args.folds.split(",")):
         name = f"{stem}_fold{fold}"
