@@ -25,13 +25,18 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dim", type=int, choices=(2, 3), required=True)
     parser.add_argument("--action-space", choices=("steer", "grid"), default="steer")
+    parser.add_argument("--ramped", action="store_true", help="the models that steer a curvature ramping at a "
+                                                                 "bounded rate (ga3c_steer_ramped_<dim>d_fold<N>)")
+    parser.add_argument("--folds", default=",".join(str(p) for p in COHORT_PATIENT_IDS),
+                        help="the folds to copy (default all)")
     parser.add_argument("--out", required=True, help="folder to write the untrained fold models into")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for fold in COHORT_PATIENT_IDS:
-        shipped = fold_model_path(args.dim, fold, action_space=args.action_space)
-        print(f"fold {fold}: {untrained_copy(shipped, fold_model_path(args.dim, fold, out, args.action_space), fold)}")
+    for fold in (int(f) for f in args.folds.split(",")):
+        shipped = fold_model_path(args.dim, fold, action_space=args.action_space, ramped=args.ramped)
+        copy = fold_model_path(args.dim, fold, out, args.action_space, args.ramped)
+        print(f"fold {fold}: {untrained_copy(shipped, copy, fold)}")
     return 0
 
 

@@ -198,8 +198,11 @@ def trained_small_model(tmp_path_factory):
     return {"run": run, "config": config, "summary": summary, "random_level": random_level, "attempts": attempts}
 
 
-def _straight_steering_model(tmp_path, ndim):
-    """A steering model whose greedy choice is always the straight action (weights set by hand)."""
+def _straight_steering_model(tmp_path, ndim, action=0, rates=None):
+    """A steering model whose greedy choice is always action ``action`` (0: straight; weights set by
+    hand); with ``rates`` (low, high; 1/mm^2) one of the ramped steering MDP. ``action="look"``: a
+    hand-made policy that takes the bend its look-ahead sees furthest along, then the one aimed best
+    at the target (its bend scorer reads 10 x look-ahead + 3 x (aim + 1))."""
     import torch
     from safetensors.torch import save_file
 
@@ -210,14 +213,25 @@ def _straight_steering_model(tmp_path, ndim):
 
     env_config = EnvConfig(ndim=ndim, action_space="steer", kappa_max_per_mm=0.014, bend_levels=(0.5, 1.0),
                            start_region="free", target_region="free", kappa_range_per_mm=(0.005, 0.05),
-                           observe_device=True)
+                           observe_device=True, curvature_rate_range_per_mm2=rates,
+                           lookahead_steps=24 if rates else 12)
     config = TrainConfig(map_source="synthetic", env=env_config)
+    config.network.action_feature_head = action == "look"
     network = ActorCritic(env_config, config.network)
     with torch.no_grad():
         network.actor.weight.zero_()
         network.actor.bias.zero_()
-        network.actor.bias[0] = 5.0
-    path = tmp_path / f"straight_{ndim}d.safetensors"
+        if action == "look":
+            first, second = network.action_scorer[0], network.action_scorer[2]
+            for layer in (first, second):
+                layer.weight.zero_()
+                layer.bias.zero_()
+            first.weight[0, 0] = 10.0                 # look-ahead (>= 0)
+            first.weight[1, 1], first.bias[1] = 1.0, 1.0   # aim + 1 (>= 0)
+            second.weight[0, 0], second.weight[0, 1] = 1.0, 3.0
+        else:
+            network.actor.bias[action] = 5.0
+    path = tmp_path / f"constant{action}_{ndim}d{'_ramped' if rates else ''}.safetensors"
     save_file({k: v.contiguous() for k, v in network.state_dict().items()}, str(path))
     card_path_for(path).write_text(json.dumps({"config": config.to_dict()}), encoding="utf-8")
     return path

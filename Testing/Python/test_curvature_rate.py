@@ -225,10 +225,15 @@ def point(cell):
     (["--max-curvature-rate", "-1"], "curvature rate bound must be in"),
     (["--max-curvature-rate", "nan"], "finite number"),
     (["--device", "rigid", "--max-curvature-rate", "0.001"], "rigid device"),
-    (["--planner", "ga3c", "--max-curvature-rate", "0.0014"], "curvature may jump"),
+    (["--planner", "ga3c", "--model", "STEERING", "--max-curvature-rate", "0.0014"], "curvature may jump"),
+    (["--planner", "ga3c", "--max-curvature-rate", "0.02"], "trained for curvature rates 0.0005 to 0.005"),
 ])
 def test_bad_rates_are_one_line_exit_2(grid_dir, tmp_path, capsys, extra, message):
+    from CatheterRLPlannerLib.model.model_io import default_model_path
+
     out = tmp_path / "plan.mrk.json"
+    # A model trained without rates, asked to plan with one (the shipped steering model of curvature jumps).
+    extra = [str(default_model_path(3, "steer")) if value == "STEERING" else value for value in extra]
     code = main(["plan", "--entry-anywhere", "--grid", str(grid_dir), "--entry", point(ENTRY),
                  "--target", point(TARGET), "--out", str(out), *extra])
     err = capsys.readouterr().err

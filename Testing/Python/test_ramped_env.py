@@ -113,3 +113,26 @@ def test_a_rate_range_is_checked_and_belongs_to_steering():
             _config(2, curvature_rate_range_per_mm2=bad).resolved()
     with pytest.raises(PlannerInputError, match="steering option"):
         EnvConfig(ndim=2, curvature_rate_range_per_mm2=RATES).resolved()
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_the_vector_holds_the_bend_features_where_the_network_reads_them_and_the_curvature_last(ndim):
+    from CatheterRLPlannerLib.model.config import NetworkConfig
+    from CatheterRLPlannerLib.model.network import ActorCritic
+
+    config = _config(ndim, lookahead_steps=24).resolved()
+    env = make_env([_grid(ndim)], 32, config, seed=4)
+    for _ in _random_steps(env, 9, seed=2):
+        pass
+    network = ActorCritic(config, NetworkConfig(action_feature_head=True))
+    at, count = network.bend_features_at, env.action_count
+    assert at == config.bend_features_index
+    look, aim = env.vector[:, at:at + count], env.vector[:, at + count:at + 2 * count]
+    masked = ~env.action_mask
+    assert np.all(look[masked] == 0.0) and np.all(aim[masked] == -1.0)
+    assert np.all((look >= 0) & (look <= 1)) and np.all((aim >= -1) & (aim <= 1 + 1e-12))
+    tail = env.vector[:, at + 2 * count:]
+    assert tail.shape[1] == ndim + 1
+    world = (env.curvature[:, :1] * env.frame[:, 6:9] + env.curvature[:, 1:] * env.frame[:, 9:12])[:, :ndim]
+    np.testing.assert_allclose(tail[:, :ndim], world / env.kappa[:, None], atol=1e-12)
+    np.testing.assert_allclose(tail[:, ndim], np.minimum(1.0, env.rate * env.step_mm / env.kappa))

@@ -55,6 +55,7 @@ def _evaluation_config(args: argparse.Namespace):
         raise PlannerInputError(f"fold {unknown[0]} is no patient of the cohort; the folds are "
                                 f"{DEFAULT_PATIENT_IDS[0]}-{DEFAULT_PATIENT_IDS[-1]}")
     model_paths = {}
+    device = device_from_args(args)
     if args.model:
         if len(folds) != 1:
             raise PlannerInputError("--model serves one fold; use --model-dir for several folds")
@@ -63,7 +64,8 @@ def _evaluation_config(args: argparse.Namespace):
         if not Path(args.model_dir).is_dir():
             raise InputReadError(f"--model-dir '{args.model_dir}' is not a folder")
         for fold in folds:
-            candidate = fold_model_path(args.dim, fold, args.model_dir, args.ga3c_action_space)
+            candidate = fold_model_path(args.dim, fold, args.model_dir, args.ga3c_action_space,
+                                        device is not None and device.ramped)
             if not candidate.exists() and "ga3c" in args.planners:
                 raise InputReadError(f"--model-dir '{args.model_dir}' has no model for fold {fold} ({candidate.name}); "
                                      "every fold needs its own model")
@@ -77,7 +79,7 @@ def _evaluation_config(args: argparse.Namespace):
                                 f"{', '.join(planner_names())}")
     if not (args.oracle_budget_s is not None and args.oracle_budget_s > 0 and args.oracle_budget_s < 3600):
         raise PlannerInputError(f"--oracle-budget-s must be in (0, 3600) s, got {args.oracle_budget_s}")
-    return EvaluationConfig(device=device_from_args(args), oracle_budget_s=args.oracle_budget_s, dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
+    return EvaluationConfig(device=device, oracle_budget_s=args.oracle_budget_s, dim=args.dim, pairs=args.pairs, folds=folds, planners=planners, model_paths=model_paths,
                             rrtstar_budget_s=args.rrtstar_budget_s, fallback=args.ga3c_fallback,
                             conversion=args.conversion, ga3c_action_space=args.ga3c_action_space,
                             ga3c_k=args.ga3c_k, ga3c_reversed_fraction=args.ga3c_reversed,

@@ -134,11 +134,12 @@ def fold_model(config: EvaluationConfig, fold: int) -> Path:
     among its training maps."""
     model = config.model_paths.get(fold)
     if model is None:
-        candidate = fold_model_path(config.dim, fold, action_space=config.ga3c_action_space)
+        ramped = config.resolved_device.ramped
+        candidate = fold_model_path(config.dim, fold, action_space=config.ga3c_action_space, ramped=ramped)
         if candidate.exists():
             model = candidate
         elif fold == 7:
-            model = default_model_path(config.dim, config.ga3c_action_space)
+            model = default_model_path(config.dim, config.ga3c_action_space, ramped)
         else:
             raise InputReadError(f"no GA3C model for fold {fold}: '{candidate}' does not exist; train it with "
                                  "Resources/Models/configs/train_folds.py or pass --model-dir")
@@ -559,12 +560,22 @@ def _ga3c_provenance(records: list[dict]) -> list[str]:
     sources = {}
     for r in rows:
         sources[r["path_from"]] = sources.get(r["path_from"], 0) + 1
-    pieces = [r.get("chosen_pieces") or 0 for r in rows]
-    return ["## What GA3C's paths came from", "",
-            f"Of GA3C's {len(rows)} feasible paths: " + ", ".join(f"{n} from {k}" for k, n in sorted(sources.items()))
-            + f". {sum(p == 1 for p in pieces)} are one arc from the insertion (no policy step), "
-              f"{sum(p == 2 for p in pieces)} have two pieces and {sum(p > 2 for p in pieces)} three or more "
-              "(steered by the policy or joined from its trail).", ""]
+    lines = ["## What GA3C's paths came from", "",
+             f"Of GA3C's {len(rows)} feasible paths: " + ", ".join(f"{n} from {k}" for k, n in sorted(sources.items()))
+             + "."]
+    ramped = [r for r in rows if r.get("chosen_policy_steps") is not None]
+    if ramped:
+        steps = [int(r["chosen_policy_steps"]) for r in ramped]
+        steered = [n for n in steps if n > 0]
+        lines[-1] += (f" With the curvature ramped, {sum(n == 0 for n in steps)} are the ramped connection from the "
+                      f"insertion (no policy step) and {len(steered)} were steered by the policy before their "
+                      "connection" + (f" (median {float(np.median(steered)):g} steps)." if steered else "."))
+    pieces = [r.get("chosen_pieces") or 0 for r in rows if r.get("chosen_policy_steps") is None]
+    if pieces:
+        lines[-1] += (f" {sum(p == 1 for p in pieces)} are one arc from the insertion (no policy step), "
+                      f"{sum(p == 2 for p in pieces)} have two pieces and {sum(p > 2 for p in pieces)} three or more "
+                      "(steered by the policy or joined from its trail).")
+    return lines + [""]
 
 
 def _rate(value) -> str:

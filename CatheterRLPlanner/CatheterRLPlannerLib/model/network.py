@@ -52,8 +52,8 @@ class ActorCritic(nn.Module):
         self.critic = nn.Linear(head_size, 1)
         self.action_scorer = None
         if network_config.action_feature_head and env_config.action_space == "steer":
-            # The vector ends with the per-bend look-ahead and aim (rl.steer_env): (B, A) each.
-            self.bend_features_at = env_config.vector_size - 2 * env_config.action_count
+            # The vector's per-bend look-ahead and aim (rl.steer_env, rl.ramped_env): (B, A) each.
+            self.bend_features_at = env_config.bend_features_index
             self.action_scorer = nn.Sequential(nn.Linear(2, 16), nn.ReLU(), nn.Linear(16, 1))
         # Running mean and standard deviation of the returns: the critic predicts normalised values,
         # so the tanh-bounded LSTM never has to saturate to reach returns of -100 or so.

@@ -368,7 +368,11 @@ def _profile_ras(checker: CurveChecker, profile: dict) -> dict:
     """A profile's knots as lists, its entry frame (u, v) as RAS directions."""
     def direction(vector_mm):
         ends = checker.mm_to_ras(np.vstack([np.zeros(3), vector_mm]))
-        return [float(v) for v in (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0])]
+        step = ends[1] - ends[0]
+        if np.linalg.norm(step) == 0:      # a 2D map's v is its plane's normal, which the map's frame drops
+            axes = checker.mm_to_ras(np.vstack([np.zeros(3), np.eye(3)[:2]]))
+            step = np.cross(axes[1] - axes[0], axes[2] - axes[0])
+        return [float(v) for v in step / np.linalg.norm(step)]
 
     return {"depth_mm": [float(v) for v in profile["depth_mm"]], "k1_per_mm": [float(v) for v in profile["k1_per_mm"]],
             "k2_per_mm": [float(v) for v in profile["k2_per_mm"]], "u_ras": direction(profile["u_mm"]),

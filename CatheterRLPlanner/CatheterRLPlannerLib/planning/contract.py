@@ -170,6 +170,9 @@ class PlanResult:
     # The planner's exact curve (M, 3) RAS, sampled densely, when it plans curves (arcs, lattice):
     # measured as it is, never smoothed. None: the shared conversion makes the curve from the waypoints.
     trajectory_ras: np.ndarray | None = None
+    # Facts of the planner's own that go into the flat evaluation record (:meth:`.measure.MeasuredPlan.record`),
+    # beside the metrics every planner has: GA3C's rollouts and what its path came from.
+    record: dict = field(default_factory=dict)
 
     @property
     def success(self) -> bool:

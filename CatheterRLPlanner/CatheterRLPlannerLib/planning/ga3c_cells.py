@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from ..anatomy.grid import OccupancyGrid
-from ..model.model_io import default_model_path
 from ..space.validity import polylines_keep_clearance
 from .astar import AStarPlanner
 from .contract import PlanningProblem, PlanResult, PlanStatus, Stopwatch
@@ -105,7 +104,7 @@ def _finish(planner, problem: PlanningProblem, paths: list[np.ndarray], status: 
     grid = problem.grid
     stats = {"mode": planner.mode, "action_space": action_space, "rollouts": len(paths), "steps": steps,
              "successful_rollouts": sum(s is Rollout.SUCCESS for s in status), "fallback": None,
-             "model": str(planner.model_path or default_model_path(grid.ndim, planner.action_space))}
+             "model": str(planner.model_file(grid.ndim))}
     successes = [r for r in range(len(paths)) if status[r] is Rollout.SUCCESS]
     candidates = [paths[r] for r in successes]
     if candidates:

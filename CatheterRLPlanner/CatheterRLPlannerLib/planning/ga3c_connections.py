@@ -34,10 +34,17 @@ def goal_arcs(checker: CurveChecker, tips_mm: np.ndarray, headings: np.ndarray, 
 
 def arc_shortfalls(checker: CurveChecker, within: np.ndarray, valid: np.ndarray, closing: np.ndarray) -> np.ndarray:
     """(N,) the clearance shortfall of each goal arc (:func:`goal_arcs`): 0 when valid, inf beyond κ_max."""
-    out = np.full(len(closing), np.inf)
+    return chain_shortfalls(checker, within, valid, closing[:, None, :], np.ones(len(closing), np.int64))
+
+
+def chain_shortfalls(checker: CurveChecker, within: np.ndarray, valid: np.ndarray, pieces: np.ndarray,
+                     counts: np.ndarray) -> np.ndarray:
+    """(N,) the clearance shortfall of each connection (pieces (N, W, PIECE_WIDTH), ``counts`` each):
+    0 when valid, inf when there is none within κ_max."""
+    out = np.full(len(pieces), np.inf)
     out[valid] = 0.0
     blocked = within & ~valid
-    out[blocked] = checker.shortfall_each(closing[blocked][:, None, :], np.ones(int(blocked.sum()), np.int64))
+    out[blocked] = checker.shortfall_each(pieces[blocked], counts[blocked])
     return out
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..space.curves import CurveChecker, unit
-from .ga3c_connections import arc_shortfalls, goal_arcs
+from .ga3c_connections import chain_shortfalls, goal_arcs
 
 
 # Where a plan's rollouts find no path (not even through _connect_trails), its insertions are searched
@@ -46,7 +46,7 @@ class InsertionSearch:
 
 def reaim_insertions(checker: CurveChecker, insertions: np.ndarray, shortfall: np.ndarray, kinds,
                       starts_mm: np.ndarray, goals_mm: np.ndarray, kappa: float, spread_rad: float,
-                      rng: np.random.Generator, planar: bool) -> InsertionSearch:
+                      rng: np.random.Generator, planar: bool, connect=None) -> InsertionSearch:
     """Search the insertion headings of a batch that found no path (see ``REAIM_MAX_BATCHES``).
 
     ``kinds`` are index arrays of rollouts sharing a start and a goal (forward, reversed). Within
@@ -54,7 +54,15 @@ def reaim_insertions(checker: CurveChecker, insertions: np.ndarray, shortfall: n
     best 1 in ``REAIM_CHILDREN`` of them are the parents of the next batch, each new heading a
     parent's turned by a normal angle of the current spread (in the map's plane in 2D). The first
     batch with a clear arc ends the search.
+
+    ``connect(headings)`` gives each start's connection to its goal at those insertion headings as
+    (within κ_max, valid, pieces (N, W, PIECE_WIDTH), counts); by default the one arc (:func:`goal_arcs`).
     """
+    if connect is None:
+        def connect(headings):
+            within, valid, closing = goal_arcs(checker, starts_mm, headings, goals_mm, kappa)
+            return within, valid, closing[:, None, :], np.ones(len(closing), np.int64)
+
     kept, kept_shortfall = insertions.copy(), shortfall.copy()
     best_so_far, stale, history = float(shortfall.min()), 0, []
     batch_index = 0
@@ -73,11 +81,11 @@ def reaim_insertions(checker: CurveChecker, insertions: np.ndarray, shortfall: n
             turn -= np.sum(turn * base, axis=1, keepdims=True) * base
             headings[slots] = unit(base + turn)
         spread_rad *= REAIM_SHRINK
-        within, valid, closing = goal_arcs(checker, starts_mm, headings, goals_mm, kappa)
-        drawn = arc_shortfalls(checker, within, valid, closing)
+        within, valid, pieces, counts = connect(headings)
+        drawn = chain_shortfalls(checker, within, valid, pieces, counts)
         history.append(float(drawn.min()))
         if valid.any():
-            paths = {int(rollout): closing[rollout][None, :] for rollout in np.flatnonzero(valid)}
+            paths = {int(rollout): pieces[rollout, :counts[rollout]] for rollout in np.flatnonzero(valid)}
             return InsertionSearch(paths, batch_index, history)
         for slots in kinds:
             pool_h = np.concatenate([kept[slots], headings[slots]])

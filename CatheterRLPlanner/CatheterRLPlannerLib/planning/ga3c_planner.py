@@ -15,6 +15,7 @@ The LSTM state is carried from step to step. The parts, each readable on its own
 * :mod:`.ga3c_cells`: the paper's cell moves on the grid, with the A* fallback;
 * :mod:`.ga3c_steering`: the steering action space, whose plans are feasible by construction
   (every step an arc within the device's κ_max, each rollout closed by one arc to its goal);
+* :mod:`.ga3c_ramped`: steering a curvature that ramps at the device's bounded rate;
 * :mod:`.ga3c_connections`: the goal arcs and the two-piece connections from the rollouts' trails;
 * :mod:`.ga3c_insertions`: the re-aimed insertions, where no rollout found a path;
 * :mod:`.ga3c_ranking`: which successful rollout becomes the plan.
@@ -44,6 +45,7 @@ from .contract import PlanningProblem, PlanResult, Stopwatch
 from .ga3c_cells import solve_cells, solve_cells_on_view
 from .ga3c_policy import MAX_K, RolloutPolicy, default_batch
 from .ga3c_ranking import rank_paths
+from .ga3c_ramped import solve_ramped
 from .ga3c_steering import solve_steering
 from .lattice import LatticePlanner
 
@@ -104,10 +106,11 @@ class GA3CPlanner:
         a rollout environment (and choose this process's threads, once: :mod:`..threads`)."""
         self._prepare(grid)
 
-    def _prepare(self, grid: OccupancyGrid):
-        """:meth:`prepare`, returning (network, the grid planned on, its coarsening factor)."""
+    def _prepare(self, grid: OccupancyGrid, ramped: bool = False):
+        """:meth:`prepare` (for a device whose curvature ramps: its model), returning (network, the
+        grid planned on, its coarsening factor)."""
         apply_thread_policy()
-        network, card = self._network(grid.ndim)
+        network, card = self._network(grid.ndim, ramped)
         batch = default_batch(self, network.env_config.action_space, grid.ndim)
         view, factor = self._view(grid, card)
         self._environment(view, network.env_config, batch)
@@ -130,8 +133,13 @@ class GA3CPlanner:
             cached = self._cache[key] = (grid, grid.coarsened(factor))
         return cached[1], factor
 
-    def _network(self, ndim: int):
-        path = Path(self.model_path) if self.model_path else default_model_path(ndim, self.action_space)
+    def model_file(self, ndim: int, ramped: bool = False) -> Path:
+        """The model this planner plans with: its ``model_path``, or the shipped one of the grid's
+        dimension, the action space and whether the device's curvature ramps."""
+        return Path(self.model_path) if self.model_path else default_model_path(ndim, self.action_space, ramped)
+
+    def _network(self, ndim: int, ramped: bool = False):
+        path = self.model_file(ndim, ramped)
         key = ("model", str(path))
         if key not in self._cache:
             if not path.exists():
@@ -165,16 +173,23 @@ class GA3CPlanner:
         target, and checked against the full-resolution grid itself.
         """
         problem.validate()
-        network, view, factor = self._prepare(problem.grid)
+        ramped = problem.resolved_device.ramped
+        network, view, factor = self._prepare(problem.grid, ramped)
+        card = self._network(problem.grid.ndim, ramped)[1]
         clock = Stopwatch()
-        if network.env_config.action_space == "steer":
-            result = solve_steering(self, problem, network, self._network(problem.grid.ndim)[1], view, factor, clock)
+        if network.env_config.curvature_rate_range_per_mm2 is not None:
+            result = solve_ramped(self, problem, network, card, view, factor, clock)
+        elif network.env_config.action_space == "steer":
+            result = solve_steering(self, problem, network, card, view, factor, clock)
         elif factor == 1:
             result = solve_cells(self, problem, network, clock)
         else:
             result = solve_cells_on_view(self, problem, network, view, factor, clock)
+        result.record.update(_record_facts(result.stats))
         if not result.success and self.fallback == "lattice":
-            return self._lattice_fallback(problem, result, clock)
+            fallback = self._lattice_fallback(problem, result, clock)
+            fallback.record.update(result.record)
+            return fallback
         return result
 
     def _lattice_fallback(self, problem: PlanningProblem, failed: PlanResult, clock: Stopwatch) -> PlanResult:
@@ -195,3 +210,17 @@ class GA3CPlanner:
     def rank(self, grid, paths: list[np.ndarray], kappa_max_per_mm: float, measured: dict | None = None) -> int | None:
         """The best cell-move path's index (:func:`.ga3c_ranking.rank_paths` with this planner's conversion)."""
         return rank_paths(grid, paths, kappa_max_per_mm, self.conversion, measured)
+
+
+def _record_facts(stats: dict) -> dict:
+    """GA3C's facts for the evaluation record: its action space and rollouts and, for a steering
+    model, how many re-aimed insertion batches it drew, what its path came from, how many pieces the
+    chosen curve has and (a ramped curvature) how many policy steps made it."""
+    facts = {"action_space": stats.get("action_space"), "rollouts": stats.get("rollouts"),
+             "reversed_rollouts": stats.get("reversed_rollouts", 0)}
+    if "reaim_batches" in stats:
+        facts.update(reaim_batches=stats["reaim_batches"], path_from=stats.get("path_from"),
+                     chosen_pieces=stats.get("chosen_pieces"))
+        if stats.get("curvature") == "ramped":
+            facts["chosen_policy_steps"] = stats.get("chosen_policy_steps")
+    return facts

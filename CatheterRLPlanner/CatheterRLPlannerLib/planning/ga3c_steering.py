@@ -12,12 +12,13 @@ reverse. Where no rollout connects, :func:`.ga3c_connections.connect_trails` and
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
-from ..model.model_io import default_model_path
 from ..rl.steer_env import bend_directions
 from ..space.curves import PIECE_WIDTH, CurveChecker, pack_pieces
 from .arcs import curve_result, directions_around
@@ -39,6 +40,42 @@ DEFAULT_REVERSED_FRACTION = 0.5
 DEVICE_CONE_SHARE = {2: 0.25, 3: 0.0}
 
 
+@dataclass
+class ViewFrame:
+    """The rollout environment's frame against the user's grid: the view's mm frame is the grid's
+    shifted by ``offset_mm`` (half a view voxel less half a grid voxel), its voxels ``spacing`` mm."""
+
+    ndim: int
+    offset_mm: np.ndarray
+    spacing: np.ndarray
+
+    def to_view(self, point_mm: np.ndarray) -> np.ndarray:
+        """Points in the user's grid's mm frame as the view's continuous indices."""
+        return (point_mm - self.offset_mm)[..., :self.ndim] / self.spacing[:self.ndim]
+
+    def tips_mm(self, env, rollouts) -> np.ndarray:
+        """The rollouts' tips (the environment's view indices) in the user's grid's mm frame."""
+        tips = env.position[rollouts, :3] * self.spacing + self.offset_mm
+        tips[:, self.ndim:] = 0.0
+        return tips
+
+
+def rollout_view(planner, problem: PlanningProblem, network, view: OccupancyGrid, factor: int, batch: int):
+    """(the rollout environment, the grid it rolls out on, its coarsening factor, its ViewFrame): the
+    model-resolution view, or the grid itself where the conservative view closes an end."""
+    grid = problem.grid
+    ndim = grid.ndim
+    if factor > 1 and (nearest_free_view_cell(view, factor, problem.start_cell) is None
+                       or nearest_free_view_cell(view, factor, problem.goal_cell) is None):
+        view, factor = grid, 1
+    env = planner._environment(view, network.env_config, batch)
+    offset_mm = np.zeros(3)
+    offset_mm[:ndim] = (factor - 1) / 2.0 * grid.spacing_mm
+    spacing = np.ones(3)
+    spacing[:ndim] = view.spacing_mm
+    return env, view, factor, ViewFrame(ndim, offset_mm, spacing)
+
+
 def solve_steering(planner, problem: PlanningProblem, network, card: dict, view: OccupancyGrid, factor: int,
                     clock: Stopwatch) -> PlanResult:
     """Rollouts in the bounded-curvature steering MDP (rl.steer_env), feasible by construction.
@@ -55,27 +92,13 @@ def solve_steering(planner, problem: PlanningProblem, network, card: dict, view:
         raise PlannerInputError("the A* fallback completes cell-move rollouts; a steering model's fallback is "
                                 "'lattice' (A*'s cell paths exceed the curvature limit)")
     device = problem.resolved_device
-    kappa = check_model_device(card, device, planner.model_path or default_model_path(
-        card.get("config", {}).get("env", {}).get("ndim", 3), planner.action_space))
+    kappa = check_model_device(card, device, planner.model_file(ndim))
     batch = default_batch(planner, "steer", ndim)
     checker = planner.prepared.get(grid, CurveChecker)
-    if factor > 1 and (nearest_free_view_cell(view, factor, problem.start_cell) is None
-                       or nearest_free_view_cell(view, factor, problem.goal_cell) is None):
-        view, factor = grid, 1            # the conservative view closes an end: roll out at full resolution
-    env = planner._environment(view, network.env_config, batch)
-    # The view's mm frame is the grid's shifted by half a view voxel less half a grid voxel.
-    offset_mm = np.zeros(3)
-    offset_mm[:ndim] = (factor - 1) / 2.0 * grid.spacing_mm
-    view_spacing = np.ones(3)
-    view_spacing[:ndim] = view.spacing_mm
+    env, view, factor, frame = rollout_view(planner, problem, network, view, factor, batch)
     entry_mm, target_mm = checker.cell_to_mm(problem.start_cell), checker.cell_to_mm(problem.goal_cell)
-    to_view = lambda point_mm: (point_mm - offset_mm)[:ndim] / view_spacing[:ndim]
-
-    def tips_mm(rollouts) -> np.ndarray:
-        """The rollouts' tips (the environment's view indices) in the user's grid's mm frame."""
-        tips = env.position[rollouts, :3] * view_spacing + offset_mm
-        tips[:, ndim:] = 0.0
-        return tips
+    to_view = frame.to_view
+    tips_mm = lambda rollouts: frame.tips_mm(env, rollouts)
 
     # Forward rollouts go from the entry to the target, reversed ones (the last of the batch)
     # from the target to the entry. The first of each kind starts straight at its goal, the
@@ -121,7 +144,7 @@ def solve_steering(planner, problem: PlanningProblem, network, card: dict, view:
             path_from = "re-aimed insertion"
     stats = {"mode": planner.mode, "action_space": "steer", "rollouts": batch, "steps": steps,
              "reversed_rollouts": reversed_count, "kappa_max_per_mm": kappa, "fallback": None,
-             "model": str(planner.model_path or default_model_path(ndim, planner.action_space)),
+             "model": str(planner.model_file(ndim)),
              "planning_view": {"factor": factor, "spacing_mm": [float(v) for v in view.spacing_mm]}}
     chosen_rollout, best = best_curve(checker, problem, found, is_reversed)
     stats["successful_rollouts"] = len(found)
@@ -257,7 +280,17 @@ def check_model_device(card: dict, device, path) -> float:
         raise PlannerInputError(f"the GA3C model '{path}' was trained for curves whose curvature may jump (no "
                                 f"curvature rate bound, no straight entry); the device bounds the rate at "
                                 f"{device.rate_per_mm2:g} mm^-2 with a {device.straight_entry_mm:g} mm straight "
-                                "entry (plan with --planner arcs or lattice)")
+                                "entry (plan with --planner arcs or lattice, or with a model trained for rates)")
+    if rates:
+        low, high = (float(v) for v in rates)
+        if not device.ramped:
+            raise PlannerInputError(f"the GA3C model '{path}' steers a curvature that ramps (trained for rates "
+                                    f"{low:g} to {high:g} mm^-2); the device's curvature may jump (give it "
+                                    "--max-curvature-rate, or plan with the steering model)")
+        if not low * (1 - 1e-6) <= device.rate_per_mm2 <= high * (1 + 1e-6):
+            raise PlannerInputError(f"the GA3C model '{path}' was trained for curvature rates {low:g} to {high:g} "
+                                    f"mm^-2; the device's is {device.rate_per_mm2:g} mm^-2 (plan with --planner "
+                                    "lattice or arcs, or train a model for it)")
     diameters = card.get("config", {}).get("catheter_diameters_mm")
     if diameters and not min(diameters) - 1e-6 <= device.diameter_mm <= max(diameters) + 1e-6:
         raise PlannerInputError(f"the GA3C model '{path}' was trained for catheter diameters {min(diameters):g} to "

@@ -54,21 +54,13 @@ class MeasuredPlan:
 
     def record(self) -> dict:
         """The plan's flat record: planner, success (feasible), reached, status, reason, time,
-        fallback, GA3C's rollout facts (for a steering model, also how many re-aimed insertion batches it
-        drew and what its path came from) and, for a reached path, every metric
-        (``TrajectoryMetrics.to_dict``)."""
+        fallback, the planner's own facts (``PlanResult.record``: GA3C's rollouts and what its path
+        came from) and, for a reached path, every metric (``TrajectoryMetrics.to_dict``)."""
         result = self.result
         record = {"planner": result.planner, "success": result.success, "reached": self.reached,
                   "status": result.status.value, "reason": result.reason, "time_s": result.time_s,
                   "fallback": result.stats.get("fallback"), "exact_curve": result.trajectory_ras is not None}
-        if result.planner == "ga3c":
-            record["action_space"] = result.stats.get("action_space")
-            record["rollouts"] = result.stats.get("rollouts")
-            record["reversed_rollouts"] = result.stats.get("reversed_rollouts", 0)
-            if "reaim_batches" in result.stats:
-                record["reaim_batches"] = result.stats["reaim_batches"]
-                record["path_from"] = result.stats.get("path_from")
-                record["chosen_pieces"] = result.stats.get("chosen_pieces")
+        record.update(result.record)
         if self.metrics is not None:
             record.update(self.metrics.to_dict())
         distances = self.structure_distance_mm

@@ -121,12 +121,17 @@ class EnvConfig:
         return 8 if self.ndim == 2 else 26
 
     @property
+    def bend_features_index(self) -> int:
+        """Steering: where the vector's per-action look-ahead (then aim) block begins (A values each)."""
+        return 3 * self.ndim + 1 + self.action_count + (2 if self.observe_device else 0)
+
+    @property
     def vector_size(self) -> int:
         if self.action_space == "steer":      # direction, distance, heading, offset in the cell, the previous
             # action's one-hot, the device (limit, radius) when observed, per action the look-ahead and aim,
             # and with a rate the curvature (ndim) and the rate's reach per step
             ramp = self.ndim + 1 if self.curvature_rate_range_per_mm2 is not None else 0
-            return 3 * self.ndim + 1 + 3 * self.action_count + (2 if self.observe_device else 0) + ramp
+            return self.bend_features_index + 2 * self.action_count + ramp
         return self.ndim + 1 + self.action_count
 
 

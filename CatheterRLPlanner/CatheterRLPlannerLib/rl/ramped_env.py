@@ -16,10 +16,13 @@ log-uniformly from ``curvature_rate_range_per_mm2`` (a planner sets the device's
 (:func:`..space.ramps.connect_profile`: from the tip's curvature to the arc that ends on the
 target) is within κ_max and keeps the clearance; the planner's goal connection.
 
-Observation: :mod:`.steer_env`'s, with the look-ahead and the aim of each action read along its
-ramped primitives (holding the aim), and two more features at the end of the vector: the
-curvature vector in the grid's frame over κ_max (ndim values), and how much of κ_max the rate
-reaches in one step.
+Observation: :mod:`.steer_env`'s, with the look-ahead of each action read along its ramped
+primitives (holding the aim) and its aim read where that look-ahead ends (a ramp turns the tip
+little in one step), and two more features at the end of the vector: the curvature vector in the
+grid's frame over κ_max (ndim values), and how much of κ_max the rate reaches in one step. The
+configs look twice as far ahead as steer_env's (24 steps, 48 mm on the 2 mm training maps): at
+0.0014 mm^-2 the curvature takes 10 mm to reach 0.014 mm^-1, and a tip holding a bend has left the
+straight line by only 0.4 mm after 12 mm.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ RP_RATE_LOW, RP_RATE_HIGH, RP_SUB_MM, RP_START_DEPTH_MM, RP_RESET_DRAWS = range(
 _CONNECTION_KNOTS = 5
 _STEP_SAMPLES = 4           # clearance samples per step and piece, as steer_env's quarter steps
 # A connection integrated into more pieces than this (a ramp of over 500 mm) is not tried.
-_CONNECTION_PIECES = 1024
+CONNECTION_PIECES = 1024
 
 
 # --------------------------------------------------------------------------------------------
@@ -123,6 +126,7 @@ def _observe_ramped(env, pad, fractions, axes, occupancy, clearance, offsets, pa
     knots = np.empty((PRIMITIVE_KNOTS, PROFILE_WIDTH))
     pieces = np.empty((int(math.ceil(step_mm / sub_mm)) + 3, PIECE_WIDTH))
     walk = np.empty(12)
+    ahead = np.empty(12)
     target_mm = np.zeros(3)
     for axis in range(ndim):
         target_mm[axis] = target[env, axis] * spacing_m[axis]
@@ -140,23 +144,27 @@ def _observe_ramped(env, pad, fractions, axes, occupancy, clearance, offsets, pa
         mask_out[env, a] = ok
         any_admissible = any_admissible or ok
         if ok:
-            # Aim: the cosine between the heading after this step and the direction to the target from there.
+            # Look-ahead: how far the tip gets holding this aim, checked at step ends.
+            free_steps = 1
+            c1, c2, g = knots[2, 1], knots[2, 2], depth[env] + step_mm
+            while free_steps < lookahead_steps:
+                ahead[:] = walk
+                written = primitive_step(ahead, c1, c2, g, a1, a2, rate[env], step_mm, sub_mm, knots, pieces)
+                if written <= 0 or not _pieces_free(pieces, written, sample_mm, True, ndim, spacing_m, occupancy,
+                                                    clearance, offset, ps, pad, clip_mm, radius, sure_free[m]):
+                    break
+                walk[:] = ahead
+                c1, c2, g = knots[2, 1], knots[2, 2], g + step_mm
+                free_steps += 1
+            # Aim: the cosine between the heading where the look-ahead ends and the direction to the
+            # target from there. A ramp turns the tip little in one step; where holding the aim leads
+            # is what tells the bends apart.
             to_goal_sq, dot = 0.0, 0.0
             for axis in range(ndim):
                 d = target_mm[axis] - walk[axis]
                 to_goal_sq += d * d
                 dot += d * walk[3 + axis]
             aim = dot / math.sqrt(to_goal_sq) if to_goal_sq > 0.0 else 1.0
-            # Look-ahead: how far the tip gets holding this aim, checked at step ends.
-            free_steps = 1
-            c1, c2, g = knots[2, 1], knots[2, 2], depth[env] + step_mm
-            while free_steps < lookahead_steps:
-                written = primitive_step(walk, c1, c2, g, a1, a2, rate[env], step_mm, sub_mm, knots, pieces)
-                if written <= 0 or not _pieces_free(pieces, written, sample_mm, True, ndim, spacing_m, occupancy,
-                                                    clearance, offset, ps, pad, clip_mm, radius, sure_free[m]):
-                    break
-                c1, c2, g = knots[2, 1], knots[2, 2], g + step_mm
-                free_steps += 1
         vector_out[env, base_index + a] = free_steps / lookahead_steps
         vector_out[env, base_index + action_count + a] = aim
     if not any_admissible:
@@ -202,7 +210,7 @@ def _reset_ramped(env, rng_state, start_cells, start_ranges, target_cells, targe
     low, high = ramp_params[RP_RATE_LOW], ramp_params[RP_RATE_HIGH]
     draws = max(1, int(ramp_params[RP_RESET_DRAWS]))
     knots = np.empty((_CONNECTION_KNOTS, PROFILE_WIDTH))
-    pieces = np.empty((_CONNECTION_PIECES, PIECE_WIDTH))
+    pieces = np.empty((CONNECTION_PIECES, PIECE_WIDTH))
     goal = np.zeros(3)
     for _ in range(draws):
         # steer_env's draw (map, κ_max, target, start, heading), once per try (its own redraws are off).
@@ -253,7 +261,7 @@ def _step_ramped(actions, pad, fractions, axes, arc_tables, occupancy, clearance
         voxel /= ndim
         a = actions[env]
         knots = np.empty((_CONNECTION_KNOTS, PROFILE_WIDTH))
-        pieces = np.empty((_CONNECTION_PIECES, PIECE_WIDTH))
+        pieces = np.empty((CONNECTION_PIECES, PIECE_WIDTH))
         walk = frame[env].copy()
         admissible, a1, a2 = aim_of(a, fractions, axes, ndim, walk, kappa[env])
         if admissible:
@@ -339,6 +347,25 @@ def _reset_ramped_selected(selected, pad, fractions, axes, arc_tables, occupancy
 def _start_frames(envs, ndim, spacing, map_id, position, heading, start_depth, frame, curvature, depth):
     for env in envs:
         start_frame(env, ndim, spacing[map_id[env]], position, heading, start_depth, frame, curvature, depth)
+
+
+@numba.njit(cache=True)
+def ramped_steps(states, curvature, depth, actions, fractions, axes, ndim, kappa, rate, step_mm, sub_mm, knots, pieces,
+                 counts):
+    """The environment's step of each of N tips (``states`` (N, 12) in any mm frame, advanced in place,
+    with their curvature and depth) under its action: the step's knots (N, PRIMITIVE_KNOTS,
+    PROFILE_WIDTH), pieces (N, W, PIECE_WIDTH) and their counts (0 for a masked aim). A planner
+    rebuilds its rollouts' curves in the user's grid with it."""
+    for i in range(states.shape[0]):
+        ok, a1, a2 = aim_of(actions[i], fractions, axes, ndim, states[i], kappa)
+        counts[i] = 0
+        if not ok:
+            continue
+        written = primitive_step(states[i], curvature[i, 0], curvature[i, 1], depth[i], a1, a2, rate, step_mm, sub_mm,
+                                 knots[i], pieces[i])
+        counts[i] = max(0, written)
+        curvature[i, 0], curvature[i, 1] = knots[i, 2, 1], knots[i, 2, 2]
+        depth[i] += step_mm
 
 
 RAMPED_STATE_SPECS = {**STEER_STATE_SPECS, "frame": ((12,), "float64"), "curvature": ((2,), "float64"),

@@ -332,6 +332,22 @@ def primitive_knots(depth, k1, k2, a1, a2, rate, length, knots):
 
 
 @numba.njit(cache=True)
+def connect_profiles(states, curvature, depth, goal, rate, kappa_max, planar, sub_mm, knots, counts, pieces,
+                     piece_counts):
+    """:func:`connect_profile` from each of N states (with its curvature and depth) to ``goal``: the
+    knots (N, 5, PROFILE_WIDTH) and their counts (-1: none within kappa_max), and the connections
+    integrated into ``pieces`` (N, W, PIECE_WIDTH) with their counts (0 when none, or more than W)."""
+    walk = np.empty(12)
+    for i in range(states.shape[0]):
+        counts[i] = connect_profile(states[i], depth[i], curvature[i, 0], curvature[i, 1], goal, rate, kappa_max, planar,
+                                    sub_mm, knots[i])
+        piece_counts[i] = 0
+        if counts[i] > 0:
+            walk[:] = states[i]
+            piece_counts[i] = max(0, _run(walk, knots[i], counts[i], depth[i], np.inf, sub_mm, pieces[i]))
+
+
+@numba.njit(cache=True)
 def entry_state(position, heading, planar, state):
     """The state (p, t, u, v) at ``position`` with ``heading`` and the frame of :func:`_frame`, into ``state``."""
     u, v = np.empty(3), np.empty(3)
