@@ -114,3 +114,17 @@ def test_the_cli_refuses_a_ramped_model_for_a_jumping_device_in_one_line(tmp_pat
                  "--entry", point(ENTRY), "--target", point(TARGET)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "steers a curvature that ramps" in err[0]
+
+
+def test_without_the_connection_at_the_insertion_every_path_has_a_policy_step(tmp_path, straight_steering_model):
+    """The ablation of what the policy itself steers to: on an open map the connection from the
+    insertion is the plan (no policy step); without it, the path starts with the policy's steps."""
+    grid = empty_grid()
+    device = rate_device()
+    model = str(straight_steering_model(tmp_path, 3, _full_bend(3), RATES))
+    problem = PlanningProblem(grid, ENTRY, TARGET, device=device, seed=0)
+    default = plan_and_measure(make_planner("ga3c", model_path=model), problem)
+    assert _checked(default, grid, device)["chosen_policy_steps"] == 0
+    ablated = plan_and_measure(make_planner("ga3c", model_path=model, connect_at_insertion=False,
+                                            reaim_insertions=False), problem)
+    assert _checked(ablated, grid, device)["chosen_policy_steps"] >= 1

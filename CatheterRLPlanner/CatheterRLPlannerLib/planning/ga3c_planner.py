@@ -64,8 +64,9 @@ class GA3CPlanner:
     ``action_space``), ``mode`` (``greedy`` or ``best_of_k``), ``k`` rollouts, sampling
     ``temperature`` and MC ``dropout``, ``max_steps``, ``loop_visits`` (cell moves),
     ``fallback`` (``"lattice"``, or ``"astar"`` for cell-move models), ``conversion`` for ranking
-    cell-move rollouts, ``reversed_fraction`` and ``reaim_insertions`` (steering; see
-    ``REAIM_MAX_BATCHES``). The catheter (its kappa_max and diameter) is the problem's device alone.
+    cell-move rollouts, ``reversed_fraction``, ``reaim_insertions`` (steering; see
+    :mod:`.ga3c_insertions`) and ``connect_at_insertion`` (steering: False keeps only paths with at
+    least one policy step, an ablation of what the policy itself steers to). The catheter (its kappa_max and diameter) is the problem's device alone.
     """
 
     model_path: str | os.PathLike | None = None
@@ -80,6 +81,7 @@ class GA3CPlanner:
     action_space: str | None = None            # which shipped model without model_path (default per dimension)
     reversed_fraction: float | None = None     # steering: share run target -> entry (DEFAULT_REVERSED_FRACTION)
     reaim_insertions: bool = True              # steering: search the insertions again where no rollout found a path
+    connect_at_insertion: bool = True          # steering: try the goal connection before the policy's first step
     name: str = "ga3c"
     _cache: dict = field(default_factory=dict, repr=False)
     prepared: PreparedGrids = field(default_factory=PreparedGrids, init=False, repr=False, compare=False)

@@ -128,7 +128,8 @@ def solve_ramped(planner, problem: PlanningProblem, network, card: dict, view: O
     found: dict[int, np.ndarray] = {}
     profiles: dict[int, np.ndarray] = {}
     policy = planner._policy(network, batch, int(problem.seed))
-    status, steps, shortfall = _roll_out(env, policy, checker, tips, target_mm, kappa, rate, found, profiles)
+    status, steps, shortfall = _roll_out(env, policy, checker, tips, target_mm, kappa, rate, found, profiles,
+                                         planner.connect_at_insertion)
     path_from, search = "rollouts", None
     if not found and batch > 1 and planner.reaim_insertions:
         chord_mm = float(np.linalg.norm(target_mm - entry_mm))
@@ -184,7 +185,7 @@ def solve_ramped(planner, problem: PlanningProblem, network, card: dict, view: O
 
 
 def _roll_out(env, policy, checker: CurveChecker, tips: RampedTips, target_mm: np.ndarray, kappa: float, rate: float,
-              found: dict, profiles: dict):
+              found: dict, profiles: dict, connect_at_insertion: bool = True):
     """The batch's rollouts, trying each tip's ramped connection after every step; a rollout whose
     connection is valid adds its chain to ``found`` and its profile knots to ``profiles``.
 
@@ -195,14 +196,14 @@ def _roll_out(env, policy, checker: CurveChecker, tips: RampedTips, target_mm: n
     steps = 0
     first_success_step = None
 
-    def connect(rollouts: np.ndarray) -> np.ndarray:
+    def connect(rollouts: np.ndarray, accept: bool = True) -> np.ndarray:
         # The connection is checked here, the whole chain when the plan is chosen (best_curve): the
         # trail kept the clearance on the environment's grid, the user's or its conservative view.
         nonlocal first_success_step
         within, pieces, counts, knots, knot_counts = tips.connections(rollouts, target_mm, kappa, rate)
         valid = np.zeros(len(rollouts), bool)
         valid[within] = checker.valid_each(pieces[within], counts[within])
-        for index in np.flatnonzero(valid).tolist():
+        for index in np.flatnonzero(valid if accept else np.zeros(0, bool)).tolist():
             rollout = int(rollouts[index])
             found[rollout], profiles[rollout] = tips.path(rollout, pieces[index, :counts[index]],
                                                           knots[index, :knot_counts[index]])
@@ -214,7 +215,7 @@ def _roll_out(env, policy, checker: CurveChecker, tips: RampedTips, target_mm: n
         return chain_shortfalls(checker, within, valid, pieces, counts)
 
     with torch.inference_mode():
-        shortfall = connect(np.arange(batch))
+        shortfall = connect(np.arange(batch), accept=connect_at_insertion)
         while steps < env.max_steps and alive.any() and not past_drop(steps, first_success_step):
             running = np.flatnonzero(alive)
             before = env.position[running, :3].copy()

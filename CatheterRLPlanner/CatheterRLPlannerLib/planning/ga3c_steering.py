@@ -118,8 +118,8 @@ def solve_steering(planner, problem: PlanningProblem, network, card: dict, view:
     found: dict[int, np.ndarray] = {}            # rollout -> its path's pieces, from its own start
     insertions = env.heading[:, :3].copy()
     policy = planner._policy(network, batch, int(problem.seed))
-    status, steps, pieces, counts, shortfall = _roll_out(env, policy, checker, kappa, goals_mm,
-                                                                       tips_mm, found)
+    status, steps, pieces, counts, shortfall = _roll_out(env, policy, checker, kappa, goals_mm, tips_mm, found,
+                                                         planner.connect_at_insertion)
     path_from, two_arc, search = "rollouts", None, None
     if not found:
         # Every rollout has ended or stopped being stepped: its tip is where its trail ends.
@@ -165,8 +165,8 @@ def solve_steering(planner, problem: PlanningProblem, network, card: dict, view:
     return PlanResult.failure(planner.name, grid, plan_status(status), reasons[0], clock.elapsed_s, stats)
 
 
-def _roll_out(env, policy: "RolloutPolicy", checker: CurveChecker, kappa: float,
-                       goals_mm: np.ndarray, tips_mm, found: dict):
+def _roll_out(env, policy: "RolloutPolicy", checker: CurveChecker, kappa: float, goals_mm: np.ndarray, tips_mm,
+              found: dict, connect_at_insertion: bool = True):
     """One round of the batch's rollouts from the states set in ``env``, trying each tip's arc to
     its goal after every step; a rollout whose arc is valid adds its path to ``found``.
 
@@ -181,11 +181,11 @@ def _roll_out(env, policy: "RolloutPolicy", checker: CurveChecker, kappa: float,
     steps = 0
     first_success_step = None
 
-    def connect(rollouts: np.ndarray):
+    def connect(rollouts: np.ndarray, accept: bool = True):
         nonlocal first_success_step
         within, valid, closing = goal_arcs(checker, tips_mm(rollouts), env.heading[rollouts, :3],
-                                            goals_mm[rollouts], kappa)
-        for index in np.flatnonzero(valid).tolist():
+                                           goals_mm[rollouts], kappa)
+        for index in np.flatnonzero(valid if accept else np.zeros(0, bool)).tolist():
             rollout = int(rollouts[index])
             found[rollout] = np.vstack([pieces[:counts[rollout], rollout], closing[index][None, :]])
             status[rollout] = Rollout.SUCCESS
@@ -196,7 +196,7 @@ def _roll_out(env, policy: "RolloutPolicy", checker: CurveChecker, kappa: float,
         return within, valid, closing
 
     with torch.inference_mode():
-        shortfall = arc_shortfalls(checker, *connect(np.arange(batch)))
+        shortfall = arc_shortfalls(checker, *connect(np.arange(batch), accept=connect_at_insertion))
         while steps < env.max_steps and alive.any() and not past_drop(steps, first_success_step):
             running = np.flatnonzero(alive)
             before = env.position[running, :3].copy()
