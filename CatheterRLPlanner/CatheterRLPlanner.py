@@ -20,7 +20,9 @@ import numpy as np
 
 import slicer
 
-from CatheterRLPlannerLib.style import STRUCTURE_COLORS, planner_color
+from CatheterRLPlannerLib import scene as mrml
+from CatheterRLPlannerLib.scene import STEERING_ATTRIBUTE, new_headless_scene
+from CatheterRLPlannerLib.style import planner_color
 
 try:  # desktop Slicer
     import qt
@@ -38,10 +40,6 @@ except ImportError:  # slicer-core (no Qt): the Logic stays usable, the module c
     class ScriptedLoadableModuleLogic:  # the template's base class holds nothing the Logic needs
         def __init__(self):
             pass
-
-TABLE_COLUMNS = ("planner", "pair", "success", "reason", "time_s", "length_mm", "max_curvature_per_mm",
-                 "min_clearance_mm", "mean_clearance_mm", "smoothness_index", "feasible")
-
 
 # ------------------------------------------------------------------------------------------------
 # Module, parameter node, widget (desktop Slicer only)
@@ -248,32 +246,6 @@ class PlanningCancelled(Exception):
     pass
 
 
-STEERING_ATTRIBUTE = "CatheterRLPlanner.Steering"
-
-
-def curve_node(scene, pointsRas, name, color, stats=None):
-    """A locked markups curve of ``pointsRas`` in ``color``, with a planner's exact insertion heading
-    and curvature profile (from its ``stats``) as a JSON attribute: the steering export starts from
-    them, as the points alone give the heading only approximately."""
-    from vtk.util.numpy_support import numpy_to_vtk
-
-    curve = scene.AddNewNodeByClass("vtkMRMLMarkupsCurveNode", name)
-    # One call for all points: adding them one by one took a second for the demo's 25 curves.
-    points = vtk.vtkPoints()
-    points.SetData(numpy_to_vtk(np.ascontiguousarray(np.asarray(pointsRas, float).reshape(-1, 3)), deep=True))
-    curve.SetControlPointPositionsWorld(points)
-    curve.CreateDefaultDisplayNodes()
-    display = curve.GetDisplayNode()
-    if display is not None:
-        display.SetSelectedColor(*color)
-        display.SetColor(*color)
-    curve.SetLocked(True)
-    exact = {key: stats[key] for key in ("insertion_direction_ras", "curvature_profile") if key in (stats or {})}
-    if exact:
-        curve.SetAttribute(STEERING_ATTRIBUTE, json.dumps(exact))
-    return curve
-
-
 class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
     """Builds the occupancy grid from volume nodes, plans, and writes curves, segments and a table."""
 
@@ -401,16 +373,9 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
 
     def loadVolume(self, path, name=None, labelMap=False):
         """A volume node from an image file (NIfTI, NRRD, MHA; a DICOM series folder), read with the
-        library's checked readers, in its own IJK-to-RAS geometry. Works without Slicer's GUI, where
-        ``slicer.util.loadVolume`` needs the application."""
-        from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
-        from CatheterRLPlannerLib.anatomy.readers import read_image
-
-        image = read_image(path, role="label map" if labelMap else "volume")
-        name = name or os.path.basename(str(path)).split(".")[0]
-        className = "vtkMRMLLabelMapVolumeNode" if labelMap else "vtkMRMLScalarVolumeNode"
-        return self.addVolumeFromArray(array_from_sitk(image), ImageGeometry.from_sitk(image).ijk_to_ras, name,
-                                       className)
+        library's checked readers (``CatheterRLPlannerLib.scene.load_volume``). Works without Slicer's
+        GUI, where ``slicer.util.loadVolume`` needs the application."""
+        return mrml.load_volume(self.scene, path, name, labelMap)
 
     @staticmethod
     def pointsRas(markupsNode):
@@ -426,62 +391,19 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
 
     # --- core outputs -> nodes -----------------------------------------------------------------------
     def addVolumeFromArray(self, arrayIjk, ijkToRas, name, className="vtkMRMLScalarVolumeNode"):
-        node = self.scene.AddNewNodeByClass(className, name)
-        matrix = vtk.vtkMatrix4x4()
-        for r in range(4):
-            for c in range(4):
-                matrix.SetElement(r, c, float(ijkToRas[r][c]))
-        node.SetIJKToRASMatrix(matrix)
-        previous = getattr(slicer, "mrmlScene", None)
-        slicer.mrmlScene = self.scene
-        try:
-            slicer.util.updateVolumeFromArray(node, np.ascontiguousarray(np.asarray(arrayIjk).transpose(2, 1, 0)))
-        finally:
-            if previous is not None:
-                slicer.mrmlScene = previous
-        return node
+        return mrml.add_volume_from_array(self.scene, arrayIjk, ijkToRas, name, className)
 
     def obstacleSegmentation(self, grid, name="CatheterRLPlanner anatomy"):
-        """Vessels red, CST blue, target yellow (the paper's Fig. 1 colours)."""
-        labels = np.zeros(grid.shape, np.uint8)
-        names = [name for name in ("vessels", "cst", "ventricles", "avoid", "midline", "target") if name in grid.masks]
-        for value, structure in enumerate(names, start=1):
-            labels[grid.masks[structure] & (labels == 0)] = value
-        labelmap = self.addVolumeFromArray(labels, grid.ijk_to_ras, "__anatomy_labels", "vtkMRMLLabelMapVolumeNode")
-        segmentation = self.scene.AddNewNodeByClass("vtkMRMLSegmentationNode", name)
-        segmentation.CreateDefaultDisplayNodes()
-        slicer.vtkSlicerSegmentationsModuleLogic.ImportLabelmapToSegmentationNode(labelmap, segmentation)
-        self.scene.RemoveNode(labelmap)
-        segments = segmentation.GetSegmentation()
-        present = [structure for value, structure in enumerate(names, start=1) if (labels == value).any()]
-        for index, structure in enumerate(present):
-            segment = segments.GetNthSegment(index)
-            segment.SetName(structure)
-            segment.SetColor(*STRUCTURE_COLORS[structure])
-        return segmentation
+        """The grid's structures as segments (vessels red, CST blue, target yellow: the paper's Fig. 1)."""
+        return mrml.obstacle_segmentation(self.scene, grid, name)
 
     def curveNode(self, pointsRas, name, color, stats=None):
         """A locked curve of the points; a planner's ``stats`` leave its exact insertion heading and
         curvature profile on it (attribute STEERING_ATTRIBUTE), for :meth:`exportSteering`."""
-        return curve_node(self.scene, pointsRas, name, color, stats)
+        return mrml.curve_node(self.scene, pointsRas, name, color, stats)
 
     def resultsTable(self, rows, name="CatheterRLPlanner results"):
-        table = self.scene.AddNewNodeByClass("vtkMRMLTableNode", name)
-        vtkTable = table.GetTable()
-        for column in TABLE_COLUMNS:
-            array = vtk.vtkStringArray() if column in ("planner", "reason") else vtk.vtkDoubleArray()
-            array.SetName(column)
-            vtkTable.AddColumn(array)
-        vtkTable.SetNumberOfRows(len(rows))
-        for rowIndex, row in enumerate(rows):
-            for columnIndex, column in enumerate(TABLE_COLUMNS):
-                value = row.get(column)
-                if column in ("planner", "reason"):
-                    vtkTable.GetColumn(columnIndex).SetValue(rowIndex, str(value or ""))
-                else:
-                    vtkTable.GetColumn(columnIndex).SetValue(rowIndex, float("nan") if value is None else float(value))
-        table.Modified()
-        return table
+        return mrml.results_table(self.scene, rows, name)
 
     # --- the one call -----------------------------------------------------------------------------------
     def plan(self, t1Node, tofNode, cstNode, entryPointsNode, targetPointsNode, planners=("ga3c", "astar", "rrtstar"),
@@ -622,35 +544,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
 
         grid = self._planningGrid(grid, "the profile is measured")
         profile = clearance_profile(grid, self.curvePointsRas(curveNode))
-        name = name or f"{curveNode.GetName()} clearance"
-        table = self.scene.AddNewNodeByClass("vtkMRMLTableNode", name)
-        columns = {}
-        for column, kind in (("depth_mm", vtk.vtkDoubleArray), ("clearance_mm", vtk.vtkDoubleArray),
-                             ("radius_mm", vtk.vtkDoubleArray), ("nearest", vtk.vtkStringArray)):
-            array = kind()
-            array.SetName(column)
-            table.GetTable().AddColumn(array)
-            columns[column] = array
-        count = len(profile["depth_mm"])
-        table.GetTable().SetNumberOfRows(count)
-        for row in range(count):
-            table.GetTable().SetValue(row, 0, vtk.vtkVariant(float(profile["depth_mm"][row])))
-            table.GetTable().SetValue(row, 1, vtk.vtkVariant(float(profile["clearance_mm"][row])))
-            table.GetTable().SetValue(row, 2, vtk.vtkVariant(float(profile["catheter_radius_mm"])))
-            table.GetTable().SetValue(row, 3, vtk.vtkVariant(profile["nearest"][row]))
-        chart = self.scene.AddNewNodeByClass("vtkMRMLPlotChartNode", f"{name} chart")
-        for column, color in (("clearance_mm", (0.1, 0.6, 0.1)), ("radius_mm", (0.85, 0.1, 0.1))):
-            series = self.scene.AddNewNodeByClass("vtkMRMLPlotSeriesNode", f"{name} {column}")
-            series.SetAndObserveTableNodeID(table.GetID())
-            series.SetXColumnName("depth_mm")
-            series.SetYColumnName(column)
-            series.SetPlotType(slicer.vtkMRMLPlotSeriesNode.PlotTypeScatter)
-            series.SetMarkerStyle(slicer.vtkMRMLPlotSeriesNode.MarkerStyleNone)
-            series.SetColor(*color)
-            chart.AddAndObservePlotSeriesNodeID(series.GetID())
-        chart.SetTitle(f"Clearance along {curveNode.GetName()}")
-        chart.SetXAxisTitle("depth along the path (mm)")
-        chart.SetYAxisTitle("clearance (mm)")
+        table, chart = mrml.clearance_nodes(self.scene, profile, curveNode.GetName(), name)
         return table, chart, profile
 
     def exportSteering(self, curveNode, path=None, device=None):
@@ -684,15 +578,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
 
     def accessModelNode(self, surface, name):
         """A model node of an accessibility surface, coloured by its ``min_clearance_mm`` scalars."""
-        model = self.scene.AddNewNodeByClass("vtkMRMLModelNode", name)
-        model.SetAndObservePolyData(surface)
-        model.CreateDefaultDisplayNodes()
-        display = model.GetDisplayNode()
-        if display is not None:
-            display.SetActiveScalarName("min_clearance_mm")
-            display.SetScalarVisibility(True)
-            display.SetScalarRangeFlag(slicer.vtkMRMLDisplayNode.UseDataScalarRange)
-        return model
+        return mrml.access_model_node(self.scene, surface, name)
 
     def planFromSurfacePoint(self, pointRas, planner="lattice"):
         """Plan from the entry candidate nearest a point clicked on the accessibility map to its
@@ -715,51 +601,17 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         return curve, measured.record()
 
     # --- saving and reopening --------------------------------------------------------------------------------
-    STATE_NODE_NAME = "CatheterRLPlanner planning state"
-
-    def _stateNode(self, create=False):
-        """The scripted-module node that names the planning grid's folder and the device file."""
-        for index in range(self.scene.GetNumberOfNodesByClass("vtkMRMLScriptedModuleNode")):
-            node = self.scene.GetNthNodeByClass(index, "vtkMRMLScriptedModuleNode")
-            if node.GetAttribute("CatheterRLPlanner.PlanningState") == "1":
-                return node
-        if not create:
-            return None
-        node = self.scene.AddNewNodeByClass("vtkMRMLScriptedModuleNode", self.STATE_NODE_NAME)
-        node.SetAttribute("CatheterRLPlanner.PlanningState", "1")
-        return node
-
-    def _writePlanningState(self, mrmlPath):
-        """The last plan's grid (a grid folder) and device (a .json) beside the scene, named by the
-        state node relative to the scene's folder, so that a reopened scene can go on."""
-        from CatheterRLPlannerLib.anatomy.grid_io import save_grid
-        from CatheterRLPlannerLib.io_utils import write_json_atomic
-
-        if self.lastGrid is None:
-            return
-        folder = os.path.dirname(os.path.abspath(mrmlPath))
-        stem = os.path.splitext(os.path.basename(mrmlPath))[0]
-        gridFolder, deviceFile = f"{stem}_grid", f"{stem}_device.json"
-        save_grid(self.lastGrid, os.path.join(folder, gridFolder))
-        node = self._stateNode(create=True)
-        node.SetParameter("GridFolder", gridFolder)
-        if self.lastDevice is not None:
-            write_json_atomic(os.path.join(folder, deviceFile), self.lastDevice.to_dict())
-            node.SetParameter("DeviceFile", deviceFile)
+    STATE_NODE_NAME = mrml.STATE_NODE_NAME
 
     def resumeFromScene(self):
         """Take the planning grid and the device back from a reopened scene (see :meth:`saveScene`);
         True when the scene holds them. The grid folder's checksums are verified on loading."""
-        from CatheterRLPlannerLib.anatomy.grid_io import load_grid
-        from CatheterRLPlannerLib.device import load_device
-
-        node = self._stateNode()
-        if node is None or not node.GetParameter("GridFolder"):
+        state = mrml.read_planning_state(self.scene)
+        if state is None:
             return False
-        root = self.scene.GetRootDirectory() or os.path.dirname(self.scene.GetURL() or "")
-        self.lastGrid = load_grid(os.path.join(root, node.GetParameter("GridFolder")))
-        if node.GetParameter("DeviceFile"):
-            self.lastDevice = load_device(os.path.join(root, node.GetParameter("DeviceFile")))
+        self.lastGrid = state[0]
+        if state[1] is not None:
+            self.lastDevice = state[1]
         return True
 
     def _planningGrid(self, grid, what):
@@ -772,67 +624,12 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
     def saveScene(self, mrmlPath):
         """Write the scene (.mrml) with every node's data beside it (.nrrd, .seg.nrrd, .mrk.json, .tsv),
         and the last plan's grid folder and device file, which :meth:`resumeFromScene` reads back."""
-        folder = os.path.dirname(os.path.abspath(mrmlPath))
-        os.makedirs(folder, exist_ok=True)
-        self._writePlanningState(mrmlPath)
-        extensions = {"vtkMRMLSegmentationNode": ".seg.nrrd", "vtkMRMLMarkupsCurveNode": ".mrk.json",
-                      "vtkMRMLMarkupsFiducialNode": ".mrk.json", "vtkMRMLScalarVolumeNode": ".nrrd",
-                      "vtkMRMLLabelMapVolumeNode": ".nrrd", "vtkMRMLTableNode": ".tsv", "vtkMRMLModelNode": ".vtk"}
-        for index in range(self.scene.GetNumberOfNodes()):
-            node = self.scene.GetNthNode(index)
-            extension = extensions.get(node.GetClassName())
-            if extension is None or not node.IsA("vtkMRMLStorableNode"):
-                continue
-            storage = node.GetStorageNode()
-            if storage is None:
-                node.AddDefaultStorageNode()
-                storage = node.GetStorageNode()
-            if storage is None:
-                continue
-            safeName = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in node.GetName())
-            storage.SetFileName(os.path.join(folder, f"{safeName}_{node.GetID()}{extension}"))
-            if not storage.WriteData(node):
-                raise OSError(f"could not write {node.GetName()} to {storage.GetFileName()}")
-        self.scene.SetURL(os.path.abspath(mrmlPath))
-        self.scene.SetRootDirectory(folder)
-        if not self.scene.Commit():
-            raise OSError(f"could not write the scene {mrmlPath}")
-        return mrmlPath
+        return mrml.save_scene(self.scene, mrmlPath, self.lastGrid, self.lastDevice)
 
 
-def newHeadlessScene():
-    """A scene with the logics Slicer would attach (for slicer-core, outside desktop Slicer)."""
-    scene = slicer.vtkMRMLScene()
-    # MRML's colour logic: the default colour tables, without the Slicer colour logic's search for
-    # colour files, which has no application home outside Slicer and prints an error.
-    logics = [slicer.vtkSlicerApplicationLogic(), slicer.vtkMRMLColorLogic(),
-              slicer.vtkSlicerSegmentationsModuleLogic(), slicer.vtkSlicerMarkupsLogic()]
-    for logic in logics:
-        logic.SetMRMLScene(scene)
-    slicer.mrmlScene = scene
-    scene._catheterLogics = logics      # keep the logics alive as long as the scene
-    return scene
-
-
-def writeResultScene(mrmlPath, t1Path, grid, trajectories, rows, scene=None, accessSurface=None, device=None):
-    """Write a scene with the T1, the anatomy segmentation, the trajectories, the metrics table, the
-    first trajectory's clearance profile (table and chart), when given the accessibility map, and
-    the grid and device (the default one with the grid's catheter when none is given)."""
-    from CatheterRLPlannerLib.device import default_device
-
-    scene = scene or newHeadlessScene()
-    logic = CatheterRLPlannerLogic(scene)
-    logic.lastGrid = grid
-    logic.lastDevice = device or default_device(2.0 * grid.catheter_radius_mm)
-    logic.loadVolume(t1Path, "T1")
-    logic.obstacleSegmentation(grid)
-    curves = [logic.curveNode(points, name, planner_color(planner)) for name, planner, points in trajectories]
-    logic.resultsTable(rows)
-    if curves:
-        logic.clearanceProfile(curves[0], grid=grid)
-    if accessSurface is not None:
-        logic.accessModelNode(accessSurface, "CatheterRLPlanner accessibility")
-    return logic.saveScene(mrmlPath)
+# The console recipe's names (``CatheterRLPlannerLib.scene`` writes the scenes).
+newHeadlessScene = new_headless_scene
+writeResultScene = mrml.write_result_scene
 
 
 # ------------------------------------------------------------------------------------------------

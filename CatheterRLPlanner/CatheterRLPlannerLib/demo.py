@@ -161,30 +161,19 @@ def write_steering(result: dict, device: Device, out_dir: Path) -> str | None:
 
 
 def write_slicer_scene(patient, grid, result: dict, folder: Path, access_surface=None) -> str | None:
-    """A Slicer scene (.mrml with .nrrd, .seg.nrrd, .mrk.json, .tsv) written by the Slicer module's Logic.
-
-    The core never imports Slicer: the module file beside this package (a source checkout or the
-    installed extension) does, through the slicer-core wheel. Returns None, with the reason printed,
-    when either is missing.
-    """
-    import importlib.util
-
-    module_file = Path(__file__).resolve().parents[1] / "CatheterRLPlanner.py"
-    if not module_file.exists():
-        print(f"demo: {module_file} not found; no Slicer scene written", flush=True)
-        return None
-    spec = importlib.util.spec_from_file_location("CatheterRLPlanner", module_file)
-    module = importlib.util.module_from_spec(spec)
+    """A Slicer scene (.mrml with .nrrd, .seg.nrrd, .mrk.json, .tsv) written by :mod:`.scene` through
+    Slicer's MRML (the slicer-core wheel outside desktop Slicer). Returns None, with the reason
+    printed, when Slicer's MRML cannot load here."""
     try:
-        spec.loader.exec_module(module)
+        from .scene import write_result_scene
     except ImportError as error:
-        print(f"demo: the Slicer module cannot load here ({error}); no Slicer scene written", flush=True)
+        print(f"demo: Slicer's MRML cannot load here ({error}); no Slicer scene written", flush=True)
         return None
     # The curves are the measured trajectories, as the module's plan() draws them.
     trajectories = [(f"{r['planner']} pair {r['pair'] + 1}", r["planner"], np.asarray(r["trajectory_ras"], float))
                     for r in result["records"] if r["reached"]]
-    return module.writeResultScene(str(folder / "CatheterRLPlanner_demo.mrml"), patient.t1, grid, trajectories,
-                                   result["records"], accessSurface=access_surface)
+    return write_result_scene(str(folder / "CatheterRLPlanner_demo.mrml"), patient.t1, grid, trajectories,
+                              result["records"], access_surface=access_surface)
 
 
 def summary_table(summary: dict) -> str:

@@ -27,7 +27,7 @@ LAYERS = (
     ("model", ("model",)),
     ("planners", ("planning",)),
     ("experiments", ("training", "evaluation")),
-    ("applications", ("accessibility", "cli", "demo")),
+    ("applications", ("accessibility", "scene", "cli", "demo")),
 )
 
 
@@ -145,3 +145,17 @@ def test_the_checker_sees_an_upward_import(tmp_path, monkeypatch):
     graph = _graph()
     assert f"{PACKAGE}.planning.astar" in graph[f"{PACKAGE}.anatomy.grid"]
     assert _layer_of(f"{PACKAGE}.planning.astar") > _layer_of(f"{PACKAGE}.anatomy.grid")
+
+
+def test_only_the_scene_writer_imports_slicer():
+    """The core never imports Slicer or Qt: only the application floor's scene writer imports
+    ``slicer`` (from slicer-core or desktop Slicer), and no module imports qt."""
+    importers = {}
+    for path in sorted(LIB.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            names = ([alias.name for alias in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            for name in names:
+                if name.split(".")[0] in ("slicer", "qt", "ctk"):
+                    importers.setdefault(name.split(".")[0], set()).add(str(path.relative_to(LIB)))
+    assert importers == {"slicer": {"scene.py"}}, importers

@@ -19,7 +19,6 @@ MAX_CLASS_LINES = 400
 MAX_FUNCTION_LINES = 120
 # Today's larger units and their sizes: a ceiling each, to be split, never to grow.
 LARGER_UNITS = {
-    "CatheterRLPlanner.py:CatheterRLPlannerLogic": 524,
     "CatheterRLPlannerLib/training/ga3c.py:GA3C": 420,
 }
 
