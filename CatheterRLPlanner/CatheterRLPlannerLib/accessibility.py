@@ -41,10 +41,9 @@ class PendingAccessMap:
 
     def __init__(self, search: AccessSearch, workers: int) -> None:
         self.search, self.workers = search, workers
-        self.entries, self.target_cell = search.entries, search.target_cell
         self._clock = Stopwatch()
-        self._chunks = [np.arange(start, min(start + _CHUNK, len(self.entries)))
-                        for start in range(0, len(self.entries), _CHUNK)]
+        self._chunks = [np.arange(start, min(start + _CHUNK, len(search.entries)))
+                        for start in range(0, len(search.entries), _CHUNK)]
         _WORK.update(search=search)
         self._pool = None
         self._parts = None
@@ -68,7 +67,7 @@ class PendingAccessMap:
             for part in parts:
                 rows.extend(part)
                 if progress is not None:
-                    progress(len(rows), len(self.entries))
+                    progress(len(rows), len(self.search.entries))
         finally:
             self.cancel()
         return self.search.collect(rows, self._clock.elapsed_s, self.workers)

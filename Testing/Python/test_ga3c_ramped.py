@@ -128,3 +128,16 @@ def test_without_the_connection_at_the_insertion_every_path_has_a_policy_step(tm
     ablated = plan_and_measure(make_planner("ga3c", model_path=model, connect_at_insertion=False,
                                             reaim_insertions=False), problem)
     assert _checked(ablated, grid, device)["chosen_policy_steps"] >= 1
+
+
+def test_one_planner_plans_for_both_devices_with_each_ones_shipped_model():
+    """Prepared for the grid (the model of curvature jumps), the same planner plans for a device
+    whose curvature ramps with the shipped ramped model and its own environment, and back."""
+    grid = empty_grid()
+    planner = make_planner("ga3c")
+    planner.prepare(grid)
+    ramped = plan_and_measure(planner, PlanningProblem(grid, ENTRY, TARGET, device=rate_device(), seed=0))
+    _checked(ramped, grid, rate_device())
+    assert ramped.result.stats["model"].endswith("ga3c_steer_ramped_3d.safetensors")
+    jumping = plan_and_measure(planner, PlanningProblem(grid, ENTRY, TARGET, seed=0))
+    assert jumping.result.success and jumping.result.stats["model"].endswith("ga3c_steer_3d.safetensors")

@@ -155,14 +155,17 @@ class GA3CPlanner:
         return self._cache[key]
 
     def _environment(self, grid, env_config, batch: int):
-        key = ("env", id(grid), batch)
+        # Per model configuration too: a planner that prepared for a device whose curvature jumps may
+        # plan next for one whose curvature ramps, with the other model and environment.
+        key = ("env", id(grid), batch, repr(env_config))
         cached = self._cache.get(key)
         if cached is not None and cached[0] is grid:
             return cached[1]
         config = EnvConfig(**{**env_config.__dict__, "start_region": "free", "target_region": "free",
                               "max_steps": self.max_steps or env_config.max_steps})
         env = make_env([grid], batch, config, seed=0, auto_reset=False, regions=False)
-        self._cache = {k: v for k, v in self._cache.items() if k[0] != "env"}   # one grid at a time
+        # One grid at a time, each model's environment kept.
+        self._cache = {k: v for k, v in self._cache.items() if k[0] != "env" or k[1] == id(grid)}
         self._cache[key] = (grid, env)
         return env
 
