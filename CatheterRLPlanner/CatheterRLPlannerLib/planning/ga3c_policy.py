@@ -129,6 +129,21 @@ def default_batch(planner, action_space: str, ndim: int) -> int:
     return 1 if planner.mode == "greedy" else (planner.k or DEFAULT_K[action_space, ndim])
 
 
+def after_step(status: list, alive: np.ndarray, running: np.ndarray, moved: np.ndarray, terminated: np.ndarray,
+               truncated: np.ndarray, connect) -> None:
+    """A steering step's bookkeeping: a rollout that did not move is at a dead end; those that moved
+    try their goal connection (``connect(rollouts)``), and where the environment ended an episode
+    (its goal radius reached, or its step limit) the rollout ends too."""
+    for rollout in running[~moved].tolist():
+        status[rollout] = Rollout.DEAD_END
+        alive[rollout] = False
+    connect(running[moved])
+    for rollout in running[moved].tolist():
+        if alive[rollout] and (terminated[rollout] or truncated[rollout]):
+            alive[rollout] = False
+            status[rollout] = Rollout.NO_SAFE_LANDING if terminated[rollout] else Rollout.STEP_LIMIT
+
+
 def past_drop(steps: int, first_success_step: int | None) -> bool:
     """Whether the rollouts still running are to be dropped (see ``DROP_AFTER_FIRST_SUCCESS``)."""
     return first_success_step is not None and steps >= DROP_AFTER_FIRST_SUCCESS * first_success_step

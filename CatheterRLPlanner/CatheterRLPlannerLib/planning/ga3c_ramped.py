@@ -32,7 +32,7 @@ from .arcs import curve_result
 from .contract import PlanningProblem, PlanResult, Stopwatch
 from .ga3c_connections import chain_shortfalls
 from .ga3c_insertions import REAIM_FIRST_SPREAD, REAIM_STREAM, reaim_insertions
-from .ga3c_policy import Rollout, close_running, default_batch, past_drop, plan_status
+from .ga3c_policy import Rollout, after_step, close_running, default_batch, past_drop, plan_status
 from .ga3c_ranking import best_curve
 from .ga3c_steering import check_model_device, rollout_view
 
@@ -225,14 +225,7 @@ def _roll_out(env, policy, checker: CurveChecker, tips: RampedTips, target_mm: n
             # The environment refuses a step that loses the clearance on its grid; the tips follow it.
             moved = np.any(env.position[running, :3] != before, axis=1)
             moved[moved] = tips.step(running[moved], actions[running[moved]], env, kappa, rate)
-            for rollout in running[~moved].tolist():
-                status[rollout] = Rollout.DEAD_END
-                alive[rollout] = False
-            connect(running[moved])
-            for rollout in running[moved].tolist():
-                if alive[rollout] and (terminated[rollout] or truncated[rollout]):
-                    alive[rollout] = False
-                    status[rollout] = Rollout.NO_SAFE_LANDING if terminated[rollout] else Rollout.STEP_LIMIT
+            after_step(status, alive, running, moved, terminated, truncated, connect)
     close_running(status, first_success_step)
     return status, steps, shortfall
 

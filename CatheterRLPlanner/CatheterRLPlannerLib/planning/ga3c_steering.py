@@ -26,7 +26,7 @@ from .contract import PlanningProblem, PlanResult, Stopwatch
 from .ga3c_cells import nearest_free_view_cell
 from .ga3c_connections import arc_shortfalls, connect_trails, goal_arcs
 from .ga3c_insertions import REAIM_FIRST_SPREAD, REAIM_STREAM, reaim_insertions
-from .ga3c_policy import Rollout, RolloutPolicy, close_running, default_batch, past_drop, plan_status
+from .ga3c_policy import Rollout, after_step, RolloutPolicy, close_running, default_batch, past_drop, plan_status
 from .ga3c_ranking import best_curve
 
 # The fraction of steering rollouts planned from the target back to the entry (see the module
@@ -212,15 +212,7 @@ def _roll_out(env, policy: "RolloutPolicy", checker: CurveChecker, kappa: float,
                                 np.full(len(running), env.step_mm))
             pieces[counts[running[moved]], running[moved]] = piece[moved]
             counts[running[moved]] += 1
-            for index in np.flatnonzero(~moved).tolist():
-                rollout = int(running[index])
-                status[rollout] = Rollout.DEAD_END
-                alive[rollout] = False
-            connect(running[moved])
-            for rollout in running[moved].tolist():
-                if alive[rollout] and (terminated[rollout] or truncated[rollout]):
-                    alive[rollout] = False
-                    status[rollout] = Rollout.NO_SAFE_LANDING if terminated[rollout] else Rollout.STEP_LIMIT
+            after_step(status, alive, running, moved, terminated, truncated, connect)
     close_running(status, first_success_step)
     return status, steps, pieces, counts, shortfall
 
