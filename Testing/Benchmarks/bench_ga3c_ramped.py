@@ -2,9 +2,9 @@
 
     python Testing/Benchmarks/bench_ga3c_ramped.py --untrained DIR --oracle RESULTS --out bench.json
 
-Plans the 3D leave-one-out pairs of ``evaluate --dim 3 --folds all --pairs 20`` (the same grids,
-pairs and seeds) with the ramped GA3C fold models (``ga3c_steer_ramped_3d_fold<N>``) in these
-variants, each at the device's rate:
+Plans the leave-one-out pairs of ``evaluate --dim D --folds all --pairs 20`` (the same grids, pairs
+and seeds) with the ramped GA3C fold models (``ga3c_steer_ramped_<D>d_fold<N>``) in these variants,
+each at the device's rate:
 
 * ``trained``: the fold model, the planner's defaults (64 rollouts, re-aimed insertions);
 * ``untrained``: the same network with fresh weights (``untrained_folds.py --ramped``), the same
@@ -40,8 +40,8 @@ VARIANTS = ("trained", "untrained", "greedy", "untrained_greedy", "trained_k16",
             "untrained_policy_only")
 
 
-def planner_for(variant: str, fold: int, untrained_dir: Path):
-    model = fold_model_path(3, fold, untrained_dir if variant.startswith("untrained") else None, "steer", True)
+def planner_for(variant: str, dim: int, fold: int, untrained_dir: Path):
+    model = fold_model_path(dim, fold, untrained_dir if variant.startswith("untrained") else None, "steer", True)
     options = {"model_path": str(model)}
     if variant.endswith("greedy"):
         options["k"] = 1
@@ -54,22 +54,23 @@ def planner_for(variant: str, fold: int, untrained_dir: Path):
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dim", type=int, choices=(2, 3), default=3)
     parser.add_argument("--rate", type=float, default=0.0014, help="the device's curvature rate bound (mm^-2)")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--folds", default=",".join(str(p) for p in DEFAULT_PATIENT_IDS))
     parser.add_argument("--untrained", required=True, help="folder of the untrained ramped fold models")
-    parser.add_argument("--oracle", required=True, help="a protocol run's evaluation_3d.json at the same rate")
+    parser.add_argument("--oracle", required=True, help="a protocol run's evaluation_<dim>d.json at the same rate")
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     device = default_device().with_overrides(max_curvature_rate_per_mm2=args.rate)
-    config = EvaluationConfig(dim=3, device=device)
+    config = EvaluationConfig(dim=args.dim, device=device)
     oracle = {(o["fold"], o["pair"]): o for o in json.loads(Path(args.oracle).read_text())["oracle"]}
     variants = [v for v in args.variants.split(",") if v]
     records = []
     for fold in (int(f) for f in args.folds.split(",")):
-        grid = fold_grid(fold, config).with_catheter_radius(device.radius_mm)
+        grid = fold_grid(fold, config).with_catheter_radius(device.radius_mm)   # 2D: the slice through the target
         pairs = draw_pairs(grid, config.pairs, config.seed + fold)
-        planners = {variant: planner_for(variant, fold, Path(args.untrained)) for variant in variants}
+        planners = {variant: planner_for(variant, args.dim, fold, Path(args.untrained)) for variant in variants}
         for variant, planner in planners.items():        # compile and load outside the timings
             planner.prepare(grid)
         for index, (entry, target) in enumerate(pairs):

@@ -1,8 +1,11 @@
-"""Training configuration: one dataclass, saved beside every run and every model."""
+"""Training configuration: one dataclass, saved beside every run and every model.
+
+It lives in the model layer because a model card is read here: loading a model rebuilds its
+network from the card's config and refuses a card whose settings are unknown or out of range,
+before any tensor is allocated. How a run uses the settings is training's (:mod:`..training.ga3c`)."""
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import MISSING, asdict, dataclass, field, fields
@@ -187,7 +190,7 @@ class TrainConfig:
             if bad:
                 raise PlannerInputError(f"unknown env settings: {', '.join(sorted(bad))}")
             env = dict(values["env"])
-            for name in ("bend_levels", "kappa_range_per_mm"):       # JSON has lists; the config holds tuples
+            for name in ("bend_levels", "kappa_range_per_mm", "curvature_rate_range_per_mm2"):   # JSON lists -> tuples
                 if isinstance(env.get(name), list):
                     env[name] = tuple(env[name])
             values["env"] = EnvConfig(**env)
@@ -219,8 +222,3 @@ class TrainConfig:
     def save(self, path: str | os.PathLike) -> None:
         from ..io_utils import write_json_atomic
         write_json_atomic(path, self.to_dict())
-
-
-def linear_schedule(start: float, end: float, step: int, anneal_steps: int) -> float:
-    fraction = min(1.0, step / max(1, anneal_steps))
-    return start + (end - start) * fraction

@@ -47,7 +47,7 @@ import torch
 from .. import __version__
 from ..errors import InputReadError, PlannerInputError, TrainingFailedError
 from ..io_utils import atomic_path, write_json_atomic
-from ..model.config import TrainConfig, linear_schedule
+from ..model.config import TrainConfig
 from ..model.model_io import CARD_NAME, MODEL_FORMAT, MODEL_NAME, save_model_weights
 from ..model.network import ActorCritic
 from ..rl.env_base import EnvConfig
@@ -85,6 +85,12 @@ class RunningStats:
         mean = lambda values: float(np.mean(values)) if values else float("nan")
         return {"episodes": self.episodes, "success_rate": mean(self.successes), "mean_return": mean(self.returns),
                 "mean_length": mean(self.lengths)}
+
+
+def linear_schedule(start: float, end: float, step: int, anneal_steps: int) -> float:
+    """A value annealed linearly from ``start`` to ``end`` over ``anneal_steps`` environment steps."""
+    fraction = min(1.0, step / max(1, anneal_steps))
+    return start + (end - start) * fraction
 
 
 def code_version() -> str:
