@@ -510,7 +510,8 @@ def _k_label(records: list[dict]) -> str:
 
 def _action_space_label(records: list[dict]) -> str:
     used = _ga3c_values(records, "action_space")
-    return " and ".join(_ACTION_SPACE_LABELS[space] for space in used) if used else "(not run)"
+    ramped = " (steering the curvature, which ramps at the device's rate)" if _ga3c_values(records, "curvature") else ""
+    return " and ".join(_ACTION_SPACE_LABELS[space] for space in used) + ramped if used else "(not run)"
 
 
 def _fmt(value, spec=".3f") -> str:
@@ -597,9 +598,13 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
              f"{'on' if config.ga3c_reaim_insertions else 'off'}, fallback "
              f"{config.fallback or 'none'}; trajectory conversion '{config.conversion}' (arcs and lattice are "
              f"measured on their exact curves). Device '{device.name}': kappa_max {device.kappa_max_per_mm:g} "
-             f"mm^-1, diameter {device.diameter_mm:g} mm; smoothness index = max curvature / kappa_max. A path is "
+             f"mm^-1, diameter {device.diameter_mm:g} mm"
+             + (f", curvature rate at most {device.rate_per_mm2:g} mm^-2 from a {device.straight_entry_mm:g} mm "
+                "straight entry" if device.ramped else "")
+             + "; smoothness index = max curvature / kappa_max. A path is "
              "**feasible** when its clearance is at least the catheter radius everywhere and its curvature at most "
-             "kappa_max; a planner succeeds only with a feasible path.", "",
+             "kappa_max" + (", changing at most at the device's rate" if device.ramped else "")
+             + "; a planner succeeds only with a feasible path.", "",
              "## The oracle: which pairs have a feasible path at all", "",
              f"The lattice search (budget {config.oracle_budget_s:g} s per pair) found a feasible path on "
              f"**{oracle['solvable']} of {oracle['pairs']}** pairs, proved that **{oracle['unsolvable_proven']}** have "

@@ -227,5 +227,5 @@ def _record_facts(stats: dict) -> dict:
         facts.update(reaim_batches=stats["reaim_batches"], path_from=stats.get("path_from"),
                      chosen_pieces=stats.get("chosen_pieces"))
         if stats.get("curvature") == "ramped":
-            facts["chosen_policy_steps"] = stats.get("chosen_policy_steps")
+            facts.update(curvature="ramped", chosen_policy_steps=stats.get("chosen_policy_steps"))
     return facts
