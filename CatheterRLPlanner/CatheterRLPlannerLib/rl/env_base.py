@@ -361,6 +361,15 @@ def copy_patch(env, centre, pad, ndim, stride_i, stride_j, occupancy, clearance,
 
 
 @numba.njit(cache=True, inline="always")
+def record_idle(env, reward_out, terminated_out, truncated_out, final_length):
+    """The step of an environment whose episode has ended without auto-reset: it stays where it ended."""
+    reward_out[env] = 0.0
+    terminated_out[env] = False
+    truncated_out[env] = False
+    final_length[env] = 0
+
+
+@numba.njit(cache=True, inline="always")
 def record_step(env, reward, terminated, failed, max_steps, steps, episode_return, reward_out, terminated_out,
                  truncated_out, final_return, final_length, final_success):
     """One step's reward and episode bookkeeping; True when the episode ended (reached, failed or

@@ -39,7 +39,7 @@ from ..space.curves import PIECE_WIDTH, piece_point
 from ..space.ramps import PRIMITIVE_KNOTS, PROFILE_WIDTH, RAMP_SUB_MM, connect_profile, entry_state, integrate_knots, \
     primitive_knots
 from ..space.validity import clearance_at_index, point_free
-from .env_base import EnvConfig, next_random, record_step
+from .env_base import EnvConfig, next_random, record_idle, record_step
 from .steer_env import (DP_DEVICE_FEATURES, STATE_SPECS as STEER_STATE_SPECS, SteeringCatheterEnv, _bend_direction,
                         _reset_env, bend_reward, failure_reward, observe_common, step_progress)
 
@@ -248,10 +248,7 @@ def _step_ramped(actions, pad, fractions, axes, arc_tables, occupancy, clearance
     sub_mm = ramp_params[RP_SUB_MM]
     for env in numba.prange(actions.shape[0]):
         if finished[env]:
-            reward_out[env] = 0.0
-            terminated_out[env] = False
-            truncated_out[env] = False
-            final_length[env] = 0
+            record_idle(env, reward_out, terminated_out, truncated_out, final_length)
             continue
         m = map_id[env]
         spacing_m = spacing[m]
@@ -441,16 +438,8 @@ class RampedSteeringEnv(SteeringCatheterEnv):
         return self.observation()
 
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
-        actions = self._checked_actions(actions)
-        maps = self.maps
-        _step_ramped(actions, maps.pad, self.fractions, self.axes, self.arc_tables, maps.occupancy, maps.clearance,
-                     maps.offsets, maps.padded_shape, maps.spacing, maps.catheter_radius_mm, maps.clearance_sure_free,
-                     self.ndim, self.kappa, self.device_params, self.ramp_params, self.step_mm, maps.start_cells,
-                     maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
-                     self.position, self.heading, self.target, self.previous_action, self.steps, self.episode_return,
-                     self.finished, self.max_steps, self.params, self.auto_reset, *self._ramp_arrays(), self.reward,
-                     self.terminated, self.truncated, self.final_return, self.final_length, self.final_success,
-                     self.patch_rows, self.vector, self.action_mask, self._patch_key)
+        _step_ramped(self._checked_actions(actions), *self._step_maps(), self.ramp_params, self.step_mm,
+                     *self._step_episodes(), *self._ramp_arrays(), *self._step_outputs())
         return self._step_result()
 
     def draw_headings(self, envs: Sequence[int], seed: int) -> None:

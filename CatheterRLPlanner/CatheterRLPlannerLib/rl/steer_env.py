@@ -64,8 +64,8 @@ from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
 from ..space.curves import PIECE_WIDTH, connection_piece, piece_point
 from ..space.validity import clearance_at_index, point_free
-from .env_base import (BatchedEnvironmentBase, EnvConfig, copy_patch, next_random, record_step, seed_state,
-                       steering_actions, unflatten_padded, write_direction)
+from .env_base import (BatchedEnvironmentBase, EnvConfig, copy_patch, next_random, record_idle, record_step,
+                       seed_state, steering_actions, unflatten_padded, write_direction)
 
 _DEGENERATE_COS = math.cos(math.radians(20.0))
 _ARC_SAMPLES = 4
@@ -469,11 +469,8 @@ def _step_all(actions, pad, fractions, axes, arc_tables, occupancy, clearance, o
     cone_rad, lookahead_steps = params[8], int(params[9])
     connect_goal = params[10] > 0.0
     for env in numba.prange(actions.shape[0]):
-        if finished[env]:                      # without auto-reset an ended episode stays where it ended
-            reward_out[env] = 0.0
-            terminated_out[env] = False
-            truncated_out[env] = False
-            final_length[env] = 0
+        if finished[env]:
+            record_idle(env, reward_out, terminated_out, truncated_out, final_length)
             continue
         m = map_id[env]
         ps0, ps1, ps2 = padded_shape[m, 0], padded_shape[m, 1], padded_shape[m, 2]
@@ -660,17 +657,27 @@ class SteeringCatheterEnv(BatchedEnvironmentBase):
         return self.observation()
 
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
-        actions = self._checked_actions(actions)
-        maps = self.maps
-        _step_all(actions, maps.pad, self.fractions, self.axes, self.arc_tables, maps.occupancy, maps.clearance,
-                  maps.offsets, maps.padded_shape, maps.spacing, maps.catheter_radius_mm, maps.clearance_sure_free,
-                  self.ndim, self.kappa, self.device_params, maps.start_cells,
-                  maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state, self.map_id,
-                  self.position, self.heading, self.target, self.previous_action, self.steps, self.episode_return,
-                  self.finished, self.max_steps, self.params, self.auto_reset, self.reward, self.terminated,
-                  self.truncated, self.final_return, self.final_length, self.final_success, self.patch_rows, self.vector,
-                  self.action_mask, self._patch_key)
+        _step_all(self._checked_actions(actions), *self._step_maps(), *self._step_episodes(), *self._step_outputs())
         return self._step_result()
+
+    def _step_maps(self) -> tuple:
+        """The step kernels' maps and device arguments, in their order."""
+        maps = self.maps
+        return (maps.pad, self.fractions, self.axes, self.arc_tables, maps.occupancy, maps.clearance, maps.offsets,
+                maps.padded_shape, maps.spacing, maps.catheter_radius_mm, maps.clearance_sure_free, self.ndim,
+                self.kappa, self.device_params)
+
+    def _step_episodes(self) -> tuple:
+        """The step kernels' reset regions and per-environment episode state, in their order."""
+        maps = self.maps
+        return (maps.start_cells, maps.start_ranges, maps.target_cells, maps.target_ranges, self.rng_state,
+                self.map_id, self.position, self.heading, self.target, self.previous_action, self.steps,
+                self.episode_return, self.finished, self.max_steps, self.params, self.auto_reset)
+
+    def _step_outputs(self) -> tuple:
+        """The step kernels' outputs: the step's results, then the observation."""
+        return (self.reward, self.terminated, self.truncated, self.final_return, self.final_length,
+                self.final_success, self.patch_rows, self.vector, self.action_mask, self._patch_key)
 
     def patch_keys(self) -> np.ndarray:
         """(N,) int64: environments with equal keys observe equal patches."""
