@@ -120,7 +120,7 @@ def test_a_reopened_scene_goes_on_with_its_grid_and_device_even_when_moved(modul
     assert fresh.Import()
     logic = module.CatheterRLPlannerLogic(fresh)
     curve = fresh.GetFirstNodeByName(outcome["curves"][0].GetName())
-    # No plan in this session: the profile, the access map and the steering export use the saved ones.
+    # No plan since the scene was reopened: the profile, the access map and the steering export use the saved ones.
     _, _, profile = logic.clearanceProfile(curve)
     grid = outcome["grid"]
     np.testing.assert_array_equal(logic.lastGrid.occupancy, grid.occupancy)
