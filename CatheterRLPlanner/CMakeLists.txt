@@ -2,7 +2,8 @@
 set(MODULE_NAME CatheterRLPlanner)
 
 #-----------------------------------------------------------------------------
-# Every file of the pure-Python core library is installed beside the module script.
+# Every file of the pure-Python core library, and the scene writer beside it, is installed beside the
+# module script.
 set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}.py
   CatheterRLPlannerLib/__init__.py
@@ -50,7 +51,14 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/planning/arcs.py
   CatheterRLPlannerLib/planning/astar.py
   CatheterRLPlannerLib/planning/contract.py
+  CatheterRLPlannerLib/planning/ga3c_cells.py
+  CatheterRLPlannerLib/planning/ga3c_connections.py
+  CatheterRLPlannerLib/planning/ga3c_insertions.py
   CatheterRLPlannerLib/planning/ga3c_planner.py
+  CatheterRLPlannerLib/planning/ga3c_policy.py
+  CatheterRLPlannerLib/planning/ga3c_ramped.py
+  CatheterRLPlannerLib/planning/ga3c_ranking.py
+  CatheterRLPlannerLib/planning/ga3c_steering.py
   CatheterRLPlannerLib/planning/heap.py
   CatheterRLPlannerLib/planning/lattice.py
   CatheterRLPlannerLib/planning/lattice_keys.py
@@ -67,6 +75,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/rl/environments.py
   CatheterRLPlannerLib/rl/grid_env.py
   CatheterRLPlannerLib/rl/gym_env.py
+  CatheterRLPlannerLib/rl/ramped_env.py
   CatheterRLPlannerLib/rl/steer_env.py
   CatheterRLPlannerLib/space/__init__.py
   CatheterRLPlannerLib/space/curves.py
@@ -85,6 +94,7 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/training/ray_agents.py
   CatheterRLPlannerLib/training/trainer.py
   CatheterRLPlannerLib/trajectory.py
+  CatheterRLPlannerMRML/__init__.py
   )
 
 set(MODULE_PYTHON_RESOURCES

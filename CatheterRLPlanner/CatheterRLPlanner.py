@@ -20,8 +20,8 @@ import numpy as np
 
 import slicer
 
-from CatheterRLPlannerLib import scene as mrml
-from CatheterRLPlannerLib.scene import STEERING_ATTRIBUTE, new_headless_scene
+import CatheterRLPlannerMRML as mrml
+from CatheterRLPlannerMRML import STEERING_ATTRIBUTE, new_headless_scene
 from CatheterRLPlannerLib.style import planner_color
 
 try:  # desktop Slicer
@@ -373,7 +373,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
 
     def loadVolume(self, path, name=None, labelMap=False):
         """A volume node from an image file (NIfTI, NRRD, MHA; a DICOM series folder), read with the
-        library's checked readers (``CatheterRLPlannerLib.scene.load_volume``). Works without Slicer's
+        library's checked readers (``CatheterRLPlannerMRML.load_volume``). Works without Slicer's
         GUI, where ``slicer.util.loadVolume`` needs the application."""
         return mrml.load_volume(self.scene, path, name, labelMap)
 
@@ -627,7 +627,7 @@ class CatheterRLPlannerLogic(ScriptedLoadableModuleLogic):
         return mrml.save_scene(self.scene, mrmlPath, self.lastGrid, self.lastDevice)
 
 
-# The console recipe's names (``CatheterRLPlannerLib.scene`` writes the scenes).
+# The console recipe's names (``CatheterRLPlannerMRML`` writes the scenes).
 newHeadlessScene = new_headless_scene
 writeResultScene = mrml.write_result_scene
 

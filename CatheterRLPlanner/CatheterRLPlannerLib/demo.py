@@ -161,11 +161,11 @@ def write_steering(result: dict, device: Device, out_dir: Path) -> str | None:
 
 
 def write_slicer_scene(patient, grid, result: dict, folder: Path, access_surface=None) -> str | None:
-    """A Slicer scene (.mrml with .nrrd, .seg.nrrd, .mrk.json, .tsv) written by :mod:`.scene` through
-    Slicer's MRML (the slicer-core wheel outside desktop Slicer). Returns None, with the reason
-    printed, when Slicer's MRML cannot load here."""
+    """A Slicer scene (.mrml with .nrrd, .seg.nrrd, .mrk.json, .tsv) written by the scene writer beside
+    the core (``CatheterRLPlannerMRML``) through Slicer's MRML (the slicer-core wheel outside desktop
+    Slicer). Returns None, with the reason printed, when Slicer's MRML cannot load here."""
     try:
-        from .scene import write_result_scene
+        from CatheterRLPlannerMRML import write_result_scene
     except ImportError as error:
         print(f"demo: Slicer's MRML cannot load here ({error}); no Slicer scene written", flush=True)
         return None

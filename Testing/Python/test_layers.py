@@ -27,7 +27,7 @@ LAYERS = (
     ("model", ("model",)),
     ("planners", ("planning",)),
     ("experiments", ("training", "evaluation")),
-    ("applications", ("accessibility", "scene", "cli", "demo")),
+    ("applications", ("accessibility", "cli", "demo")),
 )
 
 
@@ -147,15 +147,19 @@ def test_the_checker_sees_an_upward_import(tmp_path, monkeypatch):
     assert _layer_of(f"{PACKAGE}.planning.astar") > _layer_of(f"{PACKAGE}.anatomy.grid")
 
 
-def test_only_the_scene_writer_imports_slicer():
-    """The core never imports Slicer or Qt: only the application floor's scene writer imports
-    ``slicer`` (from slicer-core or desktop Slicer), and no module imports qt."""
+def test_the_core_reaches_slicer_only_through_the_scene_writer_and_only_from_the_demo():
+    """The core never imports Slicer or Qt (test_packaging); its one way to MRML is the scene writer
+    beside it, ``CatheterRLPlannerMRML``, which only the demo imports, inside the function that
+    writes the scene, so that nothing else of the core needs Slicer to load."""
     importers = {}
     for path in sorted(LIB.rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+        top_level = {id(node) for node in tree.body}
+        for node in ast.walk(tree):
             names = ([alias.name for alias in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
-            for name in names:
-                if name.split(".")[0] in ("slicer", "qt", "ctk"):
-                    importers.setdefault(name.split(".")[0], set()).add(str(path.relative_to(LIB)))
-    assert importers == {"slicer": {"scene.py"}}, importers
+            if any(name.split(".")[0] == "CatheterRLPlannerMRML" for name in names):
+                assert id(node) not in top_level, f"{path.relative_to(LIB)} imports the scene writer at module level"
+                importers.setdefault(str(path.relative_to(LIB)), 0)
+                importers[str(path.relative_to(LIB))] += 1
+    assert importers == {"demo.py": 1}, importers

@@ -1,8 +1,10 @@
-"""The Slicer scene writer: the library's results as MRML nodes, and a scene saved with their files.
+"""The Slicer scene writer: the core library's results as MRML nodes, and a scene saved with their files.
 
-The one module of the library that imports Slicer (``slicer``: desktop Slicer, or the Qt-free
-``slicer-core`` wheel), on the application floor: the Slicer module's Logic and the demo write
-their scenes with it; nothing below it imports it. Every function takes the scene it writes into.
+A package beside the core (``CatheterRLPlannerLib``, which never imports Slicer or Qt): this one
+imports Slicer (``slicer``: desktop Slicer, or the Qt-free ``slicer-core`` wheel). The Slicer
+module's Logic and the core's demo write their scenes with it; the demo imports it inside the
+function that writes the scene, so the core runs where Slicer's MRML is missing. Every function
+takes the scene it writes into.
 
 * :func:`new_headless_scene`: a scene with the logics desktop Slicer attaches;
 * volumes (:func:`load_volume`, :func:`add_volume_from_array`), the no-go anatomy as a segmentation
@@ -23,7 +25,7 @@ import numpy as np
 import slicer
 import vtk
 
-from .style import STRUCTURE_COLORS, planner_color
+from CatheterRLPlannerLib.style import STRUCTURE_COLORS, planner_color
 
 TABLE_COLUMNS = ("planner", "pair", "success", "reason", "time_s", "length_mm", "max_curvature_per_mm",
                  "min_clearance_mm", "mean_clearance_mm", "smoothness_index", "feasible")
@@ -72,8 +74,8 @@ def load_volume(scene, path, name=None, label_map=False):
     """A volume node from an image file (NIfTI, NRRD, MHA; a DICOM series folder), read with the
     library's checked readers, in its own IJK-to-RAS geometry. Works without Slicer's GUI, where
     ``slicer.util.loadVolume`` needs the application."""
-    from .anatomy.geometry import ImageGeometry, array_from_sitk
-    from .anatomy.readers import read_image
+    from CatheterRLPlannerLib.anatomy.geometry import ImageGeometry, array_from_sitk
+    from CatheterRLPlannerLib.anatomy.readers import read_image
 
     image = read_image(path, role="label map" if label_map else "volume")
     name = name or os.path.basename(str(path)).split(".")[0]
@@ -208,8 +210,8 @@ def _state_node(scene, create=False):
 def _write_planning_state(scene, mrml_path, grid, device):
     """The grid (a grid folder) and device (a .json) beside the scene, named by the state node
     relative to the scene's folder, so that a reopened scene can go on."""
-    from .anatomy.grid_io import save_grid
-    from .io_utils import write_json_atomic
+    from CatheterRLPlannerLib.anatomy.grid_io import save_grid
+    from CatheterRLPlannerLib.io_utils import write_json_atomic
 
     if grid is None:
         return
@@ -227,8 +229,8 @@ def _write_planning_state(scene, mrml_path, grid, device):
 def read_planning_state(scene):
     """(grid, device or None) from a reopened scene's planning state (:func:`save_scene`), or None
     when it holds none. The grid folder's checksums are verified on loading."""
-    from .anatomy.grid_io import load_grid
-    from .device import load_device
+    from CatheterRLPlannerLib.anatomy.grid_io import load_grid
+    from CatheterRLPlannerLib.device import load_device
 
     node = _state_node(scene)
     if node is None or not node.GetParameter("GridFolder"):
@@ -274,8 +276,8 @@ def write_result_scene(mrml_path, t1_path, grid, trajectories, rows, scene=None,
     points_ras) each), the metrics table, the first trajectory's clearance profile (table and chart),
     when given the accessibility map, and the grid and device (the default one with the grid's
     catheter when none is given)."""
-    from .device import default_device
-    from .trajectory import clearance_profile
+    from CatheterRLPlannerLib.device import default_device
+    from CatheterRLPlannerLib.trajectory import clearance_profile
 
     scene = scene or new_headless_scene()
     device = device or default_device(2.0 * grid.catheter_radius_mm)
