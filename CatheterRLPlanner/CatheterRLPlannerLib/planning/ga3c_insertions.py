@@ -44,6 +44,12 @@ class InsertionSearch:
     best_mm2: list[float]
 
 
+def first_spread(cone_deg: float, kappa: float, chord_mm: float) -> float:
+    """The first batch's spread (rad): REAIM_FIRST_SPREAD times the wider of the training cone and
+    the device's single-arc cone on the chord, asin(kappa D / 2)."""
+    return REAIM_FIRST_SPREAD * max(np.radians(cone_deg), float(np.arcsin(min(1.0, kappa * chord_mm / 2.0))))
+
+
 def reaim_insertions(checker: CurveChecker, insertions: np.ndarray, shortfall: np.ndarray, kinds,
                       starts_mm: np.ndarray, goals_mm: np.ndarray, kappa: float, spread_rad: float,
                       rng: np.random.Generator, planar: bool, connect=None) -> InsertionSearch:

@@ -27,16 +27,15 @@ from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
 from ..rl.ramped_env import CONNECTION_PIECES, ramped_steps
 from ..space.curves import PIECE_WIDTH, CurveChecker
-from ..space.ramps import PRIMITIVE_KNOTS, PROFILE_WIDTH, RAMP_SUB_MM, connect_profiles, entry_state
+from ..space.ramps import CONNECTION_KNOTS, PRIMITIVE_KNOTS, PROFILE_WIDTH, RAMP_SUB_MM, connect_profiles, entry_state
 from .arcs import curve_result
 from .contract import PlanningProblem, PlanResult, Stopwatch
 from .ga3c_connections import chain_shortfalls
-from .ga3c_insertions import REAIM_FIRST_SPREAD, REAIM_STREAM, reaim_insertions
+from .ga3c_insertions import REAIM_STREAM, first_spread, reaim_insertions
 from .ga3c_policy import Rollout, after_step, close_running, default_batch, past_drop, plan_status
 from .ga3c_ranking import best_curve
 from .ga3c_steering import check_model_device, rollout_view
 
-_CONNECTION_KNOTS = 5
 
 
 class RampedTips:
@@ -81,7 +80,7 @@ class RampedTips:
     def connections(self, rollouts: np.ndarray, goal_mm: np.ndarray, kappa: float, rate: float):
         """The ramped connection from each tip to the goal: (within κ_max, pieces (N, W, PIECE_WIDTH),
         their counts, knots (N, 5, PROFILE_WIDTH), their counts)."""
-        knots = np.zeros((len(rollouts), _CONNECTION_KNOTS, PROFILE_WIDTH))
+        knots = np.zeros((len(rollouts), CONNECTION_KNOTS, PROFILE_WIDTH))
         knot_counts = np.zeros(len(rollouts), np.int64)
         pieces = np.empty((len(rollouts), CONNECTION_PIECES, PIECE_WIDTH))
         counts = np.zeros(len(rollouts), np.int64)
@@ -133,8 +132,7 @@ def solve_ramped(planner, problem: PlanningProblem, network, card: dict, view: O
     path_from, search = "rollouts", None
     if not found and batch > 1 and planner.reaim_insertions:
         chord_mm = float(np.linalg.norm(target_mm - entry_mm))
-        spread = REAIM_FIRST_SPREAD * max(np.radians(network.env_config.heading_cone_deg),
-                                          float(np.arcsin(min(1.0, kappa * chord_mm / 2.0))))
+        spread = first_spread(network.env_config.heading_cone_deg, kappa, chord_mm)
         rng = np.random.default_rng([int(problem.seed), REAIM_STREAM])
 
         def connect(headings):
@@ -168,8 +166,9 @@ def solve_ramped(planner, problem: PlanningProblem, network, card: dict, view: O
         knots = profiles.get(chosen)
         start = tips.frames[chosen]
         if knots is None:          # a re-aimed insertion: its one connection from the straight entry
-            start = _insertion_frame(best, straight, planar)
-            knots = _insertion_profile(start, straight, target_mm, kappa, rate, planar)
+            fresh = RampedTips(entry_mm, best[:1, 3:6], straight, planar)
+            _, pieces, counts, connection, connection_counts = fresh.connections(np.arange(1), target_mm, kappa, rate)
+            start, knots = fresh.frames[0], fresh.path(0, pieces[0, :counts[0]], connection[0, :connection_counts[0]])[1]
         profile = {"depth_mm": knots[:, 0], "k1_per_mm": knots[:, 1], "k2_per_mm": knots[:, 2],
                    "u_mm": start[6:9].copy(), "v_mm": start[9:12].copy()}
         # 0 policy steps: the connection from the insertion, planned before the policy's first step.
@@ -229,21 +228,3 @@ def _roll_out(env, policy, checker: CurveChecker, tips: RampedTips, target_mm: n
     close_running(status, first_success_step)
     return status, steps, shortfall
 
-
-def _insertion_frame(chain: np.ndarray, straight: float, planar: bool) -> np.ndarray:
-    """The state at the end of a chain's straight entry (its first piece's start with no entry)."""
-    start = np.zeros(12)
-    heading = chain[0, 3:6]
-    entry_state(chain[0, :3] + straight * heading, heading, planar, start)
-    return start
-
-
-def _insertion_profile(start: np.ndarray, straight: float, target_mm: np.ndarray, kappa: float, rate: float,
-                       planar: bool) -> np.ndarray:
-    """The profile knots of the one ramped connection from ``start`` (straight so far) to the target."""
-    knots = np.zeros((1, _CONNECTION_KNOTS, PROFILE_WIDTH))
-    counts, piece_counts = np.zeros(1, np.int64), np.zeros(1, np.int64)
-    connect_profiles(start[None], np.zeros((1, 2)), np.array([straight]), target_mm, rate, kappa, planar, RAMP_SUB_MM,
-                     knots, counts, np.zeros((1, CONNECTION_PIECES, PIECE_WIDTH)), piece_counts)
-    head = [[0.0, 0.0, 0.0]] + ([[straight, 0.0, 0.0]] if straight > 0 else [])
-    return np.vstack([head, knots[0, 1:counts[0]]])

@@ -25,7 +25,7 @@ from .arcs import curve_result, directions_around
 from .contract import PlanningProblem, PlanResult, Stopwatch
 from .ga3c_cells import nearest_free_view_cell
 from .ga3c_connections import arc_shortfalls, connect_trails, goal_arcs
-from .ga3c_insertions import REAIM_FIRST_SPREAD, REAIM_STREAM, reaim_insertions
+from .ga3c_insertions import REAIM_STREAM, first_spread, reaim_insertions
 from .ga3c_policy import Rollout, after_step, RolloutPolicy, close_running, default_batch, past_drop, plan_status
 from .ga3c_ranking import best_curve
 
@@ -131,8 +131,7 @@ def solve_steering(planner, problem: PlanningProblem, network, card: dict, view:
             path_from = "trail connection"
     if not found and batch > 1 and planner.reaim_insertions:
         chord_mm = float(np.linalg.norm(target_mm - entry_mm))
-        spread = REAIM_FIRST_SPREAD * max(np.radians(network.env_config.heading_cone_deg),
-                                          float(np.arcsin(min(1.0, kappa * chord_mm / 2.0))))
+        spread = first_spread(network.env_config.heading_cone_deg, kappa, chord_mm)
         kinds = (np.arange(first_reversed), np.arange(first_reversed, batch))
         starts_mm = np.where(is_reversed[:, None], target_mm, entry_mm)
         rng = np.random.default_rng([int(problem.seed), REAIM_STREAM])

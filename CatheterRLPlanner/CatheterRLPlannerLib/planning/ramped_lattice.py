@@ -27,13 +27,12 @@ from numba import types
 from numba.typed import Dict
 
 from ..space.curves import PIECE_WIDTH, curve_valid
-from ..space.ramps import PRIMITIVE_KNOTS, PROFILE_WIDTH, connect_profile, entry_state, integrate_knots, primitive_knots
+from ..space.ramps import CONNECTION_KNOTS, PRIMITIVE_KNOTS, PROFILE_WIDTH, connect_profile, entry_state, integrate_knots, primitive_knots
 from .heap import heap_pop, heap_push, new_heap
 from .lattice_keys import (EXHAUSTED, FOUND_OPTIMAL, OUT_OF_BUDGET, bend_direction, clock_s, final_outcome, free_voxel,
                            grown, heading_bin, over_budget)
 
 STATE = 12                  # p, t, u, v
-_CONNECTION_KNOTS = 5
 
 
 @numba.njit(cache=True)
@@ -108,9 +107,9 @@ def ramped_lattice_search(free, clearance, spacing, radius, certify, step, goal,
         nodes += 1
     best_cost = incumbent_cost
     best_node = -1
-    best_knots = np.zeros((_CONNECTION_KNOTS, PROFILE_WIDTH))
+    best_knots = np.zeros((CONNECTION_KNOTS, PROFILE_WIDTH))
     best_count = 0
-    knots = np.zeros((_CONNECTION_KNOTS, PROFILE_WIDTH))
+    knots = np.zeros((CONNECTION_KNOTS, PROFILE_WIDTH))
     pknots = np.zeros((PRIMITIVE_KNOTS, PROFILE_WIDTH))
     cells = int(math.ceil(max(primitive, max_length) / sub_mm)) + 4
     pieces = np.zeros((cells, PIECE_WIDTH))

@@ -36,7 +36,7 @@ import numpy as np
 from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
 from ..space.curves import PIECE_WIDTH, piece_point
-from ..space.ramps import PRIMITIVE_KNOTS, PROFILE_WIDTH, RAMP_SUB_MM, connect_profile, entry_state, integrate_knots, \
+from ..space.ramps import CONNECTION_KNOTS, PRIMITIVE_KNOTS, PROFILE_WIDTH, RAMP_SUB_MM, connect_profile, entry_state, integrate_knots, \
     primitive_knots
 from ..space.validity import clearance_at_index, point_free
 from .env_base import EnvConfig, next_random, record_idle, record_step
@@ -46,7 +46,6 @@ from .steer_env import (DP_DEVICE_FEATURES, STATE_SPECS as STEER_STATE_SPECS, St
 # The slots of ``ramp_params``: the rate range drawn at reset (1/mm^2), the cell of the integration
 # (mm), the depth an episode starts at (mm), and how many times a reset may draw an episode.
 RP_RATE_LOW, RP_RATE_HIGH, RP_SUB_MM, RP_START_DEPTH_MM, RP_RESET_DRAWS = range(5)
-_CONNECTION_KNOTS = 5
 _STEP_SAMPLES = 4           # clearance samples per step and piece, as steer_env's quarter steps
 # A connection integrated into more pieces than this (a ramp of over 500 mm) is not tried.
 CONNECTION_PIECES = 1024
@@ -209,7 +208,7 @@ def _reset_ramped(env, rng_state, start_cells, start_ranges, target_cells, targe
                   clearance, clip_mm, radius_mm, sure_free, frame, curvature, depth, rate):
     low, high = ramp_params[RP_RATE_LOW], ramp_params[RP_RATE_HIGH]
     draws = max(1, int(ramp_params[RP_RESET_DRAWS]))
-    knots = np.empty((_CONNECTION_KNOTS, PROFILE_WIDTH))
+    knots = np.empty((CONNECTION_KNOTS, PROFILE_WIDTH))
     pieces = np.empty((CONNECTION_PIECES, PIECE_WIDTH))
     goal = np.zeros(3)
     for _ in range(draws):
@@ -257,7 +256,7 @@ def _step_ramped(actions, pad, fractions, axes, arc_tables, occupancy, clearance
             voxel += spacing_m[axis]
         voxel /= ndim
         a = actions[env]
-        knots = np.empty((_CONNECTION_KNOTS, PROFILE_WIDTH))
+        knots = np.empty((CONNECTION_KNOTS, PROFILE_WIDTH))
         pieces = np.empty((CONNECTION_PIECES, PIECE_WIDTH))
         walk = frame[env].copy()
         admissible, a1, a2 = aim_of(a, fractions, axes, ndim, walk, kappa[env])

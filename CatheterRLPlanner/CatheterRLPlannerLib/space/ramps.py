@@ -48,6 +48,7 @@ _TINY_KAPPA = 1e-12
 _SHORTEST_MM = 1e-7
 PROFILE_WIDTH = 3          # a knot of the piecewise-linear profile: depth (mm), k1, k2 (1/mm)
 PRIMITIVE_KNOTS = 3        # a ramp towards an aim, then its hold
+CONNECTION_KNOTS = 5       # connect_profile's knots at most
 
 
 @numba.njit(cache=True)
