@@ -88,9 +88,11 @@ set(MODULE_PYTHON_SCRIPTS
   CatheterRLPlannerLib/threads.py
   CatheterRLPlannerLib/training/__init__.py
   CatheterRLPlannerLib/training/agent.py
+  CatheterRLPlannerLib/training/config.py
   CatheterRLPlannerLib/training/ga3c.py
   CatheterRLPlannerLib/training/maps.py
   CatheterRLPlannerLib/training/predictor.py
+  CatheterRLPlannerLib/training/progress.py
   CatheterRLPlannerLib/training/ray_agents.py
   CatheterRLPlannerLib/training/trainer.py
   CatheterRLPlannerLib/trajectory.py

@@ -19,7 +19,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from CatheterRLPlannerLib.model.config import TrainConfig
+from CatheterRLPlannerLib.training.config import TrainConfig
 from CatheterRLPlannerLib.training.ga3c import GA3C
 
 TARGETS = {2: 20_000, 3: 5_000}

@@ -26,7 +26,7 @@ from safetensors.torch import save_file
 from CatheterRLPlannerLib.anatomy.synthetic import two_wall_maze
 from CatheterRLPlannerLib.device import Device
 from CatheterRLPlannerLib.io_utils import write_json_atomic
-from CatheterRLPlannerLib.model.config import TrainConfig
+from CatheterRLPlannerLib.training.config import TrainConfig
 from CatheterRLPlannerLib.model.model_io import card_path_for, default_model_path, load_model
 from CatheterRLPlannerLib.model.network import ActorCritic
 from CatheterRLPlannerLib.planning import PlanningProblem, make_planner

@@ -121,7 +121,7 @@ def reduced_patient(cohort_root):
 
 def small_training_config(**overrides):
     """Small synthetic 2D maps; the shipped models' recipe (the TrainConfig defaults)."""
-    from CatheterRLPlannerLib.model.config import TrainConfig
+    from CatheterRLPlannerLib.training.config import TrainConfig
     from CatheterRLPlannerLib.rl import EnvConfig
 
     values = dict(map_source="synthetic", synthetic_shape=(32, 32), synthetic_maps=6,
@@ -206,7 +206,7 @@ def _straight_steering_model(tmp_path, ndim, action=0, rates=None):
     import torch
     from safetensors.torch import save_file
 
-    from CatheterRLPlannerLib.model.config import TrainConfig
+    from CatheterRLPlannerLib.training.config import TrainConfig
     from CatheterRLPlannerLib.rl import EnvConfig
     from CatheterRLPlannerLib.model.model_io import card_path_for
     from CatheterRLPlannerLib.model.network import ActorCritic

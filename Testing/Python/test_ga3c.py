@@ -12,7 +12,7 @@ import torch
 
 from CatheterRLPlannerLib.cli import main
 from CatheterRLPlannerLib.errors import InputReadError, PlannerInputError
-from CatheterRLPlannerLib.model.config import TrainConfig
+from CatheterRLPlannerLib.training.config import TrainConfig
 from CatheterRLPlannerLib.rl import EnvConfig
 from CatheterRLPlannerLib.model.model_io import CARD_NAME, MODEL_NAME, load_model
 from CatheterRLPlannerLib.training.ga3c import CHECKPOINT_NAME, GA3C, evaluate_policy
@@ -155,3 +155,16 @@ def test_sequence_forward_matches_step_by_step(ndim):
         if t < steps - 1:
             keep = (~done[t]).float().unsqueeze(1)
             h, c = h * keep, c * keep
+
+
+def test_a_resumed_runs_progress_log_drops_the_rows_after_its_checkpoint(tmp_path):
+    from CatheterRLPlannerLib.training.progress import append_row, trim_rows
+
+    path = tmp_path / "progress.csv"
+    for steps in (1000, 2000, 3000):
+        append_row(path, {"env_steps": steps, "success_rate": steps / 1e4})
+    trim_rows(path, 2000)
+    lines = path.read_text(encoding="utf-8").splitlines()
+    assert lines == ["env_steps,success_rate", "1000,0.1", "2000,0.2"]
+    trim_rows(tmp_path / "absent.csv", 0)                  # nothing logged yet: nothing to trim
+    assert not (tmp_path / "absent.csv").exists()

@@ -150,7 +150,7 @@ SHIPPED_STEER_OVER_RANDOM = 1.4
 
 def _check_holdout_success(card: dict, network, cohort_root) -> None:
     """The card's held-out greedy success clears the bar of its action space."""
-    from CatheterRLPlannerLib.model.config import TrainConfig
+    from CatheterRLPlannerLib.training.config import TrainConfig
     from CatheterRLPlannerLib.training.ga3c import evaluate_policy
     from CatheterRLPlannerLib.training.maps import holdout_maps
 

@@ -407,7 +407,7 @@ def test_hard_starts_never_begin_where_the_goal_connection_already_succeeds(ndim
 
 
 def test_training_maps_at_several_diameters():
-    from CatheterRLPlannerLib.model.config import TrainConfig
+    from CatheterRLPlannerLib.training.config import TrainConfig
     from CatheterRLPlannerLib.training.maps import describe_maps, training_maps
 
     config = TrainConfig(map_source="synthetic", synthetic_maps=2, catheter_diameters_mm=(1.0, 3.0),

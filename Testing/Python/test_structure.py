@@ -18,9 +18,7 @@ CATHETER_FIELDS = {"kappa_max_per_mm", "kappa_max", "diameter_mm", "catheter_dia
 MAX_CLASS_LINES = 400
 MAX_FUNCTION_LINES = 120
 # Today's larger units and their sizes: a ceiling each, to be split, never to grow.
-LARGER_UNITS = {
-    "CatheterRLPlannerLib/training/ga3c.py:GA3C": 420,
-}
+LARGER_UNITS: dict[str, int] = {}
 
 
 def _tree(path: Path) -> ast.AST:

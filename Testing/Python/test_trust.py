@@ -23,7 +23,7 @@ from CatheterRLPlannerLib.anatomy.build import GridConfig, build_grid
 from CatheterRLPlannerLib.anatomy.grid_io import load_grid, save_grid
 from CatheterRLPlannerLib.anatomy.readers import check_image_complete, read_image
 from CatheterRLPlannerLib.cli import main
-from CatheterRLPlannerLib.errors import InputReadError
+from CatheterRLPlannerLib.errors import InputReadError, PlannerInputError
 
 CLI = [sys.executable, "-m", "CatheterRLPlannerLib.cli"]
 
@@ -337,19 +337,47 @@ def _edit_card(model_path, change):
 @pytest.mark.parametrize("change, message", [
     (lambda c: {k: v for k, v in c.items() if k != "config"}, "holds no training config"),
     (lambda c: [c], "holds no training config"),
-    (lambda c: {**c, "config": {**c["config"], "colour": "blue"}}, "unknown training settings: colour"),
     (lambda c: {**c, "config": {**c["config"], "network": {**c["config"]["network"], "fc_size": 10_000_000}}},
      "fc_size must be in"),
     (lambda c: {**c, "config": {**c["config"], "network": {**c["config"]["network"], "fc_size": 64}}},
      "has shape"),
-    (lambda c: {**c, "config": {**c["config"], "learning_rate": "fast"}}, "learning_rate must be a finite number"),
+    (lambda c: {**c, "config": {**c["config"], "network": {**c["config"]["network"], "depth": 9}}},
+     "unknown network settings: depth"),
+    (lambda c: {**c, "config": {**c["config"], "env": {**c["config"]["env"], "colour": "blue"}}},
+     "unknown env settings: colour"),
+    (lambda c: {**c, "config": {**c["config"], "env": {**c["config"]["env"], "clearance_clip_mm": "far"}}},
+     "clearance_clip_mm must be a finite number"),
+    (lambda c: {**c, "config": {**c["config"], "map_source": "moon"}}, "map_source must be"),
+    (lambda c: {**c, "config": {**c["config"], "grid_spacing_mm": -2}}, "grid_spacing_mm must be positive"),
+    (lambda c: {**c, "config": {**c["config"], "catheter_diameters_mm": [0, 3]}}, "catheter_diameters_mm must be"),
 ])
 def test_a_hostile_model_card_is_one_line(model_copy, change, message):
+    """Everything a planner reads from a card (its model part) is refused when wrong."""
     from CatheterRLPlannerLib.model.model_io import load_model
 
     _edit_card(model_copy, change)
     with pytest.raises(InputReadError, match=message):
         load_model(model_copy)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda c: {**c, "colour": "blue"}, "unknown training settings: colour"),
+    (lambda c: {**c, "learning_rate": "fast"}, "learning_rate must be a finite number"),
+    (lambda c: {**c, "agents": 10 ** 6}, "agents must be in"),
+])
+def test_a_cards_training_settings_are_refused_where_training_reads_them(model_copy, change, message):
+    """A card's training-only settings are training's (a resumed run reads them back); a planner
+    does not read them, and loads the model."""
+    from CatheterRLPlannerLib.model.model_io import card_path_for, load_model
+    from CatheterRLPlannerLib.training.config import TrainConfig
+
+    card = json.loads(card_path_for(model_copy).read_text(encoding="utf-8"))
+    TrainConfig.from_dict(card["config"])                      # the shipped card reads back whole
+    with pytest.raises(PlannerInputError, match=message):
+        TrainConfig.from_dict(change(card["config"]))
+    _edit_card(model_copy, lambda c: {**c, "config": change(c["config"])})
+    network, _ = load_model(model_copy)
+    assert network is not None
 
 
 @pytest.mark.parametrize("mutate, message", [

@@ -25,7 +25,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..model.config import TrainConfig
+    from ..training.config import TrainConfig
     from ..training.ga3c import GA3C
 
     run_dir = Path(args.out)

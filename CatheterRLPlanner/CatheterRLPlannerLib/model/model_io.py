@@ -1,8 +1,8 @@
 """Model I/O: trained GA3C models on disk, their cards, and where the shipped ones live.
 
 A model is a ``.safetensors`` file of the :class:`.network.ActorCritic` weights (never a pickle)
-and a JSON card beside it that holds the training config (:class:`.config.TrainConfig`) the network
-is rebuilt from. Planners load models through this module and never import the trainer.
+and a JSON card beside it that holds the training config the model was trained with; the network
+is rebuilt from its model part (:class:`.config.ModelConfig`). Planners load models through this module and never import the trainer.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import torch
 from ..errors import InputReadError, PlannerInputError
 from ..io_utils import atomic_path
 from ..resources import models_dir
-from .config import TrainConfig
+from .config import ModelConfig
 from .network import ActorCritic
 
 MODEL_NAME = "model.safetensors"
@@ -81,7 +81,7 @@ def load_model(model_path: str | os.PathLike) -> tuple[ActorCritic, dict]:
     if not isinstance(card, dict) or not isinstance(card.get("config"), dict):
         raise InputReadError(f"model card '{card_path}' holds no training config (a 'config' object)")
     try:
-        config = TrainConfig.from_dict(card["config"])
+        config = ModelConfig.from_settings(card["config"])
     except PlannerInputError as error:
         raise InputReadError(f"model card '{card_path}': {error}") from None
     network = ActorCritic(config.env, config.network)

@@ -47,7 +47,8 @@ import torch
 from .. import __version__
 from ..errors import InputReadError, PlannerInputError, TrainingFailedError
 from ..io_utils import atomic_path, write_json_atomic
-from ..model.config import TrainConfig
+from .config import TrainConfig
+from .progress import PROGRESS_NAME, append_row, trim_rows
 from ..model.model_io import CARD_NAME, MODEL_FORMAT, MODEL_NAME, save_model_weights
 from ..model.network import ActorCritic
 from ..rl.env_base import EnvConfig
@@ -160,7 +161,7 @@ class GA3C:
         try:
             if resume:
                 self._load_checkpoint()
-                self._trim_progress()
+                trim_rows(self.run_dir / PROGRESS_NAME, self.counters["env_steps"])
             elif (self.run_dir / CHECKPOINT_NAME).exists():
                 raise PlannerInputError(f"'{self.run_dir}' already holds a training run; use --resume to continue "
                                         "it or choose another --out")
@@ -319,25 +320,6 @@ class GA3C:
             self.restore_env[agent_id] = True
         self.resumed_from_step = int(self.counters["env_steps"])
 
-    def _trim_progress(self) -> None:
-        """Drop the progress rows logged after the checkpoint a resumed run continues from, so that
-        progress.csv never goes backwards in steps or time."""
-        import csv
-
-        path = self.run_dir / "progress.csv"
-        if not path.exists():
-            return
-        with open(path, newline="", encoding="utf-8") as handle:
-            rows = list(csv.DictReader(handle))
-            fields = list(rows[0]) if rows else []
-        kept = [row for row in rows if float(row.get("env_steps", 0) or 0) <= self.counters["env_steps"]]
-        if len(kept) == len(rows):
-            return
-        with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as handle:
-            writer = csv.DictWriter(handle, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(kept)
-
     # --- logging ------------------------------------------------------------------------------
     def _log(self, writer, csv_path: Path, elapsed_s: float, window_steps: int, window_s: float) -> dict:
         stats = self.stats.summary()
@@ -351,11 +333,7 @@ class GA3C:
                "trainer_batch": self.config.segments_per_update * self.n_envs * self.config.t_max,
                "temperature": self.temperature(), "dropout": self.dropout(),
                "agent_restarts": self.counters["agent_restarts"], **self.loss_stats}
-        new_file = not csv_path.exists()
-        with open(csv_path, "a", encoding="utf-8") as handle:
-            if new_file:
-                handle.write(",".join(row) + "\n")
-            handle.write(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row.values()) + "\n")
+        append_row(csv_path, row)
         if writer is not None:
             for key, value in row.items():
                 if isinstance(value, (int, float)) and key != "wall_time_s" and math.isfinite(value):
@@ -433,7 +411,7 @@ class GA3C:
                 self._restart_dead_agents()
                 now = time.perf_counter()
                 if now - last_log >= config.log_seconds:
-                    self._log(writer, self.run_dir / "progress.csv", now - started,
+                    self._log(writer, self.run_dir / PROGRESS_NAME, now - started,
                               self.counters["env_steps"] - last_steps, now - last_log)
                     last_log, last_steps = now, self.counters["env_steps"]
                 if now - last_checkpoint >= config.checkpoint_minutes * 60:
@@ -460,7 +438,7 @@ class GA3C:
                 buffers.close(unlink=True)
             why = stop_reason if self.counters["env_steps"] else "no step was trained"
             raise TrainingFailedError(f"training failed ({why}); no model was exported")
-        row = self._log(writer, self.run_dir / "progress.csv", 0.0, 0, 1.0)
+        row = self._log(writer, self.run_dir / PROGRESS_NAME, 0.0, 0, 1.0)
         self.save_checkpoint()
         summary = {"stop_reason": stop_reason, "agents_as": "ray actors" if self.ray_address is not None else "processes",
                    **self.counters, **{k: row[k] for k in

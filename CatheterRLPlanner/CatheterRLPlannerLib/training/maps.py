@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ..anatomy.grid import OccupancyGrid
 from ..anatomy.synthetic import synthetic_map
-from ..model.config import TrainConfig
+from .config import TrainConfig
 
 
 def training_maps(config: TrainConfig) -> list[OccupancyGrid]:
