@@ -1,5 +1,6 @@
 """A per-object preparation cache, one object at a time (a planner's arrays for its grid, the
-renderer's surfaces)."""
+renderer's surfaces). It is on the foundation floor because both the renderer and the planners,
+which sit above it, use it."""
 
 
 class PreparedGrids:

@@ -3,6 +3,7 @@
 A plan rolls K copies of the policy out at once (:mod:`.ga3c_planner`); :class:`RolloutPolicy`
 acts for all of them with one forward pass per step, and :class:`Rollout` is each one's state.
 The cell-move rollouts are :mod:`.ga3c_cells`, the steering ones :mod:`.ga3c_steering`.
+:func:`check_model_device` refuses a model for a device it was not trained for.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import enum
 import numpy as np
 import torch
 
+from ..errors import PlannerInputError
 from .contract import PlanStatus
 
 # Rollouts per plan: one batch of states per step; 4096 is 64 times the steering default. A steering
@@ -167,3 +169,43 @@ def close_running(status: list[Rollout], first_success_step: int | None) -> None
     for rollout, state in enumerate(status):
         if state is Rollout.RUNNING:
             status[rollout] = Rollout.STEP_LIMIT if first_success_step is None else Rollout.DROPPED
+
+
+def check_model_device(card: dict, device, path) -> float:
+    """The device's κ_max, refused (with the model's range) when the model ``path`` (its card) was not
+    trained for the device."""
+    env = card.get("config", {}).get("env", {})
+    kappa = float(device.kappa_max_per_mm)
+    if env.get("kappa_range_per_mm"):
+        low, high = (float(v) for v in env["kappa_range_per_mm"])
+        trained = f"{low:g} to {high:g} mm^-1"
+    else:
+        # A model trained at one limit bends at any smaller one: its actions are fractions of
+        # the limit, and it has bent at every fraction down to the smallest bend level.
+        low, high = 0.0, float(env.get("kappa_max_per_mm", 0.0))
+        trained = f"up to {high:g} mm^-1"
+    if not (kappa > 0 and low * (1 - 1e-6) <= kappa <= high * (1 + 1e-6)):
+        raise PlannerInputError(f"the GA3C model '{path}' was trained for kappa_max {trained}; the device's is "
+                                f"{kappa:g} mm^-1 (plan with --planner lattice or arcs, or train a model for it)")
+    rates = env.get("curvature_rate_range_per_mm2")
+    if device.ramped and not rates:
+        # Its arcs change curvature at once; ramped afterwards, its paths are no longer the policy's.
+        raise PlannerInputError(f"the GA3C model '{path}' was trained for curves whose curvature may jump (no "
+                                f"curvature rate bound, no straight entry); the device bounds the rate at "
+                                f"{device.rate_per_mm2:g} mm^-2 with a {device.straight_entry_mm:g} mm straight "
+                                "entry (plan with --planner arcs or lattice, or with a model trained for rates)")
+    if rates:
+        low, high = (float(v) for v in rates)
+        if not device.ramped:
+            raise PlannerInputError(f"the GA3C model '{path}' steers a curvature that ramps (trained for rates "
+                                    f"{low:g} to {high:g} mm^-2); the device's curvature may jump (give it "
+                                    "--max-curvature-rate, or plan with the steering model)")
+        if not low * (1 - 1e-6) <= device.rate_per_mm2 <= high * (1 + 1e-6):
+            raise PlannerInputError(f"the GA3C model '{path}' was trained for curvature rates {low:g} to {high:g} "
+                                    f"mm^-2; the device's is {device.rate_per_mm2:g} mm^-2 (plan with --planner "
+                                    "lattice or arcs, or train a model for it)")
+    diameters = card.get("config", {}).get("catheter_diameters_mm")
+    if diameters and not min(diameters) - 1e-6 <= device.diameter_mm <= max(diameters) + 1e-6:
+        raise PlannerInputError(f"the GA3C model '{path}' was trained for catheter diameters {min(diameters):g} to "
+                                f"{max(diameters):g} mm; the device's is {device.diameter_mm:g} mm")
+    return kappa

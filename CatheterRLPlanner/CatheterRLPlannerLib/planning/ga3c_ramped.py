@@ -27,14 +27,15 @@ from ..anatomy.grid import OccupancyGrid
 from ..errors import PlannerInputError
 from ..rl.ramped_env import CONNECTION_PIECES, ramped_steps
 from ..space.curves import PIECE_WIDTH, CurveChecker
-from ..space.ramps import CONNECTION_KNOTS, PRIMITIVE_KNOTS, PROFILE_WIDTH, RAMP_SUB_MM, connect_profiles, entry_state
+from ..space.ramps import (CONNECTION_KNOTS, PRIMITIVE_KNOTS, PROFILE_WIDTH, RAMP_SUB_MM, connect_profiles, entry_state,
+                           straight_entry_cells_mm)
 from .arcs import curve_result
 from .contract import PlanningProblem, PlanResult, Stopwatch
 from .ga3c_connections import chain_shortfalls
 from .ga3c_insertions import REAIM_STREAM, first_spread, reaim_insertions
-from .ga3c_policy import Rollout, after_step, close_running, default_batch, past_drop, plan_status
+from .ga3c_policy import Rollout, after_step, check_model_device, close_running, default_batch, past_drop, plan_status
 from .ga3c_ranking import best_curve
-from .ga3c_steering import check_model_device, rollout_view
+from .ga3c_steering import rollout_view
 
 
 
@@ -107,8 +108,7 @@ def solve_ramped(planner, problem: PlanningProblem, network, card: dict, view: O
     device = problem.resolved_device
     kappa = check_model_device(card, device, planner.model_file(ndim, device.ramped))
     rate = float(device.rate_per_mm2)
-    # The straight entry in whole cells of the ramps' integration (a little longer, never shorter), as the lattice's.
-    straight = math.ceil(device.straight_entry_mm / RAMP_SUB_MM - 1e-9) * RAMP_SUB_MM
+    straight = straight_entry_cells_mm(device)
     batch = default_batch(planner, "steer", ndim)
     checker = planner.prepared.get(grid, CurveChecker)
     env, view, factor, frame = rollout_view(planner, problem, network, view, factor, batch)

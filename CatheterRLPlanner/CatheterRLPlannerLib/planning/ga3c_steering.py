@@ -26,7 +26,8 @@ from .contract import PlanningProblem, PlanResult, Stopwatch
 from .ga3c_cells import nearest_free_view_cell
 from .ga3c_connections import arc_shortfalls, connect_trails, goal_arcs
 from .ga3c_insertions import REAIM_STREAM, first_spread, reaim_insertions
-from .ga3c_policy import Rollout, after_step, RolloutPolicy, close_running, default_batch, past_drop, plan_status
+from .ga3c_policy import (Rollout, after_step, RolloutPolicy, check_model_device, close_running, default_batch,
+                          past_drop, plan_status)
 from .ga3c_ranking import best_curve
 
 # The fraction of steering rollouts planned from the target back to the entry (see the module
@@ -249,41 +250,3 @@ def _cover_device_cone(env, seed: int, kappa: float, first_reversed: int, entry_
                        np.repeat(np.asarray(goal)[None], len(chosen), 0), headings[:, :ndim])
 
 
-def check_model_device(card: dict, device, path) -> float:
-    """The device's κ_max, refused (with the model's range) when the model ``path`` (its card) was not
-    trained for the device."""
-    env = card.get("config", {}).get("env", {})
-    kappa = float(device.kappa_max_per_mm)
-    if env.get("kappa_range_per_mm"):
-        low, high = (float(v) for v in env["kappa_range_per_mm"])
-        trained = f"{low:g} to {high:g} mm^-1"
-    else:
-        # A model trained at one limit bends at any smaller one: its actions are fractions of
-        # the limit, and it has bent at every fraction down to the smallest bend level.
-        low, high = 0.0, float(env.get("kappa_max_per_mm", 0.0))
-        trained = f"up to {high:g} mm^-1"
-    if not (kappa > 0 and low * (1 - 1e-6) <= kappa <= high * (1 + 1e-6)):
-        raise PlannerInputError(f"the GA3C model '{path}' was trained for kappa_max {trained}; the device's is "
-                                f"{kappa:g} mm^-1 (plan with --planner lattice or arcs, or train a model for it)")
-    rates = env.get("curvature_rate_range_per_mm2")
-    if device.ramped and not rates:
-        # Its arcs change curvature at once; ramped afterwards, its paths are no longer the policy's.
-        raise PlannerInputError(f"the GA3C model '{path}' was trained for curves whose curvature may jump (no "
-                                f"curvature rate bound, no straight entry); the device bounds the rate at "
-                                f"{device.rate_per_mm2:g} mm^-2 with a {device.straight_entry_mm:g} mm straight "
-                                "entry (plan with --planner arcs or lattice, or with a model trained for rates)")
-    if rates:
-        low, high = (float(v) for v in rates)
-        if not device.ramped:
-            raise PlannerInputError(f"the GA3C model '{path}' steers a curvature that ramps (trained for rates "
-                                    f"{low:g} to {high:g} mm^-2); the device's curvature may jump (give it "
-                                    "--max-curvature-rate, or plan with the steering model)")
-        if not low * (1 - 1e-6) <= device.rate_per_mm2 <= high * (1 + 1e-6):
-            raise PlannerInputError(f"the GA3C model '{path}' was trained for curvature rates {low:g} to {high:g} "
-                                    f"mm^-2; the device's is {device.rate_per_mm2:g} mm^-2 (plan with --planner "
-                                    "lattice or arcs, or train a model for it)")
-    diameters = card.get("config", {}).get("catheter_diameters_mm")
-    if diameters and not min(diameters) - 1e-6 <= device.diameter_mm <= max(diameters) + 1e-6:
-        raise PlannerInputError(f"the GA3C model '{path}' was trained for catheter diameters {min(diameters):g} to "
-                                f"{max(diameters):g} mm; the device's is {device.diameter_mm:g} mm")
-    return kappa

@@ -47,7 +47,7 @@ from ..prepared import PreparedGrids
 from ..errors import PlannerInputError
 from ..space.curves import (DEFAULT_CHECK_STEP_MM, PIECE_WIDTH, CurveChecker, connection_piece, curve_valid,
                             piece_heading, piece_point, point_valid_mm)
-from ..space.ramps import RAMP_SUB_MM
+from ..space.ramps import RAMP_SUB_MM, straight_entry_cells_mm
 from .arcs import ArcsPlanner, curve_result, profile_for
 from .contract import SAFEST_LENGTH_RATIO, PlanningProblem, PlanResult, PlanStatus, Stopwatch
 from .heap import heap_pop, heap_push, new_heap
@@ -370,8 +370,7 @@ class LatticePlanner:
         (:mod:`.ramped_lattice`), from the end of the straight entry at each start heading."""
         device = problem.resolved_device
         planar = checker.ndim == 2
-        # The straight entry in whole cells of the ramps' integration (a little longer, never shorter).
-        straight = math.ceil(device.straight_entry_mm / RAMP_SUB_MM - 1e-9) * RAMP_SUB_MM
+        straight = straight_entry_cells_mm(device)
         if straight > 0:           # headings whose straight run leaves the free space are left out
             runs = np.zeros((len(headings), 1, PIECE_WIDTH))
             runs[:, 0, :3], runs[:, 0, 3:6], runs[:, 0, 10] = entry, headings, straight

@@ -447,6 +447,12 @@ def ramp_chains(pieces, counts, goal, rate, straight_mm, kappa_max, planar, sub_
     return out, out_counts, lengths
 
 
+def straight_entry_cells_mm(device, sub_mm: float = RAMP_SUB_MM) -> float:
+    """The device's straight entry in whole cells of the ramps' integration: a little longer than
+    asked, never shorter, so that searches and rollouts start their ramps on a cell boundary."""
+    return math.ceil(device.straight_entry_mm / sub_mm - 1e-9) * sub_mm
+
+
 def ramp_width(counts: np.ndarray, kappa_max: float, rate: float, straight_mm: float, sub_mm: float = RAMP_SUB_MM,
                ) -> int:
     """Rows enough for any ramped chain of at most ``counts.max()`` pieces: each ramp spans at most
