@@ -48,6 +48,7 @@ from scipy.interpolate import CubicSpline
 from scipy.linalg import solveh_banded
 
 from .anatomy.grid import LABELS, OccupancyGrid
+from .anatomy.structures import NOGO_STRUCTURES, structure_trees
 from .device import CURVATURE_ABSOLUTE_TOLERANCE_PER_MM, CURVATURE_RELATIVE_TOLERANCE, RATE_RELATIVE_TOLERANCE
 from .errors import PlannerInputError
 from .options import CONVERSIONS, DEFAULT_CONVERSION  # noqa: F401  (the conversions' names, re-exported)
@@ -60,6 +61,8 @@ DEFAULT_STEP_MM = 1.0
 # of GiB); above 10 mm the curvature of a bend is no longer resolved.
 MIN_STEP_MM = 0.01
 MAX_STEP_MM = 10.0
+# A margin kept to within this (mm) is kept: the k-d tree distances' rounding, not anatomy.
+MARGIN_TOLERANCE_MM = 1e-6
 _DENSE_SAMPLES_PER_SEGMENT = 32
 # Bending stiffness of the corridor fit as a length: wiggles shorter than this are smoothed away
 # unless the corridor forbids it. Long against a cell, short against a 71 mm bend radius.
@@ -249,6 +252,10 @@ class TrajectoryMetrics:
     curvature_rate_limit_per_mm2: float | None = None    # None: the device's curvature may jump
     straight_entry_mm: float = 0.0
     straight_entry_bend_per_mm: float = 0.0               # the largest curvature over the straight entry
+    # How far the axis comes inside radius + margin of a no-go structure by exact distance to its
+    # voxel centres (the clearance map is interpolated between them), and which structure.
+    margin_shortfall_mm: float = 0.0
+    margin_shortfall_structure: str | None = None
 
     def to_dict(self) -> dict:
         """The metrics as JSON-safe values (an infinite smoothness index, a rigid needle's bend, is None)."""
@@ -266,6 +273,17 @@ class TrajectoryMetrics:
     def straight_entry_kept(self) -> bool:
         return bool(self.straight_entry_bend_per_mm <= CURVATURE_ABSOLUTE_TOLERANCE_PER_MM)
 
+    @property
+    def margins_kept(self) -> bool:
+        return bool(self.margin_shortfall_mm <= MARGIN_TOLERANCE_MM)
+
+    @property
+    def short_of_a_margin_only(self) -> bool:
+        """Whether the path breaks no constraint but a no-go margin by exact distance."""
+        return bool(not self.margins_kept and self.collision_free
+                    and curvature_within_limit(self.max_curvature_per_mm, self.kappa_max_per_mm)
+                    and self.rate_within_limit and self.straight_entry_kept)
+
     def constraint_failure(self, catheter_radius_mm: float) -> str:
         """Which feasibility constraint the trajectory breaks, in words; empty when feasible."""
         problems = []
@@ -280,6 +298,9 @@ class TrajectoryMetrics:
         if not self.straight_entry_kept:
             problems.append(f"curvature {self.straight_entry_bend_per_mm:.4f} 1/mm within the straight entry's "
                             f"first {self.straight_entry_mm:g} mm")
+        if not self.margins_kept:
+            problems.append(f"{self.margin_shortfall_mm:.2f} mm inside the {self.margin_shortfall_structure}'s "
+                            "margin by exact distance to its voxels")
         return "; ".join(problems)
 
 
@@ -317,9 +338,11 @@ def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None
         radius = grid.catheter_radius_mm if catheter_radius_mm is None else catheter_radius_mm
         min_clearance, mean_clearance = float(clearance.min()), float(clearance.mean())
         collision_free = bool(min_clearance >= radius - 1e-6)
+        shortfall, short_of = margin_shortfall_mm(grid, points) if collision_free else (0.0, None)
     else:
         min_clearance = mean_clearance = float("nan")
         collision_free = False
+        shortfall, short_of = 0.0, None
     within = curvature_within_limit(max_curvature, kappa_max_per_mm)
     if kappa_max_per_mm > 0:
         smoothness = max_curvature / kappa_max_per_mm
@@ -332,9 +355,54 @@ def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None
                                 point_count=len(points), max_curvature_rate_per_mm2=float(rates.max(initial=0.0)),
                                 curvature_rate_limit_per_mm2=(None if rate_limit_per_mm2 is None
                                                               else float(rate_limit_per_mm2)),
-                                straight_entry_mm=float(straight_entry_mm), straight_entry_bend_per_mm=straight_bend)
-    metrics.feasible = bool(collision_free and within and metrics.rate_within_limit and metrics.straight_entry_kept)
+                                straight_entry_mm=float(straight_entry_mm), straight_entry_bend_per_mm=straight_bend,
+                                margin_shortfall_mm=round(float(shortfall), 4), margin_shortfall_structure=short_of)
+    metrics.feasible = bool(collision_free and within and metrics.rate_within_limit and metrics.straight_entry_kept
+                            and metrics.margins_kept)
     return metrics
+
+
+# The exact margin check reads the axis at most this far apart: by the distance's Lipschitz bound,
+# a point between two samples is at most half of it nearer a structure than the nearer sample.
+EXACT_SAMPLE_MM = 0.1
+
+
+def margin_shortfall_mm(grid: OccupancyGrid, points_ras: np.ndarray) -> tuple[float, str | None]:
+    """How far (mm) the axis through ``points_ras`` comes inside the catheter radius plus a no-go
+    structure's margin, by exact distance to the structure's voxel centres (k-d trees, not the
+    interpolated clearance map), and which structure: (0.0, None) when every margin is kept.
+
+    The polyline is read every :data:`EXACT_SAMPLE_MM` at most and each distance lowered by half of
+    that, so the answer holds along the whole polyline. Only samples the no-go map puts within a
+    voxel diagonal of the threshold are looked up: the map, exact at voxel centres and 1-Lipschitz,
+    is never off by more than that."""
+    points = np.asarray(points_ras, float).reshape(-1, 3)
+    if len(points) > 1:
+        gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        splits = np.maximum(1, np.ceil(gaps / EXACT_SAMPLE_MM).astype(np.int64))
+        per_sample = np.repeat(splits, splits)
+        fractions = (np.arange(per_sample.size) - np.repeat(np.cumsum(splits) - splits, splits)) / per_sample
+        dense = np.vstack([np.repeat(points[:-1], splits, axis=0)
+                           + np.repeat(points[1:] - points[:-1], splits, axis=0) * fractions[:, None], points[-1:]])
+        half_gap = 0.5 * float((gaps / splits).max())
+    else:
+        dense, half_gap = points, 0.0
+    radius = float(grid.catheter_radius_mm)
+    diagonal = float(np.linalg.norm(grid.spacing_mm))
+    near = dense[clearance_along(grid, dense, nogo=True) < radius + half_gap + diagonal]
+    worst, name = 0.0, None
+    if not len(near):
+        return worst, name
+    margins = grid.margins_mm
+    for structure, tree in structure_trees(grid, NOGO_STRUCTURES).items():
+        if tree is None:
+            continue
+        reach = radius + float(margins.get(structure, 0.0)) + half_gap
+        distance = float(tree.query(near, k=1, distance_upper_bound=reach + 1e-6)[0].min())
+        short = reach - distance
+        if short > worst:
+            worst, name = short, structure
+    return worst, name
 
 
 def check_step_mm(step_mm: float) -> None:

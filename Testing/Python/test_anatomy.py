@@ -90,8 +90,9 @@ def test_every_feasible_path_keeps_each_structures_margin_and_crosses_nothing(gr
             distances = structure_distances_mm(grid7, points)
             for name in NOGO_STRUCTURES:
                 if distances.get(name) is not None:
-                    # The map is interpolated between voxel centres: a quarter voxel of tolerance.
-                    assert distances[name] >= radius + grid7.margins_mm[name] - 0.5, (name, distances[name])
+                    # Exactly: the measurement plans again, with margins raised, a path the
+                    # interpolated map certifies but the exact distance does not.
+                    assert distances[name] >= radius + grid7.margins_mm[name] - 1e-6, (name, distances[name])
             ijk = np.round(ref_geometry.ras_to_ijk_points(points)).astype(int)
             assert not np.any(ref_array[tuple(ijk.T)] == 1)
             assert np.all(points @ np.asarray(plane["normal_ras"]) - plane["offset_mm"] > 0)
@@ -106,7 +107,8 @@ def test_the_safest_objective_keeps_more_clearance_within_its_length_budget(plan
     for name in ("arcs", "lattice"):
         better = 0
         for short, safe in zip(plans7[name, "shortest"], plans7[name, "safest"]):
-            assert short.result.success == safe.result.success
+            # By exact distance a grazing shortest path may lack its margin where the safest keeps it.
+            assert safe.result.success or not short.result.success
             if not short.result.success:
                 continue
             low = [map_coordinates(nogo, grid.ras_to_index_points(m.trajectory_ras).T, order=1).min()

@@ -249,24 +249,29 @@ def test_a_thin_set_of_clear_insertions_on_a_cohort_patient_is_found_by_re_aimin
     it, and re-aiming the insertions by their arcs' clearance shortfall finds it. ``arcs``, which
     tries every single arc over a fine grid of headings, agrees that it is solvable. (Found among
     random pairs of the patient: in 2D the one of 400 where a re-aimed insertion was needed, in 3D
-    the first of four in 114.)"""
+    the first of four in 114.)
+
+    The thin set is the clearance map's: this is a test of the planner's search, so it reads the
+    planners' answers on the map. (By exact distance to the CST's voxel centres the 3D arc comes
+    about 0.3 mm inside the radius, and the measurement calls it infeasible: test_exact_margin.)"""
     from CatheterRLPlannerLib.anatomy import cohort
     from CatheterRLPlannerLib.device import default_device
-    from CatheterRLPlannerLib.trajectory import trajectory_metrics
+    from CatheterRLPlannerLib.trajectory import curvature_within_limit, trajectory_metrics
 
     # The pair was found on the grid of vessels, CST and brain boundary alone, without margins.
     grid3d = cohort.get_grid(2, "reduced", spacing_mm=2.0, root=cohort_root, nogo_anatomy=False)
     grid = (grid3d if dim == 3 else cohort.map2d_through_target(grid3d)).with_catheter_radius(
         default_device().radius_mm)
     problem = PlanningProblem(grid, entry, target, seed=seed, objective="shortest")
-    assert plan_and_measure(make_planner("arcs"), problem).result.success
+    assert make_planner("arcs").solve(problem).success
     alone = make_planner("ga3c", reaim_insertions=False).solve(problem)
     assert not alone.success, "the rollouts alone now find it: the test no longer exercises re-aiming"
-    measured = plan_and_measure(make_planner("ga3c"), problem)
-    assert measured.result.success and measured.result.stats["path_from"] == "re-aimed insertion"
-    assert measured.result.stats["chosen_pieces"] == 1 == measured.record()["chosen_pieces"]   # one arc
-    independent = trajectory_metrics(measured.trajectory_ras, grid, default_device().kappa_max_per_mm)
-    assert independent.feasible and independent.min_clearance_mm >= grid.catheter_radius_mm - 1e-6
+    result = make_planner("ga3c").solve(problem)
+    assert result.success and result.stats["path_from"] == "re-aimed insertion"
+    assert result.stats["chosen_pieces"] == 1 == result.record["chosen_pieces"]   # one arc
+    independent = trajectory_metrics(result.trajectory_ras, grid, default_device().kappa_max_per_mm)
+    assert independent.collision_free and independent.min_clearance_mm >= grid.catheter_radius_mm - 1e-6
+    assert curvature_within_limit(independent.max_curvature_per_mm, default_device().kappa_max_per_mm)
 
 
 def test_insertions_cover_the_devices_own_cone_beyond_the_training_cone(tmp_path, straight_steering_model,

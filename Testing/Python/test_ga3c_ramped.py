@@ -61,8 +61,9 @@ def test_a_rollout_whose_insertion_is_blocked_ends_on_a_path_its_ramped_steps_ma
     """The greedy rollout is inserted straight at the target through a vessel on the chord, so its
     insertion's connection is blocked: a policy that holds a full bend ramps its curvature round the
     vessel, and a later connection, ramping from the curvature it has to the arc onto the target,
-    ends its path. The whole curve keeps the rate (to the chord-turn estimate's 2 % at this
-    curvature) and re-integrates from its profile."""
+    ends its path. The whole curve keeps the rate and re-integrates from its profile. (The
+    chord-turn estimate differentiates the curvature vector in the world frame, which turns with the
+    tangent: it reads sqrt(rate^2 + kappa^4), not the rate, where the curvature is kappa.)"""
     from test_ga3c_planner import vessel_grid_2d
 
     vessels = np.zeros((120, 80), bool)
@@ -78,7 +79,8 @@ def test_a_rollout_whose_insertion_is_blocked_ends_on_a_path_its_ramped_steps_ma
     assert stats["rollouts"] == 1 and stats["path_from"] == "rollouts" and stats["chosen_policy_steps"] > 0
     points = measured.trajectory_ras
     assert np.linalg.norm(points[-1] - grid.index_to_ras_points(np.array(target, float))) < 1e-4
-    assert chord_turn_rates(points).max() <= 0.004 * 1.02
+    kappa = measured.metrics.max_curvature_per_mm
+    assert chord_turn_rates(points).max() <= np.hypot(0.004, kappa ** 2) * 1.005
     assert measured.metrics.feasible and measured.metrics.max_curvature_per_mm <= 0.04 * (1 + 1e-6)
     assert np.all(np.isfinite(stats["curvature_profile"]["v_ras"]))
     plan = steering_plan(points, device, insertion_ras=stats["insertion_direction_ras"],

@@ -9,6 +9,7 @@ Building a grid from images is :mod:`.build`; saving and loading it, :mod:`.grid
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,11 @@ GRID_FORMAT_VERSION = 4
 
 def point_text(point, decimals: int = 2) -> str:
     return "(" + ", ".join(f"{float(v):.{decimals}f}" for v in np.asarray(point, dtype=float).ravel()) + ")"
+
+
+# Margins raised after an exact margin check go up in these steps, and so many raised grids are kept.
+RAISE_STEP_MM = 0.25
+RAISED_KEPT = 4
 
 
 # --------------------------------------------------------------------------------------------
@@ -262,6 +268,38 @@ class OccupancyGrid:
         return OccupancyGrid(occupancy=occupancy, clearance_mm=self.clearance_mm, masks=masks,
                              index_to_ras=self.index_to_ras, catheter_radius_mm=radius_mm, metadata=metadata,
                              nogo_clearance_mm=self.nogo_clearance_mm)
+
+    def with_margins_raised(self, delta_mm: float) -> "OccupancyGrid":
+        """This grid with every no-go structure's margin larger by ``delta_mm`` (the brain boundary's
+        unchanged). The clearance map is interpolated between voxel centres, so a path it certifies
+        can come inside a margin by exact distance; the planners then plan again on this grid
+        (:func:`..planning.measure.plan_and_measure`). The last :data:`RAISED_KEPT` are kept on the grid."""
+        if not float(delta_mm) > 0:
+            raise PlannerInputError(f"a margin is raised by a positive amount, got {delta_mm} mm")
+        # In steps of RAISE_STEP_MM (up, never down): the plans of a batch share a few raised grids
+        # and the planners' preparations for them.
+        key = round(math.ceil(float(delta_mm) / RAISE_STEP_MM - 1e-9) * RAISE_STEP_MM, 4)
+        cache = self.__dict__.setdefault("_raised", {})
+        if key not in cache:
+            nogo = np.maximum(self.nogo_clearance() - np.float32(key), np.float32(0.0))
+            clearance = np.minimum(self.clearance_mm, nogo)
+            obstacle = self.__dict__.get("_raw_obstacle")
+            if obstacle is None:
+                obstacle = self.__dict__["_raw_obstacle"] = self.raw_obstacle()
+            occupancy = obstacle | (clearance < self.catheter_radius_mm)
+            masks = dict(self.masks)
+            masks["margin"] = occupancy & ~obstacle
+            for name in ("entry", "target"):
+                if name in masks:
+                    masks[name] = masks[name] & ~occupancy
+            margins = {name: value + (0.0 if name == BOUNDARY else key) for name, value in self.margins_mm.items()}
+            metadata = {**self.metadata, "margins_mm": margins, "margins_raised_mm": key}
+            while len(cache) >= RAISED_KEPT:
+                cache.pop(next(iter(cache)))
+            cache[key] = OccupancyGrid(occupancy=occupancy, clearance_mm=clearance, masks=masks,
+                                       index_to_ras=self.index_to_ras, catheter_radius_mm=self.catheter_radius_mm,
+                                       metadata=metadata, nogo_clearance_mm=nogo)
+        return cache[key]
 
     def raw_obstacle(self) -> np.ndarray:
         """The voxels inside any structure (before margins)."""

@@ -210,13 +210,20 @@ def structure_distances_mm(grid, points_ras: np.ndarray, names=RAW_STRUCTURES) -
     """The smallest distance (mm) from RAS points to each structure's voxel centres (None for a
     structure the grid does not have). A k-d tree of each structure's surface voxels is built once
     per grid and kept on it."""
+    points = np.asarray(points_ras, float).reshape(-1, 3)
+    return {name: None if tree is None else float(tree.query(points, k=1)[0].min())
+            for name, tree in structure_trees(grid, names).items()}
+
+
+def structure_trees(grid, names=RAW_STRUCTURES) -> dict:
+    """A k-d tree (RAS mm) of each structure's surface voxel centres (None for a structure the grid
+    does not have), built once per grid and kept on it: from outside a structure, its nearest voxel
+    centre is a surface voxel's."""
     from scipy import ndimage
     from scipy.spatial import cKDTree
 
     trees = grid.__dict__.setdefault("_structure_trees", {})
-    points = np.asarray(points_ras, float).reshape(-1, 3)
     ndim = grid.ndim
-    out = {}
     for name in names:
         if name not in trees:
             mask = grid.masks.get(name)
@@ -226,10 +233,9 @@ def structure_distances_mm(grid, points_ras: np.ndarray, names=RAW_STRUCTURES) -
                 surface = mask & ~ndimage.binary_erosion(mask, border_value=1)
                 cells = np.argwhere(surface if surface.any() else mask).astype(float)
                 trees[name] = cKDTree(cells @ grid.index_to_ras[:3, :ndim].T + grid.index_to_ras[:3, ndim])
-        tree = trees[name]
-        out[name] = None if tree is None else float(tree.query(points, k=1)[0].min())
-    return out
+    return {name: trees[name] for name in names}
 
 
 __all__ = ["AvoidSpec", "BOUNDARY", "DEFAULT_MARGIN_MM", "NOGO_STRUCTURES", "RAW_STRUCTURES", "avoid_mask_on",
-           "check_margin", "clearance_maps", "margins_for", "midline_slab", "parse_avoid", "structure_distances_mm"]
+           "check_margin", "clearance_maps", "margins_for", "midline_slab", "parse_avoid", "structure_distances_mm",
+           "structure_trees"]

@@ -2,11 +2,11 @@
 planners' own map, and why pairs a plain map could solve are unsolvable with the no-go anatomy.
 
 * **Crossings, by the project's labels**: a path crosses a structure when its axis comes closer
-  to one of the structure's voxel centres than the catheter radius less a quarter voxel (exact k-d
-  tree distances, :func:`..anatomy.structures.structure_distances_mm`; the planners' clearance map
-  is interpolated between voxel centres, which is worth up to about a quarter voxel).
-* **Margins**: a path keeps a structure's margin when that distance is at least radius + margin,
-  less the same quarter voxel.
+  to one of the structure's voxel centres than the catheter radius (exact k-d tree distances,
+  :func:`..anatomy.structures.structure_distances_mm`, from the record's curve samples).
+* **Margins**: a path keeps a structure's margin when that distance is at least radius + margin.
+  The measurement already refuses a path short of a margin by exact distance along the whole curve
+  (:func:`..trajectory.margin_shortfall_mm`), so every feasible path keeps them here too.
 * **Against the cohort's reference**: the ventricles of ``csf_reference.nii.gz`` (made from the
   template's own tissue maps, never read by the grid) and the reference midline plane of
   ``patient.json``.
@@ -29,7 +29,6 @@ CLINICAL_STRUCTURES = ("vessels", "cst", "ventricles", "sulci", "midline", "avoi
 def path_findings(grid, points_ras: np.ndarray) -> dict:
     """Per structure the axis distance (mm), whether the path crosses it, whether it keeps the margin."""
     radius = grid.catheter_radius_mm
-    tolerance = 0.25 * float(np.max(grid.spacing_mm))
     margins = grid.margins_mm
     distances = structure_distances_mm(grid, points_ras, names=NOGO_STRUCTURES)
     found = {}
@@ -37,8 +36,8 @@ def path_findings(grid, points_ras: np.ndarray) -> dict:
         if distance is None:
             continue
         margin = float(margins.get(name, 0.0))
-        found[name] = {"distance_mm": round(distance, 3), "crosses": distance < radius - tolerance,
-                       "keeps_margin": distance >= radius + margin - tolerance,
+        found[name] = {"distance_mm": round(distance, 3), "crosses": distance < radius,
+                       "keeps_margin": distance >= radius + margin - 1e-6,
                        "beyond_margin_mm": round(distance - radius - margin, 3)}
     return found
 

@@ -17,12 +17,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import PlannerInputError
 from ..trajectory import (DEFAULT_CONVERSION, DEFAULT_STEP_MM, MIN_STEP_MM, TrajectoryMetrics, check_step_mm,
                           evaluate_path, trajectory_metrics)
 from .contract import Planner, PlanningProblem, PlanResult, PlanStatus
 
+# A path inside a margin by exact distance is planned again with the margins raised by what it
+# lacked and this much more, at most this many times (docs/anatomy.md, "The margin, exactly").
+MARGIN_RAISE_SLACK_MM = 0.05
+MAX_MARGIN_RAISES = 4
+
 # Metric keys a plan that reached nothing reports as None (the CLI's JSON keeps its shape either way).
-SUMMARY_METRICS = ("length_mm", "max_curvature_per_mm", "max_curvature_rate_per_mm2", "min_clearance_mm",
+SUMMARY_METRICS = ("length_mm", "max_curvature_per_mm", "max_curvature_rate_per_mm2", "min_clearance_mm", "margin_shortfall_mm",
                    "mean_clearance_mm", "smoothness_index", "feasible", "collision_free")
 
 
@@ -72,19 +78,24 @@ class MeasuredPlan:
 
 
 def measure_result(result: PlanResult, problem: PlanningProblem, conversion: str = DEFAULT_CONVERSION,
-                   step_mm: float = DEFAULT_STEP_MM) -> MeasuredPlan:
-    """Measure a planner's result on its problem and judge its feasibility (see the module docstring)."""
+                   step_mm: float = DEFAULT_STEP_MM, judged_on=None) -> MeasuredPlan:
+    """Measure a planner's result on its problem and judge its feasibility (see the module docstring).
+
+    ``judged_on`` is the grid the curve is judged on when it is not the one it was planned on (a
+    plan again with the margins raised): waypoints are converted on the planning grid, and the
+    curve is measured on the user's."""
     check_step_mm(step_mm)          # for every planner, not only those whose waypoints are resampled
     if not result.success:
         return MeasuredPlan(result, None, None, reached=False)
     grid = problem.grid
+    judge = grid if judged_on is None else judged_on
     device = problem.resolved_device
     kappa = device.kappa_max_per_mm
     limits = {"rate_limit_per_mm2": device.max_curvature_rate_per_mm2, "straight_entry_mm": device.straight_entry_mm}
     if result.trajectory_ras is not None:
         points = np.asarray(result.trajectory_ras, float)
         spacing = np.linalg.norm(np.diff(points, axis=0), axis=1)
-        metrics = trajectory_metrics(points, grid, kappa, step_mm=float(spacing.max()) if len(spacing) else 0.0,
+        metrics = trajectory_metrics(points, judge, kappa, step_mm=float(spacing.max()) if len(spacing) else 0.0,
                                      **limits)
     else:
         points, metrics = evaluate_path(result.waypoints_ras, grid, step_mm, kappa, conversion, **limits)
@@ -97,11 +108,13 @@ def measure_result(result: PlanResult, problem: PlanningProblem, conversion: str
                 break
             fit_step = max(MIN_STEP_MM, fit_step * step_mm / float(gaps.max()) * 0.995)
             points, metrics = evaluate_path(result.waypoints_ras, grid, fit_step, kappa, conversion, **limits)
-    failure = metrics.constraint_failure(grid.catheter_radius_mm)
+        if judge is not grid:
+            metrics = trajectory_metrics(points, judge, kappa, step_mm=metrics.step_mm, **limits)
+    failure = metrics.constraint_failure(judge.catheter_radius_mm)
     if failure:
         result = dataclasses.replace(result, status=PlanStatus.INFEASIBLE,
                                      reason=f"reached the target only by an infeasible path: {failure}")
-    return MeasuredPlan(result, points, metrics, reached=True, grid=grid)
+    return MeasuredPlan(result, points, metrics, reached=True, grid=judge)
 
 
 def end_moves(problem: PlanningProblem, entry_ras, target_ras) -> dict:
@@ -121,9 +134,39 @@ def end_moves(problem: PlanningProblem, entry_ras, target_ras) -> dict:
 
 def plan_and_measure(planner: Planner, problem: PlanningProblem, conversion: str = DEFAULT_CONVERSION,
                      step_mm: float = DEFAULT_STEP_MM) -> MeasuredPlan:
-    """Solve ``problem`` with ``planner``, then :func:`measure_result`: a success is a feasible path."""
+    """Solve ``problem`` with ``planner``, then :func:`measure_result`: a success is a feasible path.
+
+    The planners read the clearance map, which is interpolated between voxel centres; a path it
+    certifies can come a few tenths of a millimetre inside a margin by exact distance. Such a path
+    is planned again on the grid with the no-go margins raised by what it lacked (and a slack of
+    :data:`MARGIN_RAISE_SLACK_MM`, doubled at each attempt), up to :data:`MAX_MARGIN_RAISES` times,
+    and measured on the user's grid: a success keeps every margin exactly. The time is that of all
+    the attempts."""
     check_step_mm(step_mm)                      # before the planning, not after it
-    return measure_result(planner.solve(problem), problem, conversion, step_mm)
+    measured = measure_result(planner.solve(problem), problem, conversion, step_mm)
+    spent, raised, attempts = measured.result.time_s, 0.0, 0
+    while measured.metrics is not None and measured.metrics.short_of_a_margin_only and attempts < MAX_MARGIN_RAISES:
+        # Another path may lack more than the last one did: the slack doubles at each attempt.
+        raised += measured.metrics.margin_shortfall_mm + MARGIN_RAISE_SLACK_MM * 2 ** attempts
+        attempts += 1
+        try:
+            retry_problem = dataclasses.replace(problem, grid=problem.grid.with_margins_raised(raised))
+            retry_problem.validate()
+        except PlannerInputError:               # the entry or the target is within the raised margin
+            break
+        retry = measure_result(planner.solve(retry_problem), retry_problem, conversion, step_mm,
+                               judged_on=problem.grid)
+        spent += retry.result.time_s
+        if not retry.reached:
+            break
+        measured = retry
+    if attempts:
+        result = measured.result
+        record = {**result.record, "margin_raises": attempts, "margin_raised_mm": round(raised, 4)}
+        measured.result = dataclasses.replace(result, time_s=spent, record=record,
+                                              stats={**result.stats, "margin_raises": attempts,
+                                                     "margin_raised_mm": round(raised, 4)})
+    return measured
 
 
 def plan_payload(measured, device, grid) -> dict:
