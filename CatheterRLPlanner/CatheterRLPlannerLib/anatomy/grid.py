@@ -269,19 +269,27 @@ class OccupancyGrid:
                              index_to_ras=self.index_to_ras, catheter_radius_mm=radius_mm, metadata=metadata,
                              nogo_clearance_mm=self.nogo_clearance_mm)
 
-    def with_margins_raised(self, delta_mm: float) -> "OccupancyGrid":
-        """This grid with every no-go structure's margin larger by ``delta_mm`` (the brain boundary's
-        unchanged). The clearance map is interpolated between voxel centres, so a path it certifies
-        can come inside a margin by exact distance; the planners then plan again on this grid
-        (:func:`..planning.measure.plan_and_measure`). The last :data:`RAISED_KEPT` are kept on the grid."""
-        if not float(delta_mm) > 0:
-            raise PlannerInputError(f"a margin is raised by a positive amount, got {delta_mm} mm")
+    def with_margins_raised(self, raises_mm: dict[str, float]) -> "OccupancyGrid":
+        """This grid with the margins of the no-go structures in ``raises_mm`` larger by their values
+        (mm). The clearance map is interpolated between voxel centres, so a path it certifies can
+        come inside a margin by exact distance; the planners then plan again on such a grid
+        (:func:`..planning.measure.plan_and_measure`), raising the margin of the structure the path
+        came too near, and no other: an entry sits on a gyral crown as near the sulci as their
+        margin allows. The last :data:`RAISED_KEPT` are kept on the grid."""
+        for name, value in raises_mm.items():
+            if name not in self.masks or name == BOUNDARY or not float(value) > 0:
+                raise PlannerInputError(f"a no-go structure's margin is raised by a positive amount, got {name} "
+                                        f"{value} mm")
         # In steps of RAISE_STEP_MM (up, never down): the plans of a batch share a few raised grids
         # and the planners' preparations for them.
-        key = round(math.ceil(float(delta_mm) / RAISE_STEP_MM - 1e-9) * RAISE_STEP_MM, 4)
+        key = tuple(sorted((name, round(math.ceil(float(value) / RAISE_STEP_MM - 1e-9) * RAISE_STEP_MM, 4))
+                           for name, value in raises_mm.items()))
         cache = self.__dict__.setdefault("_raised", {})
         if key not in cache:
-            nogo = np.maximum(self.nogo_clearance() - np.float32(key), np.float32(0.0))
+            nogo = np.array(self.nogo_clearance(), dtype=np.float32)
+            for name, value in key:
+                raised = self._structure_distance_mm(name) - np.float32(self.margins_mm.get(name, 0.0) + value)
+                np.minimum(nogo, np.maximum(raised, np.float32(0.0)), out=nogo)
             clearance = np.minimum(self.clearance_mm, nogo)
             obstacle = self.__dict__.get("_raw_obstacle")
             if obstacle is None:
@@ -292,14 +300,24 @@ class OccupancyGrid:
             for name in ("entry", "target"):
                 if name in masks:
                     masks[name] = masks[name] & ~occupancy
-            margins = {name: value + (0.0 if name == BOUNDARY else key) for name, value in self.margins_mm.items()}
-            metadata = {**self.metadata, "margins_mm": margins, "margins_raised_mm": key}
+            raised_by = dict(key)
+            margins = {name: value + raised_by.get(name, 0.0) for name, value in self.margins_mm.items()}
+            metadata = {**self.metadata, "margins_mm": margins, "margins_raised_mm": raised_by}
             while len(cache) >= RAISED_KEPT:
                 cache.pop(next(iter(cache)))
             cache[key] = OccupancyGrid(occupancy=occupancy, clearance_mm=clearance, masks=masks,
                                        index_to_ras=self.index_to_ras, catheter_radius_mm=self.catheter_radius_mm,
                                        metadata=metadata, nogo_clearance_mm=nogo)
         return cache[key]
+
+    def _structure_distance_mm(self, name: str) -> np.ndarray:
+        """The distance (mm) to one structure's voxels, on the brain's box (inf beyond it); kept."""
+        distances = self.__dict__.setdefault("_structure_distances", {})
+        if name not in distances:
+            mask = self.masks[name]
+            window = brain_window(self.masks[BOUNDARY], mask) if BOUNDARY in self.masks else None
+            distances[name] = distance_in_window_mm(mask, self.spacing_mm, window, np.inf).astype(np.float32)
+        return distances[name]
 
     def raw_obstacle(self) -> np.ndarray:
         """The voxels inside any structure (before margins)."""

@@ -138,16 +138,18 @@ def plan_and_measure(planner: Planner, problem: PlanningProblem, conversion: str
 
     The planners read the clearance map, which is interpolated between voxel centres; a path it
     certifies can come a few tenths of a millimetre inside a margin by exact distance. Such a path
-    is planned again on the grid with the no-go margins raised by what it lacked (and a slack of
-    :data:`MARGIN_RAISE_SLACK_MM`, doubled at each attempt), up to :data:`MAX_MARGIN_RAISES` times,
+    is planned again on the grid with that structure's margin raised by what it lacked (and a slack
+    of :data:`MARGIN_RAISE_SLACK_MM`, doubled at each attempt), up to :data:`MAX_MARGIN_RAISES` times,
     and measured on the user's grid: a success keeps every margin exactly. The time is that of all
     the attempts."""
     check_step_mm(step_mm)                      # before the planning, not after it
     measured = measure_result(planner.solve(problem), problem, conversion, step_mm)
-    spent, raised, attempts = measured.result.time_s, 0.0, 0
+    spent, raised, attempts = measured.result.time_s, {}, 0
     while measured.metrics is not None and measured.metrics.short_of_a_margin_only and attempts < MAX_MARGIN_RAISES:
-        # Another path may lack more than the last one did: the slack doubles at each attempt.
-        raised += measured.metrics.margin_shortfall_mm + MARGIN_RAISE_SLACK_MM * 2 ** attempts
+        # Only the structure the path came too near; another path may lack more than the last one
+        # did, so the slack doubles at each attempt.
+        name = measured.metrics.margin_shortfall_structure
+        raised[name] = raised.get(name, 0.0) + measured.metrics.margin_shortfall_mm + MARGIN_RAISE_SLACK_MM * 2 ** attempts
         attempts += 1
         try:
             retry_problem = dataclasses.replace(problem, grid=problem.grid.with_margins_raised(raised))
@@ -162,10 +164,9 @@ def plan_and_measure(planner: Planner, problem: PlanningProblem, conversion: str
         measured = retry
     if attempts:
         result = measured.result
-        record = {**result.record, "margin_raises": attempts, "margin_raised_mm": round(raised, 4)}
-        measured.result = dataclasses.replace(result, time_s=spent, record=record,
-                                              stats={**result.stats, "margin_raises": attempts,
-                                                     "margin_raised_mm": round(raised, 4)})
+        facts = {"margin_raises": attempts, "margin_raised_mm": {name: round(value, 4) for name, value in raised.items()}}
+        measured.result = dataclasses.replace(result, time_s=spent, record={**result.record, **facts},
+                                              stats={**result.stats, **facts})
     return measured
 
 
