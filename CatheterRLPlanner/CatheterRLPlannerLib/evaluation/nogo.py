@@ -158,8 +158,8 @@ def markdown_section(nogo: dict, structures_present) -> list[str]:
     lines = ["## The no-go anatomy: what the feasible paths pass", "",
              "Measured apart from the planners' map: exact distances from each path's axis to each structure's "
              "voxel centres. A path *crosses* a structure closer than the catheter radius, and *keeps the margin* "
-             "at radius + margin, each less a quarter voxel (the planners' map is interpolated between voxel "
-             "centres). The reference ventricles and midline are the cohort's "
+             "at radius + margin (the measurement refuses a path short of a margin by exact distance, so every "
+             "feasible path keeps them here too). The reference ventricles and midline are the cohort's "
              "own (from the template's tissue maps), which the grid never reads.", "",
              "| planner | feasible | " + " | ".join(f"crossing {s}" for s in present)
              + " | margin broken | reference ventricles / midline crossed | min clearance 10th / 25th / median / 75th"

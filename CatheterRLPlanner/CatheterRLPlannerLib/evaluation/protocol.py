@@ -602,15 +602,17 @@ def markdown_report(result: dict, config: EvaluationConfig, figures: dict[str, s
              + (f", curvature rate at most {device.rate_per_mm2:g} mm^-2 from a {device.straight_entry_mm:g} mm "
                 "straight entry" if device.ramped else "")
              + "; smoothness index = max curvature / kappa_max. A path is "
-             "**feasible** when its clearance is at least the catheter radius everywhere and its curvature at most "
+             "**feasible** when its clearance is at least the catheter radius everywhere, it keeps every no-go "
+             "margin by exact distance to the structures' voxel centres, and its curvature is at most "
              "kappa_max" + (", changing at most at the device's rate" if device.ramped else "")
              + "; a planner succeeds only with a feasible path.", "",
              "## The oracle: which pairs have a feasible path at all", "",
              f"The lattice search (budget {config.oracle_budget_s:g} s per pair) found a feasible path on "
              f"**{oracle['solvable']} of {oracle['pairs']}** pairs, proved that **{oracle['unsolvable_proven']}** have "
              f"none at its resolution (arcs of bounded curvature, paths up to {make_planner('lattice').max_length_ratio:g} "
-             f"times the straight distance), and ran "
-             f"out of budget on **{oracle['unknown']}** (unknown). Feasible rates below are also given among the "
+             f"times the straight distance), and left **{oracle['unknown']}** unknown (out of budget, or its path "
+             "kept a margin by the interpolated map but not by exact distance, even planned again with that margin "
+             "raised). Feasible rates below are also given among the "
              f"{oracle['solvable']} solvable pairs, so that an impossible pair is not read as a planner's failure.", "",
              "## Reached and feasible paths", "",
              "| planner | reached | feasible | feasible of oracle-solvable | time to a feasible path (median) | "
