@@ -2,9 +2,9 @@
 renderer's surfaces). It is on the foundation floor because both the renderer and the planners,
 which sit above it, use it."""
 
-# A grid and its margins-raised versions (plans again after an exact margin check, at most
-# anatomy.grid.RAISED_KEPT of them) are prepared side by side.
-CAPACITY = 5
+# A grid and the margins-raised versions a batch shares (plans again after an exact margin check)
+# are prepared side by side.
+CAPACITY = 9
 
 
 class PreparedGrids:

@@ -499,16 +499,22 @@ def test_the_lattice_is_never_longer_than_arcs(ndim, seed):
         if np.linalg.norm(np.subtract(entry, target)) < 10:
             continue
         problem = PlanningProblem(grid, entry, target, device=device, budget_s=5.0)
-        arcs = plan_and_measure(make_planner("arcs"), problem)
-        lattice = plan_and_measure(make_planner("lattice"), problem)
-        if arcs.result.success:
-            assert lattice.result.success
-            assert lattice.metrics.length_mm <= arcs.metrics.length_mm + 1e-6
+        # The oracle's promise is on the clearance map the searches read; the measurement's exact
+        # margin check, which may plan again, comes after (test_exact_margin).
+        arcs, lattice = (make_planner(name).solve(problem) for name in ("arcs", "lattice"))
+        if arcs.success:
+            assert lattice.success
+            assert _length_mm(lattice.trajectory_ras) <= _length_mm(arcs.trajectory_ras) + 1e-6
             both += 1
-        for measured in (arcs, lattice):
+        for name in ("arcs", "lattice"):
+            measured = plan_and_measure(make_planner(name), problem)
             if measured.result.success:
                 _assert_feasible(measured, grid, 0.05)
     assert both >= 2
+
+
+def _length_mm(points_ras) -> float:
+    return float(np.linalg.norm(np.diff(np.asarray(points_ras, float), axis=0), axis=1).sum())
 
 
 def test_every_success_of_every_planner_is_feasible_under_the_metrics():

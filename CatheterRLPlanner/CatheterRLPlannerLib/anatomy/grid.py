@@ -34,9 +34,10 @@ def point_text(point, decimals: int = 2) -> str:
     return "(" + ", ".join(f"{float(v):.{decimals}f}" for v in np.asarray(point, dtype=float).ravel()) + ")"
 
 
-# Margins raised after an exact margin check go up in these steps, and so many raised grids are kept.
+# Margins raised after an exact margin check go up in these steps; the raised grids a batch shares are
+# kept within this much memory (a 2 mm grid's take 25 MB each, a 1 mm grid's 200 MB), 2 to 16 of them.
 RAISE_STEP_MM = 0.25
-RAISED_KEPT = 4
+RAISED_MEMORY_MB = 1024
 
 
 # --------------------------------------------------------------------------------------------
@@ -275,7 +276,7 @@ class OccupancyGrid:
         come inside a margin by exact distance; the planners then plan again on such a grid
         (:func:`..planning.measure.plan_and_measure`), raising the margin of the structure the path
         came too near, and no other: an entry sits on a gyral crown as near the sulci as their
-        margin allows. The last :data:`RAISED_KEPT` are kept on the grid."""
+        margin allows. The last few are kept on the grid (:data:`RAISED_MEMORY_MB`)."""
         for name, value in raises_mm.items():
             if name not in self.masks or name == BOUNDARY or not float(value) > 0:
                 raise PlannerInputError(f"a no-go structure's margin is raised by a positive amount, got {name} "
@@ -303,7 +304,8 @@ class OccupancyGrid:
             raised_by = dict(key)
             margins = {name: value + raised_by.get(name, 0.0) for name, value in self.margins_mm.items()}
             metadata = {**self.metadata, "margins_mm": margins, "margins_raised_mm": raised_by}
-            while len(cache) >= RAISED_KEPT:
+            kept = int(np.clip(RAISED_MEMORY_MB * 2 ** 20 // (12 * self.occupancy.size), 2, 16))
+            while len(cache) >= kept:
                 cache.pop(next(iter(cache)))
             cache[key] = OccupancyGrid(occupancy=occupancy, clearance_mm=clearance, masks=masks,
                                        index_to_ras=self.index_to_ras, catheter_radius_mm=self.catheter_radius_mm,

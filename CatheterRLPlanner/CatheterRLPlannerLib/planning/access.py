@@ -108,6 +108,11 @@ class AccessSearch:
         PlanningProblem(grid, tuple(int(v) for v in entries[0]), target_cell, device=device).validate()
         self.planners = [make_planner("arcs", **options) for _, options in STAGES] + ([make_planner(fallback)]
                                                                                        if fallback else [])
+        # The arcs stages check curves on the same arrays: one preparation per grid (and per raised
+        # grid of an exact margin check) serves them all.
+        shared = self.planners[0].prepared
+        for planner in self.planners[1:len(STAGES)]:
+            planner.prepared = shared
         for planner in self.planners:
             planner.prepare(grid)
         self.grid, self.target_cell, self.device, self.entries = grid, target_cell, device, entries
