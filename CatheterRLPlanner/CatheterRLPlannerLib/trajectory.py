@@ -278,11 +278,15 @@ class TrajectoryMetrics:
         return bool(self.margin_shortfall_mm <= MARGIN_TOLERANCE_MM)
 
     @property
+    def kept_but_margins(self) -> bool:
+        """Whether the path keeps every constraint but (perhaps) a no-go margin by exact distance."""
+        return bool(self.collision_free and curvature_within_limit(self.max_curvature_per_mm, self.kappa_max_per_mm)
+                    and self.rate_within_limit and self.straight_entry_kept)
+
+    @property
     def short_of_a_margin_only(self) -> bool:
         """Whether the path breaks no constraint but a no-go margin by exact distance."""
-        return bool(not self.margins_kept and self.collision_free
-                    and curvature_within_limit(self.max_curvature_per_mm, self.kappa_max_per_mm)
-                    and self.rate_within_limit and self.straight_entry_kept)
+        return not self.margins_kept and self.kept_but_margins
 
     def constraint_failure(self, catheter_radius_mm: float) -> str:
         """Which feasibility constraint the trajectory breaks, in words; empty when feasible."""
@@ -357,8 +361,7 @@ def trajectory_metrics(points_ras: np.ndarray, grid: OccupancyGrid | None = None
                                                               else float(rate_limit_per_mm2)),
                                 straight_entry_mm=float(straight_entry_mm), straight_entry_bend_per_mm=straight_bend,
                                 margin_shortfall_mm=round(float(shortfall), 4), margin_shortfall_structure=short_of)
-    metrics.feasible = bool(collision_free and within and metrics.rate_within_limit and metrics.straight_entry_kept
-                            and metrics.margins_kept)
+    metrics.feasible = metrics.kept_but_margins and metrics.margins_kept
     return metrics
 
 

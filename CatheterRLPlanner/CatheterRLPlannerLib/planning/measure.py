@@ -28,8 +28,8 @@ MARGIN_RAISE_SLACK_MM = 0.05
 MAX_MARGIN_RAISES = 4
 
 # Metric keys a plan that reached nothing reports as None (the CLI's JSON keeps its shape either way).
-SUMMARY_METRICS = ("length_mm", "max_curvature_per_mm", "max_curvature_rate_per_mm2", "min_clearance_mm", "margin_shortfall_mm",
-                   "mean_clearance_mm", "smoothness_index", "feasible", "collision_free")
+SUMMARY_METRICS = ("length_mm", "max_curvature_per_mm", "max_curvature_rate_per_mm2", "min_clearance_mm",
+                   "margin_shortfall_mm", "mean_clearance_mm", "smoothness_index", "feasible", "collision_free")
 
 
 @dataclass
